@@ -1,0 +1,124 @@
+"""Reach phase: a bounded (QP) inverse kinematics of the arm alone, IGES straight.
+
+The target is 5-dimensional: the tip on the port (3) and the tool axis along the
+insertion direction (2); the roll about the axis is left to the arm's redundancy,
+regularised towards the seed. Each Gauss–Newton step is a small QP with the joint
+box (kept LIMIT_MARGIN_RAD inside the limits) and a step bound, solved by daqp —
+clamped damped least squares sticks at joint limits, the QP slides along them.
+
+Seeds are deterministic "ready" postures (never the upright home pose, which is
+singular); the first seed that converges wins, so the IK branch is the same for
+neighbouring ports whenever possible (the branch changes the scores).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import qpsolvers
+
+from .robot import LIMIT_MARGIN_RAD, N_ARM, Robot
+
+#: Ready postures [rad] of the arm (tool pointing down over the patient, elbow up),
+#: tried in order.
+READY_POSTURES = (
+    np.deg2rad([0.0, 40.0, 0.0, -80.0, 0.0, 60.0, 0.0]),
+    np.deg2rad([0.0, 20.0, 0.0, -100.0, 0.0, -30.0, 0.0]),
+    np.deg2rad([30.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
+    np.deg2rad([-30.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
+)
+
+
+@dataclass(frozen=True)
+class ReachResult:
+    """Outcome of the reach IK.
+
+    Attributes:
+        x: final state [rad] (IGES motors at 0); seed: the ready posture used [rad].
+        position_error_m: ‖tip − port‖ [m]; axis_error_rad: angle tool axis ↔ direction [rad].
+        iterations: Gauss–Newton iterations of the winning seed; converged: both errors tiny.
+    """
+
+    x: np.ndarray
+    seed: np.ndarray
+    position_error_m: float
+    axis_error_rad: float
+    iterations: int
+    converged: bool
+
+
+def _perp_basis(u: np.ndarray) -> np.ndarray:
+    """Two unit vectors (3×2) perpendicular to unit u, chosen deterministically."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(u, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    return np.column_stack([e1, e2])
+
+
+def _errors(robot: Robot, port: np.ndarray, direction: np.ndarray) -> tuple[float, float]:
+    M = robot.tip_pose()
+    pe = float(np.linalg.norm(port - M.translation))
+    ae = float(np.arccos(np.clip(M.rotation[:, 2] @ direction, -1.0, 1.0)))
+    return pe, ae
+
+
+def solve_reach_from(
+    robot: Robot,
+    port: np.ndarray,
+    direction: np.ndarray,
+    seed: np.ndarray,
+    max_iter: int = 200,
+    tol: float = 1e-7,
+    damping: float = 1e-3,
+    posture_weight: float = 1e-2,
+    max_step: float = 0.2,
+) -> ReachResult:
+    """Gauss–Newton with box QPs from one seed."""
+    x = np.zeros(robot.model.nq)
+    x[:N_ARM] = seed
+    lo = robot.lower[:N_ARM] + LIMIT_MARGIN_RAD
+    hi = robot.upper[:N_ARM] - LIMIT_MARGIN_RAD
+    it = 0
+    for it in range(1, max_iter + 1):
+        robot.update(x)
+        M = robot.tip_pose()
+        z = M.rotation[:, 2]
+        J = robot.tip_jacobian()[:, :N_ARM]
+        e_p = port - M.translation
+        e_w = np.cross(z, direction)
+        if z @ direction < 0:  # beyond 90°: push at full strength along the same axis
+            e_w = e_w / max(np.linalg.norm(e_w), 1e-9)
+        N = _perp_basis(z)
+        A = np.vstack([J[:3], N.T @ J[3:]])
+        b = np.concatenate([e_p, N.T @ e_w])
+        if np.linalg.norm(e_p) < tol and np.linalg.norm(e_w) < tol:
+            break
+        P = A.T @ A + (damping**2 + posture_weight**2) * np.eye(N_ARM)
+        q = -A.T @ b - posture_weight**2 * (seed - x[:N_ARM])
+        lb = np.maximum(lo - x[:N_ARM], -max_step)
+        ub = np.minimum(hi - x[:N_ARM], max_step)
+        dq = qpsolvers.solve_qp(P, q, lb=lb, ub=ub, solver="daqp")
+        if dq is None:
+            break
+        x[:N_ARM] += dq
+    robot.update(x)
+    pe, ae = _errors(robot, port, direction)
+    return ReachResult(x.copy(), np.asarray(seed), pe, ae, it, pe < 1e-5 and ae < 1e-4)
+
+
+def solve_reach(robot: Robot, port: np.ndarray, direction: np.ndarray,
+                seeds: tuple[np.ndarray, ...] = READY_POSTURES) -> ReachResult:
+    """Reach from the first ready posture that converges; else the best attempt."""
+    best: ReachResult | None = None
+    for seed in seeds:
+        r = solve_reach_from(robot, port, direction, seed)
+        if r.converged:
+            return r
+        if best is None or r.position_error_m + 0.05 * r.axis_error_rad < (
+            best.position_error_m + 0.05 * best.axis_error_rad
+        ):
+            best = r
+    assert best is not None
+    return best
