@@ -103,7 +103,11 @@ class HQPSolver:
         damping: Λ's diagonal (n,) [dimensionless weights on q̇].
     """
 
-    def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9) -> None:
+    def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9,
+                 backend: str = "daqp") -> None:
+        if backend not in ("proxsuite", "daqp"):
+            raise ValueError(f"backend must be 'proxsuite' or 'daqp', got {backend!r}")
+        self.backend = backend
         self.damping = np.asarray(damping, dtype=float)
         self.n = self.damping.size
         self.eps_abs = eps_abs
@@ -121,7 +125,10 @@ class HQPSolver:
                 qp = proxsuite.proxqp.dense.QP(m, 0, self.n)
             qp.settings.eps_abs = self.eps_abs
             qp.settings.eps_rel = 0.0
-            qp.settings.max_iter = 2000
+            # Bounded effort: proxsuite has been seen to spin without end on degenerate
+            # levels (many active bounds); a capped solve falls back to daqp instead.
+            qp.settings.max_iter = 300
+            qp.settings.max_iter_in = 300
             qp.settings.verbose = False
             self._qps[key] = qp
         return qp, fresh
@@ -132,6 +139,11 @@ class HQPSolver:
         """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u. Returns (w or None, used_fallback)."""
         m = H.shape[0]
         identity = m == self.n and np.array_equal(Z, np.eye(self.n))
+        if self.backend == "daqp":
+            w = self._daqp(H, g, Z, l, u)
+            if w is not None:
+                return w, False
+            return None, True
         qp, fresh = self._qp(level, m, identity)
         try:
             if identity:
@@ -160,15 +172,20 @@ class HQPSolver:
             if np.all(zw >= l - _BOX_TOL) and np.all(zw <= u + _BOX_TOL):
                 return w, False
         # Fallback: daqp (dual active set), which handles many active bounds well.
+        return self._daqp(H, g, Z, l, u), True
+
+    @staticmethod
+    def _daqp(H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray,
+              u: np.ndarray) -> np.ndarray | None:
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])
             w = qpsolvers.solve_qp(H, g, G, h, solver="daqp")
         except Exception:
-            w = None
+            return None
         if w is None or not np.all(np.isfinite(w)):
-            return None, True
-        return np.asarray(w), True
+            return None
+        return np.asarray(w)
 
     def solve(
         self,

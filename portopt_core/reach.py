@@ -95,8 +95,11 @@ def solve_reach_from(
         b = np.concatenate([e_p, N.T @ e_w])
         if np.linalg.norm(e_p) < tol and np.linalg.norm(e_w) < tol:
             break
-        P = A.T @ A + (damping**2 + posture_weight**2) * np.eye(N_ARM)
-        q = -A.T @ b - posture_weight**2 * (seed - x[:N_ARM])
+        # The pull towards the seed keeps the branch; it is released near the target
+        # so that it does not bias the converged solution.
+        w = posture_weight if np.linalg.norm(b) > 1e-2 else 0.0
+        P = A.T @ A + (damping**2 + w**2) * np.eye(N_ARM)
+        q = -A.T @ b - w**2 * (seed - x[:N_ARM])
         lb = np.maximum(lo - x[:N_ARM], -max_step)
         ub = np.minimum(hi - x[:N_ARM], max_step)
         dq = qpsolvers.solve_qp(P, q, lb=lb, ub=ub, solver="daqp")
@@ -120,5 +123,6 @@ def solve_reach(robot: Robot, port: np.ndarray, direction: np.ndarray,
             best.position_error_m + 0.05 * best.axis_error_rad
         ):
             best = r
-    assert best is not None
+    if best is None:
+        raise ValueError("solve_reach needs at least one seed")
     return best

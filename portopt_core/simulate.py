@@ -64,6 +64,7 @@ class ControllerConfig:
     reach_axis_tol_deg: float = 1.0
     home_s: float = 1.0
     ready_s: float = 1.5
+    qp_backend: str = "daqp"
 
     def damping(self) -> np.ndarray:
         return np.concatenate([np.full(N_ARM, self.damping_arm),
@@ -146,7 +147,7 @@ class Simulator:
         self.scene = scene
         self.config = config or ControllerConfig()
         self.robot = Robot(base_transform=scene.robot.base_transform())
-        self.solver = HQPSolver(self.config.damping())
+        self.solver = HQPSolver(self.config.damping(), backend=self.config.qp_backend)
         self._organ_c = np.array([o.center_m for o in scene.organs])
         self._organ_r = np.array([o.radius_m for o in scene.organs])
 
@@ -220,6 +221,7 @@ class Simulator:
         dex = np.empty(N)
         s = np.empty(N)
         rcm_err = np.empty(N)
+        on_shaft = np.zeros(N, dtype=bool)
         tip_err = np.empty(N)
         xs = np.empty((N + 1, N_DOF))
         tips = np.empty((N + 1, 3))
@@ -290,6 +292,7 @@ class Simulator:
             dex[t] = multitask_dexterity(J_rcm, J_tip, robot.limit_penalty())
             s[t] = float(np.sum(np.linalg.norm(v_full, axis=1)))
             rcm_err[t] = float(np.linalg.norm(e))
+            on_shaft[t] = seg == 0
             tip_err[t] = float(np.linalg.norm(plan.p_ref[t] - p))
             xs[t] = x
             tips[t] = p
@@ -306,7 +309,10 @@ class Simulator:
         nearest[N] = nearest[N - 1]
         vreps[N] = vreps[N - 1]
 
-        agg = aggregate(c, dex, s)
+        # δ is scored once the port lies on the rigid shaft: while the articulated part
+        # passes the port (first ~5 cm of insertion) the RCM point starts exactly at the
+        # tip, where the tip cannot move sideways at all (δ = 0 for every port alike).
+        agg = aggregate(c, dex[on_shaft] if np.any(on_shaft) else dex, s)
         cut = plan.phase == 3
         rcm_max = float(np.max(rcm_err))
         feasible, reason = True, ""

@@ -1,0 +1,311 @@
+"""The ``portopt`` command line: scene, search, simulate, export, serve.
+
+Exit status: 0 done; 2 bad input (one ``error:`` line on stderr naming the field or
+flag, no traceback); 1 an internal failure; 130 interrupted (partial results kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, NoReturn
+
+from . import __version__
+from .errors import InputError, PortOptError, SceneError
+
+FLAG_OF_FIELD = {
+    "region.z_min_m": "--z-min", "region.z_max_m": "--z-max", "region.z_step_m": "--z-step",
+    "region.alpha_min_deg": "--alpha-min", "region.alpha_max_deg": "--alpha-max",
+    "region.alpha_step_deg": "--alpha-step",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the contract's one-line errors (exit 2, no usage dump)."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"error: {message} (see: {self.prog} --help)\n")
+        raise SystemExit(2)
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _port_number(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be in 0..65535, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="portopt", description="Optimal insertion point (RCM) planning for "
+                "robot-assisted keyhole surgery (KUKA LBR iiwa + Micro-IGES).")
+    p.add_argument("--version", action="version", version=f"portopt {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sc = sub.add_parser("scene", help="print or check a scene JSON")
+    g = sc.add_mutually_exclusive_group(required=True)
+    g.add_argument("--default", action="store_true", help="print the default scene")
+    g.add_argument("--check", metavar="FILE", help="validate a scene file")
+    sc.add_argument("--out", metavar="FILE", help="write to FILE instead of stdout")
+
+    se = sub.add_parser("search", help="grid + resilience search over the permitted region")
+    se.add_argument("--scene", metavar="FILE", help="scene JSON (default: the shipped case)")
+    for flag, unit in (("--z-min", "M"), ("--z-max", "M"), ("--z-step", "M"),
+                       ("--alpha-min", "DEG"), ("--alpha-max", "DEG"), ("--alpha-step", "DEG")):
+        se.add_argument(flag, type=_finite, metavar=unit, help="override the scene's region")
+    se.add_argument("--no-resilience", action="store_true", help="skip the 12-neighbour check")
+    se.add_argument("--workers", type=_positive_int, metavar="N", help="processes (default: all cores)")
+    se.add_argument("--dask", metavar="ADDRESS", help="run on a dask.distributed scheduler")
+    se.add_argument("--store", metavar="FILE.db", help="SQLite store: reuse earlier simulations")
+    se.add_argument("--out", metavar="FILE.json", required=True, help="search result JSON")
+    se.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    si = sub.add_parser("simulate", help="simulate one port and write its trajectory")
+    si.add_argument("--z", type=_finite, required=True, metavar="M", help="along the torso axis [m]")
+    si.add_argument("--alpha", type=_finite, required=True, metavar="DEG", help="round the axis [deg]")
+    si.add_argument("--scene", metavar="FILE")
+    si.add_argument("--out", metavar="FILE.json", required=True)
+
+    ex = sub.add_parser("export", help="write one port of a search as portopt.port/1 JSON")
+    ex.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
+    ex.add_argument("--z", type=_finite, metavar="M")
+    ex.add_argument("--alpha", type=_finite, metavar="DEG")
+    ex.add_argument("--out", metavar="PORT.json", required=True)
+
+    sv = sub.add_parser("serve", help="start the browser app")
+    sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    sv.add_argument("--port", type=_port_number, default=8080)
+    sv.add_argument("--scene", metavar="FILE")
+    sv.add_argument("--workers", type=_positive_int, metavar="N")
+    return p
+
+
+# ------------------------------------------------------------------ helpers
+def _scene(path: str | None):
+    from .scene import default_scene, load_scene
+
+    return default_scene() if path is None else load_scene(path)
+
+
+def _check_out(path: str, flag: str = "--out") -> Path:
+    """Fail before any work if the output cannot be written."""
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise InputError(f"{flag}: {path} is a directory, expected a file name")
+    if not parent.is_dir():
+        raise InputError(f"{flag}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise InputError(f"{flag}: directory {parent} is not writable")
+    return out
+
+
+def _write_json(out: Path, doc: Any) -> None:
+    """Write atomically (temp file + rename) so a crash never leaves half a file."""
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent or ".")
+    with os.fdopen(fd, "w") as f:
+        json.dump(doc, f, indent=1, allow_nan=False)
+        f.write("\n")
+    os.replace(tmp, out)
+
+
+def _read_json(path: str, flag: str) -> Any:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{flag}: file not found: {path}")
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise InputError(f"{flag}: {path} is not valid JSON: line {err.lineno} column "
+                         f"{err.colno}: {err.msg}") from None
+
+
+def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
+    return {"z_min_m": args.z_min, "z_max_m": args.z_max, "z_step_m": args.z_step,
+            "alpha_min_deg": args.alpha_min, "alpha_max_deg": args.alpha_max,
+            "alpha_step_deg": args.alpha_step}
+
+
+def _flagged(err: SceneError) -> SceneError:
+    msg = str(err)
+    for field, flag in FLAG_OF_FIELD.items():
+        if field in msg or field.removeprefix("region.") in msg:
+            return SceneError(f"{flag} ({field}): {msg}" if field in msg else f"{flag}: {msg}")
+    return err
+
+
+# ----------------------------------------------------------------- commands
+def cmd_scene(args: argparse.Namespace) -> int:
+    from .scene import default_scene, load_scene
+
+    scene = default_scene() if args.default else load_scene(args.check)
+    doc = scene.to_dict()
+    if args.out:
+        _write_json(_check_out(args.out), doc)
+    elif args.check:
+        print(f"ok: {args.check} is a valid {doc['schema']} scene "
+              f"({scene.region.size} ports, hash {scene.hash()})")
+    else:
+        print(json.dumps(doc, indent=1))
+    return 0
+
+
+def cmd_search(args: argparse.Namespace) -> int:
+    from .search import run_search
+
+    out = _check_out(args.out)
+    if args.store:
+        _check_out(args.store, "--store")
+    if args.dask:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise InputError("--dask: the 'distributed' package is not installed "
+                             "(pip install distributed); run without --dask for local workers"
+                             ) from None
+        raise InputError("--dask: the dask backend is not available in this version yet; "
+                         "run without --dask")
+    scene = _scene(args.scene)
+    try:
+        scene = scene.with_region(**_region_overrides(args))
+    except SceneError as err:
+        raise _flagged(err) from None
+
+    stop = threading.Event()
+
+    def on_sigint(signum, frame):  # noqa: ARG001
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        sys.stderr.write("\ninterrupted: finishing the running simulations, then writing "
+                         "what is done (Ctrl-C again to abort)\n")
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        res = run_search(scene, resilience=not args.no_resilience, workers=args.workers,
+                         store_path=args.store, should_stop=stop.is_set,
+                         progress=not args.quiet)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    _write_json(out, res.to_dict())
+    st = res.stats
+    best, plain = res.best, res.best_plain
+    sys.stderr.write(
+        f"{st['grid_ports']} ports ({st['feasible_ports']} feasible), {st['simulations']} "
+        f"simulations, {st['reused']} reused, {st['wall_s']:.1f} s on {st['workers']} workers\n")
+    if best is not None:
+        sys.stderr.write(f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = "
+                         f"{best['alpha_deg']:.1f} deg\n")
+    if plain is not None and res.resilience:
+        sys.stderr.write(f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
+                         f"alpha = {plain['alpha_deg']:.1f} deg\n")
+    sys.stderr.write(f"wrote {out}\n")
+    return 130 if res.cancelled else 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .export import trajectory_document
+    from .simulate import Simulator
+
+    out = _check_out(args.out)
+    scene = _scene(args.scene)
+    half = scene.torso.length_m / 2
+    if abs(args.z) > half + 1e-12:
+        raise InputError(f"--z must be within the torso's half length {half:g} m, got {args.z:g}")
+    t0 = time.perf_counter()
+    sim = Simulator(scene)
+    run = sim.run(args.z, args.alpha, record=True)
+    doc = trajectory_document(run, sim.robot.lower, sim.robot.upper)
+    doc["wall_s"] = time.perf_counter() - t0
+    _write_json(out, doc)
+    status = "feasible" if run.feasible else f"infeasible: {run.reason}"
+    extra = ""
+    if run.metrics is not None:
+        extra = (f", RCM max {run.rcm_max_m * 1e3:.2f} mm, tip max "
+                 f"{run.tip_max_m * 1e3:.2f} mm, F = {run.metrics.F:.4g}")
+    sys.stderr.write(f"z = {args.z:g} m, alpha = {args.alpha:g} deg: {status}{extra} "
+                     f"({doc['wall_s']:.2f} s); wrote {out}\n")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import find_port, port_document
+    from .scene import scene_from_dict
+
+    out = _check_out(args.out)
+    doc = _read_json(args.run, "--run")
+    if not isinstance(doc, dict) or doc.get("schema") != "portopt.search/1":
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise InputError(f"--run: expected a 'portopt.search/1' document, got schema {got!r}")
+    try:
+        scene = scene_from_dict(doc["scene"])
+    except KeyError:
+        raise InputError("--run: the search document has no 'scene'") from None
+    port, is_best = find_port(doc, args.z, args.alpha)
+    _write_json(out, port_document(port, scene, is_best))
+    sys.stderr.write(f"wrote {out}\n")
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.server import serve
+
+    scene = _scene(args.scene)
+    serve(scene, host=args.host, port=args.port, workers=args.workers, block=True)
+    return 0
+
+
+COMMANDS = {"scene": cmd_scene, "search": cmd_search, "simulate": cmd_simulate,
+            "export": cmd_export, "serve": cmd_serve}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except PortOptError as err:
+        sys.stderr.write(f"error: {err}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("error: interrupted\n")
+        return 130
+    except Exception as err:  # an internal failure: say so, keep it short, exit 1
+        sys.stderr.write(f"internal error: {type(err).__name__}: {err}\n"
+                         "(please report it; set PORTOPT_DEBUG=1 for the traceback)\n")
+        if os.environ.get("PORTOPT_DEBUG"):
+            raise
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,132 @@
+"""Documents other tools read: the exported port (portopt.port/1) and a trajectory (portopt.trajectory/1)."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+from .scene import Scene
+from .search import key
+
+PORT_SCHEMA = "portopt.port/1"
+TRAJECTORY_SCHEMA = "portopt.trajectory/1"
+
+
+def _num(v: Any) -> Any:
+    if v is None:
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _list(a: np.ndarray) -> list:
+    """Nested lists with NaN/inf as null (strict JSON)."""
+    arr = np.asarray(a, dtype=float)
+    out = arr.tolist()
+
+    def fix(x: Any) -> Any:
+        if isinstance(x, list):
+            return [fix(y) for y in x]
+        return x if math.isfinite(x) else None
+
+    return fix(out)
+
+
+def find_port(search_doc: dict[str, Any], z_m: float | None = None,
+              alpha_deg: float | None = None) -> tuple[dict[str, Any], bool]:
+    """The port of a search document at (z, α), or its resilient optimum (``best``) when both are None.
+
+    Returns (port, is_resilient_optimum). Raises InputError if absent.
+    """
+    ports = search_doc.get("ports") or []
+    if z_m is None and alpha_deg is None:
+        best = search_doc.get("best")
+        if best is None:
+            raise InputError("--run: the search has no feasible port to export")
+        z_m, alpha_deg = best["z_m"], best["alpha_deg"]
+    elif z_m is None or alpha_deg is None:
+        raise InputError("--z and --alpha must be given together")
+    k = key(z_m, alpha_deg)
+    for p in ports:
+        if key(p["z_m"], p["alpha_deg"]) == k:
+            best = search_doc.get("best")
+            is_best = best is not None and key(best["z_m"], best["alpha_deg"]) == k
+            return p, is_best
+    raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
+
+
+def port_document(port: dict[str, Any], scene: Scene, resilient: bool,
+                  created: str | None = None) -> dict[str, Any]:
+    """The ``portopt.port/1`` document of one port of a search.
+
+    ``resilient`` says whether this port is the search's resilient optimum.
+    """
+    m = port.get("metrics") or {}
+    r = port.get("resilience") or {}
+    return {
+        "schema": PORT_SCHEMA,
+        "scene": {"name": scene.name, "hash": scene.hash()},
+        "z_m": port["z_m"],
+        "alpha_deg": port["alpha_deg"],
+        "position_base_m": port["position_m"],
+        "insertion_direction": port["direction"],
+        "resilient": bool(resilient),
+        "feasible": port["feasible"],
+        "reason": port["reason"],
+        "metrics": {
+            "c_mean": m.get("c_mean"), "c_max": m.get("c_max"),
+            "dex_mean": m.get("dex_mean"), "dex_min": m.get("dex_min"),
+            "s_mean": m.get("s_mean"), "s_max": m.get("s_max"),
+            "F": m.get("F"), "F_star": r.get("F_star"), "deltas": r.get("deltas"),
+        },
+        "errors": port.get("errors"),
+        "robot": {
+            "name": scene.robot.name,
+            "base_pose": {"xyz_m": [float(v) for v in scene.robot.base_xyz_m],
+                          "rpy_deg": [float(v) for v in scene.robot.base_rpy_deg]},
+        },
+        "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "software": __version__,
+    }
+
+
+def trajectory_document(run, lower: np.ndarray, upper: np.ndarray) -> dict[str, Any]:
+    """The ``portopt.trajectory/1`` document of a recorded :class:`PortRun`."""
+    tr = run.trajectory
+    if tr is None:
+        raise ValueError("run was not recorded")
+    g = run.geometry
+    from .search import summarise
+
+    summ = summarise(run)
+    return {
+        "schema": TRAJECTORY_SCHEMA,
+        "software": __version__,
+        "z_m": g.z_m,
+        "alpha_deg": g.alpha_deg,
+        "position_m": summ["position_m"],
+        "direction": summ["direction"],
+        "feasible": run.feasible,
+        "reason": run.reason,
+        "dt_s": tr.dt_s,
+        "phases": [{"name": n, "start": a, "end": b} for n, a, b in tr.phases],
+        "q": _list(tr.q),
+        "x": _list(tr.x),
+        "tip_m": _list(tr.tip),
+        "tip_ref_m": _list(tr.tip_ref),
+        "rcm_point_m": _list(tr.rcm_point),
+        "rcm_error_m": _list(tr.rcm_error),
+        "c": _list(tr.c),
+        "dex": _list(tr.dex),
+        "s": _list(tr.s),
+        "nearest_points_m": _list(tr.nearest),
+        "v_rep": _list(tr.v_rep),
+        "metrics": summ["metrics"],
+        "errors": summ["errors"],
+        "joint_limits": {"lower": _list(lower), "upper": _list(upper)},
+    }
