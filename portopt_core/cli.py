@@ -22,8 +22,11 @@ from . import __version__
 from .errors import InputError, PortOptError, SceneError
 
 FLAG_OF_FIELD = {
-    "region.z_min_m": "--z-min", "region.z_max_m": "--z-max", "region.z_step_m": "--z-step",
-    "region.alpha_min_deg": "--alpha-min", "region.alpha_max_deg": "--alpha-max",
+    "region.z_min_m": "--z-min",
+    "region.z_max_m": "--z-max",
+    "region.z_step_m": "--z-step",
+    "region.alpha_min_deg": "--alpha-min",
+    "region.alpha_max_deg": "--alpha-max",
     "region.alpha_step_deg": "--alpha-step",
 }
 
@@ -67,8 +70,11 @@ def _port_number(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="portopt", description="Optimal insertion point (RCM) planning for "
-                "robot-assisted keyhole surgery (KUKA LBR iiwa + Micro-IGES).")
+    p = _Parser(
+        prog="portopt",
+        description="Optimal insertion point (RCM) planning for "
+        "robot-assisted keyhole surgery (KUKA LBR iiwa + Micro-IGES).",
+    )
     p.add_argument("--version", action="version", version=f"portopt {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -80,19 +86,31 @@ def build_parser() -> argparse.ArgumentParser:
 
     se = sub.add_parser("search", help="grid + resilience search over the permitted region")
     se.add_argument("--scene", metavar="FILE", help="scene JSON (default: the shipped case)")
-    for flag, unit in (("--z-min", "M"), ("--z-max", "M"), ("--z-step", "M"),
-                       ("--alpha-min", "DEG"), ("--alpha-max", "DEG"), ("--alpha-step", "DEG")):
+    for flag, unit in (
+        ("--z-min", "M"),
+        ("--z-max", "M"),
+        ("--z-step", "M"),
+        ("--alpha-min", "DEG"),
+        ("--alpha-max", "DEG"),
+        ("--alpha-step", "DEG"),
+    ):
         se.add_argument(flag, type=_finite, metavar=unit, help="override the scene's region")
     se.add_argument("--no-resilience", action="store_true", help="skip the 12-neighbour check")
-    se.add_argument("--workers", type=_positive_int, metavar="N", help="processes (default: all cores)")
+    se.add_argument(
+        "--workers", type=_positive_int, metavar="N", help="processes (default: all cores)"
+    )
     se.add_argument("--dask", metavar="ADDRESS", help="run on a dask.distributed scheduler")
     se.add_argument("--store", metavar="FILE.db", help="SQLite store: reuse earlier simulations")
     se.add_argument("--out", metavar="FILE.json", required=True, help="search result JSON")
     se.add_argument("--quiet", action="store_true", help="no progress bar")
 
     si = sub.add_parser("simulate", help="simulate one port and write its trajectory")
-    si.add_argument("--z", type=_finite, required=True, metavar="M", help="along the torso axis [m]")
-    si.add_argument("--alpha", type=_finite, required=True, metavar="DEG", help="round the axis [deg]")
+    si.add_argument(
+        "--z", type=_finite, required=True, metavar="M", help="along the torso axis [m]"
+    )
+    si.add_argument(
+        "--alpha", type=_finite, required=True, metavar="DEG", help="round the axis [deg]"
+    )
     si.add_argument("--scene", metavar="FILE")
     si.add_argument("--out", metavar="FILE.json", required=True)
 
@@ -146,14 +164,20 @@ def _read_json(path: str, flag: str) -> Any:
     try:
         return json.loads(p.read_text())
     except json.JSONDecodeError as err:
-        raise InputError(f"{flag}: {path} is not valid JSON: line {err.lineno} column "
-                         f"{err.colno}: {err.msg}") from None
+        raise InputError(
+            f"{flag}: {path} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
+        ) from None
 
 
 def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
-    return {"z_min_m": args.z_min, "z_max_m": args.z_max, "z_step_m": args.z_step,
-            "alpha_min_deg": args.alpha_min, "alpha_max_deg": args.alpha_max,
-            "alpha_step_deg": args.alpha_step}
+    return {
+        "z_min_m": args.z_min,
+        "z_max_m": args.z_max,
+        "z_step_m": args.z_step,
+        "alpha_min_deg": args.alpha_min,
+        "alpha_max_deg": args.alpha_max,
+        "alpha_step_deg": args.alpha_step,
+    }
 
 
 def _flagged(err: SceneError) -> SceneError:
@@ -173,8 +197,10 @@ def cmd_scene(args: argparse.Namespace) -> int:
     if args.out:
         _write_json(_check_out(args.out), doc)
     elif args.check:
-        print(f"ok: {args.check} is a valid {doc['schema']} scene "
-              f"({scene.region.size} ports, hash {scene.hash()})")
+        print(
+            f"ok: {args.check} is a valid {doc['schema']} scene "
+            f"({scene.region.size} ports, hash {scene.hash()})"
+        )
     else:
         print(json.dumps(doc, indent=1))
     return 0
@@ -190,11 +216,13 @@ def cmd_search(args: argparse.Namespace) -> int:
         try:
             import distributed  # noqa: F401
         except ImportError:
-            raise InputError("--dask: the 'distributed' package is not installed "
-                             "(pip install distributed); run without --dask for local workers"
-                             ) from None
-        raise InputError("--dask: the dask backend is not available in this version yet; "
-                         "run without --dask")
+            raise InputError(
+                "--dask: the 'distributed' package is not installed "
+                "(pip install distributed); run without --dask for local workers"
+            ) from None
+        raise InputError(
+            "--dask: the dask backend is not available in this version yet; run without --dask"
+        )
     scene = _scene(args.scene)
     try:
         scene = scene.with_region(**_region_overrides(args))
@@ -207,14 +235,21 @@ def cmd_search(args: argparse.Namespace) -> int:
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()
-        sys.stderr.write("\ninterrupted: finishing the running simulations, then writing "
-                         "what is done (Ctrl-C again to abort)\n")
+        sys.stderr.write(
+            "\ninterrupted: finishing the running simulations, then writing "
+            "what is done (Ctrl-C again to abort)\n"
+        )
 
     old = signal.signal(signal.SIGINT, on_sigint)
     try:
-        res = run_search(scene, resilience=not args.no_resilience, workers=args.workers,
-                         store_path=args.store, should_stop=stop.is_set,
-                         progress=not args.quiet)
+        res = run_search(
+            scene,
+            resilience=not args.no_resilience,
+            workers=args.workers,
+            store_path=args.store,
+            should_stop=stop.is_set,
+            progress=not args.quiet,
+        )
     finally:
         signal.signal(signal.SIGINT, old)
     _write_json(out, res.to_dict())
@@ -222,13 +257,17 @@ def cmd_search(args: argparse.Namespace) -> int:
     best, plain = res.best, res.best_plain
     sys.stderr.write(
         f"{st['grid_ports']} ports ({st['feasible_ports']} feasible), {st['simulations']} "
-        f"simulations, {st['reused']} reused, {st['wall_s']:.1f} s on {st['workers']} workers\n")
+        f"simulations, {st['reused']} reused, {st['wall_s']:.1f} s on {st['workers']} workers\n"
+    )
     if best is not None:
-        sys.stderr.write(f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = "
-                         f"{best['alpha_deg']:.1f} deg\n")
+        sys.stderr.write(
+            f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = {best['alpha_deg']:.1f} deg\n"
+        )
     if plain is not None and res.resilience:
-        sys.stderr.write(f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
-                         f"alpha = {plain['alpha_deg']:.1f} deg\n")
+        sys.stderr.write(
+            f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
+            f"alpha = {plain['alpha_deg']:.1f} deg\n"
+        )
     sys.stderr.write(f"wrote {out}\n")
     return 130 if res.cancelled else 0
 
@@ -251,10 +290,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     status = "feasible" if run.feasible else f"infeasible: {run.reason}"
     extra = ""
     if run.metrics is not None:
-        extra = (f", RCM max {run.rcm_max_m * 1e3:.2f} mm, tip max "
-                 f"{run.tip_max_m * 1e3:.2f} mm, F = {run.metrics.F:.4g}")
-    sys.stderr.write(f"z = {args.z:g} m, alpha = {args.alpha:g} deg: {status}{extra} "
-                     f"({doc['wall_s']:.2f} s); wrote {out}\n")
+        extra = (
+            f", RCM max {run.rcm_max_m * 1e3:.2f} mm, tip max "
+            f"{run.tip_max_m * 1e3:.2f} mm, F = {run.metrics.F:.4g}"
+        )
+    sys.stderr.write(
+        f"z = {args.z:g} m, alpha = {args.alpha:g} deg: {status}{extra} "
+        f"({doc['wall_s']:.2f} s); wrote {out}\n"
+    )
     return 0
 
 
@@ -285,8 +328,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"scene": cmd_scene, "search": cmd_search, "simulate": cmd_simulate,
-            "export": cmd_export, "serve": cmd_serve}
+COMMANDS = {
+    "scene": cmd_scene,
+    "search": cmd_search,
+    "simulate": cmd_simulate,
+    "export": cmd_export,
+    "serve": cmd_serve,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -300,8 +348,10 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: interrupted\n")
         return 130
     except Exception as err:  # an internal failure: say so, keep it short, exit 1
-        sys.stderr.write(f"internal error: {type(err).__name__}: {err}\n"
-                         "(please report it; set PORTOPT_DEBUG=1 for the traceback)\n")
+        sys.stderr.write(
+            f"internal error: {type(err).__name__}: {err}\n"
+            "(please report it; set PORTOPT_DEBUG=1 for the traceback)\n"
+        )
         if os.environ.get("PORTOPT_DEBUG"):
             raise
         return 1

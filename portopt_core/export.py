@@ -1,4 +1,4 @@
-"""Documents other tools read: the exported port (portopt.port/1) and a trajectory (portopt.trajectory/1)."""
+"""Files for other tools: exported port (portopt.port/1), trajectory (portopt.trajectory/1)."""
 
 from __future__ import annotations
 
@@ -37,9 +37,10 @@ def _list(a: np.ndarray) -> list:
     return fix(out)
 
 
-def find_port(search_doc: dict[str, Any], z_m: float | None = None,
-              alpha_deg: float | None = None) -> tuple[dict[str, Any], bool]:
-    """The port of a search document at (z, α), or its resilient optimum (``best``) when both are None.
+def find_port(
+    search_doc: dict[str, Any], z_m: float | None = None, alpha_deg: float | None = None
+) -> tuple[dict[str, Any], bool]:
+    """The port of a search at (z, α), or its resilient optimum (``best``) when both are None.
 
     Returns (port, is_resilient_optimum). Raises InputError if absent.
     """
@@ -60,8 +61,9 @@ def find_port(search_doc: dict[str, Any], z_m: float | None = None,
     raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
 
 
-def port_document(port: dict[str, Any], scene: Scene, resilient: bool,
-                  created: str | None = None) -> dict[str, Any]:
+def port_document(
+    port: dict[str, Any], scene: Scene, resilient: bool, created: str | None = None
+) -> dict[str, Any]:
     """The ``portopt.port/1`` document of one port of a search.
 
     ``resilient`` says whether this port is the search's resilient optimum.
@@ -79,16 +81,23 @@ def port_document(port: dict[str, Any], scene: Scene, resilient: bool,
         "feasible": port["feasible"],
         "reason": port["reason"],
         "metrics": {
-            "c_mean": m.get("c_mean"), "c_max": m.get("c_max"),
-            "dex_mean": m.get("dex_mean"), "dex_min": m.get("dex_min"),
-            "s_mean": m.get("s_mean"), "s_max": m.get("s_max"),
-            "F": m.get("F"), "F_star": r.get("F_star"), "deltas": r.get("deltas"),
+            "c_mean": m.get("c_mean"),
+            "c_max": m.get("c_max"),
+            "dex_mean": m.get("dex_mean"),
+            "dex_min": m.get("dex_min"),
+            "s_mean": m.get("s_mean"),
+            "s_max": m.get("s_max"),
+            "F": m.get("F"),
+            "F_star": r.get("F_star"),
+            "deltas": r.get("deltas"),
         },
         "errors": port.get("errors"),
         "robot": {
             "name": scene.robot.name,
-            "base_pose": {"xyz_m": [float(v) for v in scene.robot.base_xyz_m],
-                          "rpy_deg": [float(v) for v in scene.robot.base_rpy_deg]},
+            "base_pose": {
+                "xyz_m": [float(v) for v in scene.robot.base_xyz_m],
+                "rpy_deg": [float(v) for v in scene.robot.base_rpy_deg],
+            },
         },
         "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "software": __version__,

@@ -24,8 +24,8 @@ satisfies every constraint and every higher level exactly. Fallbacks are counted
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -103,8 +103,7 @@ class HQPSolver:
         damping: Λ's diagonal (n,) [dimensionless weights on q̇].
     """
 
-    def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9,
-                 backend: str = "daqp") -> None:
+    def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9, backend: str = "daqp") -> None:
         if backend not in ("proxsuite", "daqp"):
             raise ValueError(f"backend must be 'proxsuite' or 'daqp', got {backend!r}")
         self.backend = backend
@@ -175,8 +174,9 @@ class HQPSolver:
         return self._daqp(H, g, Z, l, u), True
 
     @staticmethod
-    def _daqp(H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray,
-              u: np.ndarray) -> np.ndarray | None:
+    def _daqp(
+        H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> np.ndarray | None:
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])

@@ -32,8 +32,9 @@ def repulsive_velocity(d: np.ndarray, k1: float = 20.0, k2: float = 5.0, delta: 
     return k1 * np.exp(-k2 * dd / delta**2) * d / norm
 
 
-def step_cost(v_rcm: np.ndarray, J_rcm: np.ndarray, v_p: np.ndarray, J_tip: np.ndarray,
-              qdot: np.ndarray) -> float:
+def step_cost(
+    v_rcm: np.ndarray, J_rcm: np.ndarray, v_p: np.ndarray, J_tip: np.ndarray, qdot: np.ndarray
+) -> float:
     """c_t = ½‖ṽ_RCM − J_RCM q̇*‖ + ½‖ṽ_P − J_tot q̇*‖ (norms, not squares)."""
     return 0.5 * float(np.linalg.norm(v_rcm - J_rcm @ qdot)) + 0.5 * float(
         np.linalg.norm(v_p - J_tip @ qdot)
@@ -47,8 +48,9 @@ def pinv(J: np.ndarray, tol: float = SINGULAR_TOL) -> np.ndarray:
     return (Vt.T * inv) @ U.T
 
 
-def multitask_dexterity(J1: np.ndarray, J2: np.ndarray, penalty: np.ndarray,
-                        n_joints: int | None = None) -> float:
+def multitask_dexterity(
+    J1: np.ndarray, J2: np.ndarray, penalty: np.ndarray, n_joints: int | None = None
+) -> float:
     """Multitask manipulability δ_t of the prioritised pair (J1, J2).
 
     Columns are scaled by the joint-limit penalty s_j first. With the
@@ -75,8 +77,9 @@ def multitask_dexterity(J1: np.ndarray, J2: np.ndarray, penalty: np.ndarray,
     return float(np.exp(log_det / n))
 
 
-def multitask_dexterity_from_A(J1: np.ndarray, J2: np.ndarray, penalty: np.ndarray,
-                               n_joints: int | None = None) -> float:
+def multitask_dexterity_from_A(
+    J1: np.ndarray, J2: np.ndarray, penalty: np.ndarray, n_joints: int | None = None
+) -> float:
     """Reference implementation through A and H = AᵀA (slow; for tests)."""
     n = J1.shape[1] if n_joints is None else n_joints
     J1s, J2s = J1 * penalty, J2 * penalty
@@ -118,8 +121,14 @@ class Aggregates:
 
 def aggregate(c: np.ndarray, dex: np.ndarray, s: np.ndarray) -> Aggregates:
     """Aggregates of the per-step series (scored steps only)."""
-    return Aggregates(float(np.mean(c)), float(np.max(c)), float(np.mean(dex)),
-                      float(np.min(dex)), float(np.mean(s)), float(np.max(s)))
+    return Aggregates(
+        float(np.mean(c)),
+        float(np.max(c)),
+        float(np.mean(dex)),
+        float(np.min(dex)),
+        float(np.mean(s)),
+        float(np.max(s)),
+    )
 
 
 def fitness(a: tuple[float, float, float, float, float, float]) -> float:

@@ -81,7 +81,7 @@ def solve_reach_from(
     lo = robot.lower[:N_ARM] + LIMIT_MARGIN_RAD
     hi = robot.upper[:N_ARM] - LIMIT_MARGIN_RAD
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
         robot.update(x)
         M = robot.tip_pose()
         z = M.rotation[:, 2]
@@ -111,8 +111,12 @@ def solve_reach_from(
     return ReachResult(x.copy(), np.asarray(seed), pe, ae, it, pe < 1e-5 and ae < 1e-4)
 
 
-def solve_reach(robot: Robot, port: np.ndarray, direction: np.ndarray,
-                seeds: tuple[np.ndarray, ...] = READY_POSTURES) -> ReachResult:
+def solve_reach(
+    robot: Robot,
+    port: np.ndarray,
+    direction: np.ndarray,
+    seeds: tuple[np.ndarray, ...] = READY_POSTURES,
+) -> ReachResult:
     """Reach from the first ready posture that converges; else the best attempt."""
     best: ReachResult | None = None
     for seed in seeds:

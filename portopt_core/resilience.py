@@ -26,9 +26,10 @@ NEIGHBOUR_SIZES = ((0.01, 1.0), (0.03, 3.0), (0.05, 5.0))
 DELTA_FLOOR = 1e-12
 
 
-def neighbours(z_m: float, alpha_deg: float,
-               sizes: Sequence[tuple[float, float]] = NEIGHBOUR_SIZES) -> list[tuple[float, float]]:
-    """The 12 neighbour locations (z [m], α [deg]) of a port, in the paper's order L1..L4 per size."""
+def neighbours(
+    z_m: float, alpha_deg: float, sizes: Sequence[tuple[float, float]] = NEIGHBOUR_SIZES
+) -> list[tuple[float, float]]:
+    """The 12 neighbours (z [m], α [deg]) of a port, in the paper's order L1..L4 per size."""
     out = []
     for lz, la in sizes:
         out += [
@@ -51,8 +52,14 @@ def penalised(center: Aggregates, d: Sequence[float]) -> tuple[float, ...]:
     """The penalised aggregates (c̄*, c_M*, δ̄*, δ_m*, s̄*, s_M*)."""
     dd = np.maximum(np.asarray(d, dtype=float), DELTA_FLOOR)
     c_mean, c_max, d_mean, d_min, s_mean, s_max = center.as_tuple()
-    return (c_mean * dd[0], c_max * dd[1], d_mean / dd[2], d_min / dd[3],
-            s_mean * dd[4], s_max * dd[5])
+    return (
+        c_mean * dd[0],
+        c_max * dd[1],
+        d_mean / dd[2],
+        d_min / dd[3],
+        s_mean * dd[4],
+        s_max * dd[5],
+    )
 
 
 def resilient_fitness(center: Aggregates, d: Sequence[float]) -> float:

@@ -47,7 +47,7 @@ def _load_model(urdf: str) -> pin.Model:
 
 @dataclass(frozen=True)
 class ToolPoint:
-    """A point of the tool rigidly attached to a pinocchio joint (offset in that joint's frame [m])."""
+    """A tool point rigidly attached to a pinocchio joint (offset in the joint's frame [m])."""
 
     name: str
     joint_id: int
@@ -177,7 +177,7 @@ class Robot:
         return (1.0 - np.exp(-4.0 * K * r)) / (1.0 - np.exp(-K))
 
     def qp_box(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Velocity box [rad/s] of the QP: limits kept LIMIT_MARGIN_RAD inside, and joint speed limits."""
+        """QP velocity box [rad/s]: limits kept LIMIT_MARGIN_RAD inside, and joint speed limits."""
         lb = (self.lower + LIMIT_MARGIN_RAD - self.x) / dt
         ub = (self.upper - LIMIT_MARGIN_RAD - self.x) / dt
         lb = np.maximum(lb, -self.velocity_limit)

@@ -54,8 +54,9 @@ def summarise(run: PortRun) -> dict[str, Any]:
         "direction": [float(v) for v in g.direction],
         "feasible": bool(run.feasible),
         "reason": run.reason,
-        "metrics": None if run.metrics is None else {
-            k: _finite(v) for k, v in run.metrics.to_dict().items()},
+        "metrics": None
+        if run.metrics is None
+        else {k: _finite(v) for k, v in run.metrics.to_dict().items()},
         "errors": {
             "rcm_max_m": _finite(run.rcm_max_m),
             "tip_max_m": _finite(run.tip_max_m),
@@ -125,11 +126,11 @@ class SearchResult:
 
 def _agg(summary: dict[str, Any]) -> Aggregates | None:
     m = summary.get("metrics")
-    if m is None or any(m.get(k) is None for k in
-                        ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max")):
+    if m is None or any(
+        m.get(k) is None for k in ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max")
+    ):
         return None
-    return Aggregates(m["c_mean"], m["c_max"], m["dex_mean"], m["dex_min"], m["s_mean"],
-                      m["s_max"])
+    return Aggregates(m["c_mean"], m["c_max"], m["dex_mean"], m["dex_min"], m["s_mean"], m["s_max"])
 
 
 def assemble_port(center: dict[str, Any], neigh: list[dict[str, Any]] | None) -> dict[str, Any]:
@@ -145,8 +146,13 @@ def assemble_port(center: dict[str, Any], neigh: list[dict[str, Any]] | None) ->
         "F_star": None,
         "infeasible_neighbours": infeasible,
         "neighbours": [
-            {"z_m": n["z_m"], "alpha_deg": n["alpha_deg"], "feasible": n["feasible"],
-             "reason": n["reason"], "metrics": n["metrics"]}
+            {
+                "z_m": n["z_m"],
+                "alpha_deg": n["alpha_deg"],
+                "feasible": n["feasible"],
+                "reason": n["reason"],
+                "metrics": n["metrics"],
+            }
             for n in neigh
         ],
     }
@@ -184,8 +190,13 @@ TABLE_ROWS = (
 
 def _row(name: str, p: dict[str, Any]) -> dict[str, Any]:
     r = p.get("resilience") or {}
-    return {"name": name, "z_m": p["z_m"], "alpha_deg": p["alpha_deg"],
-            "metrics": dict(p["metrics"], F_star=r.get("F_star")), "deltas": r.get("deltas")}
+    return {
+        "name": name,
+        "z_m": p["z_m"],
+        "alpha_deg": p["alpha_deg"],
+        "metrics": dict(p["metrics"], F_star=r.get("F_star")),
+        "deltas": r.get("deltas"),
+    }
 
 
 def table_one(ports: list[dict[str, Any]], resilience: bool) -> list[dict[str, Any]]:
@@ -265,8 +276,14 @@ def run_search(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, initial=done, unit="sim", desc="simulations", leave=True,
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=total,
+            initial=done,
+            unit="sim",
+            desc="simulations",
+            leave=True,
+            dynamic_ncols=True,
+        )
 
     def deliver(summary: dict[str, Any]) -> None:
         nonlocal done
@@ -290,9 +307,12 @@ def run_search(
     if pending:
         batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
         ctx = mp.get_context("spawn")  # safe from threaded parents (the viser server)
-        with ProcessPoolExecutor(max_workers=min(workers, len(batches)), mp_context=ctx,
-                                 initializer=_init_worker,
-                                 initargs=(scene_doc, config_doc)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(batches)),
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(scene_doc, config_doc),
+        ) as pool:
             futures: set[Future] = set()
             it: Iterable[list[Key]] = iter(batches)
             # Keep a bounded number of batches in flight so cancel is quick.
@@ -367,17 +387,33 @@ def run_search(
             return None
         out = {k: v for k, v in p.items() if k != "resilience"}
         r = p.get("resilience")
-        out["resilience"] = None if r is None else {
-            "deltas": r["deltas"], "F_star": r["F_star"],
-            "infeasible_neighbours": r["infeasible_neighbours"]}
+        out["resilience"] = (
+            None
+            if r is None
+            else {
+                "deltas": r["deltas"],
+                "F_star": r["F_star"],
+                "infeasible_neighbours": r["infeasible_neighbours"],
+            }
+        )
         return out
 
-    return SearchResult(scene, config, ports, slim(best), slim(best_plain),
-                        table_one(ports, resilience), stats, resilience, cancelled)
+    return SearchResult(
+        scene,
+        config,
+        ports,
+        slim(best),
+        slim(best_plain),
+        table_one(ports, resilience),
+        stats,
+        resilience,
+        cancelled,
+    )
 
 
-def simulate_many(scene: Scene, keys: list[Key], config: ControllerConfig | None = None
-                  ) -> list[dict[str, Any]]:
+def simulate_many(
+    scene: Scene, keys: list[Key], config: ControllerConfig | None = None
+) -> list[dict[str, Any]]:
     """Simulate locations in this process (for tests and small jobs)."""
     sim = Simulator(scene, config)
     return [summarise(sim.run(z, a)) for z, a in keys]

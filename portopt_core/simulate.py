@@ -16,9 +16,8 @@ Levels (highest first), solved every control step by :class:`~portopt_core.hqp.H
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -44,7 +43,7 @@ class ControllerConfig:
         damping_arm, damping_iges: Λ's diagonal for arm joints / IGES motors (dimensionless).
         k_rcm: RCM drift feedback [1/s]. k_pos, k_ori: tip pose feedback [1/s].
         k_posture: IGES straightening gain [1/s]; w_posture: its weight in the last level.
-        k1 [m/s], k2 [-]: repulsive field constants (the paper's 20 and 5); δ is each organ's radius.
+        k1 [m/s], k2 [-]: repulsive field constants (paper: 20, 5); δ is each organ's radius.
         rcm_tol_m: RCM error beyond which the port is infeasible [m].
         reach_tol_m, reach_axis_tol_deg: reach accuracy required [m], [deg].
         home_s, ready_s: durations of the replayed home → ready → port motion [s] (not scored).
@@ -67,8 +66,9 @@ class ControllerConfig:
     qp_backend: str = "daqp"
 
     def damping(self) -> np.ndarray:
-        return np.concatenate([np.full(N_ARM, self.damping_arm),
-                               np.full(N_DOF - N_ARM, self.damping_iges)])
+        return np.concatenate(
+            [np.full(N_ARM, self.damping_arm), np.full(N_DOF - N_ARM, self.damping_iges)]
+        )
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -158,18 +158,31 @@ class Simulator:
         robot = self.robot
         geom = port_geometry(self.scene, z_m, alpha_deg)
         reach = solve_reach(robot, geom.position_m, geom.direction)
-        reach_ok = reach.position_error_m <= cfg.reach_tol_m and np.rad2deg(
-            reach.axis_error_rad
-        ) <= cfg.reach_axis_tol_deg
+        reach_ok = (
+            reach.position_error_m <= cfg.reach_tol_m
+            and np.rad2deg(reach.axis_error_rad) <= cfg.reach_axis_tol_deg
+        )
         if not reach_ok:
             reason = (
-                f"reach: the arm cannot bring the tool to the port (tip {reach.position_error_m * 1e3:.1f}"
-                f" mm from it, axis {np.rad2deg(reach.axis_error_rad):.1f} deg off; limits "
+                f"reach: the arm cannot bring the tool to the port (tip "
+                f"{reach.position_error_m * 1e3:.1f} mm from it, axis "
+                f"{np.rad2deg(reach.axis_error_rad):.1f} deg off; limits "
                 f"{cfg.reach_tol_m * 1e3:g} mm, {cfg.reach_axis_tol_deg:g} deg)"
             )
             traj = self._reach_only_trajectory(reach) if record else None
-            return PortRun(geom, False, reason, None, float("nan"), float("nan"), float("nan"),
-                           reach.position_error_m, 0, reach=reach, trajectory=traj)
+            return PortRun(
+                geom,
+                False,
+                reason,
+                None,
+                float("nan"),
+                float("nan"),
+                float("nan"),
+                reach.position_error_m,
+                0,
+                reach=reach,
+                trajectory=traj,
+            )
 
         robot.update(reach.x)
         plan = build_plan(self.scene, geom, robot.tip_pose().rotation.copy())
@@ -204,12 +217,25 @@ class Simulator:
             q[i] = robot.q
             tip[i] = robot.tip_pose().translation
         nan = np.full(n, np.nan)
-        return Trajectory(self.scene.task.dt_s, phases, xs.copy(), q, tip, tip.copy(),
-                          np.full((n, 3), np.nan), nan.copy(), nan.copy(), nan.copy(), nan.copy(),
-                          np.full((n, n_org, 3), np.nan), np.full((n, n_org, 3), np.nan))
+        return Trajectory(
+            self.scene.task.dt_s,
+            phases,
+            xs.copy(),
+            q,
+            tip,
+            tip.copy(),
+            np.full((n, 3), np.nan),
+            nan.copy(),
+            nan.copy(),
+            nan.copy(),
+            nan.copy(),
+            np.full((n, n_org, 3), np.nan),
+            np.full((n, n_org, 3), np.nan),
+        )
 
-    def _track(self, geom: PortGeometry, plan: TaskPlan, reach: ReachResult,
-               record: bool) -> PortRun:
+    def _track(
+        self, geom: PortGeometry, plan: TaskPlan, reach: ReachResult, record: bool
+    ) -> PortRun:
         cfg = self.config
         robot = self.robot
         solver = self.solver
@@ -239,10 +265,12 @@ class Simulator:
             M = robot.tip_pose()
             p, R = M.translation, M.rotation
             J_tip = robot.tip_jacobian()
-            v_p = np.concatenate([
-                plan.v_ref[t] + cfg.k_pos * (plan.p_ref[t] - p),
-                plan.w_ref[t] + cfg.k_ori * pin.log3(plan.R_ref[t] @ R.T),
-            ])
+            v_p = np.concatenate(
+                [
+                    plan.v_ref[t] + cfg.k_pos * (plan.p_ref[t] - p),
+                    plan.w_ref[t] + cfg.k_ori * pin.log3(plan.R_ref[t] @ R.T),
+                ]
+            )
             # Level 1: RCM rows perpendicular to the local tool axis at the port.
             verts, owners = robot.tool_polyline()
             seg, p_star, u = closest_on_polyline(verts, port)
@@ -266,8 +294,7 @@ class Simulator:
             if plan.phase[t] == 1:
                 extra = (J_post, -cfg.k_posture * x[POSTURE_INDICES], cfg.w_posture)
 
-            def obstacle_level(qdot2: np.ndarray, J_obs=J_obs, v_full=v_full,
-                               extra=extra) -> Level:
+            def obstacle_level(qdot2: np.ndarray, J_obs=J_obs, v_full=v_full, extra=extra) -> Level:
                 v3 = np.empty(3 * n_org)
                 for k in range(n_org):
                     vel = J_obs[3 * k : 3 * k + 3] @ qdot2
@@ -324,12 +351,27 @@ class Simulator:
             t_bad = int(np.argmax(rcm_err > cfg.rcm_tol_m))
             ph = plan.phase_ranges()
             name = next(n for n, a, b in ph if a <= t_bad < b)
-            feasible, reason = False, (
-                f"RCM broken: {rcm_max * 1e3:.1f} mm off the port (limit "
-                f"{cfg.rcm_tol_m * 1e3:g} mm), first at step {t_bad} ({name})")
-        run = PortRun(geom, feasible, reason, agg, rcm_max, float(np.max(tip_err)),
-                      float(np.max(tip_err[cut])) if np.any(cut) else float("nan"),
-                      reach.position_error_m, N, fallbacks, failures, reach)
+            feasible, reason = (
+                False,
+                (
+                    f"RCM broken: {rcm_max * 1e3:.1f} mm off the port (limit "
+                    f"{cfg.rcm_tol_m * 1e3:g} mm), first at step {t_bad} ({name})"
+                ),
+            )
+        run = PortRun(
+            geom,
+            feasible,
+            reason,
+            agg,
+            rcm_max,
+            float(np.max(tip_err)),
+            float(np.max(tip_err[cut])) if np.any(cut) else float("nan"),
+            reach.position_error_m,
+            N,
+            fallbacks,
+            failures,
+            reach,
+        )
         if record:
             pre = self._reach_path(reach)
             n_pre = len(pre)
@@ -337,13 +379,16 @@ class Simulator:
             nan = np.full(n_pre, np.nan)
             tip_ref = np.vstack([pre_tr.tip, plan.p_ref, plan.p_ref[-1:]])
             run.trajectory = Trajectory(
-                dt, [("reach", 0, n_pre)] + plan.phase_ranges(offset=n_pre),
+                dt,
+                [("reach", 0, n_pre)] + plan.phase_ranges(offset=n_pre),
                 np.vstack([pre, xs]),
                 np.vstack([pre_tr.q, np.array([robot.joint_config(xi) for xi in xs])]),
-                np.vstack([pre_tr.tip, tips]), tip_ref,
+                np.vstack([pre_tr.tip, tips]),
+                tip_ref,
                 np.vstack([np.full((n_pre, 3), np.nan), rcm_pts]),
                 np.concatenate([nan, rcm_err, [rcm_err[-1]]]),
-                np.concatenate([nan, c, [np.nan]]), np.concatenate([nan, dex, [np.nan]]),
+                np.concatenate([nan, c, [np.nan]]),
+                np.concatenate([nan, dex, [np.nan]]),
                 np.concatenate([nan, s, [np.nan]]),
                 np.vstack([np.full((n_pre, n_org, 3), np.nan), nearest]),
                 np.vstack([np.full((n_pre, n_org, 3), np.nan), vreps]),

@@ -32,6 +32,7 @@ class ResultStore:
             " summary TEXT, PRIMARY KEY (case_key, z_nm, alpha_ndeg))"
         )
         self.con.commit()
+        self._uncommitted = 0
 
     @staticmethod
     def _k(z_m: float, alpha_deg: float) -> tuple[int, int]:
@@ -49,9 +50,14 @@ class ResultStore:
             "INSERT OR REPLACE INTO runs VALUES (?, ?, ?, ?)",
             (case, *self._k(z_m, alpha_deg), json.dumps(summary)),
         )
+        # Commit in small batches: an interrupted search keeps what it finished.
+        self._uncommitted += 1
+        if self._uncommitted >= 20:
+            self.commit()
 
     def commit(self) -> None:
         self.con.commit()
+        self._uncommitted = 0
 
     def close(self) -> None:
         self.con.commit()

@@ -18,13 +18,11 @@ feed-forward velocities start and end at zero.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
-
 
 if TYPE_CHECKING:
     from .scene import Scene
@@ -171,5 +169,6 @@ def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPla
     R_ref[sl] = R_cut
     phase[sl] = 3
 
-    return TaskPlan(dt, p_ref, v_ref, R_ref, w_ref, phase, geom.position_m.copy(),
-                    np.zeros((N, 3)), R_cut)
+    return TaskPlan(
+        dt, p_ref, v_ref, R_ref, w_ref, phase, geom.position_m.copy(), np.zeros((N, 3)), R_cut
+    )

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Install portopt into .venv and start the browser app on the default case.
+# This is the README's run command.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -d .venv ] || "$PY" -m venv .venv
+. .venv/bin/activate
+python -m pip install -q --upgrade pip
+python -m pip install -q -e .
+exec portopt serve "$@"

@@ -1,0 +1,243 @@
+"""The command line: contract of outputs, and one clear line + exit 2 for every bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from portopt_core.scene import default_scene
+
+PORTOPT = [sys.executable, "-m", "portopt_core.cli"]
+
+
+def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*PORTOPT, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def scene_file(tmp_path: Path, mutate) -> str:
+    doc = default_scene().to_dict()
+    mutate(doc)
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(doc))
+    return str(p)
+
+
+def _set(path: str, value):
+    def f(doc):
+        *head, last = path.split(".")
+        d = doc
+        for k in head:
+            d = d[int(k)] if k.isdigit() else d[k]
+        d[int(last) if last.isdigit() else last] = value
+
+    return f
+
+
+BAD_SCENES = [
+    (_set("torso.radius_m", -0.1), "torso.radius_m must be > 0, got -0.1"),
+    (_set("region.z_min_m", 0.2), "region"),
+    (_set("region.z_step_m", 0), "region.z_step_m must be > 0"),
+    (_set("torso.length_m", float("nan")), "torso.length_m"),
+    (_set("torso.radius_m", "abc"), "torso.radius_m must be a number"),
+    (_set("tumor.center_m", [2.0, 0.0, 0.1]), "tumor.center_m"),
+    (_set("torso.colour", "red"), "unknown key 'colour' in torso"),
+    (_set("schema", "portopt.scene/2"), "schema must be 'portopt.scene/1'"),
+]
+
+
+@pytest.mark.parametrize(("mutate", "expected"), BAD_SCENES)
+def test_bad_scene_exits_2_with_one_line(tmp_path: Path, mutate, expected: str) -> None:
+    r = run("search", "--scene", scene_file(tmp_path, mutate), "--out", str(tmp_path / "o.json"))
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert expected in lines[0]
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o.json").exists()
+
+
+BAD_FLAGS = [
+    (["search", "--z-step", "0", "--out", "{o}"], "--z-step"),
+    (["search", "--z-min", "0.1", "--z-max", "-0.1", "--out", "{o}"], "--z-m"),
+    (["search", "--alpha-step", "nan", "--out", "{o}"], "--alpha-step"),
+    (["search", "--z-min", "abc", "--out", "{o}"], "--z-min"),
+    (["search", "--workers", "0", "--out", "{o}"], "--workers"),
+    (["search", "--scene", "/nonexistent/scene.json", "--out", "{o}"], "not found"),
+    (["search", "--out", "/nonexistent/dir/o.json"], "--out"),
+    (["search", "--bogus", "--out", "{o}"], "--bogus"),
+    (["search"], "--out"),
+    (["simulate", "--z", "0.5", "--alpha", "90", "--out", "{o}"], "--z"),
+    (["export", "--run", "/nonexistent.json", "--out", "{o}"], "--run"),
+    (["serve", "--port", "99999"], "--port"),
+]
+
+
+@pytest.mark.parametrize(("argv", "expected"), BAD_FLAGS)
+def test_bad_flags_exit_2_with_one_line(tmp_path: Path, argv: list[str], expected: str) -> None:
+    r = run(*[a.replace("{o}", str(tmp_path / "o.json")) for a in argv])
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert expected in lines[0]
+
+
+def test_export_refuses_a_file_that_is_not_a_search(tmp_path: Path) -> None:
+    p = tmp_path / "x.json"
+    p.write_text(json.dumps({"schema": "portopt.scene/1"}))
+    r = run("export", "--run", str(p), "--out", str(tmp_path / "port.json"))
+    assert r.returncode == 2 and r.stderr.startswith("error: --run")
+
+
+def test_scene_default_prints_a_valid_scene() -> None:
+    r = run("scene", "--default")
+    assert r.returncode == 0
+    doc = json.loads(r.stdout)
+    assert doc["schema"] == "portopt.scene/1"
+    assert doc == default_scene().to_dict()
+
+
+PORT_KEYS = {
+    "z_m",
+    "alpha_deg",
+    "position_m",
+    "direction",
+    "feasible",
+    "reason",
+    "metrics",
+    "resilience",
+    "errors",
+}
+METRIC_KEYS = {"c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max", "F"}
+
+
+def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
+    """A 2×2 region with resilience: contract keys, neighbours, Table I, export."""
+    out = tmp_path / "s.json"
+    r = run(
+        "search",
+        "--z-min",
+        "-0.05",
+        "--z-max",
+        "0.0",
+        "--z-step",
+        "0.05",
+        "--alpha-min",
+        "95",
+        "--alpha-max",
+        "100",
+        "--alpha-step",
+        "5",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--store",
+        str(tmp_path / "s.db"),
+    )
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "portopt.search/1"
+    assert {"scene", "ports", "best", "best_plain", "table", "stats"} <= doc.keys()
+    assert {"simulations", "steps", "wall_s", "workers", "backend", "reused"} <= doc["stats"].keys()
+    assert doc["stats"]["backend"] == "local" and doc["stats"]["workers"] == 2
+    assert len(doc["ports"]) == 4
+    # 4 ports + 48 neighbours, of which the ±5 cm/5° corners coincide with grid ports.
+    assert doc["stats"]["simulations"] < 52
+    for p in doc["ports"]:
+        assert p.keys() >= PORT_KEYS
+        assert {"rcm_max_m", "tip_max_m"} <= p["errors"].keys()
+        if p["feasible"]:
+            assert p["metrics"].keys() >= METRIC_KEYS
+        res = p["resilience"]
+        assert len(res["neighbours"]) == 12
+        assert {"deltas", "F_star"} <= res.keys()
+        for n in res["neighbours"]:
+            assert {"z_m", "alpha_deg", "metrics"} <= n.keys()
+    names = [row["name"] for row in doc["table"]]
+    assert "Optimal Location Not Resilient" in names
+    for row in doc["table"]:
+        assert {"name", "z_m", "alpha_deg", "metrics"} <= row.keys()
+    # Re-running with the store reuses every simulation.
+    out2 = tmp_path / "s2.json"
+    r2 = run(
+        "search",
+        "--z-min",
+        "-0.05",
+        "--z-max",
+        "0.0",
+        "--z-step",
+        "0.05",
+        "--alpha-min",
+        "95",
+        "--alpha-max",
+        "100",
+        "--alpha-step",
+        "5",
+        "--out",
+        str(out2),
+        "--store",
+        str(tmp_path / "s.db"),
+    )
+    assert r2.returncode == 0, r2.stderr
+    doc2 = json.loads(out2.read_text())
+    assert doc2["stats"]["simulations"] == 0
+    assert doc2["stats"]["reused"] == doc["stats"]["unique_locations"]
+    assert [p["metrics"] for p in doc2["ports"]] == [p["metrics"] for p in doc["ports"]]
+    # Export the resilient optimum (or the plain one) as portopt.port/1.
+    port_json = tmp_path / "port.json"
+    best = doc["best"] or doc["best_plain"]
+    r3 = run(
+        "export",
+        "--run",
+        str(out),
+        "--z",
+        str(best["z_m"]),
+        "--alpha",
+        str(best["alpha_deg"]),
+        "--out",
+        str(port_json),
+    )
+    assert r3.returncode == 0, r3.stderr
+    port = json.loads(port_json.read_text())
+    assert port["schema"] == "portopt.port/1"
+    assert {
+        "scene",
+        "z_m",
+        "alpha_deg",
+        "position_base_m",
+        "insertion_direction",
+        "resilient",
+        "metrics",
+        "robot",
+        "created",
+        "software",
+    } <= port.keys()
+    assert {
+        "c_mean",
+        "c_max",
+        "dex_mean",
+        "dex_min",
+        "s_mean",
+        "s_max",
+        "F",
+        "F_star",
+        "deltas",
+    } <= port["metrics"].keys()
+
+
+def test_simulate_writes_the_trajectory_contract(tmp_path: Path) -> None:
+    out = tmp_path / "t.json"
+    r = run("simulate", "--z", "0", "--alpha", "90", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "portopt.trajectory/1"
+    assert [p["name"] for p in doc["phases"]] == ["reach", "insert", "orient", "cut"]
+    n = len(doc["q"])
+    for k in ("tip_m", "tip_ref_m", "rcm_error_m", "c", "dex", "s"):
+        assert len(doc[k]) == n
+    assert len(doc["q"][0]) == 12
+    assert {"lower", "upper"} <= doc["joint_limits"].keys()
