@@ -120,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--alpha", type=_finite, metavar="DEG")
     ex.add_argument("--out", metavar="PORT.json", required=True)
 
+    tb = sub.add_parser("table", help="print the paper's Table I of a search (Markdown)")
+    tb.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
+
     sv = sub.add_parser("serve", help="start the browser app")
     sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     sv.add_argument("--port", type=_port_number, default=8080)
@@ -320,6 +323,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_table(args: argparse.Namespace) -> int:
+    from .report import table_one_markdown
+
+    doc = _read_json(args.run, "--run")
+    if not isinstance(doc, dict) or doc.get("schema") != "portopt.search/1":
+        raise InputError("--run: expected a 'portopt.search/1' document")
+    print(table_one_markdown(doc))
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from app.server import serve
 
@@ -333,6 +346,7 @@ COMMANDS = {
     "search": cmd_search,
     "simulate": cmd_simulate,
     "export": cmd_export,
+    "table": cmd_table,
     "serve": cmd_serve,
 }
 

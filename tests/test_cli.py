@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from portopt_core.scene import default_scene
@@ -114,6 +115,20 @@ PORT_KEYS = {
 METRIC_KEYS = {"c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max", "F"}
 
 
+def check_resilience_independently(port: dict) -> None:
+    """Recompute Δ1..Δ6 and F* from the neighbours' aggregates, by hand."""
+    keys = ["c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max"]
+    m0 = port["metrics"]
+    d = [max(abs(n["metrics"][k] - m0[k]) for n in port["resilience"]["neighbours"]) for k in keys]
+    assert d == pytest.approx(port["resilience"]["deltas"], rel=1e-12, abs=0)
+    c1, c2 = m0["c_mean"] * d[0], m0["c_max"] * d[1]
+    d1, d2 = m0["dex_mean"] / d[2], m0["dex_min"] / d[3]
+    s1, s2 = m0["s_mean"] * d[4], m0["s_max"] * d[5]
+    f_star = -(1 / (c1 * c2)) * (d1 * d2) * (1 / (s1 * s2))
+    assert port["resilience"]["F_star"] == pytest.approx(f_star, rel=1e-9)
+    assert port["resilience"]["F_star"] == pytest.approx(m0["F"] / np.prod(d), rel=1e-9)
+
+
 def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
     """A 2×2 region with resilience: contract keys, neighbours, Table I, export."""
     out = tmp_path / "s.json"
@@ -157,6 +172,8 @@ def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
         assert {"deltas", "F_star"} <= res.keys()
         for n in res["neighbours"]:
             assert {"z_m", "alpha_deg", "metrics"} <= n.keys()
+        if res["F_star"] is not None:
+            check_resilience_independently(p)
     names = [row["name"] for row in doc["table"]]
     assert "Optimal Location Not Resilient" in names
     for row in doc["table"]:

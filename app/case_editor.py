@@ -1,0 +1,223 @@
+"""Case files in the page: load a scene JSON, edit the organs and the tumour, save it.
+
+Every edit builds a new scene document and passes it through the engine's own
+validation (:func:`portopt_core.scene.scene_from_dict`); a refused edit shows the
+engine's one-line message in the page and leaves the case as it was. Organs and
+the tumour can also be dragged in 3D (transform handles); a drag is validated when
+it ends and snaps back if refused.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import viser
+
+from portopt_core.errors import SceneError
+from portopt_core.scene import Scene, scene_from_dict
+
+ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
+OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
+
+
+def parse_scene_upload(name: str, content: bytes) -> Scene:
+    """A scene from an uploaded file's bytes; SceneError with one clear line otherwise."""
+    try:
+        text = content.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SceneError(f"{name} is not valid JSON: not UTF-8 text ({err.reason})") from err
+
+    def no_dupes(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in pairs:
+            if k in out:
+                raise SceneError(f"{name} is not valid JSON: duplicate key {k!r}")
+            out[k] = v
+        return out
+
+    try:
+        doc = json.loads(text, object_pairs_hook=no_dupes)
+    except json.JSONDecodeError as err:
+        raise SceneError(f"{name} is not valid JSON: line {err.lineno} column {err.colno}: "
+                         f"{err.msg}") from err
+    return scene_from_dict(doc)
+
+
+def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
+    """``scene`` with one document field replaced, e.g. ``("organs", 0, "center_m")``.
+
+    Raises SceneError (naming the field) when the result is not a valid scene.
+    """
+    doc = scene.to_dict()
+    node = doc
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    return scene_from_dict(doc)
+
+
+class CaseEditor:
+    """The ``Case`` folder: upload / save / reset, organ and tumour fields, drag handles.
+
+    ``on_change(scene, why)`` adopts a valid new case.
+    """
+
+    def __init__(self, server: viser.ViserServer, folder, scene: Scene,
+                 on_change: Callable[[Scene, str], None], default: Callable[[], Scene],
+                 lock: threading.RLock | None = None) -> None:
+        self.server = server
+        self.folder = folder
+        self.scene = scene
+        self._on_change = on_change
+        self._default = default
+        self._lock = lock or threading.RLock()
+        self._syncing = False
+        gui = server.gui
+        with folder:
+            self.upload = gui.add_upload_button(
+                "Load scene JSON", icon=viser.Icon.UPLOAD, mime_type="application/json",
+                hint="A portopt.scene/1 document (see docs/scene.md).")
+            self.save = gui.add_button("Save scene JSON", icon=viser.Icon.DOWNLOAD)
+            self.reset = gui.add_button("Reset to default case", icon=viser.Icon.REFRESH)
+            self.drag = gui.add_checkbox("Drag organs and tumour", False,
+                                         hint="Show 3D handles on the kidneys and the tumour.")
+            self.message = gui.add_html("")
+            self.reach = gui.add_html("")
+        self.upload.on_upload(self._uploaded)
+        self.save.on_click(self._save)
+        self.reset.on_click(lambda _e: self._apply(self._default(), "reset to the default case"))
+        self.drag.on_update(lambda _e: self._show_handles())
+        self.fields: list = []
+        self.handles: list = []
+        self._build_fields()
+
+    # ------------------------------------------------------------- public
+    def set_scene(self, scene: Scene) -> None:
+        """Show ``scene``'s values (rebuilding the fields when its organs changed)."""
+        with self._lock:
+            old = self.scene
+            self.scene = scene
+            if [o.name for o in old.organs] != [o.name for o in scene.organs] or not self.fields:
+                self._build_fields()
+            else:
+                self._sync_fields()
+
+    def show_message(self, text: str, ok: bool) -> None:
+        style = OK_STYLE if ok else ERROR_STYLE
+        icon = "✓" if ok else "⚠"
+        self.message.content = f"<div style='{style}'>{icon} {text}</div>" if text else ""
+
+    def show_reach(self, html: str) -> None:
+        self.reach.content = html
+
+    # ------------------------------------------------------------ internals
+    def _apply(self, scene: Scene, why: str) -> None:
+        self._on_change(scene, why)  # the app calls set_scene back
+        self.show_message(f"Case {why}: {scene.name}", True)
+
+    def _try(self, path: tuple, value: Any, why: str) -> bool:
+        try:
+            new = edited_scene(self.scene, path, value)
+        except SceneError as err:
+            self.show_message(str(err), False)
+            return False
+        self._apply(new, why)
+        return True
+
+    def _uploaded(self, event) -> None:
+        f = self.upload.value
+        try:
+            scene = parse_scene_upload(f.name, f.content)
+        except SceneError as err:
+            self.show_message(f"{f.name} refused: {err}", False)
+            return
+        with self._lock:
+            self._apply(scene, f"loaded from {f.name}")
+
+    def _save(self, event) -> None:
+        client = event.client
+        if client is None:
+            return
+        data = (self.scene.to_json() + "\n").encode("utf-8")
+        client.send_file_download(f"{self.scene.name}.scene.json", data, save_immediately=True)
+
+    def _build_fields(self) -> None:
+        for h in self.fields:
+            h.remove()
+        for h in self.handles:
+            h.remove()
+        self.fields, self.handles = [], []
+        gui = self.server.gui
+        s = self.scene
+        with self.folder:
+            for i, o in enumerate(s.organs):
+                c = gui.add_vector3(f"{o.name} centre [m]", tuple(o.center_m), step=0.001,
+                                    hint="Centre of the organ's bounding sphere, world frame.")
+                r = gui.add_number(f"{o.name} δ [m]", float(o.radius_m), min=0.001, max=0.5,
+                                   step=0.001, hint="Radius of the bounding sphere (the field's δ).")
+                c.on_update(lambda _e, i=i, c=c: self._field(("organs", i, "center_m"),
+                                                             [float(x) for x in c.value]))
+                r.on_update(lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"),
+                                                             float(r.value)))
+                self.fields += [c, r]
+            t = s.tumor
+            c = gui.add_vector3("tumour centre [m]", tuple(t.center_m), step=0.001)
+            r = gui.add_number("contour radius [m]", float(t.contour_radius_m), min=0.001,
+                               max=0.2, step=0.001)
+            n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
+            c.on_update(lambda _e, c=c: self._field(("tumor", "center_m"),
+                                                    [float(x) for x in c.value]))
+            r.on_update(lambda _e, r=r: self._field(("tumor", "contour_radius_m"),
+                                                    float(r.value)))
+            n.on_update(lambda _e, n=n: self._field(("tumor", "plane_normal"),
+                                                    [float(x) for x in n.value]))
+            self.fields += [c, r, n]
+        points = [o.center_m for o in s.organs] + [t.center_m]
+        for j, p in enumerate(points):
+            h = self.server.scene.add_transform_controls(
+                f"/case/drag_{j}", scale=0.06, line_width=2.0, disable_rotations=True,
+                depth_test=False, position=p, visible=bool(self.drag.value))
+            h.on_drag_end(lambda _e, j=j: self._dragged(j))
+            self.handles.append(h)
+
+    def _sync_fields(self) -> None:
+        s = self.scene
+        vals: list[Any] = []
+        for o in s.organs:
+            vals += [tuple(o.center_m), float(o.radius_m)]
+        vals += [tuple(s.tumor.center_m), float(s.tumor.contour_radius_m),
+                 tuple(s.tumor.plane_normal)]
+        self._syncing = True
+        try:
+            for h, v in zip(self.fields, vals, strict=True):
+                h.value = v
+        finally:
+            self._syncing = False
+        points = [o.center_m for o in s.organs] + [s.tumor.center_m]
+        for h, p in zip(self.handles, points, strict=True):
+            h.position = p
+
+    def _field(self, path: tuple, value: Any) -> None:
+        if self._syncing:
+            return
+        with self._lock:
+            self._try(path, value, f"edited ({'.'.join(str(p) for p in path)})")
+
+    def _dragged(self, j: int) -> None:
+        with self._lock:
+            p = [round(float(x), 4) for x in np.asarray(self.handles[j].position)]
+            n_org = len(self.scene.organs)
+            path = ("organs", j, "center_m") if j < n_org else ("tumor", "center_m")
+            if self._try(path, p, "edited by dragging"):
+                self._sync_fields()
+            else:
+                old = (self.scene.organs[j].center_m if j < n_org else self.scene.tumor.center_m)
+                self.handles[j].position = old
+
+    def _show_handles(self) -> None:
+        for h in self.handles:
+            h.visible = bool(self.drag.value)

@@ -1,0 +1,257 @@
+"""Replay of one port's simulated motion: play/pause, a time slider, speed, and overlays.
+
+Overlays per time step: the tip path (coloured by phase), the RCM point (the tool
+point at the port), and per organ the nearest tool point with its repulsive
+velocity v_rep (arrow; length proportional to |v_rep|, normalised by the run's
+largest value). A playback thread advances time; the callbacks only set flags.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import viser
+
+from .measures import fmt
+
+PHASE_RGB = {"reach": (150, 150, 160), "insert": (40, 120, 255), "orient": (255, 140, 0),
+             "cut": (30, 200, 90)}
+RCM_RGB = (230, 30, 30)
+NEAREST_RGB = (255, 120, 0)
+ARROW_MAX_M = 0.05
+FPS = 12.0
+
+
+class Replay:
+    """Widgets and 3D overlays of the selected port's replay."""
+
+    def __init__(self, server: viser.ViserServer, pose_robot: Callable[[np.ndarray], None],
+                 autoplay: bool = True) -> None:
+        self.server = server
+        self._pose_robot = pose_robot
+        self.autoplay = autoplay
+        gui = server.gui
+        self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, disabled=True,
+                                   hint="Play / pause the selected port's motion.")
+        self.time = gui.add_slider("Time [s]", min=0.0, max=1.0, step=0.01, initial_value=0.0,
+                                   disabled=True)
+        self.speed = gui.add_slider("Speed ×", min=0.1, max=4.0, step=0.1, initial_value=1.0)
+        self.field = gui.add_checkbox("Show repulsive field", True)
+        self.info = gui.add_html("")
+        self.play.on_click(lambda _e: self.toggle())
+        self.time.on_update(lambda _e: self._seek())
+        self.field.on_update(lambda _e: self._show_field())
+        self.traj: dict[str, Any] | None = None
+        self.organ_centres = np.zeros((0, 3))
+        self.playing = False
+        self._lock = threading.RLock()
+        self._syncing = False
+        self._frame = -1
+        self._nodes: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="portopt-replay", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------- public
+    def load(self, traj: dict[str, Any] | None, organ_centres: np.ndarray) -> None:
+        """Show trajectory ``traj`` (from :func:`app.worker.simulate_port`), or clear."""
+        with self._lock:
+            self.playing = False
+            self.traj = traj
+            self.organ_centres = np.asarray(organ_centres, dtype=float).reshape(-1, 3)
+            self._clear_nodes()
+            self._frame = -1
+            if traj is None:
+                self.play.disabled = True
+                self.time.disabled = True
+                self.info.content = ""
+                self._set_play_label()
+                return
+            n = len(traj["q"])
+            dt = traj["dt_s"]
+            self._syncing = True
+            try:
+                self.time.max = round((n - 1) * dt, 6)
+                self.time.step = dt
+                self.time.value = 0.0
+            finally:
+                self._syncing = False
+            self.play.disabled = False
+            self.time.disabled = False
+            v = np.linalg.norm(np.nan_to_num(traj["v_rep"]), axis=-1)
+            self._vmax = float(v.max()) if v.size else 0.0
+            self._draw_static()
+            self._show(0)
+            if self.autoplay:
+                self.playing = True
+            self._set_play_label()
+
+    def toggle(self) -> None:
+        with self._lock:
+            if self.traj is None:
+                return
+            if not self.playing and self._frame >= len(self.traj["q"]) - 1:
+                self._show(0)
+            self.playing = not self.playing
+            self._set_play_label()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    # ------------------------------------------------------------ internals
+    def _set_play_label(self) -> None:
+        self.play.label = "Pause" if self.playing else "Play"
+        self.play.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
+
+    def _clear_nodes(self) -> None:
+        for h in self._nodes.values():
+            h.remove()
+        self._nodes = {}
+
+    def _draw_static(self) -> None:
+        tr = self.traj
+        s = self.server.scene
+        tip = tr["tip"]
+        seg_pts, seg_col = [], []
+        for name, a, b in tr["phases"]:
+            b = min(b + 1, len(tip))
+            p = tip[a:b]
+            if len(p) < 2:
+                continue
+            ok = np.all(np.isfinite(p), axis=1)
+            seg = np.stack([p[:-1], p[1:]], axis=1)[ok[:-1] & ok[1:]]
+            seg_pts.append(seg)
+            seg_col.append(np.tile(np.array(PHASE_RGB.get(name, (200, 0, 200)), np.uint8),
+                                   (len(seg), 2, 1)))
+        if seg_pts:
+            self._nodes["path"] = s.add_line_segments(
+                "/replay/tip_path", np.concatenate(seg_pts).astype(np.float32),
+                colors=np.concatenate(seg_col), thickness=3.0, thickness_units="screen")
+        self._nodes["rcm"] = s.add_icosphere("/replay/rcm", radius=0.0035, color=RCM_RGB,
+                                             visible=False, cast_shadow=False)
+        self._nodes["tip"] = s.add_icosphere("/replay/tip", radius=0.0025, color=(255, 255, 255),
+                                             cast_shadow=False)
+        n_org = tr["nearest"].shape[1]
+        for k in range(n_org):
+            self._nodes[f"near{k}"] = s.add_icosphere(
+                f"/replay/nearest_{k}", radius=0.003, color=NEAREST_RGB, visible=False,
+                cast_shadow=False)
+        self._nodes["arrows"] = s.add_arrows(
+            "/replay/v_rep", np.zeros((n_org, 2, 3), np.float32), colors=NEAREST_RGB,
+            shaft_radius=0.0012, head_radius=0.0032, head_length=0.007, visible=False)
+        self._nodes["links"] = s.add_line_segments(
+            "/replay/nearest_links", np.zeros((n_org, 2, 3), np.float32),
+            colors=(255, 170, 90), thickness=1.0, thickness_units="screen", visible=False)
+
+    def _show_field(self) -> None:
+        with self._lock:
+            if self.traj is not None:
+                f = self._frame
+                self._frame = -1
+                self._show(max(f, 0))
+
+    def _seek(self) -> None:
+        if self._syncing:
+            return
+        with self._lock:
+            if self.traj is None:
+                return
+            i = int(round(float(self.time.value) / self.traj["dt_s"]))
+            self._show(i)
+
+    def _phase(self, i: int) -> str:
+        for name, a, b in self.traj["phases"]:
+            if a <= i < b:
+                return name
+        return self.traj["phases"][-1][0] if self.traj["phases"] else ""
+
+    def _show(self, i: int) -> None:
+        tr = self.traj
+        n = len(tr["q"])
+        i = int(np.clip(i, 0, n - 1))
+        if i == self._frame:
+            return
+        self._frame = i
+        nodes = self._nodes
+        with self.server.atomic():
+            self._pose_robot(tr["q"][i])
+            rcm = tr["rcm_point"][i]
+            nodes["rcm"].visible = bool(np.all(np.isfinite(rcm)))
+            if nodes["rcm"].visible:
+                nodes["rcm"].position = rcm
+            if np.all(np.isfinite(tr["tip"][i])):
+                nodes["tip"].position = tr["tip"][i]
+            near = tr["nearest"][i]
+            vrep = tr["v_rep"][i]
+            show = bool(self.field.value) and bool(np.all(np.isfinite(near)))
+            for k in range(len(near)):
+                h = nodes[f"near{k}"]
+                h.visible = show
+                if show:
+                    h.position = near[k]
+            nodes["arrows"].visible = show
+            nodes["links"].visible = show
+            if show:
+                mags = np.linalg.norm(vrep, axis=1)
+                scale = ARROW_MAX_M / self._vmax if self._vmax > 0 else 0.0
+                ends = near + vrep * scale
+                # A vector too short to see still gets a 4 mm stub in its direction.
+                short = np.linalg.norm(ends - near, axis=1) < 0.004
+                unit = vrep / np.maximum(mags[:, None], 1e-300)
+                ends[short] = near[short] + 0.004 * unit[short]
+                nodes["arrows"].points = np.stack([near, ends], axis=1).astype(np.float32)
+                oc = self.organ_centres[: len(near)]
+                if len(oc) == len(near):
+                    nodes["links"].points = np.stack([near, oc], axis=1).astype(np.float32)
+        self._update_info(i)
+
+    def _update_info(self, i: int) -> None:
+        tr = self.traj
+        dt = tr["dt_s"]
+        ph = self._phase(i)
+        col = "#%02x%02x%02x" % PHASE_RGB.get(ph, (0, 0, 0))
+        err = tr["rcm_error"][i]
+        vrep = np.linalg.norm(tr["v_rep"][i], axis=1) if tr["v_rep"].size else []
+        parts = [f"t = <b>{i * dt:.2f} s</b> / {(len(tr['q']) - 1) * dt:.2f} s · step {i}",
+                 f"phase <b style='color:{col}'>{ph}</b>"]
+        if np.isfinite(err):
+            parts.append(f"RCM error {err * 1e3:.2f} mm")
+        if len(vrep) and np.all(np.isfinite(vrep)):
+            parts.append("|v_rep| " + ", ".join(f"{fmt(float(v))}" for v in vrep) + " m/s")
+        legend = " ".join(
+            f"<span style='color:#%02x%02x%02x'>━</span> {n}" % c for n, c in PHASE_RGB.items())
+        self.info.content = (
+            "<div style='font-size:0.8em;line-height:1.35;padding:0 4px'>"
+            + " · ".join(parts)
+            + f"<br>tip path: {legend} · <span style='color:#e61e1e'>●</span> RCM point · "
+            "<span style='color:#ff7800'>●→</span> nearest tool point and v_rep "
+            f"(length ∝ |v_rep|, 5 cm = {fmt(self._vmax)} m/s)</div>")
+
+    def _loop(self) -> None:
+        last = time.monotonic()
+        while not self._stop.is_set():
+            time.sleep(1.0 / FPS)
+            now = time.monotonic()
+            wall = now - last
+            last = now
+            with self._lock:
+                if not self.playing or self.traj is None:
+                    continue
+                dt = self.traj["dt_s"]
+                n = len(self.traj["q"])
+                step = max(1, int(round(wall * float(self.speed.value) / dt)))
+                i = min(self._frame + step, n - 1)
+                try:
+                    self._show(i)
+                    self._syncing = True
+                    self.time.value = round(i * dt, 6)
+                finally:
+                    self._syncing = False
+                if i >= n - 1:
+                    self.playing = False
+                    self._set_play_label()

@@ -1,0 +1,196 @@
+"""What the page knows about a search: results as they arrive, then the finished result.
+
+Pure bookkeeping (no viser, no threads of its own), guarded by one lock because the
+search thread writes while the UI loop and callbacks read. While a search runs, a
+grid port's entry is assembled as soon as it and (with resilience) its 12 neighbours
+have arrived, with the engine's own :func:`portopt_core.search.assemble_port`, so
+F* appears live; when the search ends its ``portopt.search/1`` document replaces the
+live entries and is what ``Export port`` uses.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from portopt_core.resilience import neighbours
+from portopt_core.scene import Scene
+from portopt_core.search import Key, SearchResult, assemble_port, key
+
+
+def rank_plain(p: dict[str, Any]) -> tuple[int, float]:
+    """Sort key of the plain ranking (min F; infeasible last) — the engine's rule."""
+    F = (p.get("metrics") or {}).get("F")
+    return (0, F) if p.get("feasible") and F is not None else (1, 0.0)
+
+
+def rank_resilient(p: dict[str, Any]) -> tuple[int, float]:
+    """Sort key of the resilient ranking (min F*; then ports without F* by F; infeasible last)."""
+    r = p.get("resilience")
+    if p.get("feasible") and r and r.get("F_star") is not None:
+        return (0, r["F_star"])
+    if p.get("feasible") and (p.get("metrics") or {}).get("F") is not None:
+        return (1, p["metrics"]["F"])
+    return (2, 0.0)
+
+
+class SearchState:
+    """Results of the current (or last) search, keyed by (z [m], α [deg])."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.run_id = 0
+        self.scene: Scene | None = None
+        self.resilience = True
+        self.running = False
+        self.cancelled = False
+        self.error = ""
+        self.done = 0
+        self.total = 0
+        self.grid: list[Key] = []
+        self.summaries: dict[Key, dict[str, Any]] = {}
+        self.ports: dict[Key, dict[str, Any]] = {}
+        self.result: SearchResult | None = None
+        self.document: dict[str, Any] | None = None
+        self.version = 0  # bumped on every change (the UI loop redraws when it moves)
+
+    # ------------------------------------------------------------ writing
+    def start(self, scene: Scene, resilience: bool) -> int:
+        """Forget everything and get ready for a new search; returns its run id."""
+        with self.lock:
+            self.run_id += 1
+            self.scene = scene
+            self.resilience = resilience
+            self.running = True
+            self.cancelled = False
+            self.error = ""
+            self.done = 0
+            self.grid = [key(z, a) for z, a in scene.region.ports()]
+            n_unique = len(set(self.grid))
+            if resilience:
+                seen = set(self.grid)
+                for g in self.grid:
+                    seen.update(key(z, a) for z, a in neighbours(*g))
+                n_unique = len(seen)
+            self.total = n_unique
+            self.summaries = {}
+            self.ports = {}
+            self.result = None
+            self.document = None
+            self.version += 1
+            return self.run_id
+
+    def add(self, run_id: int, summary: dict[str, Any], done: int, total: int) -> bool:
+        """Record one simulation of run ``run_id``; False (ignored) if that run is stale."""
+        with self.lock:
+            if run_id != self.run_id or not self.running:
+                return False
+            k = key(summary["z_m"], summary["alpha_deg"])
+            self.summaries[k] = {kk: vv for kk, vv in summary.items() if kk != "grid"}
+            self.done, self.total = done, total
+            touched = [k] if k in self._grid_set() else []
+            if self.resilience:
+                touched += [g for g in self._owners(k)]
+            for g in dict.fromkeys(touched):
+                self._assemble(g)
+            self.version += 1
+            return True
+
+    def finish(self, run_id: int, result: SearchResult | None, error: str = "") -> bool:
+        """The search ended (``result`` None when it failed with ``error``)."""
+        with self.lock:
+            if run_id != self.run_id:
+                return False
+            self.running = False
+            self.error = error
+            if result is not None:
+                self.result = result
+                self.document = result.to_dict()
+                self.cancelled = result.cancelled
+                self.ports = {key(p["z_m"], p["alpha_deg"]): p for p in self.document["ports"]}
+            self.version += 1
+            return True
+
+    def clear(self) -> None:
+        """Forget every result (the case changed)."""
+        with self.lock:
+            self.run_id += 1
+            self.running = False
+            self.scene = None
+            self.summaries = {}
+            self.ports = {}
+            self.result = None
+            self.document = None
+            self.done = self.total = 0
+            self.grid = []
+            self.error = ""
+            self.cancelled = False
+            self.version += 1
+
+    # ------------------------------------------------------------ reading
+    def port(self, k: Key) -> dict[str, Any] | None:
+        """The port entry at k (live or final), or None."""
+        with self.lock:
+            return self.ports.get(k)
+
+    def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        """(resilient optimum, plain optimum) — the search's own once it has ended."""
+        with self.lock:
+            if self.document is not None:
+                b, bp = self.document["best"], self.document["best_plain"]
+                return (self.ports.get(key(b["z_m"], b["alpha_deg"])) if b else None,
+                        self.ports.get(key(bp["z_m"], bp["alpha_deg"])) if bp else None)
+            ports = list(self.ports.values())
+            plain = [p for p in ports if rank_plain(p)[0] == 0]
+            best_plain = min(plain, key=rank_plain) if plain else None
+            if not self.resilience:
+                return best_plain, best_plain
+            res = [p for p in ports if rank_resilient(p)[0] == 0]
+            return (min(res, key=rank_resilient) if res else None), best_plain
+
+    def rank_of(self, k: Key) -> tuple[int | None, int]:
+        """(rank of port k, number of ranked ports) in the current ranking."""
+        with self.lock:
+            p = self.ports.get(k)
+            if p is None:
+                return None, len(self.ports)
+            if "rank" in p:
+                return p["rank"], len(self.ports)
+            rk = rank_resilient if self.resilience else rank_plain
+            order = sorted(self.ports, key=lambda q: rk(self.ports[q]))
+            return order.index(k) + 1, len(order)
+
+    def snapshot(self) -> dict[str, Any]:
+        """A consistent copy of the counters for the UI."""
+        with self.lock:
+            return {"run_id": self.run_id, "running": self.running, "done": self.done,
+                    "total": self.total, "cancelled": self.cancelled, "error": self.error,
+                    "finished": self.document is not None, "version": self.version,
+                    "ports": len(self.ports), "grid": len(self.grid)}
+
+    # ------------------------------------------------------------ internals
+    def _grid_set(self) -> set[Key]:
+        if getattr(self, "_gs_for", None) is not self.grid:
+            self._gs = set(self.grid)
+            self._gs_for = self.grid
+            self._owner_map: dict[Key, list[Key]] = {}
+            if self.resilience:
+                for g in self.grid:
+                    for n in neighbours(*g):
+                        self._owner_map.setdefault(key(*n), []).append(g)
+        return self._gs
+
+    def _owners(self, k: Key) -> list[Key]:
+        self._grid_set()
+        return self._owner_map.get(k, [])
+
+    def _assemble(self, g: Key) -> None:
+        center = self.summaries.get(g)
+        if center is None:
+            return
+        if not self.resilience:
+            self.ports[g] = dict(center, resilience=None)
+            return
+        ns = [key(z, a) for z, a in neighbours(*g)]
+        neigh = [self.summaries[n] for n in ns] if all(n in self.summaries for n in ns) else None
+        self.ports[g] = assemble_port(center, neigh)
