@@ -14,8 +14,8 @@ import numpy as np
 #: Singular values at or below this are treated as zero in pseudo-inverses and
 #: determinants (the 1/n_j root would otherwise turn round-off into plausible numbers).
 SINGULAR_TOL = 1e-9
-#: Floor for divisions in the fitness (documented in docs/method.md).
-DIV_FLOOR = 1e-12
+#: Floor for divisions in the fitness: guards an exact 0 only (penalised products reach 1e-20).
+DIV_FLOOR = 1e-300
 
 
 def repulsive_velocity(d: np.ndarray, k1: float = 20.0, k2: float = 5.0, delta: float = 0.05):

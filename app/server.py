@@ -1,0 +1,635 @@
+"""The portopt browser app: plan a case in the page.
+
+``serve(scene)`` starts a viser server (bound to 127.0.0.1 unless asked otherwise)
+and returns an :class:`App`. The page shows the case in 3D, lets the surgeon set the
+permitted region on the skin, runs the grid + resilience search in worker processes
+(never in the server's own threads), colours the ports as results arrive, replays
+a selected port's motion and exports it as ``portopt.port/1``.
+
+Threads: viser's callbacks (a pool) only record intent under ``App.lock``; the
+search runs in ``run_search``'s worker processes, waited for by one thread; single
+recorded simulations and reach checks go to one helper process; a UI loop redraws
+what changed (dirty flag + version counter) at most a few times a second; the
+replay has its own playback thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import sys
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+import viser
+
+from portopt_core import __version__
+from portopt_core.export import find_port, port_document
+from portopt_core.scene import Scene, default_scene
+from portopt_core.search import Key, key
+
+from . import worker
+from .case_editor import CaseEditor
+from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
+from .measures import (
+    BY_LABEL,
+    INFEASIBLE_RGB,
+    MEASURES,
+    NO_VALUE_RGB,
+    PENDING_RGB,
+    colour_bar_html,
+    port_colours,
+)
+from .plots import empty_figure, grid_map, step_curves
+from .port_panel import port_html
+from .region import PATCH_RGB, RegionEditor
+from .replay import NEAREST_RGB, PHASE_RGB, RCM_RGB, Replay
+from .scene_view import (
+    CONTOUR_RGB,
+    KIDNEY_RGB,
+    PLANE_RGB,
+    TORSO_RGB,
+    TUMOUR_RGB,
+    CaseView,
+    RobotView,
+)
+from .search_panel import SearchPanel, SearchRunner
+from .state import SearchState
+
+BRAND_RGB = (0, 122, 140)
+UI_PERIOD_S = 0.25
+MAP_PERIOD_S = 1.5
+
+
+def _hex(rgb) -> str:
+    return "#%02x%02x%02x" % tuple(rgb)
+
+
+def _reach_hash(scene: Scene) -> str:
+    """What the reach of a port depends on: everything but the region."""
+    doc = scene.to_dict()
+    doc.pop("region", None)
+    blob = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def legend_html() -> str:
+    """The legend of the 3D view (same colours as the drawing)."""
+
+    def sw(rgb, shape="■") -> str:
+        return f"<span style='color:{_hex(rgb)};font-size:1.1em'>{shape}</span>"
+
+    items = [
+        (sw((226, 186, 156)), "patient (skin, translucent) on the table"),
+        (sw(TORSO_RGB), "torso cylinder: the search's body model"),
+        (sw(PATCH_RGB), "permitted region (drag the two handles)"),
+        (sw(KIDNEY_RGB, "●"), "kidneys: bounding spheres δ, to avoid"),
+        (sw(TUMOUR_RGB, "●"), "tumour (target)"),
+        (sw(CONTOUR_RGB, "━"), "contour to cut"),
+        (sw(PLANE_RGB), "cutting plane; arrow: cutting direction"),
+        (sw((245, 120, 0)), "robot: KUKA LBR iiwa 14 + Micro-IGES"),
+        (sw(PENDING_RGB, "●"), "port not simulated yet"),
+        (sw(INFEASIBLE_RGB, "●"), "port infeasible (small) or unreachable"),
+        (sw(NO_VALUE_RGB, "●"), "feasible, no F* (a neighbour fails)"),
+        (sw(BEST_RGB, "◯"), "resilient optimum (min F*)"),
+        (sw(BEST_PLAIN_RGB, "◯"), "plain optimum (min F)"),
+        (sw(SELECTED_RGB, "◯"), "selected port"),
+        (sw(PHASE_RGB["insert"], "━"), "tip path (reach / insert / orient / cut)"),
+        (sw(RCM_RGB, "●"), "RCM point (tool at the port)"),
+        (sw(NEAREST_RGB, "→"), "nearest tool point, repulsive v_rep"),
+    ]
+    cells = "".join(f"<div style='white-space:nowrap;overflow:hidden;text-overflow:ellipsis'>"
+                    f"{s} {t}</div>" for s, t in items)
+    return ("<div style='display:grid;grid-template-columns:1fr 1fr;column-gap:6px;"
+            f"font-size:0.74em;line-height:1.45;padding:0 4px'>{cells}</div>"
+            "<div style='font-size:0.74em;color:#666;padding:2px 4px'>World frame = robot base, "
+            "z up, metres. z runs along the torso axis (+ to the head), α around it "
+            "(90° top, 180° flank facing the robot).</div>")
+
+
+class App:
+    """The running page. Tests use ``server``, ``state``, the GUI handles and the helpers."""
+
+    def __init__(self, scene: Scene, host: str = "127.0.0.1", port: int = 8080,
+                 workers: int | None = None, test_mode: bool = False) -> None:
+        self.lock = threading.RLock()
+        self.scene = scene
+        self.test_mode = test_mode
+        self.server = viser.ViserServer(host=host, port=port, label="portopt", verbose=False)
+        self.url = f"http://{host}:{self.server.get_port()}"
+        self.state = SearchState()
+        self.selected: Key | None = None
+        self._closing = False
+        self._version_drawn = -1
+        self._dirty = threading.Event()
+        self._map_dirty = True
+        self._map_t = 0.0
+        self._reach: dict[Key, str] = {}
+        self._reach_hash = ""
+        self._reach_pending: Future | None = None
+        self._replays: OrderedDict[tuple[str, Key], dict[str, Any]] = OrderedDict()
+        self._replay_future: Future | None = None
+        self._replay_pending: Key | None = None
+        self._ctx = mp.get_context("spawn")  # safe with the server's threads
+        self.helper = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx)
+        self.helper.submit(worker.warm_up)
+
+        self._setup_look()
+        self.case_view = CaseView(self.server)
+        self.case_view.draw(scene)
+        self.robot_view = RobotView(self.server, scene)
+        self.markers = PortMarkers(self.server, self.select)
+        self.runner = SearchRunner(self.state, workers, self._on_search_event)
+        self._build_gui()
+        self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
+        self._request_reach()
+        self._dirty.set()
+        self._ui_thread = threading.Thread(target=self._ui_loop, name="portopt-ui", daemon=True)
+        self._ui_thread.start()
+
+    # ================================================================ building
+    def _setup_look(self) -> None:
+        s = self.server
+        s.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False,
+                              show_share_button=False, brand_color=BRAND_RGB)
+        s.gui.set_panel_label("portopt — port planner")
+        # The default HDRI freezes software WebGL for seconds: plain lights instead.
+        s.scene.configure_environment_map(None)
+        s.scene.configure_default_lights(False)
+        s.scene.set_up_direction("+z")
+        s.scene.add_light_ambient("/lights/ambient", intensity=0.9)
+        s.scene.add_light_hemisphere("/lights/hemi", sky_color=(255, 255, 255),
+                                     ground_color=(120, 120, 130), intensity=0.7)
+        s.scene.add_light_directional("/lights/key", intensity=1.6,
+                                      position=(-1.0, -1.5, 2.5))
+        s.scene.add_light_directional("/lights/fill", intensity=0.6, position=(1.5, 1.0, 1.5))
+        self.set_home_camera()
+
+        @s.on_client_connect
+        def _(client: viser.ClientHandle) -> None:
+            self._camera_to(client)
+
+    def home_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, look-at) [m] of the initial view: from the foot end, robot side."""
+        t = self.scene.torso
+        target = 0.5 * (t.center_m + self.scene.robot.base_xyz_m) + np.array([0.08, 0.0, 0.12])
+        pos = target + np.array([-0.55, -1.25, 0.75])
+        return pos, target
+
+    def set_home_camera(self) -> None:
+        pos, target = self.home_camera()
+        cam = self.server.initial_camera
+        cam.position = tuple(pos)
+        cam.look_at = tuple(target)
+        cam.up = (0.0, 0.0, 1.0)
+        cam.fov = np.radians(45.0)
+
+    def _camera_to(self, client: viser.ClientHandle) -> None:
+        pos, target = self.home_camera()
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        client.camera.position = tuple(pos)
+        client.camera.look_at = tuple(target)
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        gui.add_html(
+            "<div style='font-size:0.8em;line-height:1.4;padding:2px 4px 4px 4px;color:#333'>"
+            "<b style='font-size:1.15em;color:#007a8c'>Insertion-port planner</b><br>"
+            "① Set the <b>permitted region</b> on the skin (drag the handles or the sliders). "
+            "② <b>Run search</b>: every candidate port is simulated; colours arrive live. "
+            "③ Click a port to see its numbers and replay the robot. "
+            "④ <b>Export port</b> saves it for navigation.</div>")
+        with gui.add_folder("Permitted region"):
+            self.region = RegionEditor(self.server, self.scene, self._on_region, self.lock)
+        with gui.add_folder("Search"):
+            self.search_panel = SearchPanel(self.server)
+        with gui.add_folder("Results"):
+            self.colour_by = gui.add_dropdown("Colour by", [m.label for m in MEASURES],
+                                              initial_value=MEASURES[0].label,
+                                              hint="Which score colours the ports and the map.")
+            self.colour_bar = gui.add_html(colour_bar_html(None, MEASURES[0]))
+            self.select_best = gui.add_button(
+                "Select best", icon=viser.Icon.STAR, disabled=True,
+                hint="Select the resilient optimum (min F*); the plain one if none is resilient.")
+            self.download_search = gui.add_button("Download search JSON",
+                                                  icon=viser.Icon.FILE_DOWNLOAD, disabled=True)
+        with gui.add_folder("Selected port"):
+            self.port_info = gui.add_html(port_html(None, None, rank=(None, 0), is_best=False,
+                                                    is_best_plain=False, resilience=True,
+                                                    source=""))
+            self.export = gui.add_button("Export port", icon=viser.Icon.DOWNLOAD, disabled=True,
+                                         hint="Download this port as portopt.port/1 JSON.")
+            self.replay = Replay(self.server, self._pose_robot, autoplay=not self.test_mode)
+            self.curves = gui.add_plotly(empty_figure("Select a port to see c, δ, s per step."),
+                                         aspect=1.0)
+        with gui.add_folder("Map (Fig. 6)"):
+            self.map = gui.add_plotly(empty_figure("Run a search to see the map."), aspect=0.85)
+        with gui.add_folder("Legend"):
+            gui.add_html(legend_html())
+        case_folder = gui.add_folder("Case", expand_by_default=False)
+        self.case = CaseEditor(self.server, case_folder, self.scene, self.set_case,
+                               default_scene, self.lock)
+        with gui.add_folder("View", expand_by_default=False):
+            self.skin = gui.add_slider("Skin opacity", 0.0, 1.0, 0.05, self.case_view.skin_opacity)
+            self.show_torso = gui.add_checkbox("Show torso cylinder", True)
+            self.home = gui.add_button("Reset camera", icon=viser.Icon.HOME)
+            gui.add_html(f"<div style='font-size:0.72em;color:#888;padding:0 4px'>"
+                         f"portopt {__version__}</div>")
+        self.skin.on_update(lambda _e: self.case_view.set_skin_opacity(self.skin.value))
+        self.show_torso.on_update(lambda _e: self.case_view.set_torso_visible(self.show_torso.value))
+        self.home.on_click(lambda e: e.client is not None and self._camera_to(e.client))
+        self.search_panel.run.on_click(self._on_run)
+        self.search_panel.cancel.on_click(lambda _e: self.cancel_search())
+        self.colour_by.on_update(lambda _e: self._touch(map_too=True))
+        self.select_best.on_click(self._on_select_best)
+        self.export.on_click(self._on_export)
+        self.download_search.on_click(self._on_download_search)
+        main = gui.main_panel
+        main.dock_right()
+        main.set_width(410)
+
+    # ================================================================ actions
+    def _touch(self, map_too: bool = False) -> None:
+        if map_too:
+            self._map_dirty = True
+            self._map_t = 0.0
+        self._version_drawn = -1
+        self._dirty.set()
+
+    def _on_run(self, event) -> None:
+        self.run_search(resilience=bool(self.search_panel.resilience.value))
+
+    def run_search(self, resilience: bool = True) -> int:
+        """Start a search of the current region (replacing any previous one)."""
+        with self.lock:
+            scene = self.scene
+            if not resilience and BY_LABEL[self.colour_by.value].key == "F_star":
+                self.colour_by.value = BY_LABEL["F fitness"].label
+            if resilience and BY_LABEL[self.colour_by.value].key == "F":
+                self.colour_by.value = MEASURES[0].label
+            self.search_panel.run.disabled = True
+            self.search_panel.cancel.disabled = False
+        run_id = self.runner.start(scene, resilience)
+        self.search_panel.started()
+        self._touch(map_too=True)
+        return run_id
+
+    def cancel_search(self) -> None:
+        self.runner.cancel()
+        self.search_panel.cancel.disabled = True
+
+    def _on_search_event(self, what: str) -> None:
+        if what == "finished":
+            self._map_dirty = True
+            self._map_t = 0.0
+        self._dirty.set()
+
+    def _on_region(self, scene: Scene) -> None:
+        with self.lock:
+            self.scene = scene
+            self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
+            self._request_reach()
+            self._touch(map_too=True)
+
+    def set_case(self, scene: Scene, why: str = "changed") -> None:
+        """Adopt a new case (loaded or edited): old results are dropped, reach re-checked."""
+        with self.lock:
+            old = self.scene
+            was_running = self.state.running
+            self.runner.cancel()
+            self.state.clear()
+            self.scene = scene
+            self.case_view.draw(scene)
+            if (not np.array_equal(old.robot.base_xyz_m, scene.robot.base_xyz_m)
+                    or not np.array_equal(old.robot.base_rpy_deg, scene.robot.base_rpy_deg)):
+                self.robot_view.remove()
+                self.robot_view = RobotView(self.server, scene)
+            self.region.set_scene(scene)
+            self.case.set_scene(scene)
+            self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
+            self.selected = None
+            self.replay.load(None, np.zeros((0, 3)))
+            self.robot_view.set_q(np.zeros(12))
+            self.curves.figure = empty_figure("Select a port to see c, δ, s per step.")
+            self._request_reach()
+            self._touch(map_too=True)
+        note = " The running search was cancelled." if was_running else ""
+        self._notify("Case " + why, f"Results were cleared; the robot's reach is being "
+                     f"re-checked.{note}")
+
+    def _on_select_best(self, event) -> None:
+        best, plain = self.state.best()
+        target = best or plain
+        if target is None:
+            if event.client is not None:
+                event.client.add_notification("No feasible port yet",
+                                              "Run a search first.", auto_close_seconds=4)
+            return
+        if best is None and event.client is not None and self.state.resilience:
+            event.client.add_notification(
+                "No resilient port", "Every port has an infeasible neighbour: selected the plain "
+                "optimum (min F).", auto_close_seconds=6)
+        self.select(key(target["z_m"], target["alpha_deg"]))
+
+    def select(self, k: Key) -> None:
+        """Select port k: show its numbers now, simulate its replay in the helper process."""
+        with self.lock:
+            self.selected = k
+            self.markers.mark("selected", self.scene, k)
+            self._refresh_port_panel()
+            self._request_replay(k)
+            self._map_dirty = True
+            self._dirty.set()
+
+    def _replay_scene(self, k: Key) -> Scene:
+        st = self.state.scene
+        if st is not None and self.state.port(k) is not None:
+            return st
+        return self.scene
+
+    def _request_replay(self, k: Key) -> None:
+        scene = self._replay_scene(k)
+        ck = (scene.hash(), k)
+        if ck in self._replays:
+            self._show_replay(k, self._replays[ck])
+            return
+        self.replay.load(None, np.zeros((0, 3)))
+        self._replay_pending = k
+        self.curves.figure = empty_figure("Simulating this port…")
+        fut = self.helper.submit(worker.simulate_port, scene.to_dict(), k[0], k[1])
+        self._replay_future = fut
+        fut.add_done_callback(lambda f, ck=ck, k=k, scene=scene: self._replay_done(f, ck, k, scene))
+
+    def _replay_done(self, fut: Future, ck, k: Key, scene: Scene) -> None:
+        if self._closing or fut.cancelled():
+            return
+        try:
+            data = fut.result()
+        except Exception as err:  # keep serving; say it in the page
+            with self.lock:
+                if self.selected == k:
+                    self.curves.figure = empty_figure(f"Simulation failed: {err}")
+            return
+        with self.lock:
+            self._replays[ck] = data
+            while len(self._replays) > 12:
+                self._replays.popitem(last=False)
+            if self.selected == k and self._replay_scene(k).hash() == scene.hash():
+                self._replay_pending = None
+                self._show_replay(k, data)
+
+    def _show_replay(self, k: Key, data: dict[str, Any]) -> None:
+        scene = self._replay_scene(k)
+        centres = np.array([o.center_m for o in scene.organs])
+        traj = data.get("trajectory")
+        self.replay.load(traj, centres)
+        if traj is not None:
+            title = f"Per step at z {k[0] * 100:+.1f} cm, α {k[1]:g}°"
+            self.curves.figure = step_curves(traj, title)
+        self._refresh_port_panel()
+
+    def _pose_robot(self, q: np.ndarray) -> None:
+        self.robot_view.set_q(q)
+
+    def _refresh_port_panel(self) -> None:
+        k = self.selected
+        port = self.state.port(k) if k is not None else None
+        source = ""
+        if port is not None:
+            source = "search" if self.state.document is not None else "live search"
+        elif k is not None:
+            data = self._replays.get((self.scene.hash(), k))
+            if data is not None:
+                port, source = data["summary"], "single run (no search covers this port)"
+        best, plain = self.state.best()
+        is_best = best is not None and k == key(best["z_m"], best["alpha_deg"])
+        is_plain = plain is not None and k == key(plain["z_m"], plain["alpha_deg"])
+        self.port_info.content = port_html(
+            k, port, rank=self.state.rank_of(k) if k is not None else (None, 0),
+            is_best=is_best and self.state.resilience, is_best_plain=is_plain,
+            resilience=self.state.resilience,
+            source="single run" if source.startswith("single") else source,
+            pending=self._replay_pending == k)
+        exportable = (k is not None and self.state.document is not None
+                      and self.state.port(k) is not None)
+        self.export.disabled = not exportable
+
+    def export_document(self, k: Key | None = None) -> dict[str, Any] | None:
+        """The ``portopt.port/1`` document of port k (default: the selected one), or None."""
+        k = k or self.selected
+        doc = self.state.document
+        if k is None or doc is None:
+            return None
+        port, is_best = find_port(doc, *k)
+        return port_document(port, self.state.scene, is_best)
+
+    def _on_export(self, event) -> None:
+        k = self.selected
+        try:
+            pd = self.export_document(k)
+        except Exception as err:
+            pd = None
+            msg = str(err)
+        else:
+            msg = "Run a search that includes this port first."
+        if pd is None:
+            if event.client is not None:
+                event.client.add_notification("Nothing to export", msg, auto_close_seconds=5)
+            return
+        name = f"portopt_port_z{k[0]:+.3f}m_a{k[1]:g}deg.json"
+        data = (json.dumps(pd, indent=2, allow_nan=False) + "\n").encode("utf-8")
+        if event.client is not None:
+            event.client.send_file_download(name, data, save_immediately=True)
+
+    def _on_download_search(self, event) -> None:
+        doc = self.state.document
+        if doc is None or event.client is None:
+            return
+        data = (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8")
+        event.client.send_file_download("portopt_search.json", data, save_immediately=True)
+
+    # ================================================================ reach
+    def _request_reach(self) -> None:
+        scene = self.scene
+        h = _reach_hash(scene)
+        if h != self._reach_hash:
+            self._reach = {}
+            self._reach_hash = h
+        keys = [k for k in (key(z, a) for z, a in scene.region.ports()) if k not in self._reach]
+        if not keys:
+            self._show_reach()
+            return
+        self.case.show_reach("<div style='font-size:0.8em;color:#666;padding:0 4px'>"
+                             "Checking the robot's reach…</div>")
+        fut = self.helper.submit(worker.check_reach, scene.to_dict(), keys)
+        self._reach_pending = fut
+        fut.add_done_callback(lambda f, h=h: self._reach_done(f, h))
+
+    def _reach_done(self, fut: Future, h: str) -> None:
+        if self._closing or fut.cancelled():
+            return
+        try:
+            res = fut.result()
+        except Exception as err:
+            self.case.show_reach(f"<div style='color:#c92a2a;font-size:0.8em'>Reach check "
+                                 f"failed: {err}</div>")
+            return
+        with self.lock:
+            if h != self._reach_hash:
+                return
+            self._reach.update({key(*k): v for k, v in res.items()})
+            self._show_reach()
+            self._touch()
+
+    def _show_reach(self) -> None:
+        keys = [key(z, a) for z, a in self.scene.region.ports()]
+        known = [k for k in keys if k in self._reach]
+        ok = sum(1 for k in known if not self._reach[k])
+        self.case.show_reach(
+            "<div style='font-size:0.8em;padding:0 4px'>Robot reach (reach IK only): "
+            f"<b>{ok} of {len(keys)}</b> candidate ports reachable"
+            + ("" if len(known) == len(keys) else f" ({len(keys) - len(known)} being checked)")
+            + ("; the others are dark grey until simulated." if ok < len(known) else ".")
+            + "</div>")
+
+    def unreachable(self, k: Key) -> bool:
+        r = self._reach.get(k)
+        return bool(r)
+
+    # ================================================================ UI loop
+    def _ui_loop(self) -> None:
+        while not self._closing:
+            self._dirty.wait(UI_PERIOD_S)
+            if self._closing:
+                break
+            self._dirty.clear()
+            try:
+                self._redraw()
+            except Exception:  # never let the loop die; the page would freeze
+                import traceback
+
+                traceback.print_exc()
+            time.sleep(UI_PERIOD_S)
+
+    def _redraw(self) -> None:
+        with self.lock:
+            snap = self.state.snapshot()
+            running_changed = snap["running"] != getattr(self, "_was_running", None)
+            self._was_running = snap["running"]
+            self.search_panel.show(snap)
+            if snap["version"] == self._version_drawn and not running_changed:
+                self._maybe_map()
+                return
+            self._version_drawn = snap["version"]
+            measure = BY_LABEL[self.colour_by.value]
+            keys = self.markers.keys
+            ports = [self.state.port(k) for k in keys]
+            unreach = [self.unreachable(k) for k in keys]
+            colours, scale = port_colours(ports, measure, unreach)
+            best, plain = self.state.best()
+            bk = key(best["z_m"], best["alpha_deg"]) if best else None
+            pk = key(plain["z_m"], plain["alpha_deg"]) if plain else None
+            scales = np.ones(len(keys), dtype=np.float32)
+            for i, (p, u) in enumerate(zip(ports, unreach, strict=True)):
+                if (p is not None and not p.get("feasible")) or (p is None and u):
+                    scales[i] = 0.7
+            self.markers.set_colours(colours, scales)
+            resilient = self.state.resilience
+            self.markers.mark("best", self.scene, bk if resilient else None, "★ best F*")
+            self.markers.mark("best_plain", self.scene, pk,
+                              "best F" if (pk != bk or not resilient) else None)
+            if pk == bk and resilient:
+                self.markers.mark("best_plain", self.scene, None)
+            self.colour_bar.content = colour_bar_html(scale, measure)
+            self.select_best.disabled = bk is None and pk is None
+            self.download_search.disabled = self.state.document is None
+            self._refresh_port_panel()
+            self._map_dirty = True
+            self._scale = scale
+            self._maybe_map()
+
+    def _maybe_map(self) -> None:
+        now = time.monotonic()
+        if not self._map_dirty or now - self._map_t < MAP_PERIOD_S:
+            return
+        self._map_dirty = False
+        self._map_t = now
+        measure = BY_LABEL[self.colour_by.value]
+        st = self.state
+        with st.lock:
+            ports = dict(st.ports)
+            scene = st.scene
+        if not ports or scene is None:
+            self.map.figure = empty_figure("Run a search to see the map.")
+            return
+        best, plain = st.best()
+        from .measures import make_scale, raw_value
+
+        scale = make_scale(measure, [raw_value(p, measure) for p in ports.values()])
+        fig = grid_map(scene.region.z_values(), scene.region.alpha_values(), ports, measure,
+                       scale,
+                       key(best["z_m"], best["alpha_deg"]) if best and st.resilience else None,
+                       key(plain["z_m"], plain["alpha_deg"]) if plain else None, self.selected)
+        self.map.figure = fig
+
+    # ================================================================ misc
+    def _notify(self, title: str, body: str) -> None:
+        for client in self.server.get_clients().values():
+            try:
+                client.add_notification(title, body, auto_close_seconds=5)
+            except Exception:
+                pass
+
+    def wait_until(self, predicate: Callable[[], bool], timeout: float = 60.0,
+                   period: float = 0.1) -> bool:
+        """Poll ``predicate`` until it holds (True) or ``timeout`` [s] passes (False)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            time.sleep(period)
+        return predicate()
+
+    def stop(self) -> None:
+        """Cancel the search, stop the worker processes and threads, then the server."""
+        if self._closing:
+            return
+        self._closing = True
+        self._dirty.set()
+        self.runner.stop(timeout=30.0)
+        self.replay.stop()
+        self._ui_thread.join(2.0)
+        self.helper.shutdown(wait=True, cancel_futures=True)
+        self.server.stop()
+
+
+def serve(scene: Scene | None = None, host: str = "127.0.0.1", port: int = 8080,
+          workers: int | None = None, block: bool = True, test_mode: bool = False) -> App:
+    """Start the app for ``scene`` (default: the shipped default scene) and print its URL.
+
+    With ``block`` it serves until Ctrl-C, then shuts down cleanly (search cancelled,
+    worker processes stopped, server stopped). ``port=0`` picks a free port.
+    """
+    app = App(scene if scene is not None else default_scene(), host=host, port=port,
+              workers=workers, test_mode=test_mode)
+    shown = "127.0.0.1" if host in ("", "0.0.0.0") else host
+    print(f"portopt app: open http://{shown}:{app.server.get_port()}", flush=True)
+    if host in ("", "0.0.0.0", "::"):
+        print("portopt app: warning: listening on every network interface; patient data is "
+              "visible to the network", file=sys.stderr, flush=True)
+    if not block:
+        return app
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("portopt app: stopping", flush=True)
+    finally:
+        app.stop()
+    return app
