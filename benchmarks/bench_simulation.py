@@ -14,7 +14,7 @@ import time
 from portopt_core.scene import default_scene
 from portopt_core.simulate import ControllerConfig, Simulator
 
-PORTS = ((0.0, 95.0), (-0.15, 165.0), (0.1, 120.0))
+PORTS = ((0.0, 95.0), (-0.15, 165.0), (0.1, 120.0), (-0.05, 155.0))
 
 
 def bench(backend: str, repeats: int) -> dict[str, float]:

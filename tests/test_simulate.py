@@ -64,3 +64,38 @@ def test_ports_near_a_kidney_have_a_stronger_field(sim: Simulator) -> None:
     near = sim.run(-0.05, 200.0)  # from below the flank, past the right kidney
     assert far.feasible and near.metrics is not None
     assert near.metrics.s_mean > 10 * far.metrics.s_mean
+
+
+def test_obstacle_level_leaves_rcm_and_tip_residuals_unchanged(sim: Simulator, top_run) -> None:
+    """On the real robot, mid-cut: adding level 3 does not change levels 1 and 2."""
+    from portopt_core.hqp import Level
+    from portopt_core.metrics import repulsive_velocity
+    from portopt_core.reach import _perp_basis
+    from portopt_core.simulate import closest_on_polyline
+
+    tr = top_run.trajectory
+    a, b = next((a, b) for n, a, b in tr.phases if n == "cut")
+    robot, port = sim.robot, top_run.geometry.position_m
+    for t in range(a, b, 60):
+        robot.update(tr.x[t])
+        verts, owners = robot.tool_polyline()
+        seg, p_star, u = closest_on_polyline(verts, port)
+        N = _perp_basis(u)
+        J1 = N.T @ robot.point_jacobian(owners[seg], p_star)
+        v1 = -10.0 * N.T @ (p_star - port)
+        J2 = robot.tip_jacobian()
+        v2 = np.r_[0.02, -0.01, 0.0, 0.1, 0.0, -0.1]
+        P = robot.point_positions()
+        rows, vs = [], []
+        for organ in sim.scene.organs:
+            i = int(np.argmin(np.linalg.norm(P - organ.center_m, axis=1)))
+            rows.append(robot.point_jacobian(robot.points[i].joint_id, P[i]))
+            # An exaggerated field so that level 3 really pulls.
+            vs.append(50 * repulsive_velocity(P[i] - organ.center_m, 20, 5, 0.05) + 0.05)
+        J3, v3 = np.vstack(rows), np.concatenate(vs)
+        lb, ub = robot.qp_box(0.01)
+        two = sim.solver.solve([Level(J1, v1), Level(J2, v2)], lb, ub)
+        three = sim.solver.solve([Level(J1, v1), Level(J2, v2), Level(J3, v3)], lb, ub)
+        assert np.linalg.norm(J3 @ three.qdot - v3) <= np.linalg.norm(J3 @ two.qdot - v3) + 1e-12
+        np.testing.assert_allclose(J1 @ three.qdot, J1 @ two.qdot, atol=1e-9)
+        np.testing.assert_allclose(J2 @ three.qdot, J2 @ two.qdot, atol=1e-9)
