@@ -20,15 +20,18 @@ def main() -> None:
     ap.add_argument("--no-resilience", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    res = run_search(default_scene(), resilience=not args.no_resilience, workers=args.workers,
-                     progress=True)
+    res = run_search(
+        default_scene(), resilience=not args.no_resilience, workers=args.workers, progress=True
+    )
     st = res.stats
-    print(f"{st['grid_ports']} ports, {st['simulations']} simulations "
-          f"({st['requested_simulations']} requested, "
-          f"{st['shared_with_grid_or_other_neighbours']} shared), {st['steps']} steps, "
-          f"{st['wall_s']:.1f} s on {st['workers']} workers "
-          f"({st['wall_s'] / max(st['simulations'], 1) * st['workers']:.3f} s per simulation "
-          f"per worker)")
+    print(
+        f"{st['grid_ports']} ports, {st['simulations']} simulations "
+        f"({st['requested_simulations']} requested, "
+        f"{st['shared_with_grid_or_other_neighbours']} shared), {st['steps']} steps, "
+        f"{st['wall_s']:.1f} s on {st['workers']} workers "
+        f"({st['wall_s'] / max(st['simulations'], 1) * st['workers']:.3f} s per simulation "
+        f"per worker)"
+    )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res.to_dict(), f)

@@ -30,8 +30,11 @@ def bench(backend: str, repeats: int) -> dict[str, float]:
             if r.steps:
                 per_step.append(dt / r.steps)
             fallbacks += r.qp_fallbacks
-    return {"run_s": statistics.median(per_run), "step_ms": 1e3 * statistics.median(per_step),
-            "fallbacks": fallbacks}
+    return {
+        "run_s": statistics.median(per_run),
+        "step_ms": 1e3 * statistics.median(per_step),
+        "fallbacks": fallbacks,
+    }
 
 
 def main() -> None:
@@ -43,10 +46,14 @@ def main() -> None:
     res = {}
     for b in backends:
         res[b] = bench(b, args.repeats)
-        print(f"{b:10s} median {res[b]['run_s']:.3f} s/run, {res[b]['step_ms']:.3f} ms/step, "
-              f"QP fallbacks {res[b]['fallbacks']} (ports {PORTS}, {args.repeats} repeats)")
+        print(
+            f"{b:10s} median {res[b]['run_s']:.3f} s/run, {res[b]['step_ms']:.3f} ms/step, "
+            f"QP fallbacks {res[b]['fallbacks']} (ports {PORTS}, {args.repeats} repeats)"
+        )
     if len(res) == 2:
-        print(f"proxsuite / daqp time ratio: {res['proxsuite']['run_s'] / res['daqp']['run_s']:.2f}")
+        print(
+            f"proxsuite / daqp time ratio: {res['proxsuite']['run_s'] / res['daqp']['run_s']:.2f}"
+        )
 
 
 if __name__ == "__main__":
