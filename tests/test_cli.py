@@ -129,30 +129,27 @@ def check_resilience_independently(port: dict) -> None:
     assert port["resilience"]["F_star"] == pytest.approx(m0["F"] / np.prod(d), rel=1e-9)
 
 
+SMALL_REGION = (
+    "--z-min",
+    "-0.05",
+    "--z-max",
+    "0.0",
+    "--z-step",
+    "0.05",
+    "--alpha-min",
+    "95",
+    "--alpha-max",
+    "100",
+    "--alpha-step",
+    "5",
+)
+
+
 def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
     """A 2×2 region with resilience: contract keys, neighbours, Table I, export."""
     out = tmp_path / "s.json"
-    r = run(
-        "search",
-        "--z-min",
-        "-0.05",
-        "--z-max",
-        "0.0",
-        "--z-step",
-        "0.05",
-        "--alpha-min",
-        "95",
-        "--alpha-max",
-        "100",
-        "--alpha-step",
-        "5",
-        "--workers",
-        "2",
-        "--out",
-        str(out),
-        "--store",
-        str(tmp_path / "s.db"),
-    )
+    db = str(tmp_path / "s.db")
+    r = run("search", *SMALL_REGION, "--workers", "2", "--out", str(out), "--store", db)
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     assert doc["schema"] == "portopt.search/1"
@@ -180,25 +177,7 @@ def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
         assert {"name", "z_m", "alpha_deg", "metrics"} <= row.keys()
     # Re-running with the store reuses every simulation.
     out2 = tmp_path / "s2.json"
-    r2 = run(
-        "search",
-        "--z-min",
-        "-0.05",
-        "--z-max",
-        "0.0",
-        "--z-step",
-        "0.05",
-        "--alpha-min",
-        "95",
-        "--alpha-max",
-        "100",
-        "--alpha-step",
-        "5",
-        "--out",
-        str(out2),
-        "--store",
-        str(tmp_path / "s.db"),
-    )
+    r2 = run("search", *SMALL_REGION, "--out", str(out2), "--store", db)
     assert r2.returncode == 0, r2.stderr
     doc2 = json.loads(out2.read_text())
     assert doc2["stats"]["simulations"] == 0
