@@ -48,12 +48,19 @@ class ReachResult:
     converged: bool
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product (np.cross is ~10× slower on single vectors)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def _perp_basis(u: np.ndarray) -> np.ndarray:
     """Two unit vectors (3×2) perpendicular to unit u, chosen deterministically."""
     a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, a)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
+    e1 = _cross(u, a)
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = _cross(u, e1)
     return np.column_stack([e1, e2])
 
 
@@ -87,7 +94,7 @@ def solve_reach_from(
         z = M.rotation[:, 2]
         J = robot.tip_jacobian()[:, :N_ARM]
         e_p = port - M.translation
-        e_w = np.cross(z, direction)
+        e_w = _cross(z, direction)
         if z @ direction < 0:  # beyond 90°: push at full strength along the same axis
             e_w = e_w / max(np.linalg.norm(e_w), 1e-9)
         N = _perp_basis(z)

@@ -36,7 +36,10 @@ def table_one_markdown(search_doc: dict[str, Any]) -> str:
             d = r.get("deltas") or [None] * 6
             out.append(f"| {r['name']} | " + " | ".join(_g(v) for v in d) + " |")
     st = search_doc.get("stats", {})
-    out += ["", f"{st.get('grid_ports')} ports, {st.get('feasible_ports')} feasible; "
-            f"{st.get('simulations')} simulations in {st.get('wall_s', 0):.0f} s on "
-            f"{st.get('workers')} workers."]
+    out += [
+        "",
+        f"{st.get('grid_ports')} ports, {st.get('feasible_ports')} feasible; "
+        f"{st.get('simulations')} simulations in {st.get('wall_s', 0):.0f} s on "
+        f"{st.get('workers')} workers.",
+    ]
     return "\n".join(out)

@@ -85,6 +85,17 @@ class Robot:
         self.upper = np.concatenate([qu[:N_ARM], tu])
         self.velocity_limit = model.velocityLimit.copy()
         self.points = self._tool_points()
+        # Points grouped by owning joint so positions are one matrix product per joint.
+        owners = sorted({tp.joint_id for tp in self.points})
+        self._groups = [
+            (
+                j,
+                np.array([k for k, tp in enumerate(self.points) if tp.joint_id == j]),
+                np.array([tp.offset for tp in self.points if tp.joint_id == j]),
+            )
+            for j in owners
+        ]
+        self._P: np.ndarray | None = None
         self._Lhat = np.eye(N_DOF)
         self.x = np.zeros(N_DOF)
         self.q = np.zeros(N_DOF)
@@ -121,6 +132,7 @@ class Robot:
         self._Lhat[N_ARM:, N_ARM:] = self.motor_map.jacobian(self.x[N_ARM:])
         pin.computeJointJacobians(self.model, self.data, self.q)
         pin.updateFramePlacements(self.model, self.data)
+        self._P = None
 
     # ------------------------------------------------------------ kinematics
     def tip_pose(self) -> pin.SE3:
@@ -146,12 +158,14 @@ class Robot:
         return Jv @ self._Lhat
 
     def point_positions(self) -> np.ndarray:
-        """(34, 3) world positions of the tool points [m]."""
-        out = np.empty((len(self.points), 3))
-        for k, tp in enumerate(self.points):
-            M = self.data.oMi[tp.joint_id]
-            out[k] = M.rotation @ tp.offset + M.translation
-        return out
+        """(34, 3) world positions of the tool points [m] (cached until the next update)."""
+        if self._P is None:
+            out = np.empty((len(self.points), 3))
+            for j, idx, off in self._groups:
+                M = self.data.oMi[j]
+                out[idx] = off @ M.rotation.T + M.translation
+            self._P = out
+        return self._P.copy()
 
     def tool_polyline(self) -> tuple[np.ndarray, list[int]]:
         """Vertices (6, 3) [m] of the tool's centre line and the joint owning each segment.
