@@ -221,11 +221,8 @@ def cmd_search(args: argparse.Namespace) -> int:
         except ImportError:
             raise InputError(
                 "--dask: the 'distributed' package is not installed "
-                "(pip install distributed); run without --dask for local workers"
+                "(pip install 'portopt[dask]'); run without --dask for local workers"
             ) from None
-        raise InputError(
-            "--dask: the dask backend is not available in this version yet; run without --dask"
-        )
     scene = _scene(args.scene)
     try:
         scene = scene.with_region(**_region_overrides(args))
@@ -251,8 +248,11 @@ def cmd_search(args: argparse.Namespace) -> int:
             workers=args.workers,
             store_path=args.store,
             should_stop=stop.is_set,
+            dask_address=args.dask,
             progress=not args.quiet,
         )
+    except OSError as err:  # e.g. the dask scheduler cannot be reached
+        raise InputError(f"--dask {args.dask}: {err}") from None
     finally:
         signal.signal(signal.SIGINT, old)
     _write_json(out, res.to_dict())

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import signal
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -74,9 +75,25 @@ _SIM: Simulator | None = None
 
 def _init_worker(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> None:
     global _SIM
+    # Ctrl-C is the parent's to handle (it cancels cleanly and writes what finished).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # One BLAS thread per worker: the matrices are 12×12 and processes already use the cores.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _SIM = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+
+
+_DASK_SIMS: dict[str, Simulator] = {}
+
+
+def _dask_batch(
+    scene_doc: dict[str, Any], config_doc: dict[str, Any], batch: list[Key]
+) -> list[dict[str, Any]]:
+    """Task run on a dask worker: one Simulator per (case, worker process), reused."""
+    k = case_key(scene_doc, config_doc)
+    sim = _DASK_SIMS.get(k)
+    if sim is None:
+        sim = _DASK_SIMS[k] = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+    return [summarise(sim.run(z, a)) for z, a in batch]
 
 
 def _simulate_batch(batch: list[Key]) -> list[dict[str, Any]]:
@@ -228,6 +245,7 @@ def run_search(
     should_stop: Callable[[], bool] | None = None,
     progress: bool = False,
     batch_size: int = 2,
+    dask_address: str | None = None,
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
@@ -237,6 +255,8 @@ def run_search(
         should_stop: polled between results; when it returns True the search is
             cancelled (pending work dropped) and what finished is returned.
         progress: show a tqdm bar on stderr.
+        dask_address: run the simulations on this dask.distributed scheduler
+            (its workers need portopt installed) instead of local processes.
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
@@ -272,6 +292,13 @@ def run_search(
     total = len(todo)
     done = len(results)
 
+    client = None
+    if dask_address is not None and pending:
+        from distributed import Client
+
+        # Connect before any progress output, so a bad address is one clean error.
+        client = Client(dask_address, timeout="10s")
+
     bar = None
     if progress:
         from tqdm import tqdm
@@ -304,7 +331,26 @@ def run_search(
 
     cancelled = False
     steps = 0
-    if pending:
+    if pending and client is not None:
+        from distributed import as_completed
+
+        batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
+        with client:
+            workers = max(
+                1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values())
+            )
+            futs = [
+                client.submit(_dask_batch, scene_doc, config_doc, b, pure=False) for b in batches
+            ]
+            for f in as_completed(futs):
+                for summary in f.result():
+                    steps += summary["steps"]
+                    deliver(summary)
+                if should_stop is not None and should_stop():
+                    cancelled = True
+                    client.cancel(futs)
+                    break
+    elif pending:
         batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
         ctx = mp.get_context("spawn")  # safe from threaded parents (the viser server)
         with ProcessPoolExecutor(
@@ -374,7 +420,7 @@ def run_search(
         "steps": steps,
         "wall_s": wall,
         "workers": workers,
-        "backend": "local",
+        "backend": "dask" if dask_address is not None else "local",
         "reused": reused,
         "grid_ports": len(grid),
         "feasible_ports": sum(1 for p in ports if p["feasible"]),

@@ -1,0 +1,83 @@
+"""The dask backend gives the same results as local workers (real LocalCluster, processes)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+REGION = (
+    "--z-min",
+    "0.05",
+    "--z-max",
+    "0.05",
+    "--alpha-min",
+    "95",
+    "--alpha-max",
+    "100",
+    "--alpha-step",
+    "5",
+    "--no-resilience",
+)
+
+
+def test_dask_backend_matches_local_workers(tmp_path: Path) -> None:
+    cluster = distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    )
+    try:
+        cmd = [sys.executable, "-m", "portopt_core.cli", "search", *REGION]
+        r1 = subprocess.run(
+            [
+                *cmd,
+                "--dask",
+                cluster.scheduler_address,
+                "--quiet",
+                "--out",
+                str(tmp_path / "d.json"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert r1.returncode == 0, r1.stderr
+    finally:
+        cluster.close()
+    r2 = subprocess.run(
+        [*cmd, "--workers", "2", "--quiet", "--out", str(tmp_path / "l.json")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r2.returncode == 0, r2.stderr
+    d = json.loads((tmp_path / "d.json").read_text())
+    loc = json.loads((tmp_path / "l.json").read_text())
+    assert d["stats"]["backend"] == "dask" and loc["stats"]["backend"] == "local"
+    assert [p["metrics"] for p in d["ports"]] == [p["metrics"] for p in loc["ports"]]
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "portopt_core.cli",
+            "search",
+            *REGION,
+            "--dask",
+            "tcp://127.0.0.1:1",
+            "--out",
+            str(tmp_path / "o.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --dask"), r.stderr
