@@ -1,4 +1,4 @@
-"""``python -m app [--host H] [--port P] [--scene FILE] [--workers N]``: the same as ``portopt serve``."""
+"""``python -m app [--host H] [--port P] [--scene FILE] [--workers N]``: as ``portopt serve``."""
 
 from __future__ import annotations
 

@@ -42,8 +42,9 @@ def parse_scene_upload(name: str, content: bytes) -> Scene:
     try:
         doc = json.loads(text, object_pairs_hook=no_dupes)
     except json.JSONDecodeError as err:
-        raise SceneError(f"{name} is not valid JSON: line {err.lineno} column {err.colno}: "
-                         f"{err.msg}") from err
+        raise SceneError(
+            f"{name} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
+        ) from err
     return scene_from_dict(doc)
 
 
@@ -66,9 +67,15 @@ class CaseEditor:
     ``on_change(scene, why)`` adopts a valid new case.
     """
 
-    def __init__(self, server: viser.ViserServer, folder, scene: Scene,
-                 on_change: Callable[[Scene, str], None], default: Callable[[], Scene],
-                 lock: threading.RLock | None = None) -> None:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        folder,
+        scene: Scene,
+        on_change: Callable[[Scene, str], None],
+        default: Callable[[], Scene],
+        lock: threading.RLock | None = None,
+    ) -> None:
         self.server = server
         self.folder = folder
         self.scene = scene
@@ -79,12 +86,18 @@ class CaseEditor:
         gui = server.gui
         with folder:
             self.upload = gui.add_upload_button(
-                "Load scene JSON", icon=viser.Icon.UPLOAD, mime_type="application/json",
-                hint="A portopt.scene/1 document (see docs/scene.md).")
+                "Load scene JSON",
+                icon=viser.Icon.UPLOAD,
+                mime_type="application/json",
+                hint="A portopt.scene/1 document (see docs/scene.md).",
+            )
             self.save = gui.add_button("Save scene JSON", icon=viser.Icon.DOWNLOAD)
             self.reset = gui.add_button("Reset to default case", icon=viser.Icon.REFRESH)
-            self.drag = gui.add_checkbox("Drag organs and tumour", False,
-                                         hint="Show 3D handles on the kidneys and the tumour.")
+            self.drag = gui.add_checkbox(
+                "Drag organs and tumour",
+                False,
+                hint="Show 3D handles on the kidneys and the tumour.",
+            )
             self.message = gui.add_html("")
             self.reach = gui.add_html("")
         self.upload.on_upload(self._uploaded)
@@ -155,33 +168,55 @@ class CaseEditor:
         s = self.scene
         with self.folder:
             for i, o in enumerate(s.organs):
-                c = gui.add_vector3(f"{o.name} centre [m]", tuple(o.center_m), step=0.001,
-                                    hint="Centre of the organ's bounding sphere, world frame.")
-                r = gui.add_number(f"{o.name} δ [m]", float(o.radius_m), min=0.001, max=0.5,
-                                   step=0.001, hint="Radius of the bounding sphere (the field's δ).")
-                c.on_update(lambda _e, i=i, c=c: self._field(("organs", i, "center_m"),
-                                                             [float(x) for x in c.value]))
-                r.on_update(lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"),
-                                                             float(r.value)))
+                c = gui.add_vector3(
+                    f"{o.name} centre [m]",
+                    tuple(o.center_m),
+                    step=0.001,
+                    hint="Centre of the organ's bounding sphere, world frame.",
+                )
+                r = gui.add_number(
+                    f"{o.name} δ [m]",
+                    float(o.radius_m),
+                    min=0.001,
+                    max=0.5,
+                    step=0.001,
+                    hint="Bounding sphere radius (the field's δ).",
+                )
+                c.on_update(
+                    lambda _e, i=i, c=c: self._field(
+                        ("organs", i, "center_m"), [float(x) for x in c.value]
+                    )
+                )
+                r.on_update(
+                    lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"), float(r.value))
+                )
                 self.fields += [c, r]
             t = s.tumor
             c = gui.add_vector3("tumour centre [m]", tuple(t.center_m), step=0.001)
-            r = gui.add_number("contour radius [m]", float(t.contour_radius_m), min=0.001,
-                               max=0.2, step=0.001)
+            r = gui.add_number(
+                "contour radius [m]", float(t.contour_radius_m), min=0.001, max=0.2, step=0.001
+            )
             n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
-            c.on_update(lambda _e, c=c: self._field(("tumor", "center_m"),
-                                                    [float(x) for x in c.value]))
-            r.on_update(lambda _e, r=r: self._field(("tumor", "contour_radius_m"),
-                                                    float(r.value)))
-            n.on_update(lambda _e, n=n: self._field(("tumor", "plane_normal"),
-                                                    [float(x) for x in n.value]))
+            c.on_update(
+                lambda _e, c=c: self._field(("tumor", "center_m"), [float(x) for x in c.value])
+            )
+            r.on_update(lambda _e, r=r: self._field(("tumor", "contour_radius_m"), float(r.value)))
+            n.on_update(
+                lambda _e, n=n: self._field(("tumor", "plane_normal"), [float(x) for x in n.value])
+            )
             self.fields += [c, r, n]
         points = [o.center_m for o in s.organs] + [t.center_m]
         for j, p in enumerate(points):
             h = self.server.scene.add_transform_controls(
-                f"/case/drag_{j}", scale=0.06, line_width=2.0, disable_rotations=True,
-                depth_test=False, position=p, visible=bool(self.drag.value))
-            h.on_drag_end(lambda _e, j=j: self._dragged(j))
+                f"/case/drag_{j}",
+                scale=0.06,
+                line_width=2.0,
+                disable_rotations=True,
+                depth_test=False,
+                position=p,
+                visible=bool(self.drag.value),
+            )
+            h.on_update(lambda e, j=j: getattr(e, "phase", "") == "end" and self._dragged(j))
             self.handles.append(h)
 
     def _sync_fields(self) -> None:
@@ -189,8 +224,11 @@ class CaseEditor:
         vals: list[Any] = []
         for o in s.organs:
             vals += [tuple(o.center_m), float(o.radius_m)]
-        vals += [tuple(s.tumor.center_m), float(s.tumor.contour_radius_m),
-                 tuple(s.tumor.plane_normal)]
+        vals += [
+            tuple(s.tumor.center_m),
+            float(s.tumor.contour_radius_m),
+            tuple(s.tumor.plane_normal),
+        ]
         self._syncing = True
         try:
             for h, v in zip(self.fields, vals, strict=True):
@@ -215,7 +253,7 @@ class CaseEditor:
             if self._try(path, p, "edited by dragging"):
                 self._sync_fields()
             else:
-                old = (self.scene.organs[j].center_m if j < n_org else self.scene.tumor.center_m)
+                old = self.scene.organs[j].center_m if j < n_org else self.scene.tumor.center_m
                 self.handles[j].position = old
 
     def _show_handles(self) -> None:

@@ -27,11 +27,11 @@ LIFT_M = 0.0015
 
 
 def marker_radius(scene: Scene) -> float:
-    """Disc radius [m]: 42 % of the grid spacing on the skin, within 1.5–4.5 mm."""
+    """Disc radius [m]: 42 % of the grid spacing on the skin, within 1.5–6 mm."""
     r = scene.region
     arc = scene.torso.radius_m * np.radians(r.alpha_step_deg) if r.n_alpha > 1 else 1.0
     dz = r.z_step_m if r.n_z > 1 else 1.0
-    return float(np.clip(0.42 * min(arc, dz), 0.0015, 0.0045))
+    return float(np.clip(0.42 * min(arc, dz), 0.0015, 0.006))
 
 
 class PortMarkers:
@@ -75,11 +75,17 @@ class PortMarkers:
             return
         disc = trimesh.creation.cylinder(radius=radius, height=0.35 * radius, sections=20)
         self.handle = self.server.scene.add_batched_meshes_simple(
-            "/ports/markers", disc.vertices.astype(np.float32), disc.faces.astype(np.int32),
-            batched_wxyzs=wxyzs, batched_positions=pos,
+            "/ports/markers",
+            disc.vertices.astype(np.float32),
+            disc.faces.astype(np.int32),
+            batched_wxyzs=wxyzs,
+            batched_positions=pos,
             batched_scales=np.ones(len(self.keys), dtype=np.float32),
             batched_colors=np.tile(np.array(PENDING_RGB, dtype=np.uint8), (len(self.keys), 1)),
-            lod="off", cast_shadow=False, receive_shadow=False)
+            lod="off",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
 
         @self.handle.on_click
         def _(event) -> None:
@@ -124,11 +130,16 @@ class PortMarkers:
         if ring is None or self._ring_r.get(name) != r:
             if ring is not None:
                 ring.remove()
-            tor = trimesh.creation.torus(major_radius=r, minor_radius=0.18 * r,
-                                         major_sections=40, minor_sections=8)
+            tor = trimesh.creation.torus(
+                major_radius=r, minor_radius=0.18 * r, major_sections=40, minor_sections=8
+            )
             ring = self.server.scene.add_mesh_simple(
-                f"/ports/ring_{name}", tor.vertices.astype(np.float32),
-                tor.faces.astype(np.int32), color=colour, cast_shadow=False)
+                f"/ports/ring_{name}",
+                tor.vertices.astype(np.float32),
+                tor.faces.astype(np.int32),
+                color=colour,
+                cast_shadow=False,
+            )
             self._ring_r[name] = r
             self._rings[name] = ring
         ring.position = p
@@ -139,8 +150,12 @@ class PortMarkers:
                 if label is not None:
                     label.remove()
                 label = self.server.scene.add_label(
-                    f"/ports/label_{name}", text, position=p + 0.012 * nrm,
-                    font_screen_scale=0.75, anchor="bottom-center")
+                    f"/ports/label_{name}",
+                    text,
+                    position=p + 0.012 * nrm,
+                    font_screen_scale=0.75,
+                    anchor="bottom-center",
+                )
                 self._label_text[name] = text
                 self._labels[name] = label
             label.position = p + 0.012 * nrm

@@ -53,14 +53,27 @@ BY_KEY = {m.key: m for m in MEASURES}
 #: Marker colours (RGB 0-255) of ports without a colour-scale value.
 PENDING_RGB = (236, 240, 245)  # not simulated yet
 INFEASIBLE_RGB = (70, 70, 78)  # the task fails from this port
-NO_VALUE_RGB = (176, 160, 205)  # feasible, but no value for this measure (no F*: a neighbour failed)
+# Feasible, but no value for this measure (no F*: a neighbour is infeasible).
+NO_VALUE_RGB = (232, 120, 160)
 UNREACHABLE_RGB = INFEASIBLE_RGB
 
 # Matplotlib's viridis at 11 stops: perceptually uniform, readable in grey, colour-blind safe.
-_VIRIDIS = np.array([
-    [68, 1, 84], [72, 36, 117], [65, 68, 135], [53, 95, 141], [42, 120, 142], [33, 145, 140],
-    [34, 168, 132], [68, 191, 112], [122, 209, 81], [189, 223, 38], [253, 231, 37],
-], dtype=float)
+_VIRIDIS = np.array(
+    [
+        [68, 1, 84],
+        [72, 36, 117],
+        [65, 68, 135],
+        [53, 95, 141],
+        [42, 120, 142],
+        [33, 145, 140],
+        [34, 168, 132],
+        [68, 191, 112],
+        [122, 209, 81],
+        [189, 223, 38],
+        [253, 231, 37],
+    ],
+    dtype=float,
+)
 
 
 def colormap(t: np.ndarray | float) -> np.ndarray:
@@ -129,8 +142,11 @@ def make_scale(measure: Measure, values: Sequence[float]) -> Scale | None:
     return Scale(measure, log, min(disp), max(disp), len(vals))
 
 
-def port_colours(ports: Sequence[dict[str, Any] | None], measure: Measure,
-                 unreachable: Sequence[bool] | None = None) -> tuple[np.ndarray, Scale | None]:
+def port_colours(
+    ports: Sequence[dict[str, Any] | None],
+    measure: Measure,
+    unreachable: Sequence[bool] | None = None,
+) -> tuple[np.ndarray, Scale | None]:
     """(n, 3) uint8 marker colours of ``ports`` (None = not simulated) and the scale used.
 
     Infeasible ports are dark grey; feasible ports with no value (F* of a port with an
@@ -161,7 +177,7 @@ def fmt(v: float | None, digits: int = 3) -> str:
     if a != 0 and (a < 1e-3 or a >= 1e4):
         m, e = f"{v:.{digits - 1}e}".split("e")
         return f"{m}·10<sup>{int(e)}</sup>"
-    return f"{v:.{digits}g}"
+    return _positional(v, digits)
 
 
 def fmt_plain(v: float | None, digits: int = 3) -> str:
@@ -171,20 +187,29 @@ def fmt_plain(v: float | None, digits: int = 3) -> str:
     a = abs(v)
     if a != 0 and (a < 1e-3 or a >= 1e4):
         return f"{v:.{digits - 1}e}"
-    return f"{v:.{digits}g}"
+    return _positional(v, digits)
 
 
-def _hex(rgb: Sequence[int]) -> str:
-    return "#%02x%02x%02x" % tuple(int(c) for c in rgb)
+def _positional(v: float, digits: int) -> str:
+    """``digits`` significant digits without an exponent (420, 0.00831, 1.7)."""
+    if v == 0:
+        return "0"
+    return np.format_float_positional(v, precision=digits, unique=False, fractional=False, trim="-")
+
+
+def hex_rgb(rgb: Sequence[int]) -> str:
+    """CSS ``#rrggbb`` of an RGB 0-255 triple."""
+    r, g, b = (int(c) for c in rgb)
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+_hex = hex_rgb
 
 
 def _ticks(scale: Scale, n: int = 5) -> list[tuple[float, str]]:
     """(position 0..1 along the bar from the worse end, label) pairs."""
     lo, hi = scale.lo, scale.hi
-    if hi - lo <= 0:
-        vals = [lo]
-    else:
-        vals = list(np.linspace(lo, hi, n))
+    vals = [lo] if hi - lo <= 0 else list(np.linspace(lo, hi, n))
     out = []
     for d in vals:
         u = 0.5 if hi - lo <= 0 else (d - lo) / (hi - lo)
@@ -202,16 +227,21 @@ def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
     """The colour bar of the current colouring, with its numbers, units and the better end."""
     unit = f" [{measure.unit}]" if measure.unit else ""
     if scale is None:
-        return (f"<div style='font-size:0.8em;color:#666'>Colour by <b>{measure.symbol}</b>"
-                f"{unit}: no values yet. Run a search.</div>")
+        return (
+            f"<div style='font-size:0.8em;color:#666'>Colour by <b>{measure.symbol}</b>"
+            f"{unit}: no values yet. Run a search.</div>"
+        )
     stops = ", ".join(f"{_hex(colormap(u))} {u * 100:.0f}%" for u in np.linspace(0, 1, 11))
     ticks = "".join(
         f"<span style='position:absolute;left:{p * 100:.1f}%;transform:translateX(-50%);"
         f"white-space:nowrap'>{lab}</span>"
         for p, lab in _ticks(scale)
     )
-    what = f"log<sub>10</sub>|{measure.symbol}|" if scale.log and measure.always_log else (
-        f"{measure.symbol}{unit}, log scale" if scale.log else f"{measure.symbol}{unit}")
+    what = (
+        f"log<sub>10</sub>|{measure.symbol}|"
+        if scale.log and measure.always_log
+        else (f"{measure.symbol}{unit}, log scale" if scale.log else f"{measure.symbol}{unit}")
+    )
     return (
         "<div style='font-size:0.78em;line-height:1.25;padding:2px 6px 0 6px'>"
         f"<div style='display:flex;justify-content:space-between'><span>◀ worse</span>"

@@ -7,7 +7,6 @@ bright = better).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -17,7 +16,7 @@ from plotly.subplots import make_subplots
 
 from portopt_core.search import Key, key
 
-from .measures import INFEASIBLE_RGB, NO_VALUE_RGB, Measure, Scale, raw_value
+from .measures import INFEASIBLE_RGB, NO_VALUE_RGB, Measure, Scale, hex_rgb, raw_value
 from .replay import PHASE_RGB
 
 _FONT = {"size": 10, "family": "DejaVu Sans, Arial, sans-serif"}
@@ -27,23 +26,42 @@ _VIRIDIS = "Viridis"
 def _layout(fig: go.Figure, title: str, height: int) -> None:
     fig.update_layout(
         title={"text": title, "font": {"size": 11}, "x": 0.02, "y": 0.98},
-        margin={"l": 48, "r": 8, "t": 28, "b": 34}, font=_FONT, height=height,
-        paper_bgcolor="white", plot_bgcolor="#f4f5f7", showlegend=False)
+        margin={"l": 48, "r": 8, "t": 28, "b": 34},
+        font=_FONT,
+        height=height,
+        paper_bgcolor="white",
+        plot_bgcolor="#f4f5f7",
+        showlegend=False,
+    )
 
 
 def empty_figure(text: str, height: int = 260) -> go.Figure:
     fig = go.Figure()
-    fig.add_annotation(text=text, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper",
-                       font={"size": 11, "color": "#666"})
+    fig.add_annotation(
+        text=text,
+        showarrow=False,
+        x=0.5,
+        y=0.5,
+        xref="paper",
+        yref="paper",
+        font={"size": 11, "color": "#666"},
+    )
     fig.update_xaxes(visible=False)
     fig.update_yaxes(visible=False)
     _layout(fig, "", height)
     return fig
 
 
-def grid_map(z_values: Sequence[float], alpha_values: Sequence[float],
-             ports: dict[Key, dict[str, Any]], measure: Measure, scale: Scale | None,
-             best: Key | None, best_plain: Key | None, selected: Key | None) -> go.Figure:
+def grid_map(
+    z_values: Sequence[float],
+    alpha_values: Sequence[float],
+    ports: dict[Key, dict[str, Any]],
+    measure: Measure,
+    scale: Scale | None,
+    best: Key | None,
+    best_plain: Key | None,
+    selected: Key | None,
+) -> go.Figure:
     """The chosen measure over the (z, α) grid, as the paper's Fig. 6.
 
     Cells: the measure's colour (log10|·| when the scale is logarithmic), dark grey when
@@ -68,31 +86,72 @@ def grid_map(z_values: Sequence[float], alpha_values: Sequence[float],
     y = [z * 100 for z in zs]
     fig = go.Figure()
     if scale is not None:
-        what = (f"log10|{measure.key.replace('_star', '*')}|" if scale.log and measure.always_log
-                else measure.label.split(" ", 1)[0] + (" (log10)" if scale.log else ""))
-        fig.add_trace(go.Heatmap(
-            x=al, y=y, z=Z, zmin=scale.lo, zmax=scale.hi, colorscale=_VIRIDIS,
-            reversescale=not measure.higher_is_better, hoverongaps=False,
-            colorbar={"title": {"text": what, "side": "right", "font": {"size": 10}},
-                      "thickness": 10, "len": 0.9, "tickfont": {"size": 9}},
-            hovertemplate="α %{x}°<br>z %{y} cm<br>" + what + " %{z:.3g}<extra></extra>"))
-    g = "rgb(%d,%d,%d)" % INFEASIBLE_RGB
-    lil = "rgb(%d,%d,%d)" % NO_VALUE_RGB
-    fig.add_trace(go.Heatmap(
-        x=al, y=y, z=bad, zmin=0, zmax=1, colorscale=[[0, g], [0.5, g], [0.5, lil], [1, lil]],
-        showscale=False, hoverongaps=False,
-        hovertemplate="α %{x}°<br>z %{y} cm<br>%{z}<extra>0 infeasible, 1 no value</extra>"))
-    for k, sym, col, name in ((best_plain, "diamond", "#c8cdd7", "best F"),
-                              (best, "star", "#ffbe00", "best F*"),
-                              (selected, "circle-open", "#00dcff", "selected")):
+        what = (
+            f"log10|{measure.key.replace('_star', '*')}|"
+            if scale.log and measure.always_log
+            else measure.label.split(" ", 1)[0] + (" (log10)" if scale.log else "")
+        )
+        fig.add_trace(
+            go.Heatmap(
+                x=al,
+                y=y,
+                z=Z,
+                zmin=scale.lo,
+                zmax=scale.hi,
+                colorscale=_VIRIDIS,
+                reversescale=not measure.higher_is_better,
+                hoverongaps=False,
+                colorbar={
+                    "title": {"text": what, "side": "right", "font": {"size": 10}},
+                    "thickness": 10,
+                    "len": 0.9,
+                    "tickfont": {"size": 9},
+                },
+                hovertemplate="α %{x}°<br>z %{y} cm<br>" + what + " %{z:.3g}<extra></extra>",
+            )
+        )
+    g = hex_rgb(INFEASIBLE_RGB)
+    lil = hex_rgb(NO_VALUE_RGB)
+    fig.add_trace(
+        go.Heatmap(
+            x=al,
+            y=y,
+            z=bad,
+            zmin=0,
+            zmax=1,
+            colorscale=[[0, g], [0.5, g], [0.5, lil], [1, lil]],
+            showscale=False,
+            hoverongaps=False,
+            hovertemplate="α %{x}°<br>z %{y} cm<br>%{z}<extra>0 infeasible, 1 no value</extra>",
+        )
+    )
+    marks = (
+        (best_plain, "diamond", "#c8cdd7", "best F" if best_plain != best else ""),
+        (best, "star", "#ffbe00", "best F*"),
+        (selected, "circle-open", "#00dcff", ""),
+    )
+    for k, sym, col, name in marks:
         if k is not None:
-            fig.add_trace(go.Scatter(
-                x=[k[1]], y=[k[0] * 100], mode="markers+text", text=[name],
-                textposition="top center", textfont={"size": 9, "color": "#222"},
-                marker={"symbol": sym, "size": 13, "color": col,
-                        "line": {"width": 2 if sym == "circle-open" else 1, "color": col
-                                 if sym == "circle-open" else "#333"}},
-                hoverinfo="skip"))
+            fig.add_trace(
+                go.Scatter(
+                    x=[k[1]],
+                    y=[k[0] * 100],
+                    mode="markers+text" if name else "markers",
+                    text=[name],
+                    textposition="top center",
+                    textfont={"size": 9, "color": "#222"},
+                    marker={
+                        "symbol": sym,
+                        "size": 13,
+                        "color": col,
+                        "line": {
+                            "width": 2 if sym == "circle-open" else 1,
+                            "color": col if sym == "circle-open" else "#333",
+                        },
+                    },
+                    hoverinfo="skip",
+                )
+            )
     fig.update_xaxes(title={"text": "α [°]", "standoff": 2}, ticks="outside")
     fig.update_yaxes(title={"text": "z [cm]", "standoff": 2}, ticks="outside")
     _layout(fig, f"Map of {measure.label} over the grid (Fig. 6)", 300)
@@ -104,31 +163,51 @@ def step_curves(traj: dict[str, Any], title: str) -> go.Figure:
     dt = traj["dt_s"]
     t = np.arange(len(traj["c"])) * dt
     fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.04)
-    rows = (("c", "cost c", "#1c7ed6", False), ("dex", "dexterity δ", "#2b8a3e", False),
-            ("s", "field s [m/s]", "#e8590c", True))
+    rows = (
+        ("c", "cost c", "#1c7ed6", False),
+        ("dex", "dexterity δ", "#2b8a3e", False),
+        ("s", "field s [m/s]", "#e8590c", True),
+    )
     for r, (name, label, colour, log) in enumerate(rows, start=1):
         y = np.asarray(traj[name], dtype=float)
         ok = np.isfinite(y)
         if log:
             ok &= y > 0
         yy = np.where(ok, y, np.nan)
-        fig.add_trace(go.Scatter(x=t, y=yy, mode="lines", line={"color": colour, "width": 1.4},
-                                 name=label, connectgaps=False,
-                                 hovertemplate="t %{x:.2f} s<br>" + label + " %{y:.3g}"
-                                 "<extra></extra>"), row=r, col=1)
-        fig.update_yaxes(title={"text": label, "font": {"size": 9}, "standoff": 2},
-                         type="log" if log and np.any(ok) else "linear", row=r, col=1,
-                         exponentformat="power")
-    for name, a, b in traj["phases"]:
-        col = "rgba(%d,%d,%d,0.13)" % PHASE_RGB.get(name, (128, 128, 128))
-        fig.add_vrect(x0=a * dt, x1=b * dt, fillcolor=col, line_width=0, layer="below")
-        fig.add_annotation(x=(a + b) / 2 * dt, y=1.0, yref="paper", text=name,
-                           showarrow=False, yanchor="bottom", font={"size": 9})
+        fig.add_trace(
+            go.Scatter(
+                x=t,
+                y=yy,
+                mode="lines",
+                line={"color": colour, "width": 1.4},
+                name=label,
+                connectgaps=False,
+                hovertemplate="t %{x:.2f} s<br>" + label + " %{y:.3g}<extra></extra>",
+            ),
+            row=r,
+            col=1,
+        )
+        fig.update_yaxes(
+            title={"text": label, "font": {"size": 9}, "standoff": 2},
+            type="log" if log and np.any(ok) else "linear",
+            row=r,
+            col=1,
+            exponentformat="power",
+        )
+    for name, start, end in traj["phases"]:
+        red, green, blue = PHASE_RGB.get(name, (128, 128, 128))
+        col = f"rgba({red},{green},{blue},0.13)"
+        fig.add_vrect(x0=start * dt, x1=end * dt, fillcolor=col, line_width=0, layer="below")
+        fig.add_annotation(
+            x=(start + end) / 2 * dt,
+            y=1.0,
+            yref="paper",
+            text=name,
+            showarrow=False,
+            yanchor="bottom",
+            font={"size": 9},
+        )
     fig.update_xaxes(title={"text": "time [s]", "standoff": 2}, row=3, col=1)
     _layout(fig, title, 360)
     fig.update_layout(margin={"t": 40})
     return fig
-
-
-def finite(v: Any) -> bool:
-    return v is not None and isinstance(v, (int, float)) and math.isfinite(v)

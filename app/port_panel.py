@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from portopt_core.search import Key
 
 from .measures import fmt
@@ -21,31 +19,49 @@ def _vec(v: Any, digits: int = 3) -> str:
 
 def _row(name: str, value: str, unit: str = "") -> str:
     u = f" <span style='color:#777'>{unit}</span>" if unit else ""
-    return (f"<tr><td style='color:#555;padding:1px 8px 1px 0;white-space:nowrap'>{name}</td>"
-            f"<td style='padding:1px 0'>{value}{u}</td></tr>")
+    return (
+        f"<tr><td style='color:#555;padding:1px 8px 1px 0;white-space:nowrap'>{name}</td>"
+        f"<td style='padding:1px 0'>{value}{u}</td></tr>"
+    )
 
 
-def port_html(k: Key | None, port: dict[str, Any] | None, *, rank: tuple[int | None, int],
-              is_best: bool, is_best_plain: bool, resilience: bool, source: str,
-              pending: bool = False) -> str:
+def port_html(
+    k: Key | None,
+    port: dict[str, Any] | None,
+    *,
+    rank: tuple[int | None, int],
+    is_best: bool,
+    is_best_plain: bool,
+    resilience: bool,
+    source: str,
+    pending: bool = False,
+) -> str:
     """The panel's HTML for port k.
 
     ``port`` is its search entry (or a replay's summary when no search covered it);
     ``source`` says which ("search", "live search", "single run", "").
     """
     if k is None:
-        return ("<div style='font-size:0.82em;color:#666;padding:2px 4px'>No port selected. "
-                "Click a port marker on the skin, or <b>Select best</b> after a search.</div>")
+        return (
+            "<div style='font-size:0.82em;color:#666;padding:2px 4px'>No port selected. "
+            "Click a port marker on the skin, or <b>Select best</b> after a search.</div>"
+        )
     z, a = k
     badges = []
     if is_best:
-        badges.append("<span style='background:#ffbe00;color:#222;border-radius:3px;"
-                      "padding:0 4px'>★ resilient optimum (min F*)</span>")
+        badges.append(
+            "<span style='background:#ffbe00;color:#222;border-radius:3px;"
+            "padding:0 4px'>★ resilient optimum (min F*)</span>"
+        )
     if is_best_plain:
-        badges.append("<span style='background:#c8cdd7;color:#222;border-radius:3px;"
-                      "padding:0 4px'>◆ plain optimum (min F)</span>")
-    rows = [_row("z", f"<b data-z-m='{z:.9g}'>{z * 100:+.2f}</b>", "cm"),
-            _row("α", f"<b data-alpha-deg='{a:.9g}'>{a:.1f}</b>", "°")]
+        badges.append(
+            "<span style='background:#c8cdd7;color:#222;border-radius:3px;"
+            "padding:0 4px'>◆ plain optimum (min F)</span>"
+        )
+    rows = [
+        _row("z", f"<b data-z-m='{z:.9g}'>{z * 100:+.2f}</b>", "cm"),
+        _row("α", f"<b data-alpha-deg='{a:.9g}'>{a:.1f}</b>", "°"),
+    ]
     if port is None:
         msg = "simulating…" if pending else "not simulated yet"
         body = "".join(rows) + _row("status", msg)
@@ -65,8 +81,9 @@ def port_html(k: Key | None, port: dict[str, Any] | None, *, rank: tuple[int | N
     res = port.get("resilience") or {}
     rows += [
         _row("c̄ / c<sub>M</sub>", f"{fmt(m.get('c_mean'))} / {fmt(m.get('c_max'))}", "cost"),
-        _row("δ̄ / δ<sub>m</sub>", f"{fmt(m.get('dex_mean'))} / {fmt(m.get('dex_min'))}",
-             "dexterity"),
+        _row(
+            "δ̄ / δ<sub>m</sub>", f"{fmt(m.get('dex_mean'))} / {fmt(m.get('dex_min'))}", "dexterity"
+        ),
         _row("s̄ / s<sub>M</sub>", f"{fmt(m.get('s_mean'))} / {fmt(m.get('s_max'))}", "m/s"),
         _row("F", f"<b>{fmt(m.get('F'))}</b>"),
     ]
@@ -74,12 +91,17 @@ def port_html(k: Key | None, port: dict[str, Any] | None, *, rank: tuple[int | N
         rows.append(_row("F*", f"<b>{fmt(res.get('F_star'))}</b>"))
         d = res.get("deltas")
         if d:
-            rows.append(_row("Δ1…Δ6", " · ".join(
-                f"{nm} {fmt(v, 2)}" for nm, v in zip(_DELTA_NAMES, d, strict=True))))
+            rows.append(
+                _row(
+                    "Δ1…Δ6",
+                    " · ".join(f"{nm} {fmt(v, 2)}" for nm, v in zip(_DELTA_NAMES, d, strict=True)),
+                )
+            )
         inf = res.get("infeasible_neighbours")
         if inf is not None:
-            rows.append(_row("neighbours", f"{12 - inf} of 12 feasible"
-                             + ("" if inf == 0 else " — no F*")))
+            rows.append(
+                _row("neighbours", f"{12 - inf} of 12 feasible" + ("" if inf == 0 else " — no F*"))
+            )
     elif resilience and source != "single run":
         rows.append(_row("F*", "— (neighbours not all simulated)"))
     err = port.get("errors") or {}
@@ -93,13 +115,7 @@ def port_html(k: Key | None, port: dict[str, Any] | None, *, rank: tuple[int | N
 def _wrap(badges: list[str], body: str, source: str) -> str:
     src = f"<div style='color:#777;font-size:0.9em'>from: {source}</div>" if source else ""
     head = f"<div style='margin-bottom:3px'>{' '.join(badges)}</div>" if badges else ""
-    return (f"<div class='portopt-selected' style='font-size:0.8em;padding:0 4px'>{head}"
-            f"<table style='border-collapse:collapse;width:100%'>{body}</table>{src}</div>")
-
-
-def as_float(v: Any) -> float | None:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    return f if np.isfinite(f) else None
+    return (
+        f"<div class='portopt-selected' style='font-size:0.8em;padding:0 4px'>{head}"
+        f"<table style='border-collapse:collapse;width:100%'>{body}</table>{src}</div>"
+    )

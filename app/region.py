@@ -23,6 +23,9 @@ from .scene_view import cylinder_patch
 
 PATCH_RGB = (0, 200, 230)
 HANDLE_LIFT_M = 0.004
+#: Each handle sits this far beyond its corner (z [m], α [deg]) so that it never covers
+#: the corner's port marker (which must stay clickable).
+HANDLE_OFFSET = (0.012, 4.0)
 
 
 def project_to_torso(scene: Scene, p: np.ndarray, alpha_ref_deg: float) -> tuple[float, float]:
@@ -43,8 +46,13 @@ class RegionEditor:
     ``on_change(scene)`` is called with the scene carrying the new (valid) region.
     """
 
-    def __init__(self, server: viser.ViserServer, scene: Scene,
-                 on_change: Callable[[Scene], None], lock: threading.RLock | None = None) -> None:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        scene: Scene,
+        on_change: Callable[[Scene], None],
+        lock: threading.RLock | None = None,
+    ) -> None:
         self.server = server
         self.scene = scene
         self._on_change = on_change
@@ -56,19 +64,32 @@ class RegionEditor:
         a_lo = min(0.0, math.floor(r.alpha_min_deg))
         a_hi = max(360.0, math.ceil(r.alpha_max_deg))
         self.z_range = gui.add_multi_slider(
-            "z range [cm]", min=-round(half_cm, 1), max=round(half_cm, 1), step=0.1,
+            "z range [cm]",
+            min=-round(half_cm, 1),
+            max=round(half_cm, 1),
+            step=0.1,
             initial_value=(round(r.z_min_m * 100, 1), round(r.z_max_m * 100, 1)),
-            hint="Along the torso axis from its centre; + towards the head.")
+            hint="Along the torso axis from its centre; + towards the head.",
+        )
         self.a_range = gui.add_multi_slider(
-            "α range [°]", min=a_lo, max=a_hi, step=1.0,
+            "α range [°]",
+            min=a_lo,
+            max=a_hi,
+            step=1.0,
             initial_value=(r.alpha_min_deg, r.alpha_max_deg),
-            hint="Around the torso axis: 90° = top (anterior), 180° = flank facing the robot.")
-        self.z_step = gui.add_number("z step [cm]", round(r.z_step_m * 100, 3), min=0.1,
-                                     max=50.0, step=0.1)
-        self.a_step = gui.add_number("α step [°]", float(r.alpha_step_deg), min=0.1, max=360.0,
-                                     step=0.5)
-        self.drag = gui.add_checkbox("Drag region on the skin", True,
-                                     hint="Show two handles at opposite corners of the region.")
+            hint="Around the torso axis: 90° = top (anterior), 180° = flank facing the robot.",
+        )
+        self.z_step = gui.add_number(
+            "z step [cm]", round(r.z_step_m * 100, 3), min=0.1, max=50.0, step=0.1
+        )
+        self.a_step = gui.add_number(
+            "α step [°]", float(r.alpha_step_deg), min=0.1, max=360.0, step=0.5
+        )
+        self.drag = gui.add_checkbox(
+            "Drag region on the skin",
+            True,
+            hint="Show two handles at opposite corners of the region.",
+        )
         self.status = gui.add_html("")
         for h in (self.z_range, self.a_range, self.z_step, self.a_step):
             h.on_update(lambda _e: self._from_gui())
@@ -105,8 +126,15 @@ class RegionEditor:
             self._make_handles()
             self._status_ok(scene)
 
-    def set_region(self, z_min_m: float, z_max_m: float, z_step_m: float, alpha_min_deg: float,
-                   alpha_max_deg: float, alpha_step_deg: float) -> bool:
+    def set_region(
+        self,
+        z_min_m: float,
+        z_max_m: float,
+        z_step_m: float,
+        alpha_min_deg: float,
+        alpha_max_deg: float,
+        alpha_step_deg: float,
+    ) -> bool:
         """Set the region from the server side (as if typed); False if refused."""
         with self._lock:
             self._syncing = True
@@ -127,10 +155,14 @@ class RegionEditor:
     def _values(self) -> dict[str, float]:
         z0, z1 = self.z_range.value
         a0, a1 = self.a_range.value
-        return {"z_min_m": round(z0 / 100, 6), "z_max_m": round(z1 / 100, 6),
-                "z_step_m": round(float(self.z_step.value) / 100, 6),
-                "alpha_min_deg": float(a0), "alpha_max_deg": float(a1),
-                "alpha_step_deg": float(self.a_step.value)}
+        return {
+            "z_min_m": round(z0 / 100, 6),
+            "z_max_m": round(z1 / 100, 6),
+            "z_step_m": round(float(self.z_step.value) / 100, 6),
+            "alpha_min_deg": float(a0),
+            "alpha_max_deg": float(a1),
+            "alpha_step_deg": float(self.a_step.value),
+        }
 
     def _from_gui(self) -> bool:
         if self._syncing:
@@ -140,8 +172,10 @@ class RegionEditor:
             self._draw_patch(v["z_min_m"], v["z_max_m"], v["alpha_min_deg"], v["alpha_max_deg"])
             ok = self._apply(v)
             if ok:
-                self._corners = [(v["z_min_m"], v["alpha_min_deg"]),
-                                 (v["z_max_m"], v["alpha_max_deg"])]
+                self._corners = [
+                    (v["z_min_m"], v["alpha_min_deg"]),
+                    (v["z_max_m"], v["alpha_max_deg"]),
+                ]
                 self._place_handles()
             return ok
 
@@ -153,7 +187,7 @@ class RegionEditor:
         try:
             new = self.scene.with_region(**v)
         except SceneError as err:
-            self.status.content = (f"<div style='color:#c92a2a;font-size:0.82em'>⚠ {err}</div>")
+            self.status.content = f"<div style='color:#c92a2a;font-size:0.82em'>⚠ {err}</div>"
             return False
         self.scene = new
         self._status_ok(new)
@@ -166,7 +200,8 @@ class RegionEditor:
             "<div style='font-size:0.82em;color:#333'>"
             f"<b>{r.size}</b> candidate ports = {r.n_z} z × {r.n_alpha} α · "
             f"z {r.z_min_m * 100:+.1f} … {r.z_max_m * 100:+.1f} cm, "
-            f"α {r.alpha_min_deg:g} … {r.alpha_max_deg:g}°</div>")
+            f"α {r.alpha_min_deg:g} … {r.alpha_max_deg:g}°</div>"
+        )
 
     def _draw_patch(self, z0: float, z1: float, a0: float, a1: float) -> None:
         lo_z, hi_z = sorted((z0, z1))
@@ -177,18 +212,36 @@ class RegionEditor:
             lo_z, hi_z = lo_z - 0.002, hi_z + 0.002
         if hi_a - lo_a < 0.5:
             lo_a, hi_a = lo_a - 1.0, hi_a + 1.0
-        V, F = cylinder_patch(self.scene, lo_z, hi_z, lo_a, hi_a, radius_offset_m=0.0008,
-                              n_z=max(2, int((hi_z - lo_z) / 0.02) + 2))
+        V, F = cylinder_patch(
+            self.scene,
+            lo_z,
+            hi_z,
+            lo_a,
+            hi_a,
+            radius_offset_m=0.0008,
+            n_z=max(2, int((hi_z - lo_z) / 0.02) + 2),
+        )
         if self.patch is None:
             self.patch = self.server.scene.add_mesh_simple(
-                "/region/patch", V, F, color=PATCH_RGB, opacity=0.35, side="double",
-                cast_shadow=False, receive_shadow=False)
+                "/region/patch",
+                V,
+                F,
+                color=PATCH_RGB,
+                opacity=0.35,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
         else:
             with self.server.atomic():
                 self.patch.vertices = V
                 self.patch.faces = F
 
-    def _corner_point(self, z: float, a: float) -> np.ndarray:
+    def _corner_point(self, i: int, z: float, a: float) -> np.ndarray:
+        sign = -1.0 if i == 0 else 1.0
+        half = self.scene.torso.half_length_m
+        z = float(np.clip(z + sign * HANDLE_OFFSET[0], -half, half))
+        a = a + sign * HANDLE_OFFSET[1]
         t = self.scene.torso
         return t.port(z, a) + HANDLE_LIFT_M * t.normal(a)
 
@@ -196,17 +249,22 @@ class RegionEditor:
         self.handles = []
         for i, (z, a) in enumerate(self._corners):
             h = self.server.scene.add_transform_controls(
-                f"/region/handle_{i}", scale=0.07, line_width=2.0, disable_rotations=True,
-                depth_test=False, opacity=0.9, position=self._corner_point(z, a),
-                visible=bool(self.drag.value))
-            h.on_update(lambda _e, i=i: self._dragged(i, final=False))
-            h.on_drag_end(lambda _e, i=i: self._dragged(i, final=True))
+                f"/region/handle_{i}",
+                scale=0.05,
+                line_width=2.0,
+                disable_rotations=True,
+                depth_test=False,
+                opacity=0.9,
+                position=self._corner_point(i, z, a),
+                visible=bool(self.drag.value),
+            )
+            h.on_update(lambda e, i=i: self._dragged(i, final=getattr(e, "phase", "") == "end"))
             self.handles.append(h)
 
     def _place_handles(self) -> None:
         with self.server.atomic():
-            for h, (z, a) in zip(self.handles, self._corners, strict=True):
-                h.position = self._corner_point(z, a)
+            for i, (h, (z, a)) in enumerate(zip(self.handles, self._corners, strict=True)):
+                h.position = self._corner_point(i, z, a)
 
     def _show_handles(self, visible: bool) -> None:
         for h in self.handles:
@@ -217,7 +275,11 @@ class RegionEditor:
             if self._syncing:
                 return
             h = self.handles[i]
-            z, a = project_to_torso(self.scene, np.asarray(h.position), self._corners[i][1])
+            sign = -1.0 if i == 0 else 1.0
+            z, a = project_to_torso(
+                self.scene, np.asarray(h.position), self._corners[i][1] + sign * HANDLE_OFFSET[1]
+            )
+            z, a = z - sign * HANDLE_OFFSET[0], a - sign * HANDLE_OFFSET[1]
             half = self.scene.torso.half_length_m
             z = float(np.clip(round(z, 3), -half, half))
             a = round(a, 0)
@@ -234,6 +296,6 @@ class RegionEditor:
             self._draw_patch(z0, z1, a0, a1)
             v = self._values()
             if self._apply(v):
-                self._corners = corners
+                self._corners = [(z0, a0), (z1, a1)]
             if final:
                 self._place_handles()

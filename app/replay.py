@@ -16,10 +16,14 @@ from typing import Any
 import numpy as np
 import viser
 
-from .measures import fmt
+from .measures import fmt, hex_rgb
 
-PHASE_RGB = {"reach": (150, 150, 160), "insert": (40, 120, 255), "orient": (255, 140, 0),
-             "cut": (30, 200, 90)}
+PHASE_RGB = {
+    "reach": (150, 150, 160),
+    "insert": (40, 120, 255),
+    "orient": (255, 140, 0),
+    "cut": (30, 200, 90),
+}
 RCM_RGB = (230, 30, 30)
 NEAREST_RGB = (255, 120, 0)
 ARROW_MAX_M = 0.05
@@ -29,16 +33,25 @@ FPS = 12.0
 class Replay:
     """Widgets and 3D overlays of the selected port's replay."""
 
-    def __init__(self, server: viser.ViserServer, pose_robot: Callable[[np.ndarray], None],
-                 autoplay: bool = True) -> None:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        pose_robot: Callable[[np.ndarray], None],
+        autoplay: bool = True,
+    ) -> None:
         self.server = server
         self._pose_robot = pose_robot
         self.autoplay = autoplay
         gui = server.gui
-        self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, disabled=True,
-                                   hint="Play / pause the selected port's motion.")
-        self.time = gui.add_slider("Time [s]", min=0.0, max=1.0, step=0.01, initial_value=0.0,
-                                   disabled=True)
+        self.play = gui.add_button(
+            "Play",
+            icon=viser.Icon.PLAYER_PLAY,
+            disabled=True,
+            hint="Play / pause the selected port's motion.",
+        )
+        self.time = gui.add_slider(
+            "Time [s]", min=0.0, max=1.0, step=0.01, initial_value=0.0, disabled=True
+        )
         self.speed = gui.add_slider("Speed ×", min=0.1, max=4.0, step=0.1, initial_value=1.0)
         self.field = gui.add_checkbox("Show repulsive field", True)
         self.info = gui.add_html("")
@@ -117,7 +130,7 @@ class Replay:
         tr = self.traj
         s = self.server.scene
         tip = tr["tip"]
-        seg_pts, seg_col = [], []
+        seg_pts, seg_col, reach_pts = [], [], []
         for name, a, b in tr["phases"]:
             b = min(b + 1, len(tip))
             p = tip[a:b]
@@ -125,28 +138,61 @@ class Replay:
                 continue
             ok = np.all(np.isfinite(p), axis=1)
             seg = np.stack([p[:-1], p[1:]], axis=1)[ok[:-1] & ok[1:]]
+            if name == "reach":  # unscored placement by the arm: a thin guide only
+                reach_pts.append(seg)
+                continue
             seg_pts.append(seg)
-            seg_col.append(np.tile(np.array(PHASE_RGB.get(name, (200, 0, 200)), np.uint8),
-                                   (len(seg), 2, 1)))
+            seg_col.append(
+                np.tile(np.array(PHASE_RGB.get(name, (200, 0, 200)), np.uint8), (len(seg), 2, 1))
+            )
         if seg_pts:
             self._nodes["path"] = s.add_line_segments(
-                "/replay/tip_path", np.concatenate(seg_pts).astype(np.float32),
-                colors=np.concatenate(seg_col), thickness=3.0, thickness_units="screen")
-        self._nodes["rcm"] = s.add_icosphere("/replay/rcm", radius=0.0035, color=RCM_RGB,
-                                             visible=False, cast_shadow=False)
-        self._nodes["tip"] = s.add_icosphere("/replay/tip", radius=0.0025, color=(255, 255, 255),
-                                             cast_shadow=False)
+                "/replay/tip_path",
+                np.concatenate(seg_pts).astype(np.float32),
+                colors=np.concatenate(seg_col),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        if reach_pts:
+            self._nodes["reach_path"] = s.add_line_segments(
+                "/replay/reach_path",
+                np.concatenate(reach_pts).astype(np.float32),
+                colors=PHASE_RGB["reach"],
+                thickness=1.0,
+                thickness_units="screen",
+            )
+        self._nodes["rcm"] = s.add_icosphere(
+            "/replay/rcm", radius=0.0035, color=RCM_RGB, visible=False, cast_shadow=False
+        )
+        self._nodes["tip"] = s.add_icosphere(
+            "/replay/tip", radius=0.0025, color=(255, 255, 255), cast_shadow=False
+        )
         n_org = tr["nearest"].shape[1]
         for k in range(n_org):
             self._nodes[f"near{k}"] = s.add_icosphere(
-                f"/replay/nearest_{k}", radius=0.003, color=NEAREST_RGB, visible=False,
-                cast_shadow=False)
+                f"/replay/nearest_{k}",
+                radius=0.003,
+                color=NEAREST_RGB,
+                visible=False,
+                cast_shadow=False,
+            )
         self._nodes["arrows"] = s.add_arrows(
-            "/replay/v_rep", np.zeros((n_org, 2, 3), np.float32), colors=NEAREST_RGB,
-            shaft_radius=0.0012, head_radius=0.0032, head_length=0.007, visible=False)
+            "/replay/v_rep",
+            np.zeros((n_org, 2, 3), np.float32),
+            colors=NEAREST_RGB,
+            shaft_radius=0.0012,
+            head_radius=0.0032,
+            head_length=0.007,
+            visible=False,
+        )
         self._nodes["links"] = s.add_line_segments(
-            "/replay/nearest_links", np.zeros((n_org, 2, 3), np.float32),
-            colors=(255, 170, 90), thickness=1.0, thickness_units="screen", visible=False)
+            "/replay/nearest_links",
+            np.zeros((n_org, 2, 3), np.float32),
+            colors=(255, 170, 90),
+            thickness=1.0,
+            thickness_units="screen",
+            visible=False,
+        )
 
     def _show_field(self) -> None:
         with self._lock:
@@ -181,6 +227,8 @@ class Replay:
         with self.server.atomic():
             self._pose_robot(tr["q"][i])
             rcm = tr["rcm_point"][i]
+            if "reach_path" in nodes:
+                nodes["reach_path"].visible = self._phase(i) == "reach"
             nodes["rcm"].visible = bool(np.all(np.isfinite(rcm)))
             if nodes["rcm"].visible:
                 nodes["rcm"].position = rcm
@@ -214,23 +262,27 @@ class Replay:
         tr = self.traj
         dt = tr["dt_s"]
         ph = self._phase(i)
-        col = "#%02x%02x%02x" % PHASE_RGB.get(ph, (0, 0, 0))
+        col = hex_rgb(PHASE_RGB.get(ph, (0, 0, 0)))
         err = tr["rcm_error"][i]
         vrep = np.linalg.norm(tr["v_rep"][i], axis=1) if tr["v_rep"].size else []
-        parts = [f"t = <b>{i * dt:.2f} s</b> / {(len(tr['q']) - 1) * dt:.2f} s · step {i}",
-                 f"phase <b style='color:{col}'>{ph}</b>"]
+        parts = [
+            f"t = <b>{i * dt:.2f} s</b> / {(len(tr['q']) - 1) * dt:.2f} s · step {i}",
+            f"phase <b style='color:{col}'>{ph}</b>",
+        ]
         if np.isfinite(err):
             parts.append(f"RCM error {err * 1e3:.2f} mm")
         if len(vrep) and np.all(np.isfinite(vrep)):
             parts.append("|v_rep| " + ", ".join(f"{fmt(float(v))}" for v in vrep) + " m/s")
         legend = " ".join(
-            f"<span style='color:#%02x%02x%02x'>━</span> {n}" % c for n, c in PHASE_RGB.items())
+            f"<span style='color:{hex_rgb(c)}'>━</span> {n}" for n, c in PHASE_RGB.items()
+        )
         self.info.content = (
             "<div style='font-size:0.8em;line-height:1.35;padding:0 4px'>"
             + " · ".join(parts)
             + f"<br>tip path: {legend} · <span style='color:#e61e1e'>●</span> RCM point · "
             "<span style='color:#ff7800'>●→</span> nearest tool point and v_rep "
-            f"(length ∝ |v_rep|, 5 cm = {fmt(self._vmax)} m/s)</div>")
+            f"(length ∝ |v_rep|, 5 cm = {fmt(self._vmax)} m/s)</div>"
+        )
 
     def _loop(self) -> None:
         last = time.monotonic()
@@ -250,6 +302,9 @@ class Replay:
                     self._show(i)
                     self._syncing = True
                     self.time.value = round(i * dt, 6)
+                except Exception:  # a handle removed under us (case change): stop playing
+                    self.playing = False
+                    continue
                 finally:
                     self._syncing = False
                 if i >= n - 1:

@@ -8,7 +8,6 @@ is example-robot-data's human, posed by :func:`portopt_core.human.patient_body`.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -16,7 +15,7 @@ import trimesh
 import viser
 import viser.transforms as tf
 
-from portopt_core.human import BODY_COLOR, TABLE_COLOR, patient_body, table_mesh
+from portopt_core.human import BODY_COLOR, TABLE_COLOR, TORSO_PARTS, patient_body, table_mesh
 from portopt_core.robot import URDF_PATH, Robot
 from portopt_core.scene import Scene
 
@@ -26,7 +25,9 @@ KIDNEY_RGB = (150, 52, 52)
 TUMOUR_RGB = (214, 40, 150)
 CONTOUR_RGB = (255, 220, 0)
 PLANE_RGB = (255, 170, 60)
-FLOOR_Z_M = -0.85  # operating-room floor, below the table (display only)
+TABLE_DISPLAY_RGB = tuple(min(255, c + 45) for c in TABLE_COLOR)  # lighter under our lights
+FLOOR_Z_M = -0.85
+TRUNK_OPACITY_FACTOR = 0.45  # operating-room floor, below the table (display only)
 
 
 def wxyz_from_z(direction: np.ndarray) -> np.ndarray:
@@ -41,10 +42,17 @@ def wxyz_from_z(direction: np.ndarray) -> np.ndarray:
     return tf.SO3.exp(axis / s * np.arctan2(s, c)).wxyz
 
 
-def cylinder_patch(scene: Scene, z_lo: float, z_hi: float, a_lo: float, a_hi: float,
-                   radius_offset_m: float = 0.0, n_z: int = 2, n_a: int | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of the torso surface between z ∈ [z_lo, z_hi] [m], α ∈ [a_lo, a_hi] [deg]."""
+def cylinder_patch(
+    scene: Scene,
+    z_lo: float,
+    z_hi: float,
+    a_lo: float,
+    a_hi: float,
+    radius_offset_m: float = 0.0,
+    n_z: int = 2,
+    n_a: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices, faces of the torso surface for z ∈ [z_lo, z_hi] [m], α ∈ [a_lo, a_hi] [deg]."""
     t = scene.torso
     R = t.frame()
     if n_a is None:
@@ -77,36 +85,32 @@ def polyline_segments(points: np.ndarray) -> np.ndarray:
     return seg[keep].astype(np.float32)
 
 
-@dataclass
-class CaseNodes:
-    """Scene handles of the case (kept to update or remove them)."""
-
-    handles: list
-    organ_spheres: list
-    organ_labels: list
-    tumour_nodes: list
-
-
 class CaseView:
     """Draws the patient, the table, the torso cylinder, the kidneys and the tumour."""
 
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
-        self.body_handle = None
+        self.body_handles: list = []
         self.torso_handles: list = []
         self.static: list = []
         self.organ_handles: list = []
         self.tumour_handles: list = []
-        self.skin_opacity = 0.45
+        self.skin_opacity = 0.5
         self._torso_visible = True
         self._body_key: tuple | None = None
 
     # -------------------------------------------------------------- drawing
     def draw(self, scene: Scene) -> None:
         """(Re)draw the whole case; the body and table only when the torso changed."""
-        body_key = (tuple(scene.torso.center_m), tuple(scene.torso.axis), scene.torso.radius_m,
-                    scene.torso.length_m, tuple(scene.torso.alpha_zero_direction),
-                    tuple(scene.robot.base_xyz_m), tuple(scene.robot.base_rpy_deg))
+        body_key = (
+            tuple(scene.torso.center_m),
+            tuple(scene.torso.axis),
+            scene.torso.radius_m,
+            scene.torso.length_m,
+            tuple(scene.torso.alpha_zero_direction),
+            tuple(scene.robot.base_xyz_m),
+            tuple(scene.robot.base_rpy_deg),
+        )
         if body_key != self._body_key:
             self._draw_body(scene)
             self._body_key = body_key
@@ -114,42 +118,77 @@ class CaseView:
 
     def _draw_body(self, scene: Scene) -> None:
         s = self.server.scene
-        for h in [self.body_handle, *self.torso_handles, *self.static]:
-            if h is not None:
-                h.remove()
+        for h in [*self.body_handles, *self.torso_handles, *self.static]:
+            h.remove()
         parts = patient_body(scene)
-        body = trimesh.util.concatenate([p.mesh for p in parts])
-        self.body_handle = s.add_mesh_simple(
-            "/case/body", body.vertices.astype(np.float32), body.faces.astype(np.int32),
-            color=BODY_COLOR, opacity=self.skin_opacity, material="standard",
-            cast_shadow=False, receive_shadow=False)
+        # The trunk over the ports is drawn fainter than the rest of the body so that the
+        # port colours and the organs read through the skin.
+        trunk = trimesh.util.concatenate([p.mesh for p in parts if p.name in TORSO_PARTS])
+        rest = trimesh.util.concatenate([p.mesh for p in parts if p.name not in TORSO_PARTS])
+        self.body_handles = [
+            s.add_mesh_simple(
+                f"/case/body_{name}",
+                m.vertices.astype(np.float32),
+                m.faces.astype(np.int32),
+                color=BODY_COLOR,
+                opacity=self.skin_opacity * f,
+                material="standard",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            for name, m, f in (("trunk", trunk, TRUNK_OPACITY_FACTOR), ("rest", rest, 1.0))
+        ]
         table = table_mesh(scene)
-        static = [s.add_mesh_simple("/case/table", table.vertices.astype(np.float32),
-                                    table.faces.astype(np.int32), color=TABLE_COLOR,
-                                    flat_shading=True)]
+        static = [
+            s.add_mesh_simple(
+                "/case/table",
+                table.vertices.astype(np.float32),
+                table.faces.astype(np.int32),
+                color=TABLE_DISPLAY_RGB,
+                flat_shading=True,
+            )
+        ]
         # A column under the table and a pedestal under the robot, down to the floor.
         lo = table.bounds[0]
         tc = table.bounds.mean(axis=0)
         h_col = lo[2] - FLOOR_Z_M
         if h_col > 0.05:
-            static.append(s.add_box("/case/table_column", color=(95, 100, 110),
-                                    dimensions=(0.22, 0.4, h_col),
-                                    position=(tc[0], tc[1], FLOOR_Z_M + h_col / 2)))
+            static.append(
+                s.add_box(
+                    "/case/table_column",
+                    color=(130, 136, 146),
+                    dimensions=(0.22, 0.4, h_col),
+                    position=(tc[0], tc[1], FLOOR_Z_M + h_col / 2),
+                )
+            )
         base = scene.robot.base_xyz_m
         h_ped = base[2] - FLOOR_Z_M
         if h_ped > 0.05:
-            static.append(s.add_box("/case/robot_pedestal", color=(70, 74, 82),
-                                    dimensions=(0.3, 0.3, h_ped),
-                                    position=(base[0], base[1], FLOOR_Z_M + h_ped / 2)))
-        static.append(s.add_grid("/case/floor", width=4.0, height=4.0, cell_size=0.25,
-                                 section_size=1.0, position=(0.4, 0.0, FLOOR_Z_M),
-                                 plane_color=(238, 240, 243), plane_opacity=1.0,
-                                 cell_color=(215, 218, 224), section_color=(190, 194, 202)))
-        static.append(s.add_frame("/case/world", axes_length=0.08, axes_radius=0.003,
-                                  origin_radius=0.006))
-        static.append(s.add_label("/case/world_label", "world = robot base (x red, y green, z blue)",
-                                  position=(0.0, 0.0, -0.03), font_screen_scale=0.7,
-                                  anchor="top-center"))
+            static.append(
+                s.add_box(
+                    "/case/robot_pedestal",
+                    color=(105, 110, 120),
+                    dimensions=(0.3, 0.3, h_ped),
+                    position=(base[0], base[1], FLOOR_Z_M + h_ped / 2),
+                )
+            )
+        static.append(
+            s.add_grid(
+                "/case/floor",
+                width=4.0,
+                height=4.0,
+                cell_size=0.25,
+                section_size=1.0,
+                position=(0.4, 0.0, FLOOR_Z_M),
+                plane_color=(238, 240, 243),
+                plane_opacity=1.0,
+                cell_color=(215, 218, 224),
+                section_color=(190, 194, 202),
+            )
+        )
+        static.append(
+            s.add_frame("/case/world", axes_length=0.08, axes_radius=0.003, origin_radius=0.006)
+        )
         self.static = static
         self.torso_handles = self._draw_torso(scene)
 
@@ -158,22 +197,46 @@ class CaseView:
         t = scene.torso
         half = t.half_length_m
         V, F = cylinder_patch(scene, -half, half, 0.0, 360.0, n_z=2, n_a=73)
-        hs = [s.add_mesh_simple("/case/torso", V, F, color=TORSO_RGB, opacity=0.16,
-                                side="double", cast_shadow=False, receive_shadow=False,
-                                visible=self._torso_visible)]
+        hs = [
+            s.add_mesh_simple(
+                "/case/torso",
+                V,
+                F,
+                color=TORSO_RGB,
+                opacity=0.12,
+                side="double",
+                cast_shadow=False,
+                receive_shadow=False,
+                visible=self._torso_visible,
+            )
+        ]
         R = t.frame()
-        rings = np.concatenate([
-            polyline_segments(_circle(t.center_m + z * t.axis, R[:, 0], R[:, 2], t.radius_m))
-            for z in (-half, 0.0, half)])
-        hs.append(s.add_line_segments("/case/torso_rings", rings, colors=TORSO_RGB,
-                                      thickness=1.5, thickness_units="screen",
-                                      visible=self._torso_visible))
-        hs.append(s.add_label("/case/torso_label",
-                              f"torso cylinder r {t.radius_m * 100:.1f} cm, "
-                              f"L {t.length_m * 100:.0f} cm",
-                              position=t.center_m + half * t.axis + t.radius_m * t.normal(90),
-                              font_screen_scale=0.7, anchor="bottom-center",
-                              visible=self._torso_visible))
+        rings = np.concatenate(
+            [
+                polyline_segments(_circle(t.center_m + z * t.axis, R[:, 0], R[:, 2], t.radius_m))
+                for z in (-half, half)
+            ]
+        )
+        hs.append(
+            s.add_line_segments(
+                "/case/torso_rings",
+                rings,
+                colors=TORSO_RGB,
+                thickness=1.5,
+                thickness_units="screen",
+                visible=self._torso_visible,
+            )
+        )
+        hs.append(
+            s.add_label(
+                "/case/torso_label",
+                f"torso cylinder r {t.radius_m * 100:.1f} cm, L {t.length_m * 100:.0f} cm",
+                position=t.center_m + half * t.axis + t.radius_m * t.normal(90),
+                font_screen_scale=0.8,
+                anchor="bottom-center",
+                visible=self._torso_visible,
+            )
+        )
         return hs
 
     def draw_organs(self, scene: Scene) -> None:
@@ -183,44 +246,76 @@ class CaseView:
             h.remove()
         self.organ_handles = []
         for i, o in enumerate(scene.organs):
-            self.organ_handles.append(s.add_icosphere(
-                f"/case/organs/{i}", radius=o.radius_m, color=KIDNEY_RGB, opacity=0.6,
-                subdivisions=3, position=o.center_m, cast_shadow=False))
-            self.organ_handles.append(s.add_label(
-                f"/case/organ_labels/{i}",
-                f"{o.name.replace('_', ' ')} (δ {o.radius_m * 100:.1f} cm)",
-                position=o.center_m - np.array([0.0, 0.0, o.radius_m]), font_screen_scale=0.7,
-                anchor="top-center"))
+            self.organ_handles.append(
+                s.add_icosphere(
+                    f"/case/organs/{i}",
+                    radius=o.radius_m,
+                    color=KIDNEY_RGB,
+                    opacity=0.6,
+                    subdivisions=3,
+                    position=o.center_m,
+                    cast_shadow=False,
+                )
+            )
+            self.organ_handles.append(
+                s.add_label(
+                    f"/case/organ_labels/{i}",
+                    f"{o.name.replace('_', ' ')} (δ {o.radius_m * 100:.1f} cm)",
+                    position=o.center_m - np.array([0.0, 0.0, o.radius_m]),
+                    font_screen_scale=0.8,
+                    anchor="top-center",
+                )
+            )
         tu = scene.tumor
-        u, v = tu.plane_basis()
+        u, _ = tu.plane_basis()
         n = tu.plane_normal
         contour = tu.contour(96)
         plane_r = tu.contour_radius_m * 1.9
         disc = trimesh.creation.cylinder(radius=plane_r, height=0.0005, sections=48)
         self.tumour_handles = [
             s.add_icosphere("/case/tumour", radius=0.006, color=TUMOUR_RGB, position=tu.center_m),
-            s.add_line_segments("/case/tumour_contour", polyline_segments(contour),
-                                colors=CONTOUR_RGB, thickness=4.0, thickness_units="screen"),
-            s.add_mesh_simple("/case/tumour_plane", disc.vertices.astype(np.float32),
-                              disc.faces.astype(np.int32), color=PLANE_RGB, opacity=0.45,
-                              side="double", position=tu.center_m, wxyz=wxyz_from_z(n),
-                              cast_shadow=False, receive_shadow=False),
-            s.add_arrows("/case/tumour_cut_dir",
-                         np.array([[tu.center_m + 0.035 * n, tu.center_m + 0.012 * n]]),
-                         colors=PLANE_RGB, shaft_radius=0.0012, head_radius=0.003,
-                         head_length=0.006),
-            s.add_label("/case/tumour_label", "tumour: contour + cutting plane",
-                        position=tu.center_m + plane_r * u, font_screen_scale=0.7,
-                        anchor="center-left"),
+            s.add_line_segments(
+                "/case/tumour_contour",
+                polyline_segments(contour),
+                colors=CONTOUR_RGB,
+                thickness=4.0,
+                thickness_units="screen",
+            ),
+            s.add_mesh_simple(
+                "/case/tumour_plane",
+                disc.vertices.astype(np.float32),
+                disc.faces.astype(np.int32),
+                color=PLANE_RGB,
+                opacity=0.45,
+                side="double",
+                position=tu.center_m,
+                wxyz=wxyz_from_z(n),
+                cast_shadow=False,
+                receive_shadow=False,
+            ),
+            s.add_arrows(
+                "/case/tumour_cut_dir",
+                np.array([[tu.center_m + 0.035 * n, tu.center_m + 0.012 * n]]),
+                colors=PLANE_RGB,
+                shaft_radius=0.0012,
+                head_radius=0.003,
+                head_length=0.006,
+            ),
+            s.add_label(
+                "/case/tumour_label",
+                "tumour: contour + cutting plane",
+                position=tu.center_m + plane_r * u,
+                font_screen_scale=0.8,
+                anchor="center-left",
+            ),
         ]
-        del v
 
     # -------------------------------------------------------------- toggles
     def set_skin_opacity(self, opacity: float) -> None:
         self.skin_opacity = float(opacity)
-        if self.body_handle is not None:
-            self.body_handle.opacity = self.skin_opacity
-            self.body_handle.visible = self.skin_opacity > 0.01
+        for h, f in zip(self.body_handles, (TRUNK_OPACITY_FACTOR, 1.0), strict=False):
+            h.opacity = self.skin_opacity * f
+            h.visible = self.skin_opacity > 0.01
 
     def set_torso_visible(self, visible: bool) -> None:
         self._torso_visible = bool(visible)
@@ -238,22 +333,35 @@ class RobotView:
         robot = Robot(base_transform=scene.robot.base_transform())
         self.model = robot.model
         self.data = self.model.createData()
-        self.geom = pin.buildGeomFromUrdf(self.model, str(URDF_PATH), pin.GeometryType.VISUAL,
-                                          package_dirs=[str(URDF_PATH.parent)])
+        self.geom = pin.buildGeomFromUrdf(
+            self.model,
+            str(URDF_PATH),
+            pin.GeometryType.VISUAL,
+            package_dirs=[str(URDF_PATH.parent)],
+        )
         self.gdata = pin.GeometryData(self.geom)
         self.handles = []
         for g in self.geom.geometryObjects:
             mesh = trimesh.load(g.meshPath, force="mesh")
             V = (np.asarray(mesh.vertices) * np.asarray(g.meshScale)).astype(np.float32)
             rgba = np.asarray(g.meshColor)
-            self.handles.append(server.scene.add_mesh_simple(
-                f"/robot/{g.name}", V, np.asarray(mesh.faces, dtype=np.int32),
-                color=tuple(int(c) for c in np.clip(rgba[:3] * 255, 0, 255)),
-                flat_shading=False, material="standard"))
+            self.handles.append(
+                server.scene.add_mesh_simple(
+                    f"/robot/{g.name}",
+                    V,
+                    np.asarray(mesh.faces, dtype=np.int32),
+                    color=tuple(int(c) for c in np.clip(rgba[:3] * 255, 0, 255)),
+                    flat_shading=False,
+                    material="standard",
+                )
+            )
         self.label = server.scene.add_label(
-            "/robot/label", "KUKA LBR iiwa 14 + Micro-IGES",
-            position=self.base.translation + np.array([0.0, -0.12, 0.0]),
-            font_screen_scale=0.7, anchor="top-center")
+            "/robot/label",
+            "KUKA LBR iiwa 14 + Micro-IGES",
+            position=self.base.translation + np.array([0.0, -0.16, 0.0]),
+            font_screen_scale=0.8,
+            anchor="top-center",
+        )
         self.q = np.zeros(self.model.nq)
         self.set_q(self.q)
 

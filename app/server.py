@@ -15,9 +15,11 @@ replay has its own playback thread.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
+import signal
 import sys
 import threading
 import time
@@ -31,7 +33,8 @@ import viser
 
 from portopt_core import __version__
 from portopt_core.export import find_port, port_document
-from portopt_core.scene import Scene, default_scene
+from portopt_core.human import BODY_COLOR
+from portopt_core.scene import Scene, default_scene, scene_from_dict
 from portopt_core.search import Key, key
 
 from . import worker
@@ -44,6 +47,7 @@ from .measures import (
     NO_VALUE_RGB,
     PENDING_RGB,
     colour_bar_html,
+    hex_rgb,
     port_colours,
 )
 from .plots import empty_figure, grid_map, step_curves
@@ -64,11 +68,11 @@ from .state import SearchState
 
 BRAND_RGB = (0, 122, 140)
 UI_PERIOD_S = 0.25
+PLOTLY_CONFIG = {"displayModeBar": False, "responsive": True}
 MAP_PERIOD_S = 1.5
 
 
-def _hex(rgb) -> str:
-    return "#%02x%02x%02x" % tuple(rgb)
+_hex = hex_rgb
 
 
 def _reach_hash(scene: Scene) -> str:
@@ -83,41 +87,51 @@ def legend_html() -> str:
     """The legend of the 3D view (same colours as the drawing)."""
 
     def sw(rgb, shape="■") -> str:
-        return f"<span style='color:{_hex(rgb)};font-size:1.1em'>{shape}</span>"
+        return (
+            f"<span style='color:{_hex(rgb)};font-size:1.1em;"
+            f"text-shadow:0 0 1px #777'>{shape}</span>"
+        )
+
+    def dot(rgb) -> str:
+        return sw(rgb, "●")
 
     items = [
-        (sw((226, 186, 156)), "patient (skin, translucent) on the table"),
-        (sw(TORSO_RGB), "torso cylinder: the search's body model"),
-        (sw(PATCH_RGB), "permitted region (drag the two handles)"),
-        (sw(KIDNEY_RGB, "●"), "kidneys: bounding spheres δ, to avoid"),
-        (sw(TUMOUR_RGB, "●"), "tumour (target)"),
-        (sw(CONTOUR_RGB, "━"), "contour to cut"),
-        (sw(PLANE_RGB), "cutting plane; arrow: cutting direction"),
-        (sw((245, 120, 0)), "robot: KUKA LBR iiwa 14 + Micro-IGES"),
-        (sw(PENDING_RGB, "●"), "port not simulated yet"),
-        (sw(INFEASIBLE_RGB, "●"), "port infeasible (small) or unreachable"),
-        (sw(NO_VALUE_RGB, "●"), "feasible, no F* (a neighbour fails)"),
-        (sw(BEST_RGB, "◯"), "resilient optimum (min F*)"),
-        (sw(BEST_PLAIN_RGB, "◯"), "plain optimum (min F)"),
-        (sw(SELECTED_RGB, "◯"), "selected port"),
-        (sw(PHASE_RGB["insert"], "━"), "tip path (reach / insert / orient / cut)"),
-        (sw(RCM_RGB, "●"), "RCM point (tool at the port)"),
-        (sw(NEAREST_RGB, "→"), "nearest tool point, repulsive v_rep"),
+        f"{sw(BODY_COLOR)} patient (translucent skin) on the table",
+        f"{sw(TORSO_RGB)} torso cylinder = the search's body model",
+        f"{sw(PATCH_RGB)} permitted region; drag its two handles",
+        f"{dot(KIDNEY_RGB)} kidneys: bounding spheres δ (avoid)",
+        f"{dot(TUMOUR_RGB)} tumour {sw(CONTOUR_RGB, '━')} contour to cut "
+        f"{sw(PLANE_RGB)} cutting plane",
+        f"{sw((245, 120, 0))} robot: KUKA LBR iiwa 14 + Micro-IGES",
+        f"ports: {dot(PENDING_RGB)} to simulate {dot(INFEASIBLE_RGB)} infeasible "
+        f"{dot(NO_VALUE_RGB)} no F*",
+        f"rings: {sw(BEST_RGB, '◯')} best F* {sw(BEST_PLAIN_RGB, '◯')} best F "
+        f"{sw(SELECTED_RGB, '◯')} selected",
+        "tip path: "
+        + " ".join(f"{sw(PHASE_RGB[n], '━')} {n}" for n in ("insert", "orient", "cut")),
+        f"{dot(RCM_RGB)} RCM point {sw(NEAREST_RGB, '→')} nearest tool point, v_rep",
     ]
-    cells = "".join(f"<div style='white-space:nowrap;overflow:hidden;text-overflow:ellipsis'>"
-                    f"{s} {t}</div>" for s, t in items)
-    return ("<div style='display:grid;grid-template-columns:1fr 1fr;column-gap:6px;"
-            f"font-size:0.74em;line-height:1.45;padding:0 4px'>{cells}</div>"
-            "<div style='font-size:0.74em;color:#666;padding:2px 4px'>World frame = robot base, "
-            "z up, metres. z runs along the torso axis (+ to the head), α around it "
-            "(90° top, 180° flank facing the robot).</div>")
+    cells = "".join(f"<div>{t}</div>" for t in items)
+    return (
+        "<div style='display:grid;grid-template-columns:1fr 1fr;column-gap:10px;"
+        f"font-size:0.72em;line-height:1.5;padding:2px 6px'>{cells}</div>"
+        "<div style='font-size:0.72em;color:#555;padding:2px 6px 4px 6px'>World = robot base "
+        "frame, z up, metres · port (z, α): z along the torso axis (+ to the head), α around "
+        "it (90° top, 180° the flank facing the robot).</div>"
+    )
 
 
 class App:
     """The running page. Tests use ``server``, ``state``, the GUI handles and the helpers."""
 
-    def __init__(self, scene: Scene, host: str = "127.0.0.1", port: int = 8080,
-                 workers: int | None = None, test_mode: bool = False) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        workers: int | None = None,
+        test_mode: bool = False,
+    ) -> None:
         self.lock = threading.RLock()
         self.scene = scene
         self.test_mode = test_mode
@@ -156,18 +170,23 @@ class App:
     # ================================================================ building
     def _setup_look(self) -> None:
         s = self.server
-        s.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False,
-                              show_share_button=False, brand_color=BRAND_RGB)
+        s.gui.configure_theme(
+            control_width="large",
+            dark_mode=False,
+            show_logo=False,
+            show_share_button=False,
+            brand_color=BRAND_RGB,
+        )
         s.gui.set_panel_label("portopt — port planner")
         # The default HDRI freezes software WebGL for seconds: plain lights instead.
         s.scene.configure_environment_map(None)
         s.scene.configure_default_lights(False)
         s.scene.set_up_direction("+z")
         s.scene.add_light_ambient("/lights/ambient", intensity=0.9)
-        s.scene.add_light_hemisphere("/lights/hemi", sky_color=(255, 255, 255),
-                                     ground_color=(120, 120, 130), intensity=0.7)
-        s.scene.add_light_directional("/lights/key", intensity=1.6,
-                                      position=(-1.0, -1.5, 2.5))
+        s.scene.add_light_hemisphere(
+            "/lights/hemi", sky_color=(255, 255, 255), ground_color=(120, 120, 130), intensity=0.7
+        )
+        s.scene.add_light_directional("/lights/key", intensity=1.6, position=(-1.0, -1.5, 2.5))
         s.scene.add_light_directional("/lights/fill", intensity=0.6, position=(1.5, 1.0, 1.5))
         self.set_home_camera()
 
@@ -178,8 +197,8 @@ class App:
     def home_camera(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, look-at) [m] of the initial view: from the foot end, robot side."""
         t = self.scene.torso
-        target = 0.5 * (t.center_m + self.scene.robot.base_xyz_m) + np.array([0.08, 0.0, 0.12])
-        pos = target + np.array([-0.55, -1.25, 0.75])
+        target = t.center_m + np.array([-0.08, 0.0, 0.0])
+        pos = target + np.array([-0.42, -0.85, 0.8])
         return pos, target
 
     def set_home_camera(self) -> None:
@@ -204,45 +223,73 @@ class App:
             "① Set the <b>permitted region</b> on the skin (drag the handles or the sliders). "
             "② <b>Run search</b>: every candidate port is simulated; colours arrive live. "
             "③ Click a port to see its numbers and replay the robot. "
-            "④ <b>Export port</b> saves it for navigation.</div>")
+            "④ <b>Export port</b> saves it for navigation.</div>"
+        )
         with gui.add_folder("Permitted region"):
             self.region = RegionEditor(self.server, self.scene, self._on_region, self.lock)
         with gui.add_folder("Search"):
             self.search_panel = SearchPanel(self.server)
         with gui.add_folder("Results"):
-            self.colour_by = gui.add_dropdown("Colour by", [m.label for m in MEASURES],
-                                              initial_value=MEASURES[0].label,
-                                              hint="Which score colours the ports and the map.")
+            self.colour_by = gui.add_dropdown(
+                "Colour by",
+                [m.label for m in MEASURES],
+                initial_value=MEASURES[0].label,
+                hint="Which score colours the ports and the map.",
+            )
             self.colour_bar = gui.add_html(colour_bar_html(None, MEASURES[0]))
             self.select_best = gui.add_button(
-                "Select best", icon=viser.Icon.STAR, disabled=True,
-                hint="Select the resilient optimum (min F*); the plain one if none is resilient.")
-            self.download_search = gui.add_button("Download search JSON",
-                                                  icon=viser.Icon.FILE_DOWNLOAD, disabled=True)
+                "Select best",
+                icon=viser.Icon.STAR,
+                disabled=True,
+                hint="Select the resilient optimum (min F*); the plain one if none is resilient.",
+            )
+            self.download_search = gui.add_button(
+                "Download search JSON", icon=viser.Icon.FILE_DOWNLOAD, disabled=True
+            )
         with gui.add_folder("Selected port"):
-            self.port_info = gui.add_html(port_html(None, None, rank=(None, 0), is_best=False,
-                                                    is_best_plain=False, resilience=True,
-                                                    source=""))
-            self.export = gui.add_button("Export port", icon=viser.Icon.DOWNLOAD, disabled=True,
-                                         hint="Download this port as portopt.port/1 JSON.")
+            self.port_info = gui.add_html(
+                port_html(
+                    None,
+                    None,
+                    rank=(None, 0),
+                    is_best=False,
+                    is_best_plain=False,
+                    resilience=True,
+                    source="",
+                )
+            )
+            self.export = gui.add_button(
+                "Export port",
+                icon=viser.Icon.DOWNLOAD,
+                disabled=True,
+                hint="Download this port as portopt.port/1 JSON.",
+            )
             self.replay = Replay(self.server, self._pose_robot, autoplay=not self.test_mode)
-            self.curves = gui.add_plotly(empty_figure("Select a port to see c, δ, s per step."),
-                                         aspect=1.0)
+            self.curves = gui.add_plotly(
+                empty_figure("Select a port to see c, δ, s per step."),
+                aspect=1.0,
+                config=PLOTLY_CONFIG,
+            )
         with gui.add_folder("Map (Fig. 6)"):
-            self.map = gui.add_plotly(empty_figure("Run a search to see the map."), aspect=0.85)
-        with gui.add_folder("Legend"):
-            gui.add_html(legend_html())
+            self.map = gui.add_plotly(
+                empty_figure("Run a search to see the map."), aspect=0.85, config=PLOTLY_CONFIG
+            )
         case_folder = gui.add_folder("Case", expand_by_default=False)
-        self.case = CaseEditor(self.server, case_folder, self.scene, self.set_case,
-                               default_scene, self.lock)
+        self.case = CaseEditor(
+            self.server, case_folder, self.scene, self.set_case, default_scene, self.lock
+        )
         with gui.add_folder("View", expand_by_default=False):
             self.skin = gui.add_slider("Skin opacity", 0.0, 1.0, 0.05, self.case_view.skin_opacity)
             self.show_torso = gui.add_checkbox("Show torso cylinder", True)
             self.home = gui.add_button("Reset camera", icon=viser.Icon.HOME)
-            gui.add_html(f"<div style='font-size:0.72em;color:#888;padding:0 4px'>"
-                         f"portopt {__version__}</div>")
+            gui.add_html(
+                f"<div style='font-size:0.72em;color:#888;padding:0 4px'>"
+                f"portopt {__version__}</div>"
+            )
         self.skin.on_update(lambda _e: self.case_view.set_skin_opacity(self.skin.value))
-        self.show_torso.on_update(lambda _e: self.case_view.set_torso_visible(self.show_torso.value))
+        self.show_torso.on_update(
+            lambda _e: self.case_view.set_torso_visible(self.show_torso.value)
+        )
         self.home.on_click(lambda e: e.client is not None and self._camera_to(e.client))
         self.search_panel.run.on_click(self._on_run)
         self.search_panel.cancel.on_click(lambda _e: self.cancel_search())
@@ -253,6 +300,11 @@ class App:
         main = gui.main_panel
         main.dock_right()
         main.set_width(410)
+        # The legend floats over the 3D view's bottom-left corner (minimisable).
+        self.legend = gui.add_panel()
+        with self.legend.add_tab("Legend", viser.Icon.INFO_CIRCLE):
+            gui.add_html(legend_html())
+        self.legend.float(x=12, y=-12, width=470)
 
     # ================================================================ actions
     def _touch(self, map_too: bool = False) -> None:
@@ -305,36 +357,42 @@ class App:
             self.runner.cancel()
             self.state.clear()
             self.scene = scene
+            self.selected = None
+            self.replay.load(None, np.zeros((0, 3)))
             self.case_view.draw(scene)
-            if (not np.array_equal(old.robot.base_xyz_m, scene.robot.base_xyz_m)
-                    or not np.array_equal(old.robot.base_rpy_deg, scene.robot.base_rpy_deg)):
+            if not np.array_equal(
+                old.robot.base_xyz_m, scene.robot.base_xyz_m
+            ) or not np.array_equal(old.robot.base_rpy_deg, scene.robot.base_rpy_deg):
                 self.robot_view.remove()
                 self.robot_view = RobotView(self.server, scene)
             self.region.set_scene(scene)
             self.case.set_scene(scene)
             self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
-            self.selected = None
-            self.replay.load(None, np.zeros((0, 3)))
+            self.markers.mark("selected", scene, None)
             self.robot_view.set_q(np.zeros(12))
             self.curves.figure = empty_figure("Select a port to see c, δ, s per step.")
             self._request_reach()
             self._touch(map_too=True)
         note = " The running search was cancelled." if was_running else ""
-        self._notify("Case " + why, f"Results were cleared; the robot's reach is being "
-                     f"re-checked.{note}")
+        self._notify(
+            "Case " + why, f"Results were cleared; the robot's reach is being re-checked.{note}"
+        )
 
     def _on_select_best(self, event) -> None:
         best, plain = self.state.best()
         target = best or plain
         if target is None:
             if event.client is not None:
-                event.client.add_notification("No feasible port yet",
-                                              "Run a search first.", auto_close_seconds=4)
+                event.client.add_notification(
+                    "No feasible port yet", "Run a search first.", auto_close_seconds=4
+                )
             return
         if best is None and event.client is not None and self.state.resilience:
             event.client.add_notification(
-                "No resilient port", "Every port has an infeasible neighbour: selected the plain "
-                "optimum (min F).", auto_close_seconds=6)
+                "No resilient port",
+                "Every port has an infeasible neighbour: selected the plain optimum (min F).",
+                auto_close_seconds=6,
+            )
         self.select(key(target["z_m"], target["alpha_deg"]))
 
     def select(self, k: Key) -> None:
@@ -411,13 +469,18 @@ class App:
         is_best = best is not None and k == key(best["z_m"], best["alpha_deg"])
         is_plain = plain is not None and k == key(plain["z_m"], plain["alpha_deg"])
         self.port_info.content = port_html(
-            k, port, rank=self.state.rank_of(k) if k is not None else (None, 0),
-            is_best=is_best and self.state.resilience, is_best_plain=is_plain,
+            k,
+            port,
+            rank=self.state.rank_of(k) if k is not None else (None, 0),
+            is_best=is_best and self.state.resilience,
+            is_best_plain=is_plain,
             resilience=self.state.resilience,
             source="single run" if source.startswith("single") else source,
-            pending=self._replay_pending == k)
-        exportable = (k is not None and self.state.document is not None
-                      and self.state.port(k) is not None)
+            pending=self._replay_pending == k,
+        )
+        exportable = (
+            k is not None and self.state.document is not None and self.state.port(k) is not None
+        )
         self.export.disabled = not exportable
 
     def export_document(self, k: Key | None = None) -> dict[str, Any] | None:
@@ -427,7 +490,8 @@ class App:
         if k is None or doc is None:
             return None
         port, is_best = find_port(doc, *k)
-        return port_document(port, self.state.scene, is_best)
+        # The scene as the search document holds it: exactly what `portopt export` uses.
+        return port_document(port, scene_from_dict(doc["scene"]), is_best)
 
     def _on_export(self, event) -> None:
         k = self.selected
@@ -465,8 +529,10 @@ class App:
         if not keys:
             self._show_reach()
             return
-        self.case.show_reach("<div style='font-size:0.8em;color:#666;padding:0 4px'>"
-                             "Checking the robot's reach…</div>")
+        self.case.show_reach(
+            "<div style='font-size:0.8em;color:#666;padding:0 4px'>"
+            "Checking the robot's reach…</div>"
+        )
         fut = self.helper.submit(worker.check_reach, scene.to_dict(), keys)
         self._reach_pending = fut
         fut.add_done_callback(lambda f, h=h: self._reach_done(f, h))
@@ -477,8 +543,9 @@ class App:
         try:
             res = fut.result()
         except Exception as err:
-            self.case.show_reach(f"<div style='color:#c92a2a;font-size:0.8em'>Reach check "
-                                 f"failed: {err}</div>")
+            self.case.show_reach(
+                f"<div style='color:#c92a2a;font-size:0.8em'>Reach check failed: {err}</div>"
+            )
             return
         with self.lock:
             if h != self._reach_hash:
@@ -496,7 +563,8 @@ class App:
             f"<b>{ok} of {len(keys)}</b> candidate ports reachable"
             + ("" if len(known) == len(keys) else f" ({len(keys) - len(known)} being checked)")
             + ("; the others are dark grey until simulated." if ok < len(known) else ".")
-            + "</div>")
+            + "</div>"
+        )
 
     def unreachable(self, k: Key) -> bool:
         r = self._reach.get(k)
@@ -542,8 +610,9 @@ class App:
             self.markers.set_colours(colours, scales)
             resilient = self.state.resilience
             self.markers.mark("best", self.scene, bk if resilient else None, "★ best F*")
-            self.markers.mark("best_plain", self.scene, pk,
-                              "best F" if (pk != bk or not resilient) else None)
+            self.markers.mark(
+                "best_plain", self.scene, pk, "best F" if (pk != bk or not resilient) else None
+            )
             if pk == bk and resilient:
                 self.markers.mark("best_plain", self.scene, None)
             self.colour_bar.content = colour_bar_html(scale, measure)
@@ -551,7 +620,6 @@ class App:
             self.download_search.disabled = self.state.document is None
             self._refresh_port_panel()
             self._map_dirty = True
-            self._scale = scale
             self._maybe_map()
 
     def _maybe_map(self) -> None:
@@ -572,22 +640,27 @@ class App:
         from .measures import make_scale, raw_value
 
         scale = make_scale(measure, [raw_value(p, measure) for p in ports.values()])
-        fig = grid_map(scene.region.z_values(), scene.region.alpha_values(), ports, measure,
-                       scale,
-                       key(best["z_m"], best["alpha_deg"]) if best and st.resilience else None,
-                       key(plain["z_m"], plain["alpha_deg"]) if plain else None, self.selected)
+        fig = grid_map(
+            scene.region.z_values(),
+            scene.region.alpha_values(),
+            ports,
+            measure,
+            scale,
+            key(best["z_m"], best["alpha_deg"]) if best and st.resilience else None,
+            key(plain["z_m"], plain["alpha_deg"]) if plain else None,
+            self.selected,
+        )
         self.map.figure = fig
 
     # ================================================================ misc
     def _notify(self, title: str, body: str) -> None:
         for client in self.server.get_clients().values():
-            try:
+            with contextlib.suppress(Exception):  # a client that just left
                 client.add_notification(title, body, auto_close_seconds=5)
-            except Exception:
-                pass
 
-    def wait_until(self, predicate: Callable[[], bool], timeout: float = 60.0,
-                   period: float = 0.1) -> bool:
+    def wait_until(
+        self, predicate: Callable[[], bool], timeout: float = 60.0, period: float = 0.1
+    ) -> bool:
         """Poll ``predicate`` until it holds (True) or ``timeout`` [s] passes (False)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -605,26 +678,57 @@ class App:
         self.runner.stop(timeout=30.0)
         self.replay.stop()
         self._ui_thread.join(2.0)
-        self.helper.shutdown(wait=True, cancel_futures=True)
+        self._stop_helper(grace_s=5.0)
         self.server.stop()
 
+    def _stop_helper(self, grace_s: float) -> None:
+        """Stop the helper process: let a running job finish for ``grace_s``, then kill it."""
+        procs = list(getattr(self.helper, "_processes", {}).values())
+        self.helper.shutdown(wait=False, cancel_futures=True)
+        end = time.monotonic() + grace_s
+        for p in procs:
+            p.join(max(0.0, end - time.monotonic()))
+            if p.is_alive():
+                p.terminate()
+                p.join(2.0)
 
-def serve(scene: Scene | None = None, host: str = "127.0.0.1", port: int = 8080,
-          workers: int | None = None, block: bool = True, test_mode: bool = False) -> App:
+
+def serve(
+    scene: Scene | None = None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    workers: int | None = None,
+    block: bool = True,
+    test_mode: bool = False,
+) -> App:
     """Start the app for ``scene`` (default: the shipped default scene) and print its URL.
 
     With ``block`` it serves until Ctrl-C, then shuts down cleanly (search cancelled,
     worker processes stopped, server stopped). ``port=0`` picks a free port.
     """
-    app = App(scene if scene is not None else default_scene(), host=host, port=port,
-              workers=workers, test_mode=test_mode)
+    app = App(
+        scene if scene is not None else default_scene(),
+        host=host,
+        port=port,
+        workers=workers,
+        test_mode=test_mode,
+    )
     shown = "127.0.0.1" if host in ("", "0.0.0.0") else host
     print(f"portopt app: open http://{shown}:{app.server.get_port()}", flush=True)
     if host in ("", "0.0.0.0", "::"):
-        print("portopt app: warning: listening on every network interface; patient data is "
-              "visible to the network", file=sys.stderr, flush=True)
+        print(
+            "portopt app: warning: listening on every network interface; patient data is "
+            "visible to the network",
+            file=sys.stderr,
+            flush=True,
+        )
     if not block:
         return app
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C and a plain `kill` both end in the same clean shutdown (a background job
+        # may have inherited SIGINT as ignored; SIGTERM would otherwise orphan the workers).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         while True:
             time.sleep(0.5)
@@ -632,4 +736,9 @@ def serve(scene: Scene | None = None, host: str = "127.0.0.1", port: int = 8080,
         print("portopt app: stopping", flush=True)
     finally:
         app.stop()
+        print("portopt app: stopped", flush=True)
     return app
+
+
+def _raise_interrupt(signum, frame) -> None:  # noqa: ARG001
+    raise KeyboardInterrupt

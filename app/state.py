@@ -138,8 +138,10 @@ class SearchState:
         with self.lock:
             if self.document is not None:
                 b, bp = self.document["best"], self.document["best_plain"]
-                return (self.ports.get(key(b["z_m"], b["alpha_deg"])) if b else None,
-                        self.ports.get(key(bp["z_m"], bp["alpha_deg"])) if bp else None)
+                return (
+                    self.ports.get(key(b["z_m"], b["alpha_deg"])) if b else None,
+                    self.ports.get(key(bp["z_m"], bp["alpha_deg"])) if bp else None,
+                )
             ports = list(self.ports.values())
             plain = [p for p in ports if rank_plain(p)[0] == 0]
             best_plain = min(plain, key=rank_plain) if plain else None
@@ -163,10 +165,18 @@ class SearchState:
     def snapshot(self) -> dict[str, Any]:
         """A consistent copy of the counters for the UI."""
         with self.lock:
-            return {"run_id": self.run_id, "running": self.running, "done": self.done,
-                    "total": self.total, "cancelled": self.cancelled, "error": self.error,
-                    "finished": self.document is not None, "version": self.version,
-                    "ports": len(self.ports), "grid": len(self.grid)}
+            return {
+                "run_id": self.run_id,
+                "running": self.running,
+                "done": self.done,
+                "total": self.total,
+                "cancelled": self.cancelled,
+                "error": self.error,
+                "finished": self.document is not None,
+                "version": self.version,
+                "ports": len(self.ports),
+                "grid": len(self.grid),
+            }
 
     # ------------------------------------------------------------ internals
     def _grid_set(self) -> set[Key]:

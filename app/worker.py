@@ -53,15 +53,28 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
         traj = {
             "dt_s": float(tr.dt_s),
             "phases": [(str(n), int(a), int(b)) for n, a, b in tr.phases],
-            **{name: np.asarray(getattr(tr, name), dtype=float) for name in (
-                "q", "tip", "tip_ref", "rcm_point", "rcm_error", "c", "dex", "s", "nearest",
-                "v_rep")},
+            **{
+                name: np.asarray(getattr(tr, name), dtype=float)
+                for name in (
+                    "q",
+                    "tip",
+                    "tip_ref",
+                    "rcm_point",
+                    "rcm_error",
+                    "c",
+                    "dex",
+                    "s",
+                    "nearest",
+                    "v_rep",
+                )
+            },
         }
     return {"summary": summarise(run), "trajectory": traj}
 
 
-def check_reach(scene_doc: dict[str, Any], keys: list[tuple[float, float]]
-                ) -> dict[tuple[float, float], str]:
+def check_reach(
+    scene_doc: dict[str, Any], keys: list[tuple[float, float]]
+) -> dict[tuple[float, float], str]:
     """Reach IK (the search's own reach phase) at each (z [m], α [deg]).
 
     Returns, per key, "" when the arm can bring the tool to the port with the shaft on
@@ -81,6 +94,8 @@ def check_reach(scene_doc: dict[str, Any], keys: list[tuple[float, float]]
         if r.position_error_m <= cfg.reach_tol_m and ax <= cfg.reach_axis_tol_deg:
             out[(z, a)] = ""
         else:
-            out[(z, a)] = (f"reach: tool tip {r.position_error_m * 1e3:.1f} mm from the port, "
-                           f"axis {ax:.1f}° off")
+            out[(z, a)] = (
+                f"reach: tool tip {r.position_error_m * 1e3:.1f} mm from the port, "
+                f"axis {ax:.1f}° off"
+            )
     return out

@@ -374,9 +374,11 @@ def run_search(
                         deliver(summary)
                 if should_stop is not None and should_stop():
                     cancelled = True
+                    # Drop what has not started; wait for the (≤ workers) running
+                    # batches so no worker outlives the search.
                     for f in futures:
                         f.cancel()
-                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool.shutdown(wait=True, cancel_futures=True)
                     break
                 for b in it:
                     futures.add(pool.submit(_simulate_batch, b))

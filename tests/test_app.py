@@ -1,0 +1,418 @@
+"""The browser app, driven in real headless Chromium against a real viser server.
+
+One server and one page serve the whole module (loading the page costs ~10 s in
+software WebGL); the tests run in file order and each sets up what it needs. The
+searches use tiny regions (2–9 ports) so that the module takes about two minutes.
+Needs Debian's Chromium at /usr/bin/chromium (``apt-get install chromium``); the
+tests are skipped, saying so, when it is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+LAUNCH_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+]
+#: A 2-port region with a full feasible neighbourhood on the default case (26 simulations).
+SMALL = dict(
+    z_min_m=-0.10,
+    z_max_m=-0.10,
+    z_step_m=0.05,
+    alpha_min_deg=185.0,
+    alpha_max_deg=190.0,
+    alpha_step_deg=5.0,
+)
+#: A 9-port region for the cancel test (~100 simulations with resilience: never finishes
+#: before the cancel).
+MEDIUM = dict(
+    z_min_m=-0.10,
+    z_max_m=0.0,
+    z_step_m=0.05,
+    alpha_min_deg=160.0,
+    alpha_max_deg=180.0,
+    alpha_step_deg=10.0,
+)
+
+if not os.path.exists(CHROMIUM):
+    pytest.skip(
+        f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)",
+        allow_module_level=True,
+    )
+sync_api = pytest.importorskip("playwright.sync_api")
+
+from app.server import App, serve  # noqa: E402
+from portopt_core.export import find_port, port_document  # noqa: E402
+from portopt_core.scene import default_scene, scene_from_dict  # noqa: E402
+from portopt_core.search import key  # noqa: E402
+
+
+def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(period)
+    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
+
+
+@pytest.fixture(scope="module")
+def app():
+    a = serve(default_scene(), host="127.0.0.1", port=0, workers=2, block=False, test_mode=True)
+    yield a
+    t0 = time.monotonic()
+    a.stop()
+    assert time.monotonic() - t0 < 40, "clean shutdown took too long"
+
+
+@pytest.fixture(scope="module")
+def page(app: App):
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS)
+        ctx = browser.new_context(viewport={"width": 1024, "height": 700}, accept_downloads=True)
+        pg = ctx.new_page()
+        pg.set_default_timeout(30_000)
+        pg.goto(f"http://127.0.0.1:{app.server.get_port()}")
+        pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
+        pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
+        wait_for(lambda: len(app.server.get_clients()) == 1, 20, "the page's connection")
+        yield pg
+        browser.close()
+
+
+def client_of(app: App):
+    return next(iter(app.server.get_clients().values()))
+
+
+def button(page, name: str):
+    return page.get_by_role("button", name=name, exact=True)
+
+
+def progress_now(page) -> float:
+    return float(page.locator("[role=progressbar]").first.get_attribute("aria-valuenow"))
+
+
+def selected_in_panel(page) -> tuple[float, float] | None:
+    """(z [m], α [deg]) that the Selected port panel shows, or None."""
+    loc = page.locator(".portopt-selected [data-z-m]")
+    if loc.count() == 0:
+        return None
+    z = float(loc.first.get_attribute("data-z-m"))
+    a = float(
+        page.locator(".portopt-selected [data-alpha-deg]").first.get_attribute("data-alpha-deg")
+    )
+    return z, a
+
+
+def set_region_in_page(page, app: App, region: dict) -> None:
+    """Steps typed into the page; the two ranges set on their slider handles."""
+    for label, value in (
+        ("z step [cm]", region["z_step_m"] * 100),
+        ("α step [°]", region["alpha_step_deg"]),
+    ):
+        box = page.get_by_label(label, exact=True)
+        box.fill(f"{value:g}")
+        box.press("Tab")
+    app.region.z_range.value = (region["z_min_m"] * 100, region["z_max_m"] * 100)
+    app.region.a_range.value = (region["alpha_min_deg"], region["alpha_max_deg"])
+    r = app.scene.region
+    want = (
+        region["z_min_m"],
+        region["z_max_m"],
+        region["z_step_m"],
+        region["alpha_min_deg"],
+        region["alpha_max_deg"],
+        region["alpha_step_deg"],
+    )
+    wait_for(
+        lambda: np.allclose(
+            (
+                app.scene.region.z_min_m,
+                app.scene.region.z_max_m,
+                app.scene.region.z_step_m,
+                app.scene.region.alpha_min_deg,
+                app.scene.region.alpha_max_deg,
+                app.scene.region.alpha_step_deg,
+            ),
+            want,
+        ),
+        10,
+        f"region {want}, have {r}",
+    )
+
+
+def set_resilience(page, on: bool) -> None:
+    box = page.get_by_label("Resilience (12 neighbours)", exact=True)
+    if box.is_checked() != on:
+        box.click()
+    assert box.is_checked() == on
+
+
+@pytest.fixture(scope="module")
+def small_search(app: App, page):
+    """The SMALL region searched with resilience from the page; returns the search document."""
+    set_region_in_page(page, app, SMALL)
+    set_resilience(page, True)
+    n_ports = len(app.scene.region.ports())
+    assert len(app.markers.keys) == n_ports == 2
+    button(page, "Run search").click()
+    wait_for(lambda: app.state.running or app.state.document is not None, 10, "the search start")
+    from app.measures import PENDING_RGB
+
+    seen_partial = []  # (done, coloured markers) seen while the search was still running
+
+    def done() -> bool:
+        snap = app.state.snapshot()
+        if 0 < snap["done"] < snap["total"] and app.markers.handle is not None:
+            colours = np.asarray(app.markers.handle.batched_colors)
+            seen_partial.append((snap["done"], int(np.sum(np.any(colours != PENDING_RGB, axis=1)))))
+        return app.state.document is not None and not app.state.running
+
+    wait_for(done, 120, "the search to finish")
+    doc = app.state.document
+    assert not doc["cancelled"]
+    return {"doc": doc, "partial": seen_partial}
+
+
+# ------------------------------------------------------------------------- tests
+def test_page_loads_renders_the_case_and_shows_the_controls(app: App, page):
+    canvas = page.locator("canvas[data-engine]")
+    box = canvas.bounding_box()
+    assert box["width"] > 300 and box["height"] > 300
+    for name in ("Run search", "Cancel", "Select best", "Export port"):
+        assert button(page, name).count() == 1, name
+    assert button(page, "Run search").is_enabled()
+    assert button(page, "Cancel").is_disabled()
+    assert page.get_by_label("Colour by", exact=True).count() == 1
+    assert page.get_by_text("Selected port", exact=True).count() >= 1
+    # The canvas really draws the case: many distinct colours, not a blank clear colour.
+    from io import BytesIO
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(BytesIO(canvas.screenshot())).convert("RGB"))
+    colours = len(np.unique(img.reshape(-1, 3) // 8, axis=0))
+    assert colours > 50, f"canvas looks blank ({colours} colour bins)"
+    # The initial region's candidate ports are markers already (175 on the default case).
+    assert len(app.markers.keys) == default_scene().region.size
+
+
+def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, small_search):
+    doc = small_search["doc"]
+    total = app.state.total
+    assert total == doc["stats"]["unique_locations"] > 2
+    # Ports were coloured while the search still ran (results arrive live, not at the end).
+    assert any(n > 0 for _, n in small_search["partial"]), small_search["partial"][-5:]
+    # The progress bar reached the total; the page says so in numbers.
+    wait_for(lambda: progress_now(page) == pytest.approx(100.0), 10, "a full progress bar")
+    page.get_by_text(f"{total} / {total}").first.wait_for(timeout=10_000)
+    # Every grid port got a colour that is not the pending white.
+    from app.measures import PENDING_RGB
+
+    wait_for(
+        lambda: (
+            app.markers.handle is not None
+            and not np.any(
+                np.all(np.asarray(app.markers.handle.batched_colors) == PENDING_RGB, axis=1)
+            )
+        ),
+        10,
+        "every marker coloured",
+    )
+    # Select best selects the search's resilient optimum (its plain one if none is resilient).
+    button(page, "Select best").click()
+    target = doc["best"] or doc["best_plain"]
+    assert target is not None, "the test region must have a feasible port"
+    want = (target["z_m"], target["alpha_deg"])
+    wait_for(
+        lambda: selected_in_panel(page) is not None and np.allclose(selected_in_panel(page), want),
+        15,
+        f"Selected port {want}",
+    )
+    assert app.selected == key(*want)
+    panel = page.locator(".portopt-selected").inner_text()
+    assert ("resilient optimum" in panel) == (doc["best"] is not None)
+    assert "F*" in panel and "Δ1…Δ6" in panel and "feasible" in panel
+
+
+def test_export_port_downloads_what_portopt_export_writes(
+    app: App, page, small_search, tmp_path: Path
+):
+    doc = small_search["doc"]
+    target = doc["best"] or doc["best_plain"]
+    if app.selected != key(target["z_m"], target["alpha_deg"]):
+        button(page, "Select best").click()
+    exp = button(page, "Export port")
+    wait_for(exp.is_enabled, 10, "Export port enabled")
+    with page.expect_download(timeout=20_000) as dl:
+        exp.click()
+    got_path = tmp_path / "page_port.json"
+    dl.value.save_as(got_path)
+    got = json.loads(got_path.read_text())
+    port, is_best = find_port(doc, target["z_m"], target["alpha_deg"])
+    want = port_document(port, scene_from_dict(doc["scene"]), is_best)
+    assert got["schema"] == "portopt.port/1"
+    assert got.pop("created") and want.pop("created")
+    assert got == json.loads(json.dumps(want))
+    assert got["resilient"] == (doc["best"] is not None)
+    # And byte for byte (but `created`) what the command line writes from the same search.
+    run = tmp_path / "search.json"
+    run.write_text(json.dumps(doc))
+    out = tmp_path / "cli_port.json"
+    from portopt_core.cli import main as cli_main
+
+    rc = cli_main(
+        [
+            "export",
+            "--run",
+            str(run),
+            "--z",
+            repr(target["z_m"]),
+            "--alpha",
+            repr(target["alpha_deg"]),
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    cli = json.loads(out.read_text())
+    cli.pop("created")
+    assert got == cli
+
+
+def test_clicking_a_port_marker_in_the_canvas_selects_it(app: App, page):
+    keys = app.markers.keys
+    target = next(k for k in keys if k != app.selected)
+    p = app.markers.world_point(target)
+    n = app.scene.torso.normal(target[1])
+    client = client_of(app)
+    view = n + np.array([0.0, -0.6, 0.3])
+    eye = p + 0.3 * view / np.linalg.norm(view)
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+    client.camera.position = tuple(eye)
+    client.camera.look_at = tuple(p)
+    wait_for(
+        lambda: (
+            np.allclose(client.camera.position, eye, atol=2e-3)
+            and np.allclose(client.camera.look_at, p, atol=2e-3)
+        ),
+        20,
+        "the client camera",
+    )
+    time.sleep(1.0)  # a frame or two at software-WebGL speed
+    import viser.transforms as tf
+
+    cam = client.camera
+    R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()
+    pc = R.T @ (p - np.asarray(cam.position))
+    f = 0.5 / math.tan(cam.fov / 2)
+    u = 0.5 + f * pc[0] / pc[2] / cam.aspect
+    v = 0.5 + f * pc[1] / pc[2]
+    box = page.locator("canvas[data-engine]").bounding_box()
+    assert 0.1 < u < 0.9 and 0.1 < v < 0.9, (u, v)
+    page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
+    try:
+        wait_for(lambda: app.selected == target, 15, f"selection of {target} by a click")
+    except AssertionError:
+        page.screenshot(path=str(Path(os.environ.get("TMPDIR", "/tmp")) / "click_fail.png"))
+        raise
+    wait_for(
+        lambda: (
+            selected_in_panel(page) is not None and np.allclose(selected_in_panel(page), target)
+        ),
+        10,
+        "the panel to show it",
+    )
+
+
+def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
+    set_region_in_page(page, app, MEDIUM)
+    set_resilience(page, True)
+    first_grid = {key(z, a) for z, a in app.scene.region.ports()}
+    button(page, "Run search").click()
+    wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "the first results")
+    assert button(page, "Cancel").is_enabled()
+    button(page, "Cancel").click()
+    wait_for(lambda: not app.state.running, 30, "the search to stop")
+    wait_for(lambda: app.state.document is not None, 10, "the cancelled result")
+    assert app.state.document["cancelled"] is True
+    snap = app.state.snapshot()
+    assert snap["done"] < snap["total"], "cancelled before the end"
+    # The buttons reset in the page.
+    wait_for(
+        lambda: button(page, "Run search").is_enabled() and button(page, "Cancel").is_disabled(),
+        10,
+        "buttons reset",
+    )
+    # No more results arrive after the cancel.
+    done, version, bar = snap["done"], snap["version"], progress_now(page)
+    time.sleep(3.0)
+    assert app.state.snapshot()["done"] == done
+    assert app.state.snapshot()["version"] == version
+    assert progress_now(page) == pytest.approx(bar)
+    assert not app.runner.running, "the search thread ended"
+    # A second run (quick look: resilience off) on another region replaces the first.
+    set_region_in_page(page, app, SMALL)
+    set_resilience(page, False)
+    button(page, "Run search").click()
+    wait_for(
+        lambda: (
+            app.state.document is not None and not app.state.running and not app.state.resilience
+        ),
+        90,
+        "the second search",
+    )
+    doc = app.state.document
+    assert not doc["cancelled"] and doc["resilience_enabled"] is False
+    second_grid = {key(z, a) for z, a in app.scene.region.ports()}
+    assert {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]} == second_grid
+    assert set(app.state.ports) == second_grid
+    assert not (set(app.state.ports) & (first_grid - second_grid))
+    assert app.state.total == len(second_grid) == 2
+    wait_for(lambda: progress_now(page) == pytest.approx(100.0), 10, "a full progress bar")
+    page.get_by_text("2 / 2").first.wait_for(timeout=10_000)
+    # Without resilience the page colours by F and F* has no value.
+    assert "F fitness" in page.get_by_label("Colour by", exact=True).input_value()
+
+
+def test_a_case_file_is_loaded_in_the_page_and_a_bad_one_is_explained(app: App, page, tmp_path):
+    doc = default_scene().to_dict()
+    doc["name"] = "uploaded case"
+    doc["organs"][0]["center_m"] = [0.51, 0.0, 0.06]
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(doc))
+    doc["torso"]["radius_m"] = -0.1
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    page.get_by_text("Case", exact=True).click()
+    upload = button(page, "Load scene JSON")
+    with page.expect_file_chooser() as chooser:
+        upload.click()
+    chooser.value.set_files(str(bad))
+    page.get_by_text("torso.radius_m must be > 0, got -0.1").wait_for(timeout=15_000)
+    assert app.scene.name == "default"
+    with page.expect_file_chooser() as chooser:
+        upload.click()
+    chooser.value.set_files(str(good))
+    wait_for(lambda: app.scene.name == "uploaded case", 15, "the uploaded case")
+    assert app.scene.organs[0].center_m.tolist() == [0.51, 0.0, 0.06]
+    assert app.state.document is None  # the old case's results are gone
+    page.get_by_text("Case loaded from good.json").first.wait_for(timeout=10_000)
+    wait_for(lambda: "reachable" in app.case.reach.content, 60, "the reach re-check")

@@ -1,0 +1,310 @@
+"""The app's own logic without a browser: colours, live search bookkeeping, region and
+case editing (validation messages), and the region's drag handles on a real server."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.case_editor import edited_scene, parse_scene_upload
+from app.measures import (
+    BY_KEY,
+    INFEASIBLE_RGB,
+    NO_VALUE_RGB,
+    PENDING_RGB,
+    UNREACHABLE_RGB,
+    colormap,
+    colour_bar_html,
+    fmt,
+    make_scale,
+    port_colours,
+)
+from app.region import project_to_torso
+from app.state import SearchState
+from portopt_core.errors import SceneError
+from portopt_core.resilience import neighbours
+from portopt_core.scene import default_scene
+from portopt_core.search import assemble_port, key
+
+
+def _summary(z, a, F=-1.0, feasible=True):
+    m = (
+        None
+        if not feasible
+        else {
+            "c_mean": 0.1,
+            "c_max": 0.5,
+            "dex_mean": 0.2,
+            "dex_min": 0.1,
+            "s_mean": 1e-3 * abs(F),
+            "s_max": 2e-3,
+            "F": F,
+        }
+    )
+    return {
+        "z_m": z,
+        "alpha_deg": a,
+        "position_m": [0, 0, 0],
+        "direction": [1, 0, 0],
+        "feasible": feasible,
+        "reason": "" if feasible else "reach: no",
+        "metrics": m,
+        "errors": {"rcm_max_m": 1e-4, "tip_max_m": 1e-4},
+        "steps": 10,
+        "grid": False,
+    }
+
+
+def test_colormap_runs_from_dark_worse_to_bright_better():
+    lo, hi = colormap(0.0), colormap(1.0)
+    assert tuple(lo) == (68, 1, 84) and tuple(hi) == (253, 231, 37)
+    assert np.array_equal(colormap(-3), lo) and np.array_equal(colormap(7), hi)
+
+
+def test_fitness_is_coloured_on_log10_of_its_magnitude_with_larger_magnitude_better():
+    F = BY_KEY["F"]
+    scale = make_scale(F, [-1e-20, -1.0, -1e7])
+    assert scale.log and scale.lo == pytest.approx(-20) and scale.hi == pytest.approx(7)
+    assert scale.t(-1e7) == pytest.approx(1.0) and scale.t(-1e-20) == pytest.approx(0.0)
+    assert scale.t(-1.0) == pytest.approx(20 / 27)
+    # A cost is better when lower; it spans < 2 decades here, so it stays linear.
+    c = make_scale(BY_KEY["c_mean"], [0.1, 0.2, 0.3])
+    assert not c.log and c.t(0.1) == pytest.approx(1.0) and c.t(0.3) == pytest.approx(0.0)
+    assert make_scale(BY_KEY["s_mean"], [1e-9, 1e-3]).log
+
+
+def test_port_colours_mark_pending_unreachable_infeasible_and_missing_values():
+    good = {"feasible": True, "metrics": {"F": -5.0}, "resilience": {"F_star": -2.0}}
+    no_star = {"feasible": True, "metrics": {"F": -5.0}, "resilience": {"F_star": None}}
+    bad = {"feasible": False, "metrics": None, "resilience": None}
+    cols, scale = port_colours(
+        [None, None, bad, no_star, good],
+        BY_KEY["F_star"],
+        unreachable=[False, True, False, False, False],
+    )
+    assert tuple(cols[0]) == PENDING_RGB and tuple(cols[1]) == UNREACHABLE_RGB
+    assert tuple(cols[2]) == INFEASIBLE_RGB and tuple(cols[3]) == NO_VALUE_RGB
+    assert scale.count == 1 and tuple(cols[4]) == tuple(colormap(0.5))
+    html = colour_bar_html(scale, BY_KEY["F_star"])
+    assert "log<sub>10</sub>|F*|" in html and "better" in html and "infeasible" in html
+
+
+def test_numbers_are_written_for_people():
+    assert fmt(420.0) == "420" and fmt(0.00831) == "0.00831"
+    assert fmt(-7.27e7) == "-7.27·10<sup>7</sup>" and fmt(None) == "—" and fmt(math.nan) == "—"
+
+
+def test_live_state_assembles_resilience_like_the_engine_and_ignores_stale_runs():
+    scene = default_scene().with_region(
+        z_min_m=0.0,
+        z_max_m=0.0,
+        z_step_m=0.05,
+        alpha_min_deg=150,
+        alpha_max_deg=150,
+        alpha_step_deg=5,
+    )
+    st = SearchState()
+    run = st.start(scene, resilience=True)
+    g = key(0.0, 150.0)
+    assert st.total == 13  # the port and its 12 neighbours
+    assert st.add(run, _summary(0.0, 150.0, F=-8.0), 1, 13)
+    assert st.port(g)["resilience"] is None  # neighbours not in yet
+    ns = neighbours(0.0, 150.0)
+    summaries = [_summary(z, a, F=-8.0 + 0.5 * i) for i, (z, a) in enumerate(ns)]
+    for i, s in enumerate(summaries):
+        assert st.add(run, s, i + 2, 13)
+    want = assemble_port(
+        {k: v for k, v in _summary(0.0, 150.0, F=-8.0).items() if k != "grid"},
+        [{k: v for k, v in s.items() if k != "grid"} for s in summaries],
+    )
+    assert st.port(g)["resilience"] == want["resilience"]
+    assert st.port(g)["resilience"]["F_star"] is not None
+    best, plain = st.best()
+    assert best is st.port(g) and plain is st.port(g)
+    # A result of an older run is ignored after a new start.
+    run2 = st.start(scene, resilience=False)
+    assert not st.add(run, _summary(0.0, 150.0), 1, 1)
+    assert st.port(g) is None and st.run_id == run2
+
+
+def test_live_best_ranks_ports_without_full_neighbourhood_after_resilient_ones():
+    scene = default_scene().with_region(
+        z_min_m=0.0,
+        z_max_m=0.0,
+        z_step_m=0.05,
+        alpha_min_deg=150,
+        alpha_max_deg=155,
+        alpha_step_deg=5,
+    )
+    st = SearchState()
+    run = st.start(scene, resilience=False)
+    st.add(run, _summary(0.0, 150.0, F=-3.0), 1, 2)
+    st.add(run, _summary(0.0, 155.0, F=-9.0), 2, 2)
+    best, plain = st.best()
+    assert plain["alpha_deg"] == 155.0 and best is plain
+    assert st.rank_of(key(0.0, 155.0)) == (1, 2)
+
+
+def test_torso_projection_inverts_the_port_formula_across_the_180_degree_seam():
+    scene = default_scene()
+    for z, a in [(0.0, 90.0), (0.12, 179.0), (-0.2, 200.0), (0.05, 359.0), (0.0, -30.0)]:
+        p = scene.torso.port(z, a) + 0.01 * scene.torso.normal(a)  # a little off the skin
+        zz, aa = project_to_torso(scene, p, alpha_ref_deg=a + 20)
+        assert zz == pytest.approx(z, abs=1e-12) and aa == pytest.approx(a, abs=1e-9)
+
+
+def test_an_uploaded_scene_is_refused_with_one_line_that_names_the_problem():
+    doc = default_scene().to_dict()
+    assert parse_scene_upload("ok.json", json.dumps(doc).encode()) == default_scene()
+    with pytest.raises(SceneError, match=r"bad\.json is not valid JSON: line 1 column"):
+        parse_scene_upload("bad.json", b"{ not json")
+    with pytest.raises(SceneError, match="duplicate key 'name'"):
+        parse_scene_upload("d.json", b'{"name": "a", "name": "b"}')
+    doc["torso"]["radius_m"] = -0.1
+    with pytest.raises(SceneError, match=r"torso\.radius_m must be > 0, got -0\.1"):
+        parse_scene_upload("neg.json", json.dumps(doc).encode())
+
+
+def test_moving_an_organ_out_of_the_torso_is_refused_naming_the_field():
+    scene = default_scene()
+    moved = edited_scene(scene, ("organs", 0, "center_m"), [0.52, 0.0, 0.07])
+    assert moved.organs[0].center_m.tolist() == [0.52, 0.0, 0.07]
+    with pytest.raises(SceneError, match=r"organs\[0\]\.center_m .* must lie inside the torso"):
+        edited_scene(scene, ("organs", 0, "center_m"), [2.0, 0.0, 0.0])
+    with pytest.raises(SceneError, match=r"tumor\.center_m"):
+        edited_scene(scene, ("tumor", "center_m"), [0.55, 0.0, 0.5])
+
+
+@pytest.fixture(scope="module")
+def app():
+    from app.server import serve
+
+    a = serve(default_scene(), port=0, block=False, test_mode=True, workers=1)
+    yield a
+    a.stop()
+
+
+def test_dragging_a_region_handle_moves_the_region_and_its_ports(app):
+    scene = app.scene
+    h = app.region.handles[1]  # the (z_max, α_max) corner's handle
+    from app.region import HANDLE_OFFSET
+
+    target = (0.10, 170.0)
+    where = scene.torso.port(target[0] + HANDLE_OFFSET[0], target[1] + HANDLE_OFFSET[1])
+    h.position = where
+    app.region._dragged(1, final=True)
+    r = app.scene.region
+    assert (r.z_max_m, r.alpha_max_deg) == pytest.approx(target)
+    assert (r.z_min_m, r.alpha_min_deg) == (scene.region.z_min_m, scene.region.alpha_min_deg)
+    assert len(app.markers.keys) == r.size == len(r.ports())
+    assert app.region.z_range.value == pytest.approx((r.z_min_m * 100, 10.0))
+    assert "candidate ports" in app.region.status.content
+
+
+def test_a_refused_region_shows_the_engine_message_and_keeps_the_last_valid_one(app):
+    before = app.scene.region
+    ok = app.region.set_region(-0.05, 0.0, 0.20, 150.0, 160.0, 5.0)  # step larger than span
+    assert not ok and app.scene.region == before
+    assert "region.z_step_m" in app.region.status.content
+    assert app.region.set_region(-0.05, 0.0, 0.05, 150.0, 160.0, 5.0)
+    assert app.scene.region.size == 2 * 3 == len(app.markers.keys)
+
+
+def test_editing_a_kidney_in_the_page_validates_and_redraws(app):
+    case = app.case
+    field = case.fields[0]  # the first organ's centre
+    field.value = (2.0, 0.0, 0.0)  # outside the torso: refused, message in the page
+    assert "must lie inside the torso" in case.message.content
+    assert app.scene.organs[0].center_m.tolist() != [2.0, 0.0, 0.0]
+    field.value = (0.51, -0.01, 0.06)
+    assert app.scene.organs[0].center_m.tolist() == [0.51, -0.01, 0.06]
+    assert "✓" in case.message.content
+    assert app.state.document is None  # results of the old case are dropped
+    assert app.wait_until(lambda: "reachable" in case.reach.content, 60), case.reach.content
+
+
+def test_loading_a_case_with_another_organ_rebuilds_the_editor_and_clears_results(app):
+    doc = default_scene().to_dict()
+    doc["name"] = "three organs"
+    doc["organs"].append({"name": "liver_tip", "center_m": [0.56, 0.08, 0.12], "radius_m": 0.03})
+    scene = parse_scene_upload("three.json", json.dumps(doc).encode())
+    app.set_case(scene, "loaded from three.json")
+    assert app.scene == scene and len(app.scene.organs) == 3
+    assert len(app.case.fields) == 3 * 2 + 3 and len(app.case.handles) == 4
+    assert app.selected is None and app.state.document is None
+    assert len(app.case_view.organ_handles) == 2 * 3
+    app.set_case(default_scene(), "reset")
+    assert len(app.case.fields) == 2 * 2 + 3
+
+
+def test_step_curves_shade_each_phase_over_its_own_time_span():
+    from app.plots import step_curves
+
+    phases = [("reach", 0, 250), ("insert", 250, 450), ("orient", 450, 600), ("cut", 600, 900)]
+    n = 901
+    traj = {
+        "dt_s": 0.01,
+        "c": np.linspace(0, 1, n),
+        "dex": np.full(n, 0.2),
+        "s": np.full(n, 1e-4),
+        "phases": phases,
+    }
+    fig = step_curves(traj, "t")
+    spans = {(round(s.x0, 9), round(s.x1, 9)) for s in fig.layout.shapes}
+    assert spans == {(a * 0.01, b * 0.01) for _, a, b in phases}
+    labels = {
+        a.text: a.x for a in fig.layout.annotations if a.text in dict.fromkeys(p[0] for p in phases)
+    }
+    assert labels == {name: pytest.approx((a + b) / 2 * 0.01) for name, a, b in phases}
+
+
+def test_the_grid_map_puts_each_port_in_its_cell_and_greys_infeasible_ones():
+    from app.plots import grid_map
+
+    F = BY_KEY["F"]
+    ports = {
+        key(0.0, 150.0): {"feasible": True, "metrics": {"F": -1e3}},
+        key(0.05, 150.0): {"feasible": False, "metrics": None},
+    }
+    scale = make_scale(F, [-1e3])
+    fig = grid_map([0.0, 0.05], [150.0, 155.0], ports, F, scale, None, None, None)
+    values, bad = np.array(fig.data[0].z, dtype=float), np.array(fig.data[1].z, dtype=float)
+    assert values[0, 0] == pytest.approx(3.0) and np.isnan(values[1, 0])
+    assert bad[1, 0] == 0.0 and np.isnan(bad[0, 0]) and np.isnan(values[0, 1])
+    assert list(fig.data[0].y) == pytest.approx([0.0, 5.0])  # z in cm
+
+
+def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_process():
+    import multiprocessing as mp
+    import time
+
+    from app.server import serve
+
+    before = {p.pid for p in mp.active_children()}
+    a = serve(
+        default_scene().with_region(
+            z_min_m=-0.1,
+            z_max_m=0.0,
+            z_step_m=0.05,
+            alpha_min_deg=160,
+            alpha_max_deg=180,
+            alpha_step_deg=10,
+        ),
+        port=0,
+        block=False,
+        test_mode=True,
+        workers=2,
+    )
+    a.run_search(resilience=True)
+    assert a.wait_until(lambda: a.state.snapshot()["done"] >= 1, 90), "no result arrived"
+    t0 = time.monotonic()
+    a.stop()
+    assert time.monotonic() - t0 < 30
+    assert not a.runner.running
+    snap = a.state.snapshot()
+    assert snap["done"] < snap["total"] and a.state.document["cancelled"]
+    left = [p for p in mp.active_children() if p.pid not in before]
+    assert not left, f"worker processes left running: {left}"
