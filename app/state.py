@@ -15,23 +15,18 @@ from typing import Any
 
 from portopt_core.resilience import neighbours
 from portopt_core.scene import Scene
-from portopt_core.search import Key, SearchResult, assemble_port, key
+from portopt_core.search import (
+    Key,
+    SearchResult,
+    assemble_port,
+    key,
+    rank_key_plain,
+    rank_key_resilient,
+)
 
-
-def rank_plain(p: dict[str, Any]) -> tuple[int, float]:
-    """Sort key of the plain ranking (min F; infeasible last) — the engine's rule."""
-    F = (p.get("metrics") or {}).get("F")
-    return (0, F) if p.get("feasible") and F is not None else (1, 0.0)
-
-
-def rank_resilient(p: dict[str, Any]) -> tuple[int, float]:
-    """Sort key of the resilient ranking (min F*; then ports without F* by F; infeasible last)."""
-    r = p.get("resilience")
-    if p.get("feasible") and r and r.get("F_star") is not None:
-        return (0, r["F_star"])
-    if p.get("feasible") and (p.get("metrics") or {}).get("F") is not None:
-        return (1, p["metrics"]["F"])
-    return (2, 0.0)
+#: The engine's ranking rules (one definition, shared with the search).
+rank_plain = rank_key_plain
+rank_resilient = rank_key_resilient
 
 
 class SearchState:

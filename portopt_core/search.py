@@ -181,17 +181,21 @@ def assemble_port(center: dict[str, Any], neigh: list[dict[str, Any]] | None) ->
     return port
 
 
-def _rank_key_plain(p: dict[str, Any]) -> tuple[int, float]:
-    F = p["metrics"]["F"] if p.get("metrics") else None
-    return (0, F) if p["feasible"] and F is not None else (1, 0.0)
+def rank_key_plain(p: dict[str, Any]) -> tuple[int, float]:
+    """Sort key of the plain ranking: min F; infeasible ports last."""
+    F = (p.get("metrics") or {}).get("F")
+    return (0, F) if p.get("feasible") and F is not None else (1, 0.0)
 
 
-def _rank_key_resilient(p: dict[str, Any]) -> tuple[int, float]:
+def rank_key_resilient(p: dict[str, Any]) -> tuple[int, float]:
+    """Sort key of the resilient ranking: min F*; then ports without F* (an infeasible
+    neighbour) by F; infeasible ports last."""
     r = p.get("resilience")
-    if p["feasible"] and r and r.get("F_star") is not None:
+    if p.get("feasible") and r and r.get("F_star") is not None:
         return (0, r["F_star"])
-    if p["feasible"] and p.get("metrics"):
-        return (1, p["metrics"]["F"])  # after every port with a full neighbourhood
+    F = (p.get("metrics") or {}).get("F")
+    if p.get("feasible") and F is not None:
+        return (1, F)
     return (2, 0.0)
 
 
@@ -227,10 +231,10 @@ def table_one(ports: list[dict[str, Any]], resilience: bool) -> list[dict[str, A
         if vals:
             rows.append(_row(name, pick(vals, key=lambda p, k=k: p["metrics"][k])))
     if resilience:
-        best = min(ports, key=_rank_key_resilient)
-        if _rank_key_resilient(best)[0] == 0:
+        best = min(ports, key=rank_key_resilient)
+        if rank_key_resilient(best)[0] == 0:
             rows.append(_row("Optimal Location", best))
-    rows.append(_row("Optimal Location Not Resilient", min(ok, key=_rank_key_plain)))
+    rows.append(_row("Optimal Location Not Resilient", min(ok, key=rank_key_plain)))
     return rows
 
 
@@ -400,16 +404,16 @@ def run_search(
             ns_res = [results[n] for n in ns] if ns is not None else None
         c = {kk: vv for kk, vv in results[g].items() if kk != "grid"}
         ports.append(assemble_port(c, ns_res) if resilience else dict(c, resilience=None))
-    rank_key = _rank_key_resilient if resilience else _rank_key_plain
+    rank_key = rank_key_resilient if resilience else rank_key_plain
     order = sorted(range(len(ports)), key=lambda i: rank_key(ports[i]))
     for r, i in enumerate(order, start=1):
         ports[i]["rank"] = r
-    plain_ok = [p for p in ports if _rank_key_plain(p)[0] == 0]
-    best_plain = min(plain_ok, key=_rank_key_plain) if plain_ok else None
+    plain_ok = [p for p in ports if rank_key_plain(p)[0] == 0]
+    best_plain = min(plain_ok, key=rank_key_plain) if plain_ok else None
     best = None
     if resilience:
-        cand = [p for p in ports if _rank_key_resilient(p)[0] == 0]
-        best = min(cand, key=_rank_key_resilient) if cand else None
+        cand = [p for p in ports if rank_key_resilient(p)[0] == 0]
+        best = min(cand, key=rank_key_resilient) if cand else None
     else:
         best = best_plain
     wall = time.perf_counter() - t0
