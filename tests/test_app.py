@@ -40,14 +40,14 @@ SMALL = dict(
     alpha_max_deg=190.0,
     alpha_step_deg=5.0,
 )
-#: A 9-port region for the cancel test (~100 simulations with resilience: never finishes
-#: before the cancel).
+#: A 15-port region for the cancel test (~160 simulations with resilience: it does not
+#: finish before the cancel).
 MEDIUM = dict(
     z_min_m=-0.10,
     z_max_m=0.0,
     z_step_m=0.05,
-    alpha_min_deg=160.0,
-    alpha_max_deg=180.0,
+    alpha_min_deg=150.0,
+    alpha_max_deg=190.0,
     alpha_step_deg=10.0,
 )
 
@@ -348,7 +348,10 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     first_grid = {key(z, a) for z, a in app.scene.region.ports()}
     button(page, "Run search").click()
     wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "the first results")
-    assert button(page, "Cancel").is_enabled()
+    # The page learns of the running search through the redraw loop (4 Hz, slow
+    # software WebGL frames): wait for the button rather than racing it.
+    wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel to be enabled")
+    assert app.state.running, "the search must still be running when Cancel is pressed"
     button(page, "Cancel").click()
     wait_for(lambda: not app.state.running, 30, "the search to stop")
     wait_for(lambda: app.state.document is not None, 10, "the cancelled result")
