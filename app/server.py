@@ -17,21 +17,25 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import ipaddress
 import json
 import multiprocessing as mp
 import signal
+import socket
 import sys
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import viser
 
 from portopt_core import __version__
+from portopt_core.errors import InputError
 from portopt_core.export import find_port, port_document
 from portopt_core.human import BODY_COLOR
 from portopt_core.scene import Scene, default_scene, scene_from_dict
@@ -83,6 +87,17 @@ def _reach_hash(scene: Scene) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def _url(host: str, port: int) -> str:
+    """The address to open on this machine [http URL] for a server bound to ``host``."""
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:  # a name ("localhost", "planner.local") or "" (every interface)
+        return f"http://{host or '127.0.0.1'}:{port}"
+    if ip.is_unspecified:  # bound to every interface: this machine reaches it on loopback
+        return f"http://{'[::1]' if ip.version == 6 else '127.0.0.1'}:{port}"
+    return f"http://[{ip}]:{port}" if ip.version == 6 else f"http://{ip}:{port}"
+
+
 def legend_html() -> str:
     """The legend of the 3D view (same colours as the drawing)."""
 
@@ -131,12 +146,14 @@ class App:
         port: int = 8080,
         workers: int | None = None,
         test_mode: bool = False,
+        store_path: str | Path | None = None,
     ) -> None:
         self.lock = threading.RLock()
         self.scene = scene
         self.test_mode = test_mode
+        self.store_path = Path(store_path) if store_path is not None else None
         self.server = viser.ViserServer(host=host, port=port, label="portopt", verbose=False)
-        self.url = f"http://{host}:{self.server.get_port()}"
+        self.url = _url(host, self.server.get_port())
         self.state = SearchState()
         self.selected: Key | None = None
         self._closing = False
@@ -693,6 +710,60 @@ class App:
                 p.join(2.0)
 
 
+def listen_addresses(host: str) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
+    """The addresses a server bound to ``host`` listens on, checked to be bindable.
+
+    Resolved as asyncio (and so viser) binds: ``getaddrinfo`` with ``AI_PASSIVE``, every
+    address it returns ("" means every interface). Raises :class:`InputError` naming
+    ``--host`` when the name does not resolve or an address is not this machine's:
+    viser would otherwise retry 1000 ports and then wait forever.
+    """
+    try:
+        infos = socket.getaddrinfo(
+            host or None, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )
+    except socket.gaierror as err:
+        raise InputError(f"--host: cannot resolve {host!r} ({err.strerror})") from err
+    out: list[ipaddress.IPv4Address | ipaddress.IPv6Address] = []
+    for family, kind, proto, _name, sockaddr in infos:
+        ip = ipaddress.ip_address(str(sockaddr[0]).split("%")[0])
+        if ip in out:
+            continue
+        with socket.socket(family, kind, proto) as probe:
+            try:
+                probe.bind(sockaddr)  # port 0: only asks whether the address is ours
+            except OSError as err:
+                raise InputError(
+                    f"--host: cannot listen on {ip} ({err.strerror}); give an address of "
+                    "this machine, e.g. 127.0.0.1"
+                ) from err
+        out.append(ip)
+    return out
+
+
+def is_loopback_host(host: str) -> bool:
+    """True when every address ``host`` binds to is loopback (127.0.0.0/8, ::1)."""
+    try:
+        addrs = listen_addresses(host)
+    except InputError:
+        return False
+    return bool(addrs) and all(a.is_loopback for a in addrs)
+
+
+def _endpoint(ip: ipaddress.IPv4Address | ipaddress.IPv6Address, port: int) -> str:
+    return f"[{ip}]:{port}" if ip.version == 6 else f"{ip}:{port}"
+
+
+def exposure_warning(host: str, port: int) -> str:
+    """The one line printed when the page is reachable from other machines."""
+    where = f"[{host}]:{port}" if ":" in host else f"{host or '*'}:{port}"
+    return (
+        "portopt app: warning: the page has no login; anyone who can reach "
+        f"{where} can see and change the patient case. Keep the default --host 127.0.0.1 "
+        "and put an authenticating reverse proxy in front (docs/deployment.md)."
+    )
+
+
 def serve(
     scene: Scene | None = None,
     host: str = "127.0.0.1",
@@ -700,28 +771,37 @@ def serve(
     workers: int | None = None,
     block: bool = True,
     test_mode: bool = False,
+    store_path: str | Path | None = None,
 ) -> App:
     """Start the app for ``scene`` (default: the shipped default scene) and print its URL.
 
-    With ``block`` it serves until Ctrl-C, then shuts down cleanly (search cancelled,
-    worker processes stopped, server stopped). ``port=0`` picks a free port.
+    Binds to 127.0.0.1 unless ``host`` says otherwise; a host that is not loopback gets
+    a one-line warning on stderr (the page has no login). ``store_path`` is the result
+    store (default: :func:`portopt_core.store.default_store_path`). With ``block`` it
+    serves until Ctrl-C, then shuts down cleanly (search cancelled, worker processes
+    stopped, server stopped). ``port=0`` picks a free port. Raises
+    :class:`~portopt_core.errors.InputError` for a host this machine cannot listen on.
     """
+    addrs = listen_addresses(host)
+    loopback = all(a.is_loopback for a in addrs)
     app = App(
         scene if scene is not None else default_scene(),
         host=host,
         port=port,
         workers=workers,
         test_mode=test_mode,
+        store_path=store_path,
     )
-    shown = "127.0.0.1" if host in ("", "0.0.0.0") else host
-    print(f"portopt app: open http://{shown}:{app.server.get_port()}", flush=True)
-    if host in ("", "0.0.0.0", "::"):
-        print(
-            "portopt app: warning: listening on every network interface; patient data is "
-            "visible to the network",
-            file=sys.stderr,
-            flush=True,
-        )
+    bound = app.server.get_port()  # viser takes the next port when the asked one is busy
+    print(
+        "portopt app: listening on " + ", ".join(_endpoint(a, bound) for a in addrs),
+        flush=True,
+    )
+    print(f"portopt app: open {app.url}", flush=True)
+    if app.store_path is not None:
+        print(f"portopt app: result store {app.store_path}", flush=True)
+    if not loopback:
+        print(exposure_warning(host, bound), file=sys.stderr, flush=True)
     if not block:
         return app
     if threading.current_thread() is threading.main_thread():

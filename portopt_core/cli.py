@@ -124,7 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
 
     sv = sub.add_parser("serve", help="start the browser app")
-    sv.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    sv.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="bind address (default 127.0.0.1: this machine only; the page has no login, so "
+        "any other address prints a warning; see docs/deployment.md)",
+    )
     sv.add_argument("--port", type=_port_number, default=8080)
     sv.add_argument("--scene", metavar="FILE")
     sv.add_argument("--workers", type=_positive_int, metavar="N")
