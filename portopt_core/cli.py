@@ -133,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--port", type=_port_number, default=8080)
     sv.add_argument("--scene", metavar="FILE")
     sv.add_argument("--workers", type=_positive_int, metavar="N")
+    sv.add_argument(
+        "--store",
+        metavar="FILE.db",
+        help="SQLite result store (default: $PORTOPT_STORE, else runs.db in the user's data "
+        "directory)",
+    )
     return p
 
 
@@ -220,6 +226,7 @@ def cmd_search(args: argparse.Namespace) -> int:
     out = _check_out(args.out)
     if args.store:
         _check_out(args.store, "--store")
+        _check_store(args.store)
     if args.dask:
         try:
             import distributed  # noqa: F401
@@ -338,11 +345,39 @@ def cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_store(path: str | None) -> Path:
+    """Fail before any work if ``--store`` is not a usable portopt store (None: the
+    default store, whose directory is created)."""
+    from .store import ResultStore, StoreError, default_store_path
+
+    p = Path(path) if path is not None else default_store_path()
+    if path is None:
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"--store: cannot create {p.parent}: {err.strerror}") from None
+    else:
+        _check_out(path, "--store")
+    try:
+        ResultStore(p).close()
+    except StoreError as err:
+        raise InputError(f"--store: {err}") from None
+    return p
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from app.server import serve
 
     scene = _scene(args.scene)
-    serve(scene, host=args.host, port=args.port, workers=args.workers, block=True)
+    store = _check_store(args.store)
+    serve(
+        scene,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        store_path=store,
+        block=True,
+    )
     return 0
 
 
