@@ -37,6 +37,7 @@ import viser
 from portopt_core import __version__
 from portopt_core.errors import InputError
 from portopt_core.export import find_port, port_document
+from portopt_core.files import safe_filename
 from portopt_core.human import BODY_COLOR
 from portopt_core.scene import Scene, default_scene, scene_from_dict
 from portopt_core.search import Key, key
@@ -149,6 +150,8 @@ class App:
         store_path: str | Path | None = None,
     ) -> None:
         self.lock = threading.RLock()
+        # Serialises starting searches and changing the case (taken before ``lock``).
+        self._run_lock = threading.RLock()
         self.scene = scene
         self.test_mode = test_mode
         self.store_path = Path(store_path) if store_path is not None else None
@@ -335,23 +338,37 @@ class App:
         self.run_search(resilience=bool(self.search_panel.resilience.value))
 
     def run_search(self, resilience: bool = True) -> int:
-        """Start a search of the current region (replacing any previous one)."""
-        with self.lock:
-            scene = self.scene
-            if not resilience and BY_LABEL[self.colour_by.value].key == "F_star":
-                self.colour_by.value = BY_LABEL["F fitness"].label
-            if resilience and BY_LABEL[self.colour_by.value].key == "F":
-                self.colour_by.value = MEASURES[0].label
-            self.search_panel.run.disabled = True
-            self.search_panel.cancel.disabled = False
-        run_id = self.runner.start(scene, resilience)
-        self.search_panel.started()
-        self._touch(map_too=True)
-        return run_id
+        """Start a search of the current region (replacing any previous one); returns its id.
+
+        One search at a time for the whole session: a call while a search runs (this tab
+        or another) cancels it and waits for it to stop before the new one starts, so a
+        result of the old run never lands in the new run's state. Calls are serialised
+        on ``_run_lock`` so that the colour choice, the scene searched and the run that
+        wins always belong to the same call.
+        """
+        with self._run_lock:
+            with self.lock:
+                scene = self.scene
+                if not resilience and BY_LABEL[self.colour_by.value].key == "F_star":
+                    self.colour_by.value = BY_LABEL["F fitness"].label
+                if resilience and BY_LABEL[self.colour_by.value].key == "F":
+                    self.colour_by.value = MEASURES[0].label
+                self.search_panel.run.disabled = True
+                self.search_panel.cancel.disabled = False
+            # Outside App.lock: stopping the old run may take a second or two and the
+            # redraw loop and the other tabs' callbacks must not wait for it.
+            run_id = self.runner.start(scene, resilience)
+            self.search_panel.started()
+            self._touch(map_too=True)
+            return run_id
 
     def cancel_search(self) -> None:
-        self.runner.cancel()
-        self.search_panel.cancel.disabled = True
+        """Stop the running search, whichever tab started it (keeps what finished)."""
+        # Under _run_lock: a Cancel pressed while another tab's Run is starting a search
+        # cancels that new search, not only the one it replaces.
+        with self._run_lock:
+            self.runner.cancel()
+            self.search_panel.cancel.disabled = True
 
     def _on_search_event(self, what: str) -> None:
         if what == "finished":
@@ -368,7 +385,9 @@ class App:
 
     def set_case(self, scene: Scene, why: str = "changed") -> None:
         """Adopt a new case (loaded or edited): old results are dropped, reach re-checked."""
-        with self.lock:
+        # _run_lock first: a search being started concurrently is then either cancelled
+        # here or starts after this, on the new case; never on the old case afterwards.
+        with self._run_lock, self.lock:
             old = self.scene
             was_running = self.state.running
             self.runner.cancel()
@@ -523,7 +542,7 @@ class App:
             if event.client is not None:
                 event.client.add_notification("Nothing to export", msg, auto_close_seconds=5)
             return
-        name = f"portopt_port_z{k[0]:+.3f}m_a{k[1]:g}deg.json"
+        name = safe_filename(f"portopt_{pd['scene']['name']}_port_z{k[0]:+.3f}m_a{k[1]:g}deg.json")
         data = (json.dumps(pd, indent=2, allow_nan=False) + "\n").encode("utf-8")
         if event.client is not None:
             event.client.send_file_download(name, data, save_immediately=True)
@@ -533,7 +552,8 @@ class App:
         if doc is None or event.client is None:
             return
         data = (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8")
-        event.client.send_file_download("portopt_search.json", data, save_immediately=True)
+        name = safe_filename(f"portopt_{doc['scene']['name']}_search.json")
+        event.client.send_file_download(name, data, save_immediately=True)
 
     # ================================================================ reach
     def _request_reach(self) -> None:

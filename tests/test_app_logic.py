@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ import pytest
 from app.case_editor import edited_scene, parse_scene_upload
 from app.measures import (
     BY_KEY,
+    BY_LABEL,
     INFEASIBLE_RGB,
     NO_VALUE_RGB,
     PENDING_RGB,
@@ -308,3 +310,87 @@ def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_proces
     assert snap["done"] < snap["total"] and a.state.document["cancelled"]
     left = [p for p in mp.active_children() if p.pid not in before]
     assert not left, f"worker processes left running: {left}"
+
+
+def _search_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("portopt-search-")]
+
+
+def _finished(app) -> bool:
+    return app.state.document is not None and not app.state.running
+
+
+def test_two_tabs_starting_searches_at_once_leave_one_consistent_run(app):
+    """Run search pressed in two tabs at the same moment while a third search runs: the
+    session ends with exactly the last-started run, complete, with nothing of the others."""
+    app.set_case(default_scene(), "reset")
+    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    grid = {key(z, a) for z, a in app.scene.region.ports()}
+    with_neighbours = grid | {key(*n) for g in grid for n in neighbours(*g)}
+    assert len(grid) == 2 and len(with_neighbours) == 26
+    first = app.run_search(resilience=True)
+    assert app.wait_until(lambda: app.state.snapshot()["done"] >= 1, 90), "no first result"
+    barrier = threading.Barrier(2)
+    ids: dict[bool, int] = {}
+    at_once: list[int] = []
+
+    def press_run(resilience: bool) -> None:
+        barrier.wait()
+        ids[resilience] = app.run_search(resilience=resilience)
+
+    tabs = [threading.Thread(target=press_run, args=(r,)) for r in (True, False)]
+    for t in tabs:
+        t.start()
+    for t in tabs:
+        t.join(120)
+    assert not any(t.is_alive() for t in tabs)
+    assert sorted(ids.values()) == [first + 1, first + 2]
+    winner = max(ids, key=ids.__getitem__)  # the resilience flag of the last-started run
+    print(f"last started: resilience={winner}")
+
+    def settled() -> bool:
+        at_once.append(sum(t.is_alive() for t in _search_threads()))
+        return _finished(app)
+
+    assert app.wait_until(settled, 180), (app.state.snapshot(), app.state.error)
+    assert max(at_once) <= 1, "two searches ran at the same time"
+    st = app.state
+    doc = st.document
+    assert st.run_id == ids[winner] and st.resilience is winner
+    assert doc["resilience_enabled"] is winner and not doc["cancelled"]
+    want = with_neighbours if winner else grid
+    # Every location of the winning run arrived, and nothing of the replaced runs.
+    assert set(st.summaries) == want
+    assert set(st.ports) == grid == {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]}
+    assert st.done == st.total == doc["stats"]["unique_locations"] == len(want)
+    # The colour choice is the winning call's (F* has no value without resilience).
+    colour = BY_LABEL[app.colour_by.value].key
+    assert colour != ("F" if winner else "F_star"), colour
+
+
+def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanly(app):
+    """Tab B starts a quick look (no resilience) while tab A's resilient search runs:
+    none of tab A's neighbour results may land in tab B's search."""
+    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    grid = {key(z, a) for z, a in app.scene.region.ports()}
+    a_id = app.run_search(resilience=True)
+    assert app.wait_until(lambda: app.state.snapshot()["done"] >= 3, 90), "tab A got no results"
+    assert app.state.running, "tab A's search must still run when tab B presses Run"
+    tab_b: list[int] = []
+    t = threading.Thread(target=lambda: tab_b.append(app.run_search(resilience=False)))
+    t.start()
+    t.join(60)
+    assert tab_b == [a_id + 1]
+    assert app.wait_until(lambda: _finished(app), 120), app.state.snapshot()
+    st = app.state
+    assert st.run_id == a_id + 1 and not st.resilience
+    assert set(st.summaries) == grid  # tab A's neighbours are not in tab B's state
+    assert all(p["resilience"] is None for p in st.ports.values())
+    assert st.document["stats"]["unique_locations"] == len(grid) == st.done == st.total
+    assert BY_LABEL[app.colour_by.value].key != "F_star"
+    # The search's own best is what both tabs' Select best picks.
+    best, plain = st.best()
+    assert best is plain and plain is not None
+    assert key(plain["z_m"], plain["alpha_deg"]) == key(
+        st.document["best_plain"]["z_m"], st.document["best_plain"]["alpha_deg"]
+    )
