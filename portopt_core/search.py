@@ -12,10 +12,17 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import shutil
 import signal
+import sys
+import tempfile
+import threading
 import time
-from collections.abc import Callable, Iterable
+import traceback
+from collections import OrderedDict, deque
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,16 +77,211 @@ def summarise(run: PortRun) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------- workers
-_SIM: Simulator | None = None
+#: Test hook (off unless set): ``PORTOPT_FAULT="raise@0.05,100;exit@0,95"`` makes the
+#: worker fail at those (z [m], α [deg]) ports. Kinds: ``raise`` (the simulation raises),
+#: ``exit`` (the worker process calls ``os._exit(86)``), ``kill`` (it SIGKILLs itself),
+#: ``segv`` (it segfaults), ``qpfail`` (from control step :data:`QPFAIL_STEP` on, the real
+#: QP backend is handed constraints no velocity satisfies, so the QP levels really fail).
+#: Read in the worker at every batch, so spawned workers see it through the environment.
+FAULT_ENV = "PORTOPT_FAULT"
+FAULT_KINDS = ("raise", "exit", "kill", "segv", "qpfail")
+#: Control step (counted from the first tracked step) from which ``qpfail`` starts.
+QPFAIL_STEP = 40
+#: Exit status of a worker killed by the ``exit`` fault.
+FAULT_EXIT_CODE = 86
+#: Simulators a worker process keeps (one per case key, least recently used dropped).
+SIMULATORS_PER_WORKER = 4
 
 
-def _init_worker(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> None:
-    global _SIM
+def parse_faults(text: str | None) -> dict[Key, str]:
+    """``"kind@z,alpha;..."`` → {(z [m], α [deg]): kind} (see :data:`FAULT_ENV`)."""
+    out: dict[Key, str] = {}
+    for item in (text or "").replace(" ", "").split(";"):
+        if not item:
+            continue
+        kind, sep, where = item.partition("@")
+        parts = where.split(",")
+        if kind not in FAULT_KINDS or not sep or len(parts) != 2:
+            raise ValueError(
+                f"{FAULT_ENV}: expected 'kind@z,alpha' with kind in {FAULT_KINDS}, got {item!r}"
+            )
+        out[key(float(parts[0]), float(parts[1]))] = kind
+    return out
+
+
+class _EmptyBoxQP:
+    """Stands in for ``daqp.solve`` (the QP backend both simulator paths call, directly or
+    through qpsolvers) for one run: from call ``start`` on, every QP it is handed gets
+    lower bounds above its upper bounds — constraints no q̇ satisfies — and goes to the
+    real daqp, which reports it infeasible. The simulator's own failure path then marks
+    the port (the ``qpfail`` test hook)."""
+
+    def __init__(self, real: Callable[..., Any], start: int) -> None:
+        self._real = real
+        self._start = start
+        self.calls = 0
+        self.failed = 0
+
+    def __call__(self, H: Any, f: Any, A: Any, bupper: Any, blower: Any, *args: Any, **kw: Any):
+        self.calls += 1
+        if self.calls > self._start:
+            blower = np.asarray(bupper, dtype=float) + 1.0
+            self.failed += 1
+        return self._real(H, f, A, bupper, blower, *args, **kw)
+
+
+def _run_with_failing_qp(sim: Simulator, z_m: float, alpha_deg: float) -> PortRun:
+    """``sim.run`` with :class:`_EmptyBoxQP` in place of ``daqp.solve`` (3 QPs a step)."""
+    import daqp
+
+    real = daqp.solve
+    shim = _EmptyBoxQP(real, 3 * QPFAIL_STEP)
+    daqp.solve = shim
+    try:
+        run = sim.run(z_m, alpha_deg)
+    finally:
+        daqp.solve = real
+    if shim.failed == 0:
+        # Say so loudly rather than pass a clean run off as an injected failure.
+        raise RuntimeError(
+            f"{FAULT_ENV} qpfail did not reach the QP solver ({shim.calls} daqp calls): the "
+            "simulator no longer calls daqp.solve; move the hook"
+        )
+    return run
+
+
+def fault_summary(scene: Scene, z_m: float, alpha_deg: float, reason: str, kind: str) -> dict:
+    """The summary of a port whose simulation could not finish: infeasible, with its
+    reason; ``fault`` names the kind (such summaries are never stored, so a rerun retries)."""
+    try:
+        from .task_plan import port_geometry
+
+        g = port_geometry(scene, z_m, alpha_deg)
+        pos: list[float] | None = [float(v) for v in g.position_m]
+        direction: list[float] | None = [float(v) for v in g.direction]
+    except Exception:  # the geometry itself may be what failed
+        pos = direction = None
+    return {
+        "z_m": float(z_m),
+        "alpha_deg": float(alpha_deg),
+        "position_m": pos,
+        "direction": direction,
+        "feasible": False,
+        "reason": reason,
+        "metrics": None,
+        "errors": {
+            "rcm_max_m": None,
+            "tip_max_m": None,
+            "tip_cut_max_m": None,
+            "rcm_reach_m": None,
+        },
+        "steps": 0,
+        "qp_fallbacks": 0,
+        "fault": kind,
+    }
+
+
+def _run_port(sim: Simulator, z_m: float, alpha_deg: float, faults: dict[Key, str]) -> dict:
+    """One port's summary; an exception inside the simulation marks only this port."""
+    kind = faults.get(key(z_m, alpha_deg))
+    try:
+        if kind == "exit":
+            os._exit(FAULT_EXIT_CODE)
+        elif kind == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        elif kind == "segv":
+            import ctypes
+
+            ctypes.string_at(0)  # a real segmentation fault
+        elif kind == "raise":
+            raise RuntimeError(
+                f"injected fault ({FAULT_ENV}) at z={z_m:g} m, alpha={alpha_deg:g} deg"
+            )
+        if kind == "qpfail":
+            run = _run_with_failing_qp(sim, z_m, alpha_deg)
+        else:
+            run = sim.run(z_m, alpha_deg)
+        return summarise(run)
+    except Exception as err:
+        # The traceback goes to stderr once, here; the result keeps one line.
+        sys.stderr.write(
+            f"portopt worker {os.getpid()}: simulation of z={z_m:g} m, alpha={alpha_deg:g} deg "
+            f"raised:\n{traceback.format_exc()}"
+        )
+        sys.stderr.flush()
+        return fault_summary(
+            sim.scene,
+            z_m,
+            alpha_deg,
+            f"simulation error: {type(err).__name__}: {err}",
+            "simulation_error",
+        )
+
+
+_SIMS: OrderedDict[str, Simulator] = OrderedDict()
+_ANNOUNCE_DIR: str | None = None
+
+
+def _simulator_for(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
+    """This process's Simulator for the case (built once, kept for the next searches)."""
+    k = case_key(scene_doc, config_doc)
+    sim = _SIMS.get(k)
+    if sim is None:
+        sim = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+        _SIMS[k] = sim
+        while len(_SIMS) > SIMULATORS_PER_WORKER:
+            _SIMS.popitem(last=False)
+    _SIMS.move_to_end(k)
+    return sim
+
+
+def _announce(task_id: int | None) -> None:
+    """Tell the parent which task this process runs (a file per pid, replaced atomically),
+    so that when a worker dies the parent knows which batch killed it."""
+    if _ANNOUNCE_DIR is None:
+        return
+    path = os.path.join(_ANNOUNCE_DIR, str(os.getpid()))
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write("" if task_id is None else str(task_id))
+    os.replace(tmp, path)
+
+
+def _exit_with_parent(parent: Any) -> None:
+    parent.join()
+    os._exit(0)
+
+
+def _init_worker(announce_dir: str, warm: tuple[dict, dict] | None) -> None:
+    global _ANNOUNCE_DIR
     # Ctrl-C is the parent's to handle (it cancels cleanly and writes what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # One BLAS thread per worker: the matrices are 12×12 and processes already use the cores.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _SIM = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+    # A parent killed outright (SIGKILL, OOM) cannot shut the pool down, and the task
+    # queue's pipe stays open through the sibling workers: leave with it, not orphaned.
+    parent = mp.parent_process()
+    if parent is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+    _ANNOUNCE_DIR = announce_dir
+    if warm is not None:
+        # Build the case's Simulator and run one port: the first run pays one-off costs
+        # (lazy imports, caches) that would otherwise delay the first result.
+        sim = _simulator_for(*warm)
+        z, a = next(iter(sim.scene.region.ports()))
+        sim.run(z, a)
+    with open(os.path.join(announce_dir, f"ready-{os.getpid()}"), "w"):
+        pass
+
+
+def _simulate_task(
+    scene_doc: dict[str, Any], config_doc: dict[str, Any], task_id: int, batch: list[Key]
+) -> list[dict[str, Any]]:
+    """Worker entry point: simulate a batch of ports of a case (faults per port caught)."""
+    sim = _simulator_for(scene_doc, config_doc)
+    faults = parse_faults(os.environ.get(FAULT_ENV))
+    _announce(task_id)
+    out = [_run_port(sim, z, a, faults) for z, a in batch]
+    _announce(None)
+    return out
 
 
 _DASK_SIMS: dict[str, Simulator] = {}
@@ -93,12 +295,159 @@ def _dask_batch(
     sim = _DASK_SIMS.get(k)
     if sim is None:
         sim = _DASK_SIMS[k] = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
-    return [summarise(sim.run(z, a)) for z, a in batch]
+    faults = parse_faults(os.environ.get(FAULT_ENV))
+    return [_run_port(sim, z, a, faults) for z, a in batch]
 
 
-def _simulate_batch(batch: list[Key]) -> list[dict[str, Any]]:
-    assert _SIM is not None, "worker not initialised"
-    return [summarise(_SIM.run(z, a)) for z, a in batch]
+def _exit_text(code: int | None) -> str:
+    if code is None:
+        return "exit code unknown"
+    if code < 0:
+        try:
+            return f"exit code {code}, {signal.Signals(-code).name}"
+        except ValueError:
+            return f"exit code {code}"
+    return f"exit code {code}"
+
+
+class WorkerPool:
+    """A reusable pool of spawned worker processes for :func:`run_search`.
+
+    Created once (the app makes one at start), it keeps one Simulator per case in each
+    worker, so a search of a case seen before starts simulating at once. With ``warm``
+    (default: the shipped default scene) every worker builds that case's Simulator and
+    runs one port while the user is still looking at the page. A worker that dies (a
+    crash in native code, SIGKILL, ``os._exit``) breaks the executor; :func:`run_search`
+    then calls :meth:`restart` and resubmits what was lost.
+
+    Args:
+        workers: processes (default: all cores).
+        warm: a scene to warm the workers with, ``None`` for none, or ``True`` for the
+            default scene. config: its controller config.
+    """
+
+    def __init__(
+        self,
+        workers: int | None = None,
+        *,
+        warm: Scene | bool | None = True,
+        config: ControllerConfig | None = None,
+    ) -> None:
+        self.workers = max(1, workers or default_workers())
+        # One BLAS thread per worker: the matrices are 12×12 and processes already use
+        # the cores. Set in the parent because spawned children load numpy before any
+        # initializer runs (the parent's own BLAS is already loaded, so it is unaffected).
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        self._ctx = mp.get_context("spawn")  # safe from threaded parents (the viser server)
+        self._dir = tempfile.mkdtemp(prefix="portopt-pool-")
+        if warm is True:
+            from .scene import default_scene
+
+            warm = default_scene()
+        self._warm = (
+            None if not warm else (warm.to_dict(), (config or ControllerConfig()).to_dict())  # type: ignore[union-attr]
+        )
+        self._lock = threading.Lock()
+        self._executor: ProcessPoolExecutor | None = None
+        self.restarts = 0
+        self._start()
+
+    def _start(self) -> None:
+        for name in os.listdir(self._dir):
+            os.unlink(os.path.join(self._dir, name))
+        self._executor = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=self._ctx,
+            initializer=_init_worker,
+            initargs=(self._dir, self._warm),
+        )
+        # The executor spawns processes on demand: one no-op per worker starts them all
+        # now, so they import the engine and warm up in parallel.
+        for _ in range(self.workers):
+            self._executor.submit(os.getpid)
+
+    @property
+    def alive(self) -> bool:
+        return self._executor is not None
+
+    def ready(self) -> int:
+        """How many workers have finished starting (and warming)."""
+        try:
+            return sum(1 for n in os.listdir(self._dir) if n.startswith("ready-"))
+        except FileNotFoundError:
+            return 0
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        """Block until every worker is warm (True) or ``timeout`` [s] passes (False)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.ready() >= self.workers:
+                return True
+            time.sleep(0.02)
+        return self.ready() >= self.workers
+
+    def submit(
+        self, scene_doc: dict[str, Any], config_doc: dict[str, Any], task_id: int, batch: list[Key]
+    ) -> Future:
+        with self._lock:
+            if self._executor is None:
+                raise RuntimeError("the worker pool is shut down")
+            return self._executor.submit(_simulate_task, scene_doc, config_doc, task_id, batch)
+
+    def restart(self) -> dict[int, int | None]:
+        """Replace a broken executor by a fresh one.
+
+        Returns {task id: exit code} for each task that a worker was running when it
+        died abnormally (the culprits; workers the executor terminated itself because
+        the pool broke are not counted).
+        """
+        with self._lock:
+            ex = self._executor
+            procs = dict(getattr(ex, "_processes", None) or {})
+            if ex is not None:
+                ex.shutdown(wait=True, cancel_futures=True)
+            culprits: dict[int, int | None] = {}
+            running: dict[int, int | None] = {}
+            for pid, proc in procs.items():
+                proc.join(5.0)
+                try:
+                    with open(os.path.join(self._dir, str(pid))) as f:
+                        text = f.read().strip()
+                except FileNotFoundError:
+                    text = ""
+                if not text:
+                    continue
+                running[int(text)] = proc.exitcode
+                # The executor SIGTERMs the survivors of a broken pool: those are innocent.
+                if proc.exitcode not in (None, 0, -signal.SIGTERM):
+                    culprits[int(text)] = proc.exitcode
+            self.restarts += 1
+            self._start()
+            # A worker killed by SIGTERM from outside looks like the innocent ones:
+            # then every task that was running is a suspect.
+            return culprits or running
+
+    def shutdown(self, grace_s: float = 2.0) -> None:
+        """Stop the workers: running batches get ``grace_s`` [s], then are terminated."""
+        with self._lock:
+            ex, self._executor = self._executor, None
+        if ex is None:
+            return
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        ex.shutdown(wait=False, cancel_futures=True)
+        end = time.monotonic() + grace_s
+        for p in procs:
+            p.join(max(0.0, end - time.monotonic()))
+            if p.is_alive():
+                p.terminate()
+                p.join(2.0)
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
 
 
 def default_workers() -> int:
@@ -238,22 +587,209 @@ def table_one(ports: list[dict[str, Any]], resilience: bool) -> list[dict[str, A
     return rows
 
 
+@dataclass
+class _Task:
+    """A batch of locations sent to one worker; ``deaths`` counts workers it killed."""
+
+    id: int
+    keys: list[Key]
+    deaths: int = 0
+
+
+#: A batch whose worker died this many times is split; a port alone is then marked.
+MAX_DEATHS = 2
+#: Pool breaks that no running task explains (workers dying at start-up) before giving up.
+MAX_UNEXPLAINED_BREAKS = 3
+
+
+def _batches(pending: list[Key], batch_size: int, first: int) -> list[list[Key]]:
+    """Best-first work: the first ``first`` batches hold one location (the first results
+    come back after one simulation), the rest ``batch_size`` (less overhead)."""
+    head = [[k] for k in pending[:first]]
+    rest = pending[first:]
+    return head + [rest[i : i + batch_size] for i in range(0, len(rest), batch_size)]
+
+
+def _run_local(
+    pool: WorkerPool,
+    scene: Scene,
+    scene_doc: dict[str, Any],
+    config_doc: dict[str, Any],
+    batches: list[list[Key]],
+    deliver: Callable[[dict[str, Any]], None],
+    should_stop: Callable[[], bool] | None,
+) -> tuple[bool, dict[str, int]]:
+    """Run the batches on ``pool``, surviving dying workers. Returns (cancelled, counts)."""
+    ids = iter(range(1 << 62))
+    queue: deque[_Task] = deque(_Task(next(ids), b) for b in batches)
+    inflight: dict[Future, _Task] = {}
+    # One queued batch beyond the running ones keeps every worker busy, and bounds what
+    # a cancel has to wait for or drop.
+    limit = pool.workers + 1
+    counts = {"worker_deaths": 0, "pool_restarts": 0}
+    unexplained = 0
+
+    def fill() -> bool:
+        while queue and len(inflight) < limit:
+            t = queue.popleft()
+            try:
+                inflight[pool.submit(scene_doc, config_doc, t.id, t.keys)] = t
+            except BrokenProcessPool:
+                queue.appendleft(t)
+                return False
+        return True
+
+    while queue or inflight:
+        broken = not fill()
+        if not broken:
+            finished, _ = wait(inflight, timeout=0.2, return_when=FIRST_COMPLETED)
+            for f in finished:
+                t = inflight.pop(f)
+                try:
+                    summaries = f.result()
+                except BrokenProcessPool:
+                    inflight[f] = t  # handled with the others below
+                    broken = True
+                    continue
+                except Exception as err:  # the batch failed outside any one port
+                    summaries = [
+                        fault_summary(
+                            scene,
+                            z,
+                            a,
+                            f"simulation error: {type(err).__name__}: {err}",
+                            "simulation_error",
+                        )
+                        for z, a in t.keys
+                    ]
+                for summary in summaries:
+                    deliver(summary)
+        if broken:
+            # Every future of a broken executor fails at once; keep what did finish.
+            wait(inflight, timeout=30)
+            lost: list[_Task] = []
+            for f, t in inflight.items():
+                if f.done() and not f.cancelled() and f.exception() is None:
+                    for summary in f.result():
+                        deliver(summary)
+                else:
+                    lost.append(t)
+            inflight.clear()
+            culprits = pool.restart()
+            counts["pool_restarts"] += 1
+            counts["worker_deaths"] += max(1, len(culprits))
+            blamed = [t for t in lost if t.id in culprits]
+            if not blamed:
+                unexplained += 1
+                if unexplained > MAX_UNEXPLAINED_BREAKS:
+                    raise RuntimeError(
+                        "worker processes keep dying outside any simulation "
+                        f"({unexplained} times); see their messages above"
+                    )
+            retry: list[_Task] = []
+            for t in lost:
+                if t.id not in culprits:
+                    retry.append(t)  # innocent: resubmit as it was
+                    continue
+                t.deaths += 1
+                if t.deaths < MAX_DEATHS:
+                    retry.append(t)
+                elif len(t.keys) > 1:
+                    retry.extend(_Task(next(ids), [k]) for k in t.keys)
+                else:
+                    z, a = t.keys[0]
+                    deliver(
+                        fault_summary(
+                            scene,
+                            z,
+                            a,
+                            "worker died while simulating this port "
+                            f"({_exit_text(culprits[t.id])})",
+                            "worker_died",
+                        )
+                    )
+            queue.extendleft(reversed(retry))  # lost work first, in its order
+        if should_stop is not None and should_stop():
+            # Drop what has not started; the running batches finish in the pool and
+            # their results are discarded (no result after a cancel).
+            for f in inflight:
+                f.cancel()
+            return True, counts
+    return False, counts
+
+
+def _run_dask(
+    client: Any,
+    scene: Scene,
+    scene_doc: dict[str, Any],
+    config_doc: dict[str, Any],
+    pending: list[Key],
+    batch_size: int,
+    deliver: Callable[[dict[str, Any]], None],
+    should_stop: Callable[[], bool] | None,
+) -> tuple[bool, int]:
+    """Run the batches on a dask.distributed cluster. Returns (cancelled, worker threads).
+
+    dask retries a task whose worker died on another worker; when it gives up
+    (``KilledWorker``) or a task fails, that batch's ports are marked with the reason.
+    """
+    from distributed import as_completed
+
+    batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
+    with client:
+        workers = max(
+            1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values())
+        )
+        futs = {
+            client.submit(_dask_batch, scene_doc, config_doc, b, pure=False): b for b in batches
+        }
+        for f in as_completed(list(futs)):
+            try:
+                summaries = f.result()
+            except Exception as err:
+                died = type(err).__name__ == "KilledWorker"
+                why = (
+                    f"worker died while simulating this port (dask: {type(err).__name__})"
+                    if died
+                    else f"simulation error: {type(err).__name__}: {err}"
+                )
+                kind = "worker_died" if died else "simulation_error"
+                summaries = [fault_summary(scene, z, a, why, kind) for z, a in futs[f]]
+            for summary in summaries:
+                deliver(summary)
+            if should_stop is not None and should_stop():
+                client.cancel(list(futs))
+                return True, workers
+    return False, workers
+
+
 def run_search(
     scene: Scene,
     *,
     resilience: bool = True,
     workers: int | None = None,
     config: ControllerConfig | None = None,
-    store_path: str | None = None,
+    store_path: str | os.PathLike[str] | None = None,
     on_result: Callable[[dict[str, Any], int, int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: bool = False,
     batch_size: int = 2,
     dask_address: str | None = None,
+    pool: WorkerPool | None = None,
+    compute: bool = True,
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
+    Work goes best-first: grid ports (plain scores) before neighbours, and the first
+    batches hold one port each so that the first result arrives after one simulation.
+    A port whose simulation raises, or whose worker process dies twice, is marked
+    infeasible with the reason (``fault`` in its summary) and the search goes on.
+
     Args:
+        store_path: SQLite store (:class:`~portopt_core.store.ResultStore`): the case is
+            recorded at the start, every finished simulation is committed as it arrives,
+            and stored runs of the same case and software version are reused
+            (``stats.reused``). Fault-marked ports are not stored (a rerun retries them).
         on_result: called in this process as each simulation arrives with
             (summary, done, total); summaries of grid ports have ``"grid": True``.
         should_stop: polled between results; when it returns True the search is
@@ -261,10 +797,13 @@ def run_search(
         progress: show a tqdm bar on stderr.
         dask_address: run the simulations on this dask.distributed scheduler
             (its workers need portopt installed) instead of local processes.
+        pool: a warm :class:`WorkerPool` to use (kept alive afterwards); by default a
+            pool is created for this search and shut down at its end.
+        compute: False to simulate nothing: only stored runs are used (reopen a case).
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
-    workers = workers or default_workers()
+    workers = pool.workers if pool is not None else (workers or default_workers())
     grid = [key(z, a) for z, a in scene.region.ports()]
     grid_set = set(grid)
     neigh_of: dict[Key, list[Key]] = {}
@@ -287,12 +826,14 @@ def run_search(
     case = case_key(scene_doc, config_doc)
     reused = 0
     if store is not None:
+        store.put_case(case, scene_doc, config_doc, resilience=resilience)
+        stored = store.runs(case, software_version=__version__)
         for k in todo:
-            hit = store.get(case, *k)
+            hit = stored.get(k)
             if hit is not None:
                 results[k] = hit
                 reused += 1
-    pending = [k for k in todo if k not in results]
+    pending = [k for k in todo if k not in results] if compute else []
     total = len(todo)
     done = len(results)
 
@@ -316,12 +857,20 @@ def run_search(
             dynamic_ncols=True,
         )
 
+    steps = 0
+    faults = 0
+
     def deliver(summary: dict[str, Any]) -> None:
-        nonlocal done
+        nonlocal done, steps, faults
         k = key(summary["z_m"], summary["alpha_deg"])
+        if k in results:  # a lost batch's partner already arrived (never twice)
+            return
         summary = dict(summary, grid=k in grid_set)
         results[k] = summary
-        if store is not None:
+        steps += summary.get("steps") or 0
+        if summary.get("fault"):
+            faults += 1
+        elif store is not None:
             store.put(case, *k, {kk: vv for kk, vv in summary.items() if kk != "grid"})
         done += 1
         if bar is not None:
@@ -334,64 +883,30 @@ def run_search(
             on_result(dict(results[k], grid=k in grid_set), done, total)
 
     cancelled = False
-    steps = 0
-    if pending and client is not None:
-        from distributed import as_completed
-
-        batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
-        with client:
-            workers = max(
-                1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values())
+    counts = {"worker_deaths": 0, "pool_restarts": 0}
+    try:
+        if pending and client is not None:
+            cancelled, workers = _run_dask(
+                client, scene, scene_doc, config_doc, pending, batch_size, deliver, should_stop
             )
-            futs = [
-                client.submit(_dask_batch, scene_doc, config_doc, b, pure=False) for b in batches
-            ]
-            for f in as_completed(futs):
-                for summary in f.result():
-                    steps += summary["steps"]
-                    deliver(summary)
-                if should_stop is not None and should_stop():
-                    cancelled = True
-                    client.cancel(futs)
-                    break
-    elif pending:
-        batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
-        ctx = mp.get_context("spawn")  # safe from threaded parents (the viser server)
-        with ProcessPoolExecutor(
-            max_workers=min(workers, len(batches)),
-            mp_context=ctx,
-            initializer=_init_worker,
-            initargs=(scene_doc, config_doc),
-        ) as pool:
-            futures: set[Future] = set()
-            it: Iterable[list[Key]] = iter(batches)
-            # Keep a bounded number of batches in flight so cancel is quick.
-            for b in it:
-                futures.add(pool.submit(_simulate_batch, b))
-                if len(futures) >= 2 * workers:
-                    break
-            while futures:
-                finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    for summary in f.result():
-                        steps += summary["steps"]
-                        deliver(summary)
-                if should_stop is not None and should_stop():
-                    cancelled = True
-                    # Drop what has not started; wait for the (≤ workers) running
-                    # batches so no worker outlives the search.
-                    for f in futures:
-                        f.cancel()
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    break
-                for b in it:
-                    futures.add(pool.submit(_simulate_batch, b))
-                    if len(futures) >= 2 * workers:
-                        break
-    if bar is not None:
-        bar.close()
-    if store is not None:
-        store.close()
+        elif pending:
+            batches = _batches(pending, batch_size, first=workers)
+            own = pool is None
+            use = pool or WorkerPool(min(workers, len(batches)), warm=None)
+            try:
+                cancelled, counts = _run_local(
+                    use, scene, scene_doc, config_doc, batches, deliver, should_stop
+                )
+            finally:
+                if own:
+                    # Our own pool: wait for the (≤ workers) running batches so that no
+                    # worker outlives the search.
+                    use.shutdown(grace_s=30.0)
+    finally:
+        if bar is not None:
+            bar.close()
+        if store is not None:
+            store.close()
 
     ports = []
     for g in grid:
@@ -417,9 +932,8 @@ def run_search(
     else:
         best = best_plain
     wall = time.perf_counter() - t0
-    simulated = total - reused
     stats = {
-        "simulations": simulated if not cancelled else done - reused,
+        "simulations": done - reused,
         "requested_simulations": requested,
         "unique_locations": total,
         "shared_with_grid_or_other_neighbours": requested - total,
@@ -428,6 +942,9 @@ def run_search(
         "workers": workers,
         "backend": "dask" if dask_address is not None else "local",
         "reused": reused,
+        "faults": faults,
+        "worker_deaths": counts["worker_deaths"],
+        "pool_restarts": counts["pool_restarts"],
         "grid_ports": len(grid),
         "feasible_ports": sum(1 for p in ports if p["feasible"]),
         "dt_s": scene.task.dt_s,
