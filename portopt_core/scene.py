@@ -17,6 +17,10 @@ import difflib
 import hashlib
 import json
 import math
+import os
+import re
+import stat
+import unicodedata
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import InitVar, dataclass, field, fields
 from pathlib import Path
@@ -28,8 +32,13 @@ import numpy as np
 from .errors import SceneError
 
 __all__ = [
+    "MAX_JSON_DEPTH",
+    "MAX_NAME_CHARS",
+    "MAX_ORGANS",
     "MAX_PHASE_STEPS",
     "MAX_PORTS",
+    "MAX_POSITION_M",
+    "MAX_SCENE_BYTES",
     "ORTHOGONALITY_TOL",
     "SCHEMA",
     "SCHEMA_JSON",
@@ -44,6 +53,7 @@ __all__ = [
     "default_scene_path",
     "load_scene",
     "scene_from_dict",
+    "scene_from_json",
 ]
 
 #: Version tag of the scene document.
@@ -52,6 +62,26 @@ SCHEMA = "portopt.scene/1"
 MAX_PORTS = 20_000
 #: Largest number of control steps one phase of the task may take.
 MAX_PHASE_STEPS = 100_000
+#: Largest scene document accepted [bytes of UTF-8 text], checked before parsing (for a
+#: file: its size is read with stat, and at most this many bytes + 1 are ever read).
+#: The default scene is about 1.5 kB; 1 MiB leaves room for long descriptions.
+MAX_SCENE_BYTES = 1 << 20
+#: Deepest nesting of JSON objects and lists accepted, checked before parsing. A valid
+#: scene nests 4 deep (document > organs > organ > center_m); Python's json module would
+#: otherwise recurse until RecursionError (about 1000 levels).
+MAX_JSON_DEPTH = 32
+#: Largest number of organs (each adds a row block to the obstacle-avoidance level).
+MAX_ORGANS = 32
+#: Longest list of any kind accepted before the JSON Schema runs (which would otherwise
+#: build one error per item of a huge list).
+_MAX_LIST_ITEMS = 64
+#: Longest ``name`` / organ name / robot name [characters].
+MAX_NAME_CHARS = 200
+#: Longest ``description`` [characters].
+MAX_DESCRIPTION_CHARS = 10_000
+#: Largest |coordinate| of a position [m] (torso centre, robot base): the iiwa reaches
+#: 0.82 m, so anything beyond a few metres is a unit mistake (centimetres as metres).
+MAX_POSITION_M = 5.0
 #: |axis · alpha_zero_direction| allowed after normalising both.
 ORTHOGONALITY_TOL = 1e-6
 #: Grid values are rounded to this many decimals (1e-9 m, 1e-9 deg).
@@ -68,13 +98,26 @@ def _num(description: str, **bounds: float) -> dict[str, Any]:
     return {"type": "number", "description": description, **bounds}
 
 
-def _vec3(description: str) -> dict[str, Any]:
+def _vec3(description: str, bound: float | None = None) -> dict[str, Any]:
+    """A list of 3 numbers, each within ±``bound`` when given."""
+    items: dict[str, Any] = {"type": "number"}
+    if bound is not None:
+        items.update(minimum=-bound, maximum=bound)
     return {
         "type": "array",
         "description": description,
-        "items": {"type": "number"},
+        "items": items,
         "minItems": 3,
         "maxItems": 3,
+    }
+
+
+def _name(description: str) -> dict[str, Any]:
+    return {
+        "type": "string",
+        "minLength": 1,
+        "maxLength": MAX_NAME_CHARS,
+        "description": description,
     }
 
 
@@ -95,11 +138,15 @@ SCHEMA_JSON: dict[str, Any] = {
     **_obj(
         {
             "schema": {"const": SCHEMA, "description": "document version tag"},
-            "name": {"type": "string", "minLength": 1, "description": "scene id"},
-            "description": {"type": "string", "description": "free text"},
+            "name": _name("scene id"),
+            "description": {
+                "type": "string",
+                "maxLength": MAX_DESCRIPTION_CHARS,
+                "description": "free text",
+            },
             "torso": _obj(
                 {
-                    "center_m": _vec3("centre of the cylinder [m], world frame"),
+                    "center_m": _vec3("centre of the cylinder [m], world frame", MAX_POSITION_M),
                     "axis": _vec3("direction of the cylinder axis (normalised on load)"),
                     "alpha_zero_direction": _vec3("radial direction of alpha = 0, ⟂ axis"),
                     "radius_m": _num("cylinder radius [m]", exclusiveMinimum=0, maximum=1.0),
@@ -112,9 +159,10 @@ SCHEMA_JSON: dict[str, Any] = {
                 "type": "array",
                 "description": "organs to avoid, each a spherical bounding volume",
                 "minItems": 1,
+                "maxItems": MAX_ORGANS,
                 "items": _obj(
                     {
-                        "name": {"type": "string", "minLength": 1, "description": "unique"},
+                        "name": _name("unique organ id"),
                         "center_m": _vec3("centre of the bounding sphere [m]"),
                         "radius_m": _num(
                             "radius of the bounding sphere [m]", exclusiveMinimum=0, maximum=0.5
@@ -139,11 +187,15 @@ SCHEMA_JSON: dict[str, Any] = {
             ),
             "region": _obj(
                 {
-                    "z_min_m": _num("lowest z along the torso axis [m]"),
-                    "z_max_m": _num("highest z along the torso axis [m]"),
+                    # z within the longest torso's half length (and the torso's own,
+                    # checked with the geometry); alpha within one turn either way.
+                    "z_min_m": _num("lowest z along the torso axis [m]", minimum=-1.5, maximum=1.5),
+                    "z_max_m": _num(
+                        "highest z along the torso axis [m]", minimum=-1.5, maximum=1.5
+                    ),
                     "z_step_m": _num("grid step in z [m]", exclusiveMinimum=0, maximum=3.0),
-                    "alpha_min_deg": _num("lowest alpha [deg]"),
-                    "alpha_max_deg": _num("highest alpha [deg]"),
+                    "alpha_min_deg": _num("lowest alpha [deg]", minimum=-360.0, maximum=360.0),
+                    "alpha_max_deg": _num("highest alpha [deg]", minimum=-360.0, maximum=360.0),
                     "alpha_step_deg": _num(
                         "grid step in alpha [deg]", exclusiveMinimum=0, maximum=360.0
                     ),
@@ -160,9 +212,9 @@ SCHEMA_JSON: dict[str, Any] = {
             ),
             "robot": _obj(
                 {
-                    "name": {"type": "string", "minLength": 1, "description": "robot id"},
-                    "base_xyz_m": _vec3("base position [m], world frame"),
-                    "base_rpy_deg": _vec3("base roll, pitch, yaw [deg] (URDF convention)"),
+                    "name": _name("robot id"),
+                    "base_xyz_m": _vec3("base position [m], world frame", MAX_POSITION_M),
+                    "base_rpy_deg": _vec3("base roll, pitch, yaw [deg] (URDF convention)", 360.0),
                 },
                 [],
                 "where the robot stands",
@@ -190,30 +242,86 @@ jsonschema.Draft202012Validator.check_schema(SCHEMA_JSON)
 # Small helpers: value display, paths, type coercion.
 
 
-def _show(value: Any) -> str:
-    """A value as a user wrote it (JSON spelling), shortened."""
+_SHOW_CHARS = 80
+
+
+def _show_int(value: int) -> str:
+    # str() of an int over 4300 digits raises ValueError (CPython's guard); say its size.
+    if abs(value) < 10**18:
+        return str(value)
+    digits = int(abs(value).bit_length() * math.log10(2)) + 1
+    return f"{'-' if value < 0 else ''}<integer of about {digits} digits>"
+
+
+def _show_scalar(value: Any) -> str:
+    if isinstance(value, _BadNumber):
+        return str(value)[:40] + ("..." if len(value) > 40 else "")
     if isinstance(value, bool):
-        text = "true" if value else "false"
-    elif value is None:
-        text = "null"
-    elif isinstance(value, str):
-        text = repr(value)
-    elif isinstance(value, float):
-        if math.isnan(value):
-            text = "NaN"
-        elif math.isinf(value):
-            text = "Infinity" if value > 0 else "-Infinity"
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, str):
+        return repr(value[: _SHOW_CHARS + 1])
+    if isinstance(value, (float, np.floating)):
+        x = float(value)
+        if math.isnan(x):
+            return "NaN"
+        if math.isinf(x):
+            return "Infinity" if x > 0 else "-Infinity"
+        return repr(x)
+    if isinstance(value, (int, np.integer)):
+        return _show_int(int(value))
+    return repr(value)[: _SHOW_CHARS + 1]
+
+
+def _show(value: Any) -> str:
+    """A value as a user wrote it (JSON spelling), shortened to 80 characters.
+
+    Walks only as much of a nested value as it shows (no recursion, no full rendering
+    of a huge list).
+    """
+    out: list[str] = []
+    size = 0
+    # A stack of pending pieces: either a value to render or a literal text.
+    stack: list[tuple[bool, Any]] = [(True, value)]
+    while stack and size <= _SHOW_CHARS:
+        is_value, item = stack.pop()
+        if not is_value:
+            piece = item
+        elif isinstance(item, Mapping):
+            parts: list[tuple[bool, Any]] = [(False, "{")]
+            for i, (k, v) in enumerate(item.items()):
+                if i:
+                    parts.append((False, ", "))
+                parts += [(False, _show_scalar(str(k)) + ": "), (True, v)]
+                if i > _SHOW_CHARS:
+                    break
+            parts.append((False, "}"))
+            stack.extend(reversed(parts))
+            continue
+        elif isinstance(item, (list, tuple, np.ndarray)):
+            parts = [(False, "[")]
+            for i, v in enumerate(item):
+                if i:
+                    parts.append((False, ", "))
+                parts.append((True, v))
+                if i > _SHOW_CHARS:
+                    break
+            parts.append((False, "]"))
+            stack.extend(reversed(parts))
+            continue
         else:
-            text = repr(float(value))
-    elif isinstance(value, (int, np.integer, np.floating)):
-        text = _show(float(value)) if isinstance(value, np.floating) else str(int(value))
-    elif isinstance(value, Mapping):
-        text = "{" + ", ".join(f"{k!r}: {_show(v)}" for k, v in value.items()) + "}"
-    elif isinstance(value, (list, tuple, np.ndarray)):
-        text = "[" + ", ".join(_show(v) for v in value) + "]"
-    else:
-        text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
+            piece = _show_scalar(item)
+        out.append(piece)
+        size += len(piece)
+    text = "".join(out)
+    return text if len(text) <= _SHOW_CHARS and not stack else text[: _SHOW_CHARS - 3] + "..."
+
+
+def _printable(text: str, limit: int = 200) -> str:
+    """``text`` with control and format characters escaped (one line), shortened."""
+    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[: limit + 1])
+    return out if len(out) <= limit else out[: limit - 3] + "..."
 
 
 def _fmt_vec(v: Iterable[float]) -> str:
@@ -227,14 +335,19 @@ def _unit_hint(name: str) -> str:
     return ""
 
 
+_PLAIN_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
+
+
 def _path(parts: Iterable[str | int]) -> str:
-    """``['organs', 1, 'center_m']`` → ``organs[1].center_m``."""
+    """``['organs', 1, 'center_m']`` → ``organs[1].center_m``; an odd key is quoted."""
     out = ""
     for p in parts:
         if isinstance(p, int):
             out += f"[{p}]"
-        else:
+        elif _PLAIN_KEY.fullmatch(p):
             out += ("." if out else "") + p
+        else:
+            out += f"[{_show_scalar(p)}]"
     return out
 
 
@@ -252,13 +365,21 @@ def _field_of(parts: Sequence[str | int]) -> str:
     return _path(parts[:-1]) if _is_vec_item(parts) else _path(parts)
 
 
+def _as_float(value: Any) -> float:
+    """``float(value)``, with an int too large for a float given as ±inf (not OverflowError)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
 def _number(value: Any, name: str) -> float:
     """``value`` as a finite float, or a SceneError naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise SceneError(f"{name} must be a number, got {_show(value)}")
-    x = float(value)
+    x = _as_float(value)
     if not math.isfinite(x):
-        raise SceneError(f"{name} must be a finite number, got {_show(x)}")
+        raise SceneError(f"{name} must be a finite number, got {_show(value)}")
     return x
 
 
@@ -279,30 +400,50 @@ def _vector(value: Any, name: str) -> np.ndarray:
     for x in items:
         if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
             raise SceneError(f"{name} must be a list of 3 numbers, got {_show(value)}")
-        if not math.isfinite(float(x)):
-            raise SceneError(f"{name} must be a finite number, got {_show(float(x))}")
-    arr = np.array([float(x) for x in items], dtype=float)
+        if not math.isfinite(_as_float(x)):
+            raise SceneError(f"{name} must be a finite number, got {_show(x)}")
+    arr = np.array([_as_float(x) for x in items], dtype=float)
     arr.setflags(write=False)
     return arr
 
 
 def _direction(value: Any, name: str) -> np.ndarray:
-    """A unit vector; normalising an already unit vector leaves it bit-for-bit unchanged."""
+    """A unit vector; normalising an already unit vector leaves it bit-for-bit unchanged.
+
+    Any finite non-zero vector is a direction: it is scaled by its largest component
+    first, so neither 1e200 (whose square overflows) nor 1e-200 (whose square
+    underflows to 0) breaks the norm.
+    """
     v = _vector(value, name)
-    norm = float(np.linalg.norm(v))
-    if norm == 0.0:
+    scale = float(np.max(np.abs(v)))
+    if scale == 0.0:
         raise SceneError(f"{name} must not be the zero vector, got {_show(list(v))}")
+    norm = float(np.linalg.norm(v / scale)) * scale
     if abs(norm - 1.0) > 4 * np.finfo(float).eps:
-        v = v / norm
+        w = v / scale
+        v = w / np.linalg.norm(w)
         v.setflags(write=False)
     return v
 
 
-def _text(value: Any, name: str, *, allow_empty: bool = False) -> str:
+def _text(value: Any, name: str, *, free_text: bool = False) -> str:
+    """A name (not blank, at most MAX_NAME_CHARS, no control characters) or free text."""
     if not isinstance(value, str):
         raise SceneError(f"{name} must be a string, got {_show(value)}")
-    if not allow_empty and not value.strip():
+    limit = MAX_DESCRIPTION_CHARS if free_text else MAX_NAME_CHARS
+    if len(value) > limit:
+        raise SceneError(f"{name} must be at most {limit} characters, got {len(value)}")
+    if free_text:
+        return value
+    if not value.strip():
         raise SceneError(f"{name} must not be empty, got {_show(value)}")
+    # Names end up in labels, messages and file names: no line breaks, NUL, escapes.
+    bad = next((c for c in value if unicodedata.category(c) in ("Cc", "Cs")), None)
+    if bad is not None:
+        raise SceneError(
+            f"{name} must not contain control characters, got {_show(value)} "
+            f"(character U+{ord(bad):04X})"
+        )
     return value
 
 
@@ -547,6 +688,15 @@ class Region(_ValueEq):
                 f"region: alpha span alpha_max_deg - alpha_min_deg ({span_alpha:.6g}) "
                 f"must be < 360 degrees"
             )
+        # Count in floats first: a tiny step (5e-324) makes span/step infinite, and
+        # floor(inf) would raise OverflowError instead of this message.
+        n_z = (self.z_max_m - self.z_min_m) / self.z_step_m + 1
+        n_alpha = (self.alpha_max_deg - self.alpha_min_deg) / self.alpha_step_deg + 1
+        if not n_z * n_alpha <= 1e15:
+            raise SceneError(
+                f"region: {n_z * n_alpha:.4g} ports is too many (limit {MAX_PORTS}): "
+                f"{n_z:.4g} z values x {n_alpha:.4g} alpha values"
+            )
         n = self.size
         if n > MAX_PORTS:
             raise SceneError(
@@ -642,15 +792,16 @@ class TaskTiming(_ValueEq):
             _set(self, f.name, _positive(getattr(self, f.name), f"task.{f.name}"))
         for name in ("insert_s", "orient_s", "cut_s"):
             ratio = getattr(self, name) / self.dt_s
+            # The step limit first: a tiny dt makes the ratio inf and round(inf) raises.
+            if not ratio < MAX_PHASE_STEPS + 0.5:
+                raise SceneError(
+                    f"task: {name} / dt_s = {ratio:.6g} steps is too many "
+                    f"(limit {MAX_PHASE_STEPS} per phase)"
+                )
             if abs(ratio - round(ratio)) > _COUNT_TOL:
                 raise SceneError(
                     f"task.{name} ({_show(getattr(self, name))}) must be a whole number of "
                     f"dt_s ({_show(self.dt_s)}) steps, got {ratio:.9g} steps"
-                )
-            if round(ratio) > MAX_PHASE_STEPS:
-                raise SceneError(
-                    f"task: {name} / dt_s = {round(ratio)} steps is too many "
-                    f"(limit {MAX_PHASE_STEPS} per phase)"
                 )
 
     def steps(self, phase: str) -> int:
@@ -694,7 +845,7 @@ class Scene(_ValueEq):
 
     def __post_init__(self) -> None:
         _text(self.name, "name")
-        _text(self.description, "description", allow_empty=True)
+        _text(self.description, "description", free_text=True)
         for attr, cls in (
             ("torso", Torso),
             ("tumor", Tumor),
@@ -739,6 +890,12 @@ class Scene(_ValueEq):
             raise SceneError(
                 f"tumor.contour_radius_m ({_show(self.tumor.contour_radius_m)}): the contour "
                 "must lie inside the torso cylinder"
+            )
+        base = self.robot.base_xyz_m
+        if torso.contains(base):
+            raise SceneError(
+                f"robot.base_xyz_m {_fmt_vec(base)} must lie outside the torso cylinder "
+                f"(the robot stands beside the patient){self._outside_detail(base)}"
             )
         half = torso.half_length_m
         tol = 1e-12
@@ -829,21 +986,63 @@ class Scene(_ValueEq):
 # Reading documents.
 
 
-def _non_finite(value: Any, parts: list[str | int]) -> tuple[list[str | int], float] | None:
-    """First NaN/±Infinity in a document (Python's json accepts those literals)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return parts, value
-    if isinstance(value, Mapping):
-        for k, v in value.items():
-            hit = _non_finite(v, [*parts, str(k)])
-            if hit:
-                return hit
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            hit = _non_finite(v, [*parts, i])
-            if hit:
-                return hit
-    return None
+class _BadNumber(str):
+    """A number literal no float can hold: ``NaN``, ``Infinity``, ``-Infinity`` (which
+    Python's json would accept) or an overflowing ``1e999``; kept as its text."""
+
+
+_NON_FINITE_WORDS = frozenset({"NaN", "Infinity", "-Infinity"})
+
+
+def _parse_constant(text: str) -> _BadNumber:
+    return _BadNumber(text)
+
+
+def _parse_float(text: str) -> float | _BadNumber:
+    x = float(text)
+    return x if math.isfinite(x) else _BadNumber(text)
+
+
+def _parse_int(text: str) -> int | _BadNumber:
+    # float() of a digit string never raises; int() of one over 4300 digits would.
+    return int(text) if math.isfinite(float(text)) else _BadNumber(text)
+
+
+def _scan(doc: Any) -> None:
+    """Refuse non-finite numbers and over-long lists in the known fields of ``doc``.
+
+    Runs before the JSON Schema (whose cost grows with every list it walks, and which
+    would take a NaN for a number), walking the document alongside the schema:
+    unknown keys are not entered, the schema refuses them by name. Iterative (a nested
+    Python object may be deeper than the recursion limit).
+    """
+    stack: list[tuple[Any, list[str | int], Mapping[str, Any]]] = [(doc, [], SCHEMA_JSON)]
+    while stack:
+        value, parts, schema = stack.pop()
+        kind = schema.get("type")
+        if isinstance(value, _BadNumber) or (isinstance(value, float) and not math.isfinite(value)):
+            if kind == "number":
+                # "1e999" is finite as written, yet no float holds it: say why it is refused.
+                too_large = isinstance(value, _BadNumber) and value not in _NON_FINITE_WORDS
+                why = " (too large for a float)" if too_large else ""
+                raise SceneError(
+                    f"{_field_of(parts)} must be a finite number, got {_show(value)}{why}"
+                )
+            if kind == "string" and isinstance(value, _BadNumber):  # a str to the schema
+                raise SceneError(f"{_path(parts)} must be a string, got {_show(value)}")
+            continue  # an object or list expected: the schema says so
+        children: list[tuple[Any, list[str | int], Mapping[str, Any]]] = []
+        if isinstance(value, Mapping) and kind == "object":
+            props = schema.get("properties", {})
+            children = [(v, [*parts, k], props[k]) for k, v in value.items() if k in props]
+        elif isinstance(value, list) and kind == "array":
+            if len(value) > _MAX_LIST_ITEMS:
+                raise SceneError(
+                    f"{_path(parts)} must be a short list (at most {MAX_ORGANS} organs, "
+                    f"3 values per vector), got {len(value)} items"
+                )
+            children = [(v, [*parts, i], schema["items"]) for i, v in enumerate(value)]
+        stack.extend(reversed(children))
 
 
 _TYPE_NAMES = {
@@ -874,11 +1073,12 @@ def _message(err: jsonschema.ValidationError, doc: Any) -> str:
     schema: Mapping[str, Any] = err.schema if isinstance(err.schema, Mapping) else {}
     if kind == "additionalProperties":
         allowed = list(schema.get("properties", {}))
-        key = next(k for k in value if k not in allowed)
+        key = str(next(k for k in value if k not in allowed))
         missing = [k for k in schema.get("required", []) if k not in value]
-        hint = difflib.get_close_matches(str(key), missing or allowed, n=1)
+        # A key longer than any allowed one by far is no typo (and difflib is quadratic).
+        hint = difflib.get_close_matches(key, missing or allowed, n=1) if len(key) < 64 else []
         tip = f" (did you mean {hint[0]!r}?)" if hint else f" (allowed: {', '.join(allowed)})"
-        return f"unknown key {key!r} {_where(parts)}{tip}"
+        return f"unknown key {_show(key)} {_where(parts)}{tip}"
     if kind == "required":
         missing = [k for k in err.validator_value if k not in value]
         return f"missing key {missing[0]!r} {_where(parts)}"
@@ -891,17 +1091,24 @@ def _message(err: jsonschema.ValidationError, doc: Any) -> str:
         return f"{name or 'scene document'} must be {expected}, got {_show(value)}"
     if kind in ("minItems", "maxItems"):
         if parts == ["organs"]:
-            return f"organs must hold at least 1 organ, got {len(value)}"
+            bound = "at least 1 organ" if kind == "minItems" else f"at most {MAX_ORGANS} organs"
+            return f"organs must hold {bound}, got {len(value)}"
         return f"{name} must have 3 values, got {len(value)}"
+    # A bound on one component of a vector names the component: torso.center_m[0].
+    bounded = _path(parts)
+    unit = ""
+    if parts:
+        unit = _unit_hint(str(parts[-2] if _is_vec_item(parts) else parts[-1]))
     if kind == "exclusiveMinimum":
-        return f"{name} must be > {err.validator_value:g}, got {_show(value)}"
+        return f"{bounded} must be > {err.validator_value:g}, got {_show(value)}"
     if kind == "minimum":
-        return f"{name} must be >= {err.validator_value:g}, got {_show(value)}"
+        return f"{bounded} must be >= {err.validator_value:g}, got {_show(value)}{unit}"
     if kind == "maximum":
-        unit = _unit_hint(str(parts[-1])) if parts else ""
-        return f"{name} must be <= {err.validator_value:g}, got {_show(value)}{unit}"
+        return f"{bounded} must be <= {err.validator_value:g}, got {_show(value)}{unit}"
     if kind == "minLength":
         return f"{name} must not be empty, got {_show(value)}"
+    if kind == "maxLength":
+        return f"{name} must be at most {err.validator_value} characters, got {len(value)}"
     if kind == "const":
         return f"{name} must be {err.validator_value!r}, got {_show(value)}"
     return f"{name or 'scene document'}: {err.message}"
@@ -914,10 +1121,7 @@ def _check_document(doc: Any) -> None:
         raise SceneError("missing key 'schema' at top level")
     if doc["schema"] != SCHEMA:
         raise SceneError(f"schema must be {SCHEMA!r}, got {_show(doc['schema'])}")
-    hit = _non_finite(doc, [])
-    if hit:
-        parts, value = hit
-        raise SceneError(f"{_field_of(parts)} must be a finite number, got {_show(value)}")
+    _scan(doc)
     errors = list(_VALIDATOR.iter_errors(doc))
     if errors:
         errors.sort(key=lambda e: (len(e.absolute_path), _PRIORITY.get(str(e.validator), 9)))
@@ -952,43 +1156,147 @@ def scene_from_dict(doc: Mapping[str, Any]) -> Scene:
     )
 
 
+class _DuplicateKey(ValueError):
+    """Raised from inside the JSON parser for a key seen twice in one object."""
+
+
 def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in pairs:
         if k in out:
-            raise ValueError(f"duplicate key {k!r}")
+            raise _DuplicateKey(f"duplicate key {_show(k)}")
         out[k] = v
     return out
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene file.
+def _too_large(where: str, size: int) -> SceneError:
+    return SceneError(
+        f"{where} is too large: {size} bytes (limit {MAX_SCENE_BYTES} bytes; "
+        "a scene is a few kilobytes)"
+    )
+
+
+def _max_depth(data: bytes) -> int:
+    """Deepest nesting of ``[``/``{`` outside strings in JSON text; linear, no recursion.
+
+    A quote opens or closes a string unless an odd run of backslashes precedes it
+    (valid JSON has backslashes only inside strings; for invalid text the count may be
+    off, and then the parser refuses the text or its RecursionError is reported).
+    """
+    b = np.frombuffer(data, dtype=np.uint8)
+    if b.size == 0:
+        return 0
+    index = np.arange(b.size)
+    # For every position, the index of the last byte at or before it that is not "\".
+    last_plain = np.maximum.accumulate(np.where(b == 0x5C, -1, index))
+    quotes = np.flatnonzero(b == 0x22)
+    before = quotes - 1
+    run = np.where(before >= 0, before - last_plain[np.maximum(before, 0)], 0)
+    toggles = np.zeros(b.size, dtype=np.int8)
+    toggles[quotes[run % 2 == 0]] = 1
+    in_string = (np.cumsum(toggles, dtype=np.int64) & 1).astype(bool)
+    step = ((b == 0x5B) | (b == 0x7B)).astype(np.int64) - ((b == 0x5D) | (b == 0x7D))
+    step[in_string] = 0
+    return int(np.cumsum(step).max())
+
+
+def scene_from_json(text: str | bytes, source: str = "<upload>") -> Scene:
+    """Parse and validate a scene document given as JSON text or UTF-8 bytes.
+
+    What the command line (:func:`load_scene`) and the app's upload both use. Before
+    parsing: at most :data:`MAX_SCENE_BYTES` of UTF-8 (a leading byte-order mark is
+    allowed), nesting at most :data:`MAX_JSON_DEPTH` deep. While parsing: duplicate
+    keys, ``NaN``/``Infinity`` literals and numbers that overflow a float are refused.
+    Then :func:`scene_from_dict`.
+
+    Args:
+        text: the document.
+        source: how messages name it, e.g. ``scene file case.json`` or an upload's name.
 
     Raises:
-        SceneError: the file is missing, unreadable, not JSON, or an invalid scene.
+        SceneError: one line naming the source or the field.
     """
-    p = Path(path)
-    if not p.exists():
-        raise SceneError(f"scene file not found: {path}")
-    if p.is_dir():
-        raise SceneError(f"scene file {path} is a directory, not a file")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
+    where = _printable(str(source))
+    if isinstance(text, (bytes, bytearray, memoryview)):
+        data = bytes(text)
+        if len(data) > MAX_SCENE_BYTES:
+            raise _too_large(where, len(data))
+        try:
+            decoded = data.decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise SceneError(
+                f"{where} is not valid JSON: not UTF-8 text ({err.reason} at byte {err.start})"
+            ) from None
+    elif isinstance(text, str):
+        decoded = text
+        # One character is at least one byte: a long text is refused before encoding it.
+        if len(decoded) > MAX_SCENE_BYTES:
+            raise _too_large(where, len(decoded.encode("utf-8", "surrogatepass")))
+        data = decoded.encode("utf-8", "surrogatepass")
+        if len(data) > MAX_SCENE_BYTES:
+            raise _too_large(where, len(data))
+    else:
+        raise SceneError(f"{where}: a scene must be JSON text, got {type(text).__name__}")
+    decoded = decoded.removeprefix("\ufeff")
+    depth = _max_depth(data)
+    if depth > MAX_JSON_DEPTH:
         raise SceneError(
-            f"scene file {path} is not valid JSON: not UTF-8 text ({err.reason})"
-        ) from err
-    except OSError as err:
-        raise SceneError(f"cannot read scene file {path}: {err.strerror or err}") from err
+            f"{where} is nested too deeply: {depth} levels of lists/objects "
+            f"(limit {MAX_JSON_DEPTH}; a scene nests 4 deep)"
+        )
     try:
-        doc = json.loads(text, object_pairs_hook=_no_duplicate_keys)
+        doc = json.loads(
+            decoded,
+            object_pairs_hook=_no_duplicate_keys,
+            parse_constant=_parse_constant,
+            parse_float=_parse_float,
+            parse_int=_parse_int,
+        )
     except json.JSONDecodeError as err:
         raise SceneError(
-            f"scene file {path} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
-        ) from err
-    except ValueError as err:  # duplicate key
-        raise SceneError(f"scene file {path} is not valid JSON: {err}") from err
+            f"{where} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
+        ) from None
+    except _DuplicateKey as err:
+        raise SceneError(f"{where} is not valid JSON: {err}") from None
+    except RecursionError:
+        # The depth scan's guess was fooled by invalid text; the parser still stopped.
+        raise SceneError(
+            f"{where} is nested too deeply (limit {MAX_JSON_DEPTH} levels of lists/objects)"
+        ) from None
     return scene_from_dict(doc)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file (see :func:`scene_from_json` for the limits).
+
+    The size is checked with ``stat`` before reading, only regular files are read (not
+    a FIFO that would block, nor ``/dev/zero``), and at most ``MAX_SCENE_BYTES + 1``
+    bytes are ever read, in case the file grows meanwhile.
+
+    Raises:
+        SceneError: the file is missing, unreadable, too large, not JSON, or an
+            invalid scene.
+    """
+    shown = _printable(str(path))
+    where = f"scene file {shown}"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise SceneError(f"scene file not found: {shown}") from None
+    except (OSError, ValueError) as err:  # ValueError: a NUL in the path
+        raise SceneError(f"cannot read {where}: {getattr(err, 'strerror', None) or err}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise SceneError(f"{where} is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise SceneError(f"{where} is not a regular file")
+    if st.st_size > MAX_SCENE_BYTES:
+        raise _too_large(where, st.st_size)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_SCENE_BYTES + 1)
+    except OSError as err:
+        raise SceneError(f"cannot read {where}: {err.strerror or err}") from None
+    return scene_from_json(data, where)
 
 
 def default_scene_path() -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -15,7 +16,9 @@ import pytest
 
 from portopt_core.errors import SceneError
 from portopt_core.scene import (
+    MAX_JSON_DEPTH,
     MAX_PORTS,
+    MAX_SCENE_BYTES,
     SCHEMA,
     Organ,
     Region,
@@ -28,6 +31,7 @@ from portopt_core.scene import (
     default_scene_path,
     load_scene,
     scene_from_dict,
+    scene_from_json,
 )
 
 Doc = dict[str, Any]
@@ -260,6 +264,94 @@ BAD_INPUTS: list[tuple[str, Callable[[Doc], None], str]] = [
         "robot.base_rpy_deg must have 3 values, got 2",
     ),
     ("empty robot name", _set("robot.name", ""), "robot.name must not be empty"),
+    # ---- physical ranges: every number has a finite, sensible range
+    (
+        "torso centre in centimetres",
+        _set("torso.center_m", [55, 0, 10]),
+        "torso.center_m[0] must be <= 5, got 55 (units: metres)",
+    ),
+    (
+        "robot base far below",
+        _set("robot.base_xyz_m", [0, 0, -7]),
+        "robot.base_xyz_m[2] must be >= -5, got -7 (units: metres)",
+    ),
+    (
+        "robot yaw of two turns",
+        _set("robot.base_rpy_deg", [0, 0, 720]),
+        "robot.base_rpy_deg[2] must be <= 360, got 720 (units: degrees)",
+    ),
+    (
+        "alpha beyond a turn",
+        _set("region.alpha_min_deg", -400),
+        "region.alpha_min_deg must be >= -360, got -400 (units: degrees)",
+    ),
+    (
+        "region z in centimetres",
+        _set("region.z_max_m", 15),
+        "region.z_max_m must be <= 1.5, got 15 (units: metres)",
+    ),
+    (
+        "integer too large for a float",
+        _set("region.z_min_m", -(10**400)),
+        "region.z_min_m must be >= -1.5, got -<integer of about 401 digits>",
+    ),
+    (
+        "subnormal z step",
+        _set("region.z_step_m", 5e-324),
+        "region: inf ports is too many (limit 20000)",
+    ),
+    (
+        "subnormal control period",
+        _set("task.dt_s", 5e-324),
+        "task: insert_s / dt_s = inf steps is too many (limit 100000 per phase)",
+    ),
+    # ---- geometry sanity
+    (
+        "robot base inside the torso",
+        _set("robot.base_xyz_m", [0.55, 0.1, 0.1]),
+        "robot.base_xyz_m (0.55, 0.1, 0.1) must lie outside the torso cylinder",
+    ),
+    # ---- sizes and text
+    (
+        "too many organs",
+        _set(
+            "organs",
+            [{"name": f"o{i}", "center_m": [0.55, 0, 0.1], "radius_m": 0.01} for i in range(33)],
+        ),
+        "organs must hold at most 32 organs, got 33",
+    ),
+    (
+        "a huge list",
+        _set("torso.center_m", [0.0] * 100),
+        "torso.center_m must be a short list (at most 32 organs, 3 values per vector), got 100",
+    ),
+    ("name too long", _set("name", "x" * 201), "name must be at most 200 characters, got 201"),
+    (
+        "description too long",
+        _set("description", "x" * 10_001),
+        "description must be at most 10000 characters, got 10001",
+    ),
+    (
+        "line break in the name",
+        _set("name", "a\nb"),
+        "name must not contain control characters, got 'a\\nb' (character U+000A)",
+    ),
+    (
+        "NUL in an organ name",
+        _set("organs.0.name", "kid\x00ney"),
+        "organs[0].name must not contain control characters",
+    ),
+    ("NaN for a name", _set("name", float("nan")), "name must be a string, got NaN"),
+    (
+        "NaN under an unknown key is an unknown key",
+        _set("torso.colour", float("nan")),
+        "unknown key 'colour' in torso",
+    ),
+    (
+        "unknown key with a line break",
+        _set("torso.col\nour", 1),
+        "unknown key 'col\\nour' in torso",
+    ),
 ]
 
 
@@ -619,3 +711,197 @@ def test_saved_scene_loads_back(tmp_path: Path) -> None:
 def test_scene_pickles_for_worker_processes() -> None:
     s = default_scene()
     assert pickle.loads(pickle.dumps(s)) == s
+
+
+# ---- directions -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scale", [1e300, 1e-300, 5e-324, 3.0])
+def test_any_finite_non_zero_direction_is_normalised_exactly(
+    default_doc: Doc, scale: float
+) -> None:
+    doc = copy.deepcopy(default_doc)
+    doc["torso"]["axis"] = [0.0, scale, 0.0]
+    doc["tumor"]["plane_normal"] = [scale, scale, 0.0]
+    s = scene_from_dict(doc)
+    assert s.torso.axis.tolist() == [0.0, 1.0, 0.0]
+    assert np.linalg.norm(s.tumor.plane_normal) == pytest.approx(1.0, abs=1e-15)
+    assert s.tumor.plane_normal[0] == pytest.approx(math.sqrt(0.5), abs=1e-15)
+
+
+# ---- scene_from_json: the reader of files and uploads ---------------------------------
+
+
+def test_scene_from_json_reads_text_and_bytes_and_a_byte_order_mark() -> None:
+    s = default_scene()
+    text = s.to_json()
+    assert scene_from_json(text) == s
+    assert scene_from_json(text.encode("utf-8")) == s
+    assert scene_from_json(b"\xef\xbb\xbf" + text.encode("utf-8")) == s
+    assert scene_from_json("\ufeff" + text) == s
+
+
+def _padded(size: int, char: str = " ") -> str:
+    """The default scene's JSON padded with whitespace (or a long description) to size bytes."""
+    text = default_scene().to_json()
+    return text + char * (size - len(text.encode("utf-8")))
+
+
+def test_size_limit_is_inclusive_and_counts_utf8_bytes() -> None:
+    assert len(_padded(MAX_SCENE_BYTES).encode()) == MAX_SCENE_BYTES
+    assert scene_from_json(_padded(MAX_SCENE_BYTES)) == default_scene()
+    for payload in (_padded(MAX_SCENE_BYTES + 1), _padded(MAX_SCENE_BYTES + 1).encode()):
+        with pytest.raises(
+            SceneError, match=r"<upload> is too large: 1048577 bytes \(limit 1048576"
+        ):
+            scene_from_json(payload)
+    # 2-byte characters: fewer characters than the limit, more bytes.
+    doc = default_scene().to_dict()
+    doc["description"] = "é" * (MAX_SCENE_BYTES // 2)
+    text = json.dumps(doc, ensure_ascii=False)
+    assert len(text) < MAX_SCENE_BYTES < len(text.encode("utf-8"))
+    with pytest.raises(SceneError, match="is too large"):
+        scene_from_json(text)
+
+
+def _nested_description(depth: int) -> str:
+    """The default scene with its description replaced by lists nested ``depth`` deep."""
+    doc = default_scene().to_dict()
+    text = json.dumps(doc)
+    return text.replace(json.dumps(doc["description"]), "[" * depth + "]" * depth)
+
+
+def test_nesting_deeper_than_the_limit_is_refused_before_parsing() -> None:
+    # The whole document is one level; the description adds `depth` more.
+    ok = _nested_description(MAX_JSON_DEPTH - 1)
+    with pytest.raises(SceneError, match="description must be a string, got"):
+        scene_from_json(ok)
+    for depth in (MAX_JSON_DEPTH, 10_000, 400_000):
+        with pytest.raises(SceneError) as info:
+            scene_from_json(_nested_description(depth))
+        assert str(info.value) == (
+            f"<upload> is nested too deeply: {depth + 1} levels of lists/objects "
+            f"(limit {MAX_JSON_DEPTH}; a scene nests 4 deep)"
+        )
+    with pytest.raises(SceneError, match="nested too deeply: 500000 levels"):
+        scene_from_json("[" * 500_000)  # never closed
+
+
+@pytest.mark.parametrize(
+    "description",
+    [
+        "[" * 5000,
+        "{[" * 2000,
+        'say \\"[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\\" twice',
+        "ends with a backslash \\\\",
+    ],
+    ids=["brackets", "braces", "escaped quotes", "trailing backslash"],
+)
+def test_brackets_inside_strings_do_not_count_as_nesting(description: str) -> None:
+    doc = default_scene().to_dict()
+    doc["description"] = json.loads(f'"{description}"')
+    text = json.dumps(doc)
+    if "backslash" in description:
+        text = text.replace('"name"', '"[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[": 1, "name"')
+        with pytest.raises(SceneError, match="unknown key"):
+            scene_from_json(text)
+    else:
+        assert scene_from_json(text).description == doc["description"]
+
+
+def test_a_parser_recursion_error_is_reported_as_a_depth_error() -> None:
+    # Within the limit for the scan, but the interpreter's stack is nearly used up (as in
+    # a deep call chain of a host application): the parser stops, the message says why.
+    import inspect
+    import sys
+
+    text = _nested_description(MAX_JSON_DEPTH - 2)
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(len(inspect.stack(0)) + 20)
+    try:
+        with pytest.raises(SceneError) as info:
+            scene_from_json(text)
+    finally:
+        sys.setrecursionlimit(old)
+    assert str(info.value) == "<upload> is nested too deeply (limit 32 levels of lists/objects)"
+
+
+@pytest.mark.parametrize(
+    ("payload", "expected"),
+    [
+        (b"\xff{}", "<upload> is not valid JSON: not UTF-8 text (invalid start byte at byte 0)"),
+        (b"", "<upload> is not valid JSON: line 1 column 1: Expecting value"),
+        ('{"a": 1, "a": 2}', "<upload> is not valid JSON: duplicate key 'a'"),
+        ('{"schema": NaN}', "schema must be 'portopt.scene/1', got NaN"),
+        (42, "<upload>: a scene must be JSON text, got int"),
+    ],
+)
+def test_scene_from_json_refuses_bad_text_with_one_line(payload: Any, expected: str) -> None:
+    with pytest.raises(SceneError) as info:
+        scene_from_json(payload)
+    assert str(info.value) == expected
+
+
+@pytest.mark.parametrize(
+    ("literal", "expected"),
+    [
+        ("NaN", "torso.radius_m must be a finite number, got NaN"),
+        ("-Infinity", "torso.radius_m must be a finite number, got -Infinity"),
+        ("1e999", "torso.radius_m must be a finite number, got 1e999 (too large for a float)"),
+        ("9" * 5000, "torso.radius_m must be a finite number, got 9999999999"),
+    ],
+)
+def test_number_literals_no_float_holds_are_refused_naming_the_field(
+    literal: str, expected: str
+) -> None:
+    text = default_scene().to_json().replace('"radius_m": 0.11', f'"radius_m": {literal}')
+    with pytest.raises(SceneError) as info:
+        scene_from_json(text)
+    assert str(info.value).startswith(expected)
+
+
+def test_source_names_with_control_characters_stay_on_one_line() -> None:
+    with pytest.raises(SceneError) as info:
+        scene_from_json(b"{", source="evil\nname\x1b[31m.json")
+    message = str(info.value)
+    assert "\n" not in message and "\x1b" not in message
+    assert message.startswith("evil\\nname\\x1b[31m.json is not valid JSON")
+
+
+# ---- load_scene: files ------------------------------------------------------------------
+
+
+def test_oversized_file_is_refused_from_its_size_without_reading_it(tmp_path: Path) -> None:
+    path = tmp_path / "big.json"
+    with open(path, "wb") as f:
+        f.truncate(64 * MAX_SCENE_BYTES)  # sparse: 64 MiB that take no disk space
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    assert str(info.value) == (
+        f"scene file {path} is too large: {64 * MAX_SCENE_BYTES} bytes "
+        f"(limit {MAX_SCENE_BYTES} bytes; a scene is a few kilobytes)"
+    )
+
+
+def test_special_files_are_refused_without_blocking(tmp_path: Path) -> None:
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)  # opening it for reading would block until a writer comes
+    with pytest.raises(SceneError, match=f"scene file {fifo} is not a regular file"):
+        load_scene(fifo)
+    with pytest.raises(SceneError, match="scene file /dev/zero is not a regular file"):
+        load_scene("/dev/zero")  # endless: reading it whole would never end
+    with pytest.raises(SceneError, match=f"scene file {tmp_path} is a directory, not a file"):
+        load_scene(tmp_path)
+    with pytest.raises(SceneError, match="cannot read scene file a\\\\x00b.json"):
+        load_scene("a\x00b.json")
+
+
+def test_load_scene_and_scene_from_json_agree(tmp_path: Path) -> None:
+    path = tmp_path / "s.json"
+    text = default_scene().to_json().replace('"radius_m": 0.11', '"radius_m": -1')
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(SceneError) as from_file:
+        load_scene(path)
+    with pytest.raises(SceneError) as from_text:
+        scene_from_json(text, source=f"scene file {path}")
+    assert str(from_file.value) == str(from_text.value) == "torso.radius_m must be > 0, got -1"
