@@ -1,6 +1,9 @@
 """Case files in the page: load a scene JSON, edit the organs and the tumour, save it.
 
-Every edit builds a new scene document and passes it through the engine's own
+An uploaded file goes through the engine's own reader
+(:func:`portopt_core.scene.scene_from_json`: size and depth limits, strict JSON, then the
+scene's validation), exactly as ``portopt --scene FILE`` reads one. Every edit builds a
+new scene document and passes it through the engine's own
 validation (:func:`portopt_core.scene.scene_from_dict`); a refused edit shows the
 engine's one-line message in the page and leaves the case as it was. Organs and
 the tumour can also be dragged in 3D (transform handles); a drag is validated when
@@ -9,7 +12,7 @@ it ends and snaps back if refused.
 
 from __future__ import annotations
 
-import json
+import html
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -18,34 +21,19 @@ import numpy as np
 import viser
 
 from portopt_core.errors import SceneError
-from portopt_core.scene import Scene, scene_from_dict
+from portopt_core.files import safe_filename
+from portopt_core.scene import Scene, scene_from_dict, scene_from_json
 
 ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
 OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
 
 
 def parse_scene_upload(name: str, content: bytes) -> Scene:
-    """A scene from an uploaded file's bytes; SceneError with one clear line otherwise."""
-    try:
-        text = content.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise SceneError(f"{name} is not valid JSON: not UTF-8 text ({err.reason})") from err
+    """A scene from an uploaded file's bytes; SceneError with one clear line otherwise.
 
-    def no_dupes(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in pairs:
-            if k in out:
-                raise SceneError(f"{name} is not valid JSON: duplicate key {k!r}")
-            out[k] = v
-        return out
-
-    try:
-        doc = json.loads(text, object_pairs_hook=no_dupes)
-    except json.JSONDecodeError as err:
-        raise SceneError(
-            f"{name} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
-        ) from err
-    return scene_from_dict(doc)
+    The messages name the upload by its file name, as the command line names a file.
+    """
+    return scene_from_json(content, source=str(name))
 
 
 def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
@@ -122,7 +110,10 @@ class CaseEditor:
     def show_message(self, text: str, ok: bool) -> None:
         style = OK_STYLE if ok else ERROR_STYLE
         icon = "✓" if ok else "⚠"
-        self.message.content = f"<div style='{style}'>{icon} {text}</div>" if text else ""
+        # Messages quote the user's file names, keys and values: escape them, or an
+        # uploaded scene could inject markup into the page.
+        body = html.escape(text)
+        self.message.content = f"<div style='{style}'>{icon} {body}</div>" if text else ""
 
     def show_reach(self, html: str) -> None:
         self.reach.content = html
@@ -156,7 +147,8 @@ class CaseEditor:
         if client is None:
             return
         data = (self.scene.to_json() + "\n").encode("utf-8")
-        client.send_file_download(f"{self.scene.name}.scene.json", data, save_immediately=True)
+        name = safe_filename(f"{self.scene.name}.scene.json")
+        client.send_file_download(name, data, save_immediately=True)
 
     def _build_fields(self) -> None:
         for h in self.fields:
