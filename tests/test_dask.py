@@ -81,3 +81,30 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path: Path) -> None:
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: --dask"), r.stderr
+
+
+def test_a_port_that_raises_on_a_dask_worker_is_marked_and_the_rest_is_unaffected(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from portopt_core.scene import default_scene
+    from portopt_core.search import FAULT_ENV, run_search, simulate_many
+
+    scene = default_scene().with_region(
+        z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95, alpha_max_deg=100, alpha_step_deg=5
+    )
+    # Set before the cluster starts: its worker processes inherit the environment.
+    monkeypatch.setenv(FAULT_ENV, "raise@0.05,95")
+    cluster = distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+    )
+    try:
+        res = run_search(scene, resilience=False, dask_address=cluster.scheduler_address)
+    finally:
+        cluster.close()
+    bad, good = res.ports
+    assert bad["alpha_deg"] == 95.0 and not bad["feasible"] and bad["fault"] == "simulation_error"
+    assert bad["reason"].startswith("simulation error: RuntimeError: injected fault")
+    monkeypatch.delenv(FAULT_ENV)
+    (ref,) = simulate_many(scene, [(0.05, 100.0)])
+    assert {k: v for k, v in good.items() if k not in ("rank", "resilience")} == ref
+    assert res.stats["faults"] == 1 and res.stats["backend"] == "dask"
