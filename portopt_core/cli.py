@@ -35,8 +35,14 @@ class _Parser(argparse.ArgumentParser):
     """argparse with the contract's one-line errors (exit 2, no usage dump)."""
 
     def error(self, message: str) -> NoReturn:
-        sys.stderr.write(f"error: {message} (see: {self.prog} --help)\n")
+        sys.stderr.write(f"error: {_one_line(message)} (see: {self.prog} --help)\n")
         raise SystemExit(2)
+
+
+def _one_line(message: str) -> str:
+    """``message`` on one printable line: a file name or key taken from the user may hold a
+    newline or a terminal escape, and the contract is one ``error:`` line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in message)
 
 
 def _finite(text: str) -> float:
@@ -163,12 +169,25 @@ def _check_out(path: str, flag: str = "--out") -> Path:
 
 
 def _write_json(out: Path, doc: Any) -> None:
-    """Write atomically (temp file + rename) so a crash never leaves half a file."""
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent or ".")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, out)
+    """Write atomically (temp file + fsync + rename) so a crash never leaves half a file.
+
+    If ``out`` cannot be written after the work is done (disk full, directory removed
+    meanwhile), the result goes to the system's temp directory instead and the error
+    line says where: a finished search is never lost. ``out`` keeps its old content.
+    """
+    from .files import safe_filename, write_json_atomic
+
+    try:
+        write_json_atomic(out, doc)
+        return
+    except OSError as err:
+        reason = err.strerror or str(err)
+    rescue = Path(tempfile.gettempdir()) / safe_filename(f"portopt-{os.getpid()}-{out.name}")
+    try:
+        write_json_atomic(rescue, doc)
+    except OSError:
+        raise InputError(f"--out: cannot write {out}: {reason}") from None
+    raise InputError(f"--out: cannot write {out}: {reason}; the result was saved to {rescue}")
 
 
 def _read_json(path: str, flag: str) -> Any:
@@ -176,11 +195,21 @@ def _read_json(path: str, flag: str) -> Any:
     if not p.is_file():
         raise InputError(f"{flag}: file not found: {path}")
     try:
-        return json.loads(p.read_text())
+        return json.loads(p.read_bytes().decode("utf-8"))
     except json.JSONDecodeError as err:
         raise InputError(
             f"{flag}: {path} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
         ) from None
+    except UnicodeDecodeError as err:
+        raise InputError(
+            f"{flag}: {path} is not valid JSON: not UTF-8 text ({err.reason})"
+        ) from None
+    except RecursionError:
+        raise InputError(f"{flag}: {path} is nested too deeply to be a portopt document") from None
+    except ValueError as err:  # e.g. an integer of more than 4300 digits
+        raise InputError(f"{flag}: {path} is not valid JSON: {err}") from None
+    except OSError as err:
+        raise InputError(f"{flag}: cannot read {path}: {err.strerror or err}") from None
 
 
 def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
@@ -329,8 +358,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         scene = scene_from_dict(doc["scene"])
     except KeyError:
         raise InputError("--run: the search document has no 'scene'") from None
-    port, is_best = find_port(doc, args.z, args.alpha)
-    _write_json(out, port_document(port, scene, is_best))
+    try:
+        port, is_best = find_port(doc, args.z, args.alpha)
+        port_doc = port_document(port, scene, is_best)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise InputError(
+            f"--run: malformed search document ({type(err).__name__}: {err})"
+        ) from None
+    _write_json(out, port_doc)
     sys.stderr.write(f"wrote {out}\n")
     return 0
 
@@ -396,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except PortOptError as err:
-        sys.stderr.write(f"error: {err}\n")
+        sys.stderr.write(f"error: {_one_line(str(err))}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("error: interrupted\n")

@@ -237,3 +237,100 @@ def test_simulate_writes_the_trajectory_contract(tmp_path: Path) -> None:
         assert len(doc[k]) == n
     assert len(doc["q"][0]) == 12
     assert {"lower", "upper"} <= doc["joint_limits"].keys()
+
+
+# ---- hostile files and failed writes ---------------------------------------------------
+
+
+def _in_process(argv: list[str], capsys) -> tuple[int, str, str]:
+    from portopt_core.cli import main
+
+    capsys.readouterr()
+    try:
+        rc = main(argv)
+    except SystemExit as exc:
+        rc = exc.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_scene_check_refuses_hostile_files_with_one_error_line(tmp_path: Path, capsys) -> None:
+    bomb = tmp_path / "bomb.json"
+    bomb.write_text("[" * 200_000 + "]" * 200_000)
+    big = tmp_path / "big.json"
+    with open(big, "wb") as f:
+        f.truncate(2 * 1024 * 1024)
+    nul = tmp_path / "nan.json"
+    nul.write_text(default_scene().to_json().replace('"length_m": 0.5', '"length_m": NaN'))
+    cases = [
+        (bomb, "is nested too deeply: 200000 levels"),
+        (big, "is too large: 2097152 bytes (limit 1048576 bytes"),
+        (nul, "torso.length_m must be a finite number, got NaN"),
+        (tmp_path / "a\nb.json", "scene file not found: " + str(tmp_path) + "/a\\nb.json"),
+    ]
+    for path, expected in cases:
+        rc, out, err = _in_process(["scene", "--check", str(path)], capsys)
+        assert rc == 2 and out == "", (path, err)
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+        assert expected in err
+
+
+def test_a_failed_write_keeps_the_old_output_file(tmp_path: Path) -> None:
+    # A real failure part-way through the write: files may grow to 512 bytes only
+    # (RLIMIT_FSIZE; SIGXFSZ ignored so the write returns EFBIG instead of killing us).
+    import resource
+    import signal
+
+    out = tmp_path / "scene_out.json"
+    out.write_text('{"old": true}\n')
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (512, 512))
+
+    r = subprocess.run(
+        [*PORTOPT, "scene", "--default", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=limit,
+    )
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith(f"error: --out: cannot write {out}: File too large"), r.stderr
+    assert r.stderr.count("\n") == 1
+    assert out.read_text() == '{"old": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene_out.json"]
+
+
+def test_a_result_that_cannot_be_written_is_saved_elsewhere(tmp_path: Path, monkeypatch) -> None:
+    import tempfile
+
+    from portopt_core.cli import _write_json
+    from portopt_core.errors import InputError
+
+    rescue_dir = tmp_path / "tmp"
+    rescue_dir.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(rescue_dir))
+    gone = tmp_path / "removed_meanwhile" / "result.json"  # checked at start, gone at the end
+    doc = {"schema": "portopt.search/1", "ports": [1, 2, 3]}
+    with pytest.raises(InputError) as info:
+        _write_json(gone, doc)
+    (saved,) = rescue_dir.iterdir()
+    assert str(info.value) == (
+        f"--out: cannot write {gone}: No such file or directory; the result was saved to {saved}"
+    )
+    assert json.loads(saved.read_text()) == doc
+    assert saved.name.endswith("-result.json")
+
+
+def test_export_refuses_a_malformed_search_document(tmp_path: Path, capsys) -> None:
+    run_file = tmp_path / "run.json"
+    doc = {"schema": "portopt.search/1", "scene": default_scene().to_dict(), "ports": [1, 2]}
+    run_file.write_text(json.dumps(doc))
+    argv = ["export", "--run", str(run_file), "--z", "0", "--alpha", "90"]
+    rc, out, err = _in_process([*argv, "--out", str(tmp_path / "p.json")], capsys)
+    assert rc == 2 and err.startswith("error: --run: malformed search document"), err
+    run_file.write_text("[" * 100_000)
+    rc, out, err = _in_process([*argv, "--out", str(tmp_path / "p.json")], capsys)
+    assert rc == 2 and "nested too deeply" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "p.json").exists()
