@@ -35,6 +35,10 @@ import qpsolvers
 from .errors import SolverError
 
 _RANK_TOL = 1e-10
+#: "daqp" and "qpsolvers-proxqp" go through qpsolvers' generic solve_qp (a fresh problem
+#: every call; the latter is the naive baseline the benchmarks compare with); "proxsuite"
+#: keeps one warm-started dense QP per level and size.
+BACKENDS = ("daqp", "proxsuite", "qpsolvers-proxqp")
 _BOX_TOL = 1e-7
 
 
@@ -104,8 +108,8 @@ class HQPSolver:
     """
 
     def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9, backend: str = "daqp") -> None:
-        if backend not in ("proxsuite", "daqp"):
-            raise ValueError(f"backend must be 'proxsuite' or 'daqp', got {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.backend = backend
         self.damping = np.asarray(damping, dtype=float)
         self.n = self.damping.size
@@ -138,6 +142,11 @@ class HQPSolver:
         """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u. Returns (w or None, used_fallback)."""
         m = H.shape[0]
         identity = m == self.n and np.array_equal(Z, np.eye(self.n))
+        if self.backend == "qpsolvers-proxqp":
+            w = self._qpsolvers(H, g, Z, l, u, "proxqp")
+            if w is not None:
+                return w, False
+            return self._daqp(H, g, Z, l, u), True
         if self.backend == "daqp":
             w = self._daqp(H, g, Z, l, u)
             if w is not None:
@@ -173,14 +182,20 @@ class HQPSolver:
         # Fallback: daqp (dual active set), which handles many active bounds well.
         return self._daqp(H, g, Z, l, u), True
 
-    @staticmethod
+    @classmethod
     def _daqp(
-        H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+        cls, H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> np.ndarray | None:
+        return cls._qpsolvers(H, g, Z, l, u, "daqp")
+
+    @staticmethod
+    def _qpsolvers(
+        H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray, solver: str
     ) -> np.ndarray | None:
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])
-            w = qpsolvers.solve_qp(H, g, G, h, solver="daqp")
+            w = qpsolvers.solve_qp(H, g, G, h, solver=solver)
         except Exception:
             return None
         if w is None or not np.all(np.isfinite(w)):

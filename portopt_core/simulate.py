@@ -16,16 +16,21 @@ Levels (highest first), solved every control step by :class:`~portopt_core.hqp.H
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
+import daqp
 import numpy as np
 import pinocchio as pin
 
+from . import step_kernel as sk
+from .errors import SolverError
 from .hqp import HQPSolver, Level
 from .metrics import Aggregates, aggregate, multitask_dexterity, repulsive_velocity, step_cost
+from .motor_map import TendonCouplingMap
 from .reach import ReachResult, _perp_basis, solve_reach
-from .robot import N_ARM, N_DOF, Robot
+from .robot import LIMIT_MARGIN_RAD, N_ARM, N_DOF, Robot
 from .task_plan import PortGeometry, TaskPlan, build_plan, min_jerk, port_geometry
 
 if TYPE_CHECKING:
@@ -47,6 +52,12 @@ class ControllerConfig:
         rcm_tol_m: RCM error beyond which the port is infeasible [m].
         reach_tol_m, reach_axis_tol_deg: reach accuracy required [m], [deg].
         home_s, ready_s: durations of the replayed home → ready → port motion [s] (not scored).
+        qp_backend: QP solver of the reference path: "daqp" or "proxsuite" (persistent,
+            warm-started) through :mod:`.hqp`, or "qpsolvers-proxqp" (every level through
+            ``qpsolvers.solve_qp(..., solver="proxqp")``: the naive baseline of the benchmarks).
+        implementation: "fast" (compiled step arithmetic in :mod:`.step_kernel`, daqp called
+            directly) or "reference" (readable numpy, solver chosen by ``qp_backend``).
+            Both compute the same controller; tests compare them.
     """
 
     damping_arm: float = 0.02
@@ -64,6 +75,7 @@ class ControllerConfig:
     home_s: float = 1.0
     ready_s: float = 1.5
     qp_backend: str = "daqp"
+    implementation: str = "fast"
 
     def damping(self) -> np.ndarray:
         return np.concatenate(
@@ -125,6 +137,51 @@ class PortRun:
     trajectory: Trajectory | None = field(default=None, repr=False)
 
 
+@dataclass
+class _Series:
+    """Per-step arrays of one tracked run (N steps; the state arrays have N + 1 rows)."""
+
+    c: np.ndarray
+    dex: np.ndarray
+    s: np.ndarray
+    rcm_err: np.ndarray
+    on_shaft: np.ndarray
+    tip_err: np.ndarray
+    xs: np.ndarray
+    tips: np.ndarray
+    rcm_pts: np.ndarray
+    nearest: np.ndarray
+    vreps: np.ndarray
+    fallbacks: int
+    failures: int
+    first_fail: str
+
+
+def obstacle_level(
+    J_obs: np.ndarray, v_full: np.ndarray, extra: tuple | None
+) -> Callable[[np.ndarray], Level]:
+    """The obstacle level as a function of the level-2 solution q̇₂.
+
+    Each organ's v_rep (rows of v_full [m/s]) keeps only its part perpendicular to its
+    nearest point's motion J_obs q̇₂ (when that point moves faster than 1e-9 m/s).
+    """
+    n_org = len(v_full)
+
+    def build(qdot2: np.ndarray) -> Level:
+        v3 = np.empty(3 * n_org)
+        for k in range(n_org):
+            vel = J_obs[3 * k : 3 * k + 3] @ qdot2
+            nv = np.linalg.norm(vel)
+            vk = v_full[k]
+            if nv > 1e-9:  # keep only the part perpendicular to the motion
+                d = vel / nv
+                vk = vk - (vk @ d) * d
+            v3[3 * k : 3 * k + 3] = vk
+        return Level(J_obs, v3, extra)
+
+    return build
+
+
 def closest_on_polyline(verts: np.ndarray, p: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     """(segment index, closest point, segment unit direction) of polyline verts to point p."""
     a = verts[:-1]
@@ -150,6 +207,11 @@ class Simulator:
         self.solver = HQPSolver(self.config.damping(), backend=self.config.qp_backend)
         self._organ_c = np.array([o.center_m for o in scene.organs])
         self._organ_r = np.array([o.radius_m for o in scene.organs])
+        self._kconst: dict[str, np.ndarray] | None = None
+        if self.config.implementation not in ("fast", "reference"):
+            raise ValueError(
+                f"implementation must be 'fast' or 'reference', got {self.config.implementation!r}"
+            )
 
     # ------------------------------------------------------------------ run
     def run(self, z_m: float, alpha_deg: float, record: bool = False) -> PortRun:
@@ -233,9 +295,8 @@ class Simulator:
             np.full((n, n_org, 3), np.nan),
         )
 
-    def _track(
-        self, geom: PortGeometry, plan: TaskPlan, reach: ReachResult, record: bool
-    ) -> PortRun:
+    def _track_reference(self, plan: TaskPlan, reach: ReachResult) -> _Series:
+        """The readable numpy/hqp.py path (solver from ``qp_backend``)."""
         cfg = self.config
         robot = self.robot
         solver = self.solver
@@ -294,20 +355,12 @@ class Simulator:
             if plan.phase[t] == 1:
                 extra = (J_post, -cfg.k_posture * x[POSTURE_INDICES], cfg.w_posture)
 
-            def obstacle_level(qdot2: np.ndarray, J_obs=J_obs, v_full=v_full, extra=extra) -> Level:
-                v3 = np.empty(3 * n_org)
-                for k in range(n_org):
-                    vel = J_obs[3 * k : 3 * k + 3] @ qdot2
-                    nv = np.linalg.norm(vel)
-                    vk = v_full[k]
-                    if nv > 1e-9:  # keep only the part perpendicular to the motion
-                        d = vel / nv
-                        vk = vk - (vk @ d) * d
-                    v3[3 * k : 3 * k + 3] = vk
-                return Level(J_obs, v3, extra)
-
             lb, ub = robot.qp_box(dt)
-            res = solver.solve([Level(J_rcm, v_rcm), Level(J_tip, v_p), obstacle_level], lb, ub)
+            res = solver.solve(
+                [Level(J_rcm, v_rcm), Level(J_tip, v_p), obstacle_level(J_obs, v_full, extra)],
+                lb,
+                ub,
+            )
             if res.fallbacks:
                 fallbacks += len(res.fallbacks)
             if res.failed:
@@ -330,6 +383,183 @@ class Simulator:
 
         robot.update(x)
         xs[N] = x
+        return _Series(
+            c, dex, s, rcm_err, on_shaft, tip_err, xs, tips, rcm_pts, nearest, vreps,
+            fallbacks, failures, first_fail,
+        )  # fmt: skip
+
+    def _track_fast(self, plan: TaskPlan, reach: ReachResult) -> _Series:
+        """The compiled path: pinocchio kinematics, :mod:`.step_kernel` arithmetic, daqp."""
+        k = self._kernel_constants()
+        robot = self.robot
+        model, data = robot.model, robot.data
+        oMi = data.oMi
+        mm = robot.motor_map
+        dt = plan.dt_s
+        N = plan.n_steps
+        n_org = len(self._organ_c)
+        lay = sk.record_layout(n_org)
+        rec = np.zeros((N, int(lay["width"])))
+        xs = np.empty((N + 1, N_DOF))
+        gains = k["gains"].copy()
+        gains[7] = dt
+        lim, damp2 = k["lim"], k["damp2"]
+        shaft_off, tip_off, tip_rot = k["shaft_off"], k["tip_off"], k["tip_rot"]
+        organ_c, organ_r = self._organ_c, self._organ_r
+        p_ref, R_ref, v_ref, w_ref = plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref
+        rcm_vel, port = plan.rcm_velocity, np.ascontiguousarray(plan.rcm_m, dtype=float)
+        posture = (plan.phase == 1).tolist()
+        no_rows = np.zeros((0, N_DOF))
+        sense = np.zeros(N_DOF, dtype=np.int32)
+        solve = daqp.solve
+        fallbacks = failures = 0
+        first_fail = ""
+        F, v = sk.workspace()
+        H1, g1, l1, u1 = v["H1"], v["g1"], v["l1"], v["u1"]
+        cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+        def reduced(level: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """Contiguous (Z 12×m, Hr m×m, gr m) views of level 2's or 3's regions."""
+            got = cache.get((level, m))
+            if got is None:
+                Zr, Hrr, grr = (v["Z1"], v["Hr2"], v["gr2"]) if level == 1 else (
+                    v["Z2"], v["Hr3"], v["gr3"]
+                )  # fmt: skip
+                got = cache[(level, m)] = (
+                    Zr[: N_DOF * m].reshape(N_DOF, m),
+                    Hrr[: m * m].reshape(m, m),
+                    grr[:m],
+                )
+            return got
+
+        lo, hi, x, q, Lu, origins = v["lo"], v["hi"], v["x"], v["q"], v["Lu"], v["origins"]
+        J_obs = np.zeros((3 * n_org, N_DOF))
+        v_full = np.zeros((n_org, 3))
+        x[:] = reach.x
+        map_params = np.array(
+            [mm.epsilon, mm.kappa] if type(mm) is TendonCouplingMap else [], dtype=float
+        )
+        if map_params.size:
+            sk.tendon_map(x, map_params[0], map_params[1], q, Lu)
+        for t in range(N):
+            if not map_params.size:
+                q[:] = robot.joint_config(x)
+                Lu[:] = mm.jacobian(x[N_ARM:])
+            pin.computeJointJacobians(model, data, q)
+            origins[0] = oMi[8].translation
+            origins[1] = oMi[9].translation
+            origins[2] = oMi[10].translation
+            origins[3] = oMi[12].translation
+            m1, m2 = sk.stage_tasks(
+                F, J_obs, v_full, data.J, oMi[7].homogeneous, oMi[11].homogeneous, t,
+                p_ref, R_ref, v_ref, w_ref, rcm_vel, port, organ_c, organ_r,
+                shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture[t],
+            )  # fmt: skip
+            # Level 1 (RCM): box bounds only.
+            w, _, flag, _ = solve(H1, g1, no_rows, u1, l1, sense)
+            ok = flag > 0
+            if not ok:
+                fallbacks += 1
+                failures += 1
+                first_fail = first_fail or f"QP level 1 failed at step {t}"
+            # Level 2 (tip), in the null space of level 1.
+            sk.stage_level2(F, w, ok, m1)
+            ok = m1 > 0
+            if ok:
+                Z, Hr, gr = reduced(1, m1)
+                w, _, flag, _ = solve(Hr, gr, Z, hi, lo, sense)
+                ok = flag > 0
+                if not ok:
+                    fallbacks += 1
+                    failures += 1
+                    first_fail = first_fail or f"QP level 2 failed at step {t}"
+            # Level 3 (obstacles, posture during insertion), in the null space of 1–2.
+            sk.stage_level3(F, J_obs, v_full, w, ok, posture[t], gains, m1, m2)
+            ok = m2 > 0
+            if ok:
+                Z, Hr, gr = reduced(2, m2)
+                w, _, flag, _ = solve(Hr, gr, Z, hi, lo, sense)
+                ok = flag > 0
+                if not ok:
+                    fallbacks += 1
+                    failures += 1
+            finite = sk.stage_finish(F, w, ok, dt, t, rec, map_params, m2)
+            if not finite:
+                raise SolverError("HQP produced a non-finite velocity")
+        xs[:N] = rec[:, lay["x"]]
+        xs[N] = x
+        return _Series(
+            rec[:, lay["c"]].copy(),
+            rec[:, lay["dex"]].copy(),
+            rec[:, lay["s"]].copy(),
+            rec[:, lay["rcm_error"]].copy(),
+            rec[:, lay["on_shaft"]] > 0.5,
+            rec[:, lay["tip_error"]].copy(),
+            xs,
+            np.vstack([rec[:, lay["tip"]], np.zeros((1, 3))]),
+            np.vstack([rec[:, lay["rcm_point"]], np.zeros((1, 3))]),
+            np.concatenate([rec[:, lay["nearest"]].reshape(N, n_org, 3), np.zeros((1, n_org, 3))]),
+            np.concatenate([rec[:, lay["v_rep"]].reshape(N, n_org, 3), np.zeros((1, n_org, 3))]),
+            fallbacks,
+            failures,
+            first_fail,
+        )
+
+    def _kernel_constants(self) -> dict[str, np.ndarray]:
+        """Arrays the compiled stages need, fixed for this Simulator (cached)."""
+        if self._kconst is None:
+            cfg, robot = self.config, self.robot
+            tip_frame = robot.model.frames[robot.tip_frame]
+            if tip_frame.parentJoint != 11 or any(
+                tp.joint_id != j for tp, j in zip(robot.points, sk.POINT_JOINT, strict=True)
+            ):
+                raise RuntimeError("robot layout differs from the one step_kernel assumes")
+            self._kconst = {
+                "shaft_off": np.array([tp.offset for tp in robot.points[: sk.N_SHAFT]]),
+                "tip_off": robot.points[-1].offset.copy(),
+                "tip_rot": tip_frame.placement.rotation.copy(),
+                "lim": np.vstack(
+                    [
+                        robot.lower + LIMIT_MARGIN_RAD,
+                        robot.upper - LIMIT_MARGIN_RAD,
+                        robot.velocity_limit,
+                        robot.lower,
+                        robot.upper,
+                    ]
+                ),
+                "gains": np.array(
+                    [cfg.k_rcm, cfg.k_pos, cfg.k_ori, cfg.k_posture, cfg.w_posture,
+                     cfg.k1, cfg.k2, 0.0]
+                ),  # fmt: skip
+                "damp2": cfg.damping() ** 2,
+            }
+        return self._kconst
+
+    def _track(
+        self, geom: PortGeometry, plan: TaskPlan, reach: ReachResult, record: bool
+    ) -> PortRun:
+        if self.config.implementation == "fast":
+            ser = self._track_fast(plan, reach)
+        else:
+            ser = self._track_reference(plan, reach)
+        return self._score(geom, plan, reach, ser, record)
+
+    def _score(
+        self, geom: PortGeometry, plan: TaskPlan, reach: ReachResult, ser: _Series, record: bool
+    ) -> PortRun:
+        """Aggregates, feasibility and (optionally) the recorded trajectory of a tracked run."""
+        cfg = self.config
+        robot = self.robot
+        dt = plan.dt_s
+        N = plan.n_steps
+        n_org = len(self._organ_c)
+        port = plan.rcm_m
+        c, dex, s, rcm_err, on_shaft, tip_err = (
+            ser.c, ser.dex, ser.s, ser.rcm_err, ser.on_shaft, ser.tip_err,
+        )  # fmt: skip
+        xs, tips, rcm_pts, nearest, vreps = ser.xs, ser.tips, ser.rcm_pts, ser.nearest, ser.vreps
+        fallbacks, failures, first_fail = ser.fallbacks, ser.failures, ser.first_fail
+        robot.update(xs[N])
         tips[N] = robot.tip_pose().translation
         verts, _ = robot.tool_polyline()
         _, rcm_pts[N], _ = closest_on_polyline(verts, port)

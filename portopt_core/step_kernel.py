@@ -1,0 +1,621 @@
+"""Compiled (numba) arithmetic of one control step: the fast path of :mod:`.simulate`.
+
+Same mathematics as the readable reference path (``Simulator(...,
+ControllerConfig(implementation="reference"))``), which tests compare it with. Pinocchio
+still evaluates the kinematics each step (joint placements and the WORLD-frame joint
+Jacobian ``data.J``); daqp solves the three QPs. What is compiled here is everything
+in between, which in plain numpy cost ~600 small-array calls per step:
+
+* :func:`stage_tasks` — tool points, tip pose error, RCM rows, the nearest tool
+  point to each organ and its repulsive velocity, the QP box, the scores δ and s,
+  and the level-1 QP;
+* :func:`stage_reduce` — add a level's QP solution, take the null space of the
+  levels so far, and build the next level's reduced QP;
+* :func:`stage_obstacle` — the obstacle level's targets (perpendicular to the
+  motion under the level-2 solution) and its objective, posture term included;
+* :func:`stage_finish` — the last level's solution, the step cost c, and the
+  next state.
+
+Units as in the reference: m, rad, s; Jacobians with respect to the state
+x = [q_arm, θ_motors].
+
+Pinocchio joint ids used below (serial chain, id j drives velocity column j − 1):
+7 = iiwa_joint_7 (the shaft rides on it), 8 roll, 9 elbow 1, 10 elbow 2, 11 wrist
+(the tip frame's parent), 12 jaws.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Null-space rank tolerance on singular values (as in :mod:`.hqp`).
+RANK_TOL = 1e-10
+#: Singular values at or below this make δ zero (as in :mod:`.metrics`).
+SINGULAR_TOL = 1e-9
+
+N = 12
+N_ARM = 7
+N_SHAFT = 28
+POSTURE = (8, 9, 10)
+#: Joint owning each of the 34 tool points (28 shaft points, roll … jaws, tip).
+POINT_JOINT = np.array([7] * N_SHAFT + [8, 9, 10, 11, 12, 11], dtype=np.int64)
+#: Joint owning each of the 5 segments of the tool's centre line.
+SEGMENT_JOINT = np.array([7, 8, 9, 10, 11], dtype=np.int64)
+
+
+@njit(cache=True)
+def _cross(a, b, out):
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+@njit(cache=True)
+def log3(R):
+    """Rotation vector (3,) [rad] of rotation matrix R (the inverse of Rodrigues' formula).
+
+    Same result as ``pinocchio.log3`` (tested), including near 0 and near π.
+    """
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    c = min(1.0, max(-1.0, 0.5 * (tr - 1.0)))
+    th = np.arccos(c)
+    w = np.empty(3)
+    w[0] = 0.5 * (R[2, 1] - R[1, 2])
+    w[1] = 0.5 * (R[0, 2] - R[2, 0])
+    w[2] = 0.5 * (R[1, 0] - R[0, 1])
+    if th < 1e-4:
+        # θ/sin θ = 1 + θ²/6 + O(θ⁴)
+        return w * (1.0 + th * th / 6.0)
+    if th < np.pi - 1e-3:
+        return w * (th / np.sin(th))
+    # Near π, sin θ → 0: take the axis from the symmetric part, its sign from w.
+    a = np.empty(3)
+    for i in range(3):
+        a[i] = np.sqrt(max(0.0, (R[i, i] - c) / (1.0 - c)))
+    k = 0
+    for i in range(1, 3):
+        if a[i] > a[k]:
+            k = i
+    # Off-diagonal sums fix the relative signs: R_ij + R_ji = 2(1 − c) a_i a_j.
+    for i in range(3):
+        if i != k:
+            a[i] = (R[i, k] + R[k, i]) / (2.0 * (1.0 - c) * a[k])
+    if a[0] * w[0] + a[1] * w[1] + a[2] * w[2] < 0.0:
+        a = -a
+    return th * a / np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
+
+
+@njit(cache=True)
+def _perp_basis(u):
+    """3×2 orthonormal basis perpendicular to unit u (the same choice as reach._perp_basis)."""
+    a = np.zeros(3)
+    if abs(u[0]) < 0.9:
+        a[0] = 1.0
+    else:
+        a[1] = 1.0
+    e1 = np.empty(3)
+    _cross(u, a, e1)
+    e1 /= np.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    e2 = np.empty(3)
+    _cross(u, e1, e2)
+    Nb = np.empty((3, 2))
+    Nb[:, 0] = e1
+    Nb[:, 1] = e2
+    return Nb
+
+
+@njit(cache=True)
+def _point_jacobian(J, Lu, joint, p):
+    """3×12 Jacobian (w.r.t. the state) of world point p [m] rigidly attached to ``joint``.
+
+    J is pinocchio's WORLD-frame joint Jacobian: column c holds (v_O, ω) of joint c + 1,
+    v_O the velocity of the point at the world origin, so a point moves with v_O + ω × p.
+    Joints after ``joint`` do not move it; the motor columns are then mixed by L.
+    """
+    Jq = np.zeros((3, N))
+    for c in range(joint):
+        wx, wy, wz = J[3, c], J[4, c], J[5, c]
+        Jq[0, c] = J[0, c] + wy * p[2] - wz * p[1]
+        Jq[1, c] = J[1, c] + wz * p[0] - wx * p[2]
+        Jq[2, c] = J[2, c] + wx * p[1] - wy * p[0]
+    if joint > N_ARM:
+        _mix_motor_columns(Jq, Lu)
+    return Jq
+
+
+@njit(cache=True)
+def _mix_motor_columns(Jr, Lu):
+    """In place: the motor columns of rows Jr become J_q[:, 7:] · L (chain rule to θ_u)."""
+    tmp = np.empty(N - N_ARM)
+    for i in range(Jr.shape[0]):
+        for a in range(N - N_ARM):
+            acc = 0.0
+            for b in range(N - N_ARM):
+                acc += Jr[i, N_ARM + b] * Lu[b, a]
+            tmp[a] = acc
+        Jr[i, N_ARM:] = tmp
+
+
+@njit(cache=True)
+def _point_joint(i):
+    """POINT_JOINT[i] without a global array (numba re-reads those on every call)."""
+    if i < N_SHAFT:
+        return 7
+    if i < N_SHAFT + 5:
+        return 8 + i - N_SHAFT
+    return 11
+
+
+@njit(cache=True)
+def _null_space_svd(A):
+    """Orthonormal basis (12×m) of the null space of A, rank from singular values > RANK_TOL."""
+    _, s, Vt = np.linalg.svd(A)
+    rank = 0
+    for v in s:
+        if v > RANK_TOL:
+            rank += 1
+    return np.ascontiguousarray(Vt[rank:].T)
+
+
+@njit(cache=True)
+def _qrcp(W):
+    """Householder QR of W (n×m, m ≤ n) with column pivoting, in place.
+
+    Returns (V, beta, r): Q = H₁…H_m with H_k = I − beta_k v_k v_kᵀ (v_k = row k of V,
+    zero before entry k) and r = |diag(R)|, non-increasing. Pivoting (the remaining
+    column of largest norm first) makes the QR rank revealing: a rank-k W gives
+    round-off-sized r after entry k. Written out because on these tiny matrices
+    LAPACK's fixed cost dominates (an SVD of 8×12 from numba: ~12 µs; this: ~1 µs).
+    """
+    n, m = W.shape
+    V = np.zeros((m, n))
+    beta = np.zeros(m)
+    r = np.zeros(m)
+    for k in range(m):
+        best, jb = -1.0, k
+        for j in range(k, m):
+            nj = 0.0
+            for i in range(k, n):
+                nj += W[i, j] * W[i, j]
+            if nj > best:
+                best, jb = nj, j
+        if jb != k:
+            for i in range(n):
+                tmp = W[i, k]
+                W[i, k] = W[i, jb]
+                W[i, jb] = tmp
+        normx = np.sqrt(best)
+        r[k] = normx
+        if normx == 0.0:
+            continue
+        alpha = -normx if W[k, k] >= 0.0 else normx
+        for i in range(k, n):
+            V[k, i] = W[i, k]
+        V[k, k] -= alpha
+        vv = 0.0
+        for i in range(k, n):
+            vv += V[k, i] * V[k, i]
+        beta[k] = 2.0 / vv
+        for j in range(k + 1, m):
+            sj = 0.0
+            for i in range(k, n):
+                sj += V[k, i] * W[i, j]
+            sj *= beta[k]
+            for i in range(k, n):
+                W[i, j] -= sj * V[k, i]
+    return V, beta, r
+
+
+@njit(cache=True)
+def _q_columns(V, beta, first, count):
+    """Columns first … first+count−1 of Q = H₁…H_m (see :func:`_qrcp`), as n×count."""
+    m, n = V.shape
+    Q = np.zeros((n, count))
+    for c in range(count):
+        Q[first + c, c] = 1.0
+    for k in range(m - 1, -1, -1):
+        if beta[k] == 0.0:
+            continue
+        for c in range(count):
+            s = 0.0
+            for i in range(k, n):
+                s += V[k, i] * Q[i, c]
+            s *= beta[k]
+            for i in range(k, n):
+                Q[i, c] -= s * V[k, i]
+    return Q
+
+
+@njit(cache=True)
+def _null_space(A):
+    """Orthonormal basis (n×(n−rank)) of the null space of A (m×n, m ≤ n).
+
+    Q's last columns from the pivoted QR of Aᵀ. The rank counts pivots > RANK_TOL,
+    the reference's rule for singular values; pivots and singular values are not the
+    same numbers, so a pivot anywhere in [1e-12, 1e-6] (where the two rules could
+    disagree) hands the decision to the SVD. Regular and exactly singular tasks never
+    come near that band.
+    """
+    m, n = A.shape
+    V, beta, r = _qrcp(np.ascontiguousarray(A.T).copy())
+    rank = 0
+    for k in range(m):
+        if 1e-12 <= r[k] <= 1e-6:
+            return _null_space_svd(A)
+        if r[k] > RANK_TOL:
+            rank += 1
+    return _q_columns(V, beta, rank, n - rank)
+
+
+@njit(cache=True)
+def _dexterity(J1, J2, pen):
+    """δ_t = (det(J1 J1ᵀ)·det(J2 P1 J2ᵀ))^(1/12), columns scaled by the penalty (see metrics).
+
+    Both determinants are squared products of the R diagonal of a pivoted QR: of J1ᵀ,
+    then of (J2 P1)ᵀ with J2 P1 = J2 − (J2 V)Vᵀ, V = Q's first columns (an orthonormal
+    basis of J1's rows). Gram matrices would be cheaper still but cannot resolve a
+    singular value below ~1e-8 (eigenvalue errors ~eps·‖J‖²), and the 1/12 root turns
+    that into δ ≈ 0.002 where it is 0. δ is 0 when a pivot is ≤ SINGULAR_TOL (the
+    reference: a singular value ≤ SINGULAR_TOL).
+    """
+    n = J1.shape[1]
+    J1s = J1 * pen
+    J2s = J2 * pen
+    m1 = J1s.shape[0]
+    V, beta, r1 = _qrcp(np.ascontiguousarray(J1s.T).copy())
+    log_det = 0.0
+    for v in r1:
+        if v <= SINGULAR_TOL:
+            return 0.0
+        log_det += 2.0 * np.log(v)
+    Q1 = _q_columns(V, beta, 0, m1)
+    J2P1 = J2s - (J2s @ Q1) @ Q1.T
+    _, _, r2 = _qrcp(np.ascontiguousarray(J2P1.T).copy())
+    for v in r2:
+        if v <= SINGULAR_TOL:
+            return 0.0
+        log_det += 2.0 * np.log(v)
+    return np.exp(log_det / n)
+
+
+#: The step's workspace: one flat float64 buffer, cut into these (name, offset, shape)
+#: views both here (:func:`_views`, compiled) and by the caller (:func:`workspace`), so
+#: the stages pass one array instead of returning ~20 (each returned array costs numba
+#: ~0.35 µs to box). Z1, Hr2, gr2 (level 2) and Z2, Hr3, gr3 (level 3) are regions of
+#: the largest size; a null space of dimension m uses their first 12·m, m·m and m
+#: entries as contiguous (12×m), (m×m), (m,) arrays (m varies: while the port lies on
+#: the tip's own link, J_RCM's rows are combinations of J_tip's and [J_RCM; J_tip]
+#: has rank 6, not 8).
+WS_LAYOUT = (
+    ("H1", 0, (12, 12)),
+    ("g1", 144, (12,)),
+    ("l1", 156, (12,)),
+    ("u1", 168, (12,)),
+    ("qdot", 180, (12,)),
+    ("H2", 192, (12, 12)),
+    ("g2", 336, (12,)),
+    ("H3", 348, (12, 12)),
+    ("Z1", 492, (144,)),
+    ("Hr2", 636, (144,)),
+    ("gr2", 780, (12,)),
+    ("lo", 792, (12,)),
+    ("hi", 804, (12,)),
+    ("Z2", 816, (144,)),
+    ("Hr3", 960, (144,)),
+    ("gr3", 1104, (12,)),
+    ("lb", 1116, (12,)),
+    ("ub", 1128, (12,)),
+    ("J_rcm", 1140, (2, 12)),
+    ("v_rcm", 1164, (2,)),
+    ("J_tip", 1166, (6, 12)),
+    ("v_p", 1238, (6,)),
+    ("x", 1244, (12,)),
+    ("q", 1256, (12,)),
+    ("Lu", 1268, (5, 5)),
+    ("origins", 1293, (4, 3)),
+)
+WS_SIZE = 1305
+
+
+def workspace() -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A zeroed workspace buffer and its named (contiguous) views, as laid out in WS_LAYOUT."""
+    F = np.zeros(WS_SIZE)
+    views = {}
+    for name, off, shape in WS_LAYOUT:
+        size = int(np.prod(shape))
+        views[name] = F[off : off + size].reshape(shape)
+    return F, views
+
+
+@njit(cache=True)
+def _views(F):
+    """The WS_LAYOUT views of F, in that order (offsets written out: numba needs constants)."""
+    return (
+        F[0:144].reshape((12, 12)),
+        F[144:156],
+        F[156:168],
+        F[168:180],
+        F[180:192],
+        F[192:336].reshape((12, 12)),
+        F[336:348],
+        F[348:492].reshape((12, 12)),
+        F[492:636],
+        F[636:780],
+        F[780:792],
+        F[792:804],
+        F[804:816],
+        F[816:960],
+        F[960:1104],
+        F[1104:1116],
+        F[1116:1128],
+        F[1128:1140],
+        F[1140:1164].reshape((2, 12)),
+        F[1164:1166],
+        F[1166:1238].reshape((6, 12)),
+        F[1238:1244],
+        F[1244:1256],
+        F[1256:1268],
+        F[1268:1293].reshape((5, 5)),
+        F[1293:1305].reshape((4, 3)),
+    )
+
+
+@njit(cache=True)
+def stage_tasks(
+    F, J_obs, v_full, J, M7, M11, t, p_ref, R_ref, v_ref, w_ref, rcm_vel, port,
+    organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture,
+):  # fmt: skip
+    """Everything of step t that does not need a QP solution; returns (m1, m2), the
+    dimensions of the null spaces of level 1 and of levels 1–2.
+
+    Args:
+        F: workspace (see WS_LAYOUT) holding x, Lu, origins on entry (origins: joints 8,
+            9, 10, 12 [m]); J_rcm … Hr3, lb, ub, qdot (= clip(0, lb, ub)) are written.
+        J_obs (3k×12), v_full (k, 3): written: per organ the nearest point's Jacobian and
+            v_rep [m/s].
+        J: pinocchio's WORLD-frame joint Jacobian (6×12); M7, M11: placements (4×4) of
+            joints 7 and 11; t: step; p_ref … rcm_vel: the plan's arrays; port [m].
+        organ_c (k, 3), organ_r (k,) [m]; shaft_off (28, 3), tip_off (3,) [m] in their
+            joints' frames, tip_rot (3×3); lim (5, 12): lower and upper limits with the
+            margin applied, speed limits, raw lower and upper limits; gains: k_rcm,
+            k_pos, k_ori, k_posture, w_posture, k1, k2, dt; damp2: Λ² diagonal.
+        rec: (N_steps, K) per-step record, written at row t (see ``record_layout``).
+        posture: whether the posture term is active (insertion).
+    """
+    (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
+     J_rcm, v_rcm, J_tip, v_p, x, _q, Lu, origins) = _views(F)  # fmt: skip
+    k_rcm, k_pos, k_ori = gains[0], gains[1], gains[2]
+    k1, k2, dt = gains[5], gains[6], gains[7]
+    n_org = organ_c.shape[0]
+    # --- tool points (34, 3)
+    P = np.empty((N_SHAFT + 6, 3))
+    R7 = np.ascontiguousarray(M7[:3, :3])
+    for i in range(N_SHAFT):
+        P[i] = R7 @ shaft_off[i] + M7[:3, 3]
+    P[N_SHAFT + 0] = origins[0]
+    P[N_SHAFT + 1] = origins[1]
+    P[N_SHAFT + 2] = origins[2]
+    P[N_SHAFT + 3] = M11[:3, 3]
+    P[N_SHAFT + 4] = origins[3]
+    R11 = np.ascontiguousarray(M11[:3, :3])
+    p = R11 @ tip_off + M11[:3, 3]
+    P[N_SHAFT + 5] = p
+    R = R11 @ tip_rot
+    # --- level 2: tip twist target and Jacobian
+    J_tip[:] = 0.0
+    J_tip[:3] = _point_jacobian(J, Lu, 11, p)
+    J_tip[3:, :11] = J[3:, :11]
+    _mix_motor_columns(J_tip[3:], Lu)
+    v_p[:3] = v_ref[t] + k_pos * (p_ref[t] - p)
+    v_p[3:] = w_ref[t] + k_ori * log3(R_ref[t] @ R.T)
+    # --- level 1: the tool point nearest the port, rows perpendicular to the local axis
+    seg_best, d_best = 0, np.inf
+    c_best = np.zeros(3)
+    u_best = np.zeros(3)
+    verts = np.empty((6, 3))
+    verts[0] = P[0]
+    verts[1:5] = P[N_SHAFT : N_SHAFT + 4]
+    verts[5] = p
+    for s_i in range(5):
+        a = verts[s_i]
+        ab = verts[s_i + 1] - a
+        L2 = ab @ ab
+        tt = min(1.0, max(0.0, ((port - a) @ ab) / max(L2, 1e-18)))
+        cpt = a + ab * tt
+        d = (cpt - port) @ (cpt - port)
+        if d < d_best:
+            d_best, seg_best = d, s_i
+            c_best = cpt
+            u_best = ab / np.sqrt(max(L2, 1e-18))
+    e = c_best - port
+    e_perp = e - (e @ u_best) * u_best
+    Nb = _perp_basis(u_best)
+    J_rcm[:] = Nb.T @ _point_jacobian(J, Lu, 7 + seg_best, c_best)  # SEGMENT_JOINT
+    v_rcm[:] = Nb.T @ (rcm_vel[t] - k_rcm * e_perp)
+    # --- level 3 ingredients: per organ the nearest tool point and its field
+    s_sum = 0.0
+    for k in range(n_org):
+        i_best, dd_best = 0, np.inf
+        for i in range(P.shape[0]):
+            dv = P[i] - organ_c[k]
+            dd = dv @ dv
+            if dd < dd_best:
+                dd_best, i_best = dd, i
+        dv = P[i_best] - organ_c[k]
+        nrm = np.sqrt(dd_best)
+        if nrm < 1e-12:
+            v_full[k] = 0.0
+        else:
+            v_full[k] = k1 * np.exp(-k2 * dd_best / organ_r[k] ** 2) * dv / nrm
+        s_sum += np.sqrt(v_full[k] @ v_full[k])
+        J_obs[3 * k : 3 * k + 3] = _point_jacobian(J, Lu, _point_joint(i_best), P[i_best])
+        rec[t, 18 + 3 * k : 21 + 3 * k] = P[i_best]
+        rec[t, 18 + 3 * n_org + 3 * k : 21 + 3 * n_org + 3 * k] = v_full[k]
+    # --- QP box and joint-limit penalty (K = 10)
+    lo_lim, hi_lim, vlim = lim[0], lim[1], lim[2]
+    lb[:] = np.maximum((lo_lim - x) / dt, -vlim)
+    ub[:] = np.minimum((hi_lim - x) / dt, vlim)
+    lb[:] = np.minimum(lb, ub)
+    lo0, hi0 = lim[3], lim[4]
+    r = (hi0 - x) * (x - lo0) / (hi0 - lo0) ** 2
+    pen = (1.0 - np.exp(-40.0 * r)) / (1.0 - np.exp(-10.0))
+    # --- level 1's QP (Z = I, from q̇ = clip(0))
+    qdot[:] = np.minimum(np.maximum(np.zeros(N), lb), ub)
+    H1[:] = J_rcm.T @ J_rcm
+    H2[:] = J_tip.T @ J_tip
+    H3[:] = J_obs.T @ J_obs
+    for i in range(N):
+        H1[i, i] += damp2[i]
+        H2[i, i] += damp2[i]
+        H3[i, i] += damp2[i]
+    if posture:
+        for i in POSTURE:
+            H3[i, i] += gains[4]
+    g1[:] = -(J_rcm.T @ v_rcm) + H1 @ qdot
+    l1[:] = lb - qdot
+    u1[:] = ub - qdot
+    g2[:] = -(J_tip.T @ v_p)
+    # --- record
+    rec[t, 0:12] = x
+    rec[t, 12:15] = p
+    rec[t, 15:18] = c_best
+    base = 18 + 6 * n_org
+    rec[t, base + 1] = _dexterity(J_rcm, J_tip, pen)
+    rec[t, base + 2] = s_sum
+    rec[t, base + 3] = np.sqrt(e @ e)
+    rec[t, base + 4] = 1.0 if seg_best == 0 else 0.0
+    rec[t, base + 5] = np.sqrt((p_ref[t] - p) @ (p_ref[t] - p))
+    # --- null spaces of levels 1 and 1–2, and the reduced Hessians (they do not depend
+    # on the higher levels' solutions; only the linear terms and bounds do)
+    z1 = _null_space(J_rcm)
+    A12 = np.empty((8, N))
+    A12[:2] = J_rcm
+    A12[2:] = J_tip
+    z2 = _null_space(A12)
+    m1, m2 = z1.shape[1], z2.shape[1]
+    Z1[: N * m1] = z1.ravel()
+    Z2[: N * m2] = z2.ravel()
+    Hr2[: m1 * m1] = (z1.T @ H2 @ z1).ravel()
+    Hr3[: m2 * m2] = (z2.T @ H3 @ z2).ravel()
+    return m1, m2
+
+
+@njit(cache=True)
+def stage_level2(F, w, ok, m1):
+    """Level 1's solution w in (added when ``ok``); level 2's gr2, lo, hi written.
+
+    Level n+1 is min ½wᵀ(ZᵀHZ)w + (Zᵀ(H q̇ₙ + g))ᵀw s.t. lb − q̇ₙ ≤ Z w ≤ ub − q̇ₙ.
+    """
+    (_H1, _g1, _l1, _u1, qdot, H2, g2, _H3, Z1, _Hr2, gr2, lo, hi, _Z2, _Hr3, _gr3, lb, ub,
+     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu, _origins) = _views(F)  # fmt: skip
+    if ok:
+        qdot += w
+    z1 = Z1[: N * m1].reshape((N, m1))
+    gr2[:m1] = z1.T @ (H2 @ qdot + g2)
+    lo[:] = lb - qdot
+    hi[:] = ub - qdot
+
+
+@njit(cache=True)
+def stage_level3(F, J_obs, v_full, w, ok, posture, gains, m1, m2):
+    """Level 2's solution in; level 3's gr3, lo, hi written.
+
+    Each organ's v_rep keeps only its part perpendicular to the nearest point's
+    motion under the level-2 solution (when that point moves faster than 1e-9 m/s);
+    during insertion the posture term pulls the IGES elbows and wrist to straight.
+    """
+    (_H1, _g1, _l1, _u1, qdot, _H2, _g2, H3, Z1, _Hr2, _gr2, lo, hi, Z2, _Hr3, gr3, lb, ub,
+     _J_rcm, _v_rcm, _J_tip, _v_p, x, _q, _Lu, _origins) = _views(F)  # fmt: skip
+    if ok:
+        qdot += Z1[: N * m1].reshape((N, m1)) @ w
+    n_org = v_full.shape[0]
+    v3 = np.empty(3 * n_org)
+    for k in range(n_org):
+        vel = J_obs[3 * k : 3 * k + 3] @ qdot
+        nv = np.sqrt(vel @ vel)
+        vk = v_full[k].copy()
+        if nv > 1e-9:
+            d = vel / nv
+            vk = vk - (vk @ d) * d
+        v3[3 * k : 3 * k + 3] = vk
+    g3 = -(J_obs.T @ v3)
+    if posture:
+        w_post, k_post = gains[4], gains[3]
+        for i in POSTURE:
+            g3[i] += w_post * k_post * x[i]
+    z2 = Z2[: N * m2].reshape((N, m2))
+    gr3[:m2] = z2.T @ (H3 @ qdot + g3)
+    lo[:] = lb - qdot
+    hi[:] = ub - qdot
+
+
+@njit(cache=True)
+def stage_finish(F, w, ok, dt, t, rec, map_params, m2):
+    """Last level's solution in; records c, steps x (in F) forward; False if q̇* is not finite.
+
+    With ``map_params`` = (ε, κ) of the default tendon map (see :mod:`.motor_map`) it
+    also writes the next joint angles q and L into F (empty params: the caller
+    evaluates its own map).
+    """
+    (_H1, _g1, _l1, _u1, qdot, _H2, _g2, _H3, _Z1, _Hr2, _gr2, _lo, _hi, Z2, _Hr3, _gr3,
+     _lb, _ub, J_rcm, v_rcm, J_tip, v_p, x, q, Lu, _origins) = _views(F)  # fmt: skip
+    if ok:
+        qdot += Z2[: N * m2].reshape((N, m2)) @ w
+    return finish_step(qdot, J_rcm, v_rcm, J_tip, v_p, x, dt, t, rec, map_params, q, Lu)
+
+
+@njit(cache=True)
+def finish_step(qdot, J_rcm, v_rcm, J_tip, v_p, x, dt, t, rec, map_params, q, Lu):
+    """Record c_t of the final q̇* and step x (in place) forward; False if q̇* is not finite."""
+    for v in qdot:
+        if not np.isfinite(v):
+            return False
+    r1 = v_rcm - J_rcm @ qdot
+    r2 = v_p - J_tip @ qdot
+    base = rec.shape[1] - 6
+    rec[t, base] = 0.5 * np.sqrt(r1 @ r1) + 0.5 * np.sqrt(r2 @ r2)
+    x += qdot * dt
+    if map_params.size == 2:
+        tendon_map(x, map_params[0], map_params[1], q, Lu)
+    return True
+
+
+@njit(cache=True)
+def tendon_map(x, eps, kappa, q, Lu):
+    """The default TendonCouplingMap (ε, κ) evaluated at state x: writes q (12,) and L (5×5)."""
+    q[:N_ARM] = x[:N_ARM]
+    th = x[N_ARM:]
+    g1 = th[1] + eps * np.sin(th[1])
+    q[N_ARM] = th[0]
+    q[N_ARM + 1] = g1
+    q[N_ARM + 2] = th[2] + eps * np.sin(th[2]) - kappa * g1
+    q[N_ARM + 3] = th[3] + eps * np.sin(th[3])
+    q[N_ARM + 4] = th[4]
+    Lu[:] = 0.0
+    Lu[0, 0] = 1.0
+    d1 = 1.0 + eps * np.cos(th[1])
+    Lu[1, 1] = d1
+    Lu[2, 1] = -kappa * d1
+    Lu[2, 2] = 1.0 + eps * np.cos(th[2])
+    Lu[3, 3] = 1.0 + eps * np.cos(th[3])
+    Lu[4, 4] = 1.0
+
+
+def record_layout(n_org: int) -> dict[str, slice | int]:
+    """Columns of the per-step record written by the stages (n_org organs)."""
+    b = 18 + 6 * n_org
+    return {
+        "x": slice(0, 12),
+        "tip": slice(12, 15),
+        "rcm_point": slice(15, 18),
+        "nearest": slice(18, 18 + 3 * n_org),
+        "v_rep": slice(18 + 3 * n_org, b),
+        "c": b,
+        "dex": b + 1,
+        "s": b + 2,
+        "rcm_error": b + 3,
+        "on_shaft": b + 4,
+        "tip_error": b + 5,
+        "width": b + 6,
+    }
