@@ -1,43 +1,63 @@
 """Run search / Cancel, the progress bar, and the background thread that runs the search.
 
-The search itself runs in the engine's worker processes (``run_search`` spawns them);
-this module's thread only waits for their results and records them in the
-:class:`~app.state.SearchState`. Callbacks never block: they set flags and start or
-signal that thread.
+The search runs in a warm :class:`~portopt_core.search.WorkerPool` that the runner
+creates when the app starts (its workers import the engine and build the default case's
+Simulator while the page loads) and keeps for every search, so ``Run search`` gets its
+first port back after one simulation. This module's thread only waits for results and
+records them in the :class:`~app.state.SearchState`; every finished port also goes to
+the result store. Callbacks never block: they set flags and start or signal that thread.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import threading
 import time
 import traceback
 from collections.abc import Callable
+from pathlib import Path
 
 import viser
 
 from portopt_core.errors import PortOptError
 from portopt_core.scene import Scene
-from portopt_core.search import run_search
+from portopt_core.search import WorkerPool, run_search
 
 from .state import SearchState
 
-#: How long a finished search's worker processes may take to exit before termination [s].
-WORKER_GRACE_S = 20.0
+#: How long running simulations may take to finish when the app stops [s] (then killed).
+WORKER_GRACE_S = 2.0
 
 
 class SearchRunner:
-    """Starts, cancels and waits for searches; one at a time."""
+    """Starts, cancels and waits for searches; one at a time, on one warm worker pool.
+
+    Args:
+        workers: worker processes (default: all cores).
+        on_event: called with "started", "result", "finished" (from the search thread).
+        store_path: SQLite result store every finished port is written to and reused
+            from (None: no store). The app passes its store (by default
+            :func:`portopt_core.store.default_store_path`).
+        warm: the scene the workers warm up with (True: the default scene).
+    """
 
     def __init__(
-        self, state: SearchState, workers: int | None, on_event: Callable[[str], None]
+        self,
+        state: SearchState,
+        workers: int | None,
+        on_event: Callable[[str], None],
+        *,
+        store_path: str | Path | None = None,
+        warm: Scene | bool = True,
     ) -> None:
         self.state = state
         self.workers = workers
+        self.store_path = Path(store_path) if store_path is not None else None
         self._on_event = on_event
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._cancel = threading.Event()
+        self._warm = warm
+        self.pool: WorkerPool | None = WorkerPool(workers, warm=warm)
 
     @property
     def running(self) -> bool:
@@ -48,12 +68,14 @@ class SearchRunner:
         """Start a search of ``scene``'s region (cancelling one that runs); returns its id."""
         with self._lock:
             self._stop_locked(timeout=30.0)
+            if self.pool is None:  # stopped before: bring the workers back
+                self.pool = WorkerPool(self.workers, warm=self._warm)
             self._cancel = threading.Event()
             run_id = self.state.start(scene, resilience)
             cancel = self._cancel
             self._thread = threading.Thread(
                 target=self._run,
-                args=(run_id, scene, resilience, cancel),
+                args=(run_id, scene, resilience, cancel, self.pool),
                 name=f"portopt-search-{run_id}",
                 daemon=True,
             )
@@ -61,13 +83,24 @@ class SearchRunner:
             return run_id
 
     def cancel(self) -> None:
-        """Ask the running search to stop (returns at once)."""
+        """Ask the running search to stop (returns at once; no result arrives after it)."""
         self._cancel.set()
 
+    def wait_warm(self, timeout: float = 60.0) -> bool:
+        """Block until every worker process is started and warm (True) or ``timeout`` [s]."""
+        pool = self.pool
+        return pool is not None and pool.wait_ready(timeout)
+
     def stop(self, timeout: float = 30.0) -> None:
-        """Cancel and wait for the search thread (and so its worker processes) to end."""
+        """Cancel, wait for the search thread, and stop the worker processes (none is left).
+
+        A later :meth:`start` starts a new pool.
+        """
         with self._lock:
             self._stop_locked(timeout)
+            pool, self.pool = self.pool, None
+        if pool is not None:
+            pool.shutdown(grace_s=WORKER_GRACE_S)
 
     def _stop_locked(self, timeout: float) -> None:
         t = self._thread
@@ -75,19 +108,27 @@ class SearchRunner:
             self._cancel.set()
             t.join(timeout)
 
-    def _run(self, run_id: int, scene: Scene, resilience: bool, cancel: threading.Event) -> None:
+    def _run(
+        self,
+        run_id: int,
+        scene: Scene,
+        resilience: bool,
+        cancel: threading.Event,
+        pool: WorkerPool,
+    ) -> None:
         self._on_event("started")
-        before = {p.pid for p in mp.active_children()}
 
         def on_result(summary, done, total):
-            if self.state.add(run_id, summary, done, total):
+            # Checked per result: a result that arrives after Cancel is dropped.
+            if not cancel.is_set() and self.state.add(run_id, summary, done, total):
                 self._on_event("result")
 
         try:
             result = run_search(
                 scene,
                 resilience=resilience,
-                workers=self.workers,
+                pool=pool,
+                store_path=self.store_path,
                 on_result=on_result,
                 should_stop=cancel.is_set,
                 progress=False,
@@ -100,24 +141,6 @@ class SearchRunner:
         else:
             self.state.finish(run_id, result)
         self._on_event("finished")
-        _join_new_children(before, WORKER_GRACE_S)
-
-
-def _join_new_children(before: set[int], grace_s: float) -> None:
-    """Wait for the search's worker processes to exit; terminate stragglers.
-
-    A cancelled ``run_search`` returns while its workers may still be finishing their
-    last batch (about a second); this thread stays until they are gone, so that
-    ``SearchRunner.stop`` really means "no worker process left".
-    """
-    end = time.monotonic() + grace_s
-    for p in mp.active_children():
-        if p.pid in before:
-            continue
-        p.join(max(0.0, end - time.monotonic()))
-        if p.is_alive():
-            p.terminate()
-            p.join(2.0)
 
 
 class SearchPanel:
