@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import html
 import ipaddress
 import json
 import multiprocessing as mp
@@ -35,12 +36,14 @@ import numpy as np
 import viser
 
 from portopt_core import __version__
-from portopt_core.errors import InputError
+from portopt_core.errors import InputError, PortOptError
 from portopt_core.export import find_port, port_document
 from portopt_core.files import safe_filename
 from portopt_core.human import BODY_COLOR
+from portopt_core.resilience import neighbours
 from portopt_core.scene import Scene, default_scene, scene_from_dict
-from portopt_core.search import Key, key
+from portopt_core.search import Key, key, run_search
+from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import worker
 from .case_editor import CaseEditor
@@ -70,6 +73,7 @@ from .scene_view import (
 )
 from .search_panel import SearchPanel, SearchRunner
 from .state import SearchState
+from .stored_cases import StoredCases
 
 BRAND_RGB = (0, 122, 140)
 UI_PERIOD_S = 0.25
@@ -154,7 +158,11 @@ class App:
         self._run_lock = threading.RLock()
         self.scene = scene
         self.test_mode = test_mode
-        self.store_path = Path(store_path) if store_path is not None else None
+        self.store_path = Path(store_path) if store_path is not None else default_store_path()
+        # The default store's folder may not exist yet on a fresh machine.
+        self.store_path.parent.mkdir(parents=True, exist_ok=True)
+        self._cases_dirty = True
+        self._opened_run: int | None = None  # run id of a case reopened from the store
         self.server = viser.ViserServer(host=host, port=port, label="portopt", verbose=False)
         self.url = _url(host, self.server.get_port())
         self.state = SearchState()
@@ -179,7 +187,9 @@ class App:
         self.case_view.draw(scene)
         self.robot_view = RobotView(self.server, scene)
         self.markers = PortMarkers(self.server, self.select)
-        self.runner = SearchRunner(self.state, workers, self._on_search_event)
+        self.runner = SearchRunner(
+            self.state, workers, self._on_search_event, store_path=self.store_path
+        )
         self._build_gui()
         self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
         self._request_reach()
@@ -294,6 +304,8 @@ class App:
             self.map = gui.add_plotly(
                 empty_figure("Run a search to see the map."), aspect=0.85, config=PLOTLY_CONFIG
             )
+        with gui.add_folder("Stored cases", expand_by_default=False):
+            self.stored = StoredCases(self.server, self.store_path, self.open_stored_case)
         case_folder = gui.add_folder("Case", expand_by_default=False)
         self.case = CaseEditor(
             self.server, case_folder, self.scene, self.set_case, default_scene, self.lock
@@ -349,10 +361,7 @@ class App:
         with self._run_lock:
             with self.lock:
                 scene = self.scene
-                if not resilience and BY_LABEL[self.colour_by.value].key == "F_star":
-                    self.colour_by.value = BY_LABEL["F fitness"].label
-                if resilience and BY_LABEL[self.colour_by.value].key == "F":
-                    self.colour_by.value = MEASURES[0].label
+                self._colour_for(resilience)
                 self.search_panel.run.disabled = True
                 self.search_panel.cancel.disabled = False
             # Outside App.lock: stopping the old run may take a second or two and the
@@ -360,6 +369,69 @@ class App:
             run_id = self.runner.start(scene, resilience)
             self.search_panel.started()
             self._touch(map_too=True)
+            return run_id
+
+    def _colour_for(self, resilience: bool) -> None:
+        """Colour by a measure the coming results have (no F* without resilience)."""
+        if not resilience and BY_LABEL[self.colour_by.value].key == "F_star":
+            self.colour_by.value = BY_LABEL["F fitness"].label
+        if resilience and BY_LABEL[self.colour_by.value].key == "F":
+            self.colour_by.value = MEASURES[0].label
+
+    def open_stored_case(self, case_key: str) -> int | None:
+        """Reopen a stored case: its scene (region included) and its results, simulating
+        nothing (the engine's ``run_search(..., compute=False)`` assembles the stored runs).
+
+        Returns the run id of the reopened search in :attr:`state`, or None (the reason is
+        shown in the ``Stored cases`` folder). Ports the store lacks (a cancelled search,
+        runs of another software version) stay unscored; ``Run search`` computes only them.
+        """
+        with self._run_lock:
+            try:
+                with ResultStore(self.store_path) as store:
+                    info = store.case(case_key)
+                scene, runs = open_case(self.store_path, case_key)
+            except PortOptError as err:
+                self.stored.show(f"Cannot open this case: {html.escape(str(err))}", error=True)
+                return None
+            if info is None:  # removed between the list and the click
+                self.stored.show("This case is no longer in the store.", error=True)
+                return None
+            resilience = info.resilience
+            if resilience is None:  # an older store: resilient if every neighbour is there
+                grid = [key(z, a) for z, a in scene.region.ports()]
+                resilience = all(key(*n) in runs for g in grid for n in neighbours(*g))
+            self.set_case(
+                scene, "opened from the store", "Showing its stored results (nothing recomputed)."
+            )
+            with self.lock:
+                self.search_panel.resilience.value = resilience
+                self._colour_for(resilience)
+            run_id = self.state.start(scene, resilience)
+            self._opened_run = run_id
+            self.search_panel.started()
+            try:
+                result = run_search(
+                    scene,
+                    resilience=resilience,
+                    store_path=self.store_path,
+                    compute=False,
+                    on_result=lambda s, d, t: self.state.add(run_id, s, d, t),
+                )
+            except PortOptError as err:
+                self.state.finish(run_id, None, str(err))
+                self.stored.show(f"Cannot open this case: {html.escape(str(err))}", error=True)
+                return None
+            self.state.finish(run_id, result)
+            self._cases_dirty = True
+            self._touch(map_too=True)
+            st = result.stats
+            missing = st["unique_locations"] - st["reused"]
+            self.stored.show(
+                f"Opened <b>{html.escape(scene.name or 'unnamed case')}</b>: "
+                f"{st['reused']} stored simulations shown, {st['simulations']} new"
+                + (f"; {missing} not stored (Run search computes only those)." if missing else ".")
+            )
             return run_id
 
     def cancel_search(self) -> None:
@@ -371,6 +443,8 @@ class App:
             self.search_panel.cancel.disabled = True
 
     def _on_search_event(self, what: str) -> None:
+        if what in ("started", "finished"):  # a search records its case in the store
+            self._cases_dirty = True
         if what == "finished":
             self._map_dirty = True
             self._map_t = 0.0
@@ -383,7 +457,7 @@ class App:
             self._request_reach()
             self._touch(map_too=True)
 
-    def set_case(self, scene: Scene, why: str = "changed") -> None:
+    def set_case(self, scene: Scene, why: str = "changed", message: str | None = None) -> None:
         """Adopt a new case (loaded or edited): old results are dropped, reach re-checked."""
         # _run_lock first: a search being started concurrently is then either cancelled
         # here or starts after this, on the new case; never on the old case afterwards.
@@ -410,9 +484,8 @@ class App:
             self._request_reach()
             self._touch(map_too=True)
         note = " The running search was cancelled." if was_running else ""
-        self._notify(
-            "Case " + why, f"Results were cleared; the robot's reach is being re-checked.{note}"
-        )
+        body = message or "Results were cleared; the robot's reach is being re-checked."
+        self._notify("Case " + why, body + note)
 
     def _on_select_best(self, event) -> None:
         best, plain = self.state.best()
@@ -497,6 +570,8 @@ class App:
         source = ""
         if port is not None:
             source = "search" if self.state.document is not None else "live search"
+            if self._opened_run is not None and self._opened_run == self.state.run_id:
+                source = "stored search (reopened)"
         elif k is not None:
             data = self._replays.get((self.scene.hash(), k))
             if data is not None:
@@ -614,6 +689,14 @@ class App:
             if self._closing:
                 break
             self._dirty.clear()
+            if self._cases_dirty:
+                self._cases_dirty = False
+                try:
+                    self.stored.refresh()
+                except Exception:  # a locked or vanished store must not stop the redraws
+                    import traceback
+
+                    traceback.print_exc()
             try:
                 self._redraw()
             except Exception:  # never let the loop die; the page would freeze
@@ -818,8 +901,7 @@ def serve(
         flush=True,
     )
     print(f"portopt app: open {app.url}", flush=True)
-    if app.store_path is not None:
-        print(f"portopt app: result store {app.store_path}", flush=True)
+    print(f"portopt app: result store {app.store_path}", flush=True)
     if not loopback:
         print(exposure_warning(host, bound), file=sys.stderr, flush=True)
     if not block:

@@ -51,6 +51,17 @@ MEDIUM = dict(
     alpha_step_deg=10.0,
 )
 
+#: A 21-port region for the two-tab test (~250 simulations with resilience: tab A's search
+#: still runs when tab B presses Run search).
+TWO_TABS = dict(
+    z_min_m=0.05,
+    z_max_m=0.15,
+    z_step_m=0.05,
+    alpha_min_deg=130.0,
+    alpha_max_deg=190.0,
+    alpha_step_deg=10.0,
+)
+
 if not os.path.exists(CHROMIUM):
     pytest.skip(
         f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)",
@@ -74,26 +85,45 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
 
 
 @pytest.fixture(scope="module")
-def app():
-    a = serve(default_scene(), host="127.0.0.1", port=0, workers=2, block=False, test_mode=True)
+def store_path(tmp_path_factory) -> Path:
+    """The module's result store (a fresh file: never the user's own store)."""
+    return tmp_path_factory.mktemp("store") / "runs.db"
+
+
+@pytest.fixture(scope="module")
+def app(store_path):
+    a = serve(
+        default_scene(),
+        host="127.0.0.1",
+        port=0,
+        workers=2,
+        block=False,
+        test_mode=True,
+        store_path=store_path,
+    )
     yield a
     t0 = time.monotonic()
     a.stop()
     assert time.monotonic() - t0 < 40, "clean shutdown took too long"
 
 
+def open_tab(browser, app: App, clients: int):
+    """A new browser tab (own context) on ``app``'s page, loaded; ``clients`` then connected."""
+    ctx = browser.new_context(viewport={"width": 1024, "height": 700}, accept_downloads=True)
+    pg = ctx.new_page()
+    pg.set_default_timeout(30_000)
+    pg.goto(f"http://127.0.0.1:{app.server.get_port()}")
+    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
+    pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
+    wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the page's connection")
+    return pg
+
+
 @pytest.fixture(scope="module")
 def page(app: App):
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS)
-        ctx = browser.new_context(viewport={"width": 1024, "height": 700}, accept_downloads=True)
-        pg = ctx.new_page()
-        pg.set_default_timeout(30_000)
-        pg.goto(f"http://127.0.0.1:{app.server.get_port()}")
-        pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-        pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
-        wait_for(lambda: len(app.server.get_clients()) == 1, 20, "the page's connection")
-        yield pg
+        yield open_tab(browser, app, clients=1)
         browser.close()
 
 
@@ -297,6 +327,77 @@ def test_export_port_downloads_what_portopt_export_writes(
     assert got == cli
 
 
+def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
+    app: App, page, small_search, store_path: Path
+):
+    """A second server on the same store (as after a restart): Open case in its page shows
+    the small search's ports, coloured, from the store alone."""
+    from app.measures import PENDING_RGB
+
+    doc = small_search["doc"]
+    searched = scene_from_dict(doc["scene"])
+    other = serve(
+        default_scene(),
+        host="127.0.0.1",
+        port=0,
+        workers=1,
+        block=False,
+        test_mode=True,
+        store_path=store_path,
+    )
+    tab = None
+    try:
+        assert other.scene.region != searched.region and other.state.document is None
+        tab = open_tab(page.context.browser, other, clients=1)
+        tab.get_by_text("Stored cases", exact=True).click()  # the folder starts collapsed
+        tab.get_by_text(str(store_path)).first.wait_for(timeout=10_000)
+        wait_for(lambda: other.stored.selected_key() is not None, 10, "the stored-case list")
+        label = other.stored.dropdown.value
+        assert label.startswith("default · ") and "2-port region" in label, label
+        tab.get_by_label("Stored case", exact=True).click()
+        tab.get_by_role("option", name=label, exact=True).click()
+        button(tab, "Open case").click()
+        wait_for(
+            lambda: other.state.document is not None and not other.state.running,
+            30,
+            "the reopened case",
+        )
+        after = other.state.document
+        assert after["stats"]["simulations"] == 0
+        assert after["stats"]["reused"] == after["stats"]["unique_locations"]
+        assert after["stats"]["unique_locations"] == doc["stats"]["unique_locations"] == 26
+        assert after["ports"] == doc["ports"] and after["best"] == doc["best"]
+        assert other.scene == searched  # the region came back with the case
+        assert len(other.markers.keys) == 2
+        wait_for(
+            lambda: (
+                other.markers.handle is not None
+                and not np.any(
+                    np.all(np.asarray(other.markers.handle.batched_colors) == PENDING_RGB, axis=1)
+                )
+            ),
+            15,
+            "every reopened port coloured",
+        )
+        tab.get_by_text("26 stored simulations shown, 0 new.").wait_for(timeout=10_000)
+        wait_for(lambda: progress_now(tab) == pytest.approx(100.0), 10, "a full progress bar")
+        # The reopened search is a real one: Select best picks its optimum in the page.
+        button(tab, "Select best").click()
+        target = doc["best"] or doc["best_plain"]
+        want = (target["z_m"], target["alpha_deg"])
+        wait_for(
+            lambda: (
+                selected_in_panel(tab) is not None and np.allclose(selected_in_panel(tab), want)
+            ),
+            15,
+            f"Selected port {want}",
+        )
+    finally:
+        if tab is not None:
+            tab.context.close()
+        other.stop()
+
+
 def test_clicking_a_port_marker_in_the_canvas_selects_it(app: App, page):
     keys = app.markers.keys
     target = next(k for k in keys if k != app.selected)
@@ -393,6 +494,74 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     page.get_by_text("2 / 2").first.wait_for(timeout=10_000)
     # Without resilience the page colours by F and F* has no value.
     assert "F fitness" in page.get_by_label("Colour by", exact=True).input_value()
+
+
+def test_two_tabs_share_one_session_and_run_search_in_one_replaces_the_others_run(app: App, page):
+    """Tab B presses Run search (quick look) while tab A's resilient search runs: one
+    clean search remains, both tabs show it, and a selection in one shows in the other."""
+    tab_b = open_tab(page.context.browser, app, clients=2)
+    try:
+        set_region_in_page(page, app, TWO_TABS)
+        set_resilience(page, True)
+        grid = {key(z, a) for z, a in app.scene.region.ports()}
+        assert len(grid) == 21
+        # Tab B shows the region tab A typed (one shared set of controls).
+        wait_for(
+            lambda: tab_b.get_by_label("α step [°]", exact=True).input_value() == "10",
+            10,
+            "tab B's α step",
+        )
+        button(page, "Run search").click()
+        wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "tab A's first results")
+        wait_for(lambda: button(tab_b, "Cancel").is_enabled(), 15, "tab B to see the search")
+        a_run = app.state.run_id
+        assert app.state.running, "tab A's search must still run when tab B presses Run"
+        set_resilience(tab_b, False)
+        button(tab_b, "Run search").click()
+        wait_for(
+            lambda: (
+                app.state.run_id > a_run
+                and app.state.document is not None
+                and not app.state.running
+            ),
+            90,
+            "tab B's search",
+        )
+        st = app.state
+        doc = st.document
+        assert st.run_id == a_run + 1 and not st.resilience and not doc["cancelled"]
+        assert set(st.summaries) == grid  # none of tab A's neighbour results
+        assert set(st.ports) == grid == {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]}
+        assert st.done == st.total == doc["stats"]["unique_locations"] == 21
+        for tab in (page, tab_b):  # both tabs show the same finished search
+            wait_for(lambda tab=tab: progress_now(tab) == pytest.approx(100.0), 15, "full bar")
+            tab.get_by_text("21 / 21").first.wait_for(timeout=10_000)
+            wait_for(
+                lambda tab=tab: (
+                    button(tab, "Run search").is_enabled() and button(tab, "Cancel").is_disabled()
+                ),
+                10,
+                "buttons reset",
+            )
+        # Select best in tab B selects the port in the session: tab A's panel shows it.
+        target = doc["best"] or doc["best_plain"]
+        assert target is not None
+        want = (target["z_m"], target["alpha_deg"])
+        button(tab_b, "Select best").click()
+        for tab in (tab_b, page):
+            wait_for(
+                lambda tab=tab: (
+                    selected_in_panel(tab) is not None and np.allclose(selected_in_panel(tab), want)
+                ),
+                15,
+                f"Selected port {want}",
+            )
+    finally:
+        tab_b.context.close()
+    # Tab A keeps working after tab B left.
+    wait_for(lambda: len(app.server.get_clients()) == 1, 20, "tab B's disconnection")
+    assert button(page, "Run search").is_enabled()
+    assert np.allclose(selected_in_panel(page), want)
 
 
 def test_a_case_file_is_loaded_in_the_page_and_a_bad_one_is_explained(app: App, page, tmp_path):

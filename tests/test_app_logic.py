@@ -181,10 +181,18 @@ def test_moving_an_organ_out_of_the_torso_is_refused_naming_the_field():
 
 
 @pytest.fixture(scope="module")
-def app():
+def store_path(tmp_path_factory):
+    """The module's result store (never the user's own)."""
+    return tmp_path_factory.mktemp("store") / "runs.db"
+
+
+@pytest.fixture(scope="module")
+def app(store_path):
     from app.server import serve
 
-    a = serve(default_scene(), port=0, block=False, test_mode=True, workers=1)
+    a = serve(
+        default_scene(), port=0, block=False, test_mode=True, workers=1, store_path=store_path
+    )
     yield a
     a.stop()
 
@@ -279,7 +287,7 @@ def test_the_grid_map_puts_each_port_in_its_cell_and_greys_infeasible_ones():
     assert list(fig.data[0].y) == pytest.approx([0.0, 5.0])  # z in cm
 
 
-def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_process():
+def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_process(tmp_path):
     import multiprocessing as mp
     import time
 
@@ -299,6 +307,7 @@ def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_proces
         block=False,
         test_mode=True,
         workers=2,
+        store_path=tmp_path / "runs.db",
     )
     a.run_search(resilience=True)
     assert a.wait_until(lambda: a.state.snapshot()["done"] >= 1, 90), "no result arrived"
@@ -324,7 +333,8 @@ def test_two_tabs_starting_searches_at_once_leave_one_consistent_run(app):
     """Run search pressed in two tabs at the same moment while a third search runs: the
     session ends with exactly the last-started run, complete, with nothing of the others."""
     app.set_case(default_scene(), "reset")
-    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    # Each test searches its own region: a stored one would be reused, not run.
+    assert app.region.set_region(-0.05, -0.05, 0.05, 185.0, 190.0, 5.0)
     grid = {key(z, a) for z, a in app.scene.region.ports()}
     with_neighbours = grid | {key(*n) for g in grid for n in neighbours(*g)}
     assert len(grid) == 2 and len(with_neighbours) == 26
@@ -371,8 +381,10 @@ def test_two_tabs_starting_searches_at_once_leave_one_consistent_run(app):
 def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanly(app):
     """Tab B starts a quick look (no resilience) while tab A's resilient search runs:
     none of tab A's neighbour results may land in tab B's search."""
-    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    # 6 ports, ~70 simulations with resilience: still running after the first three.
+    assert app.region.set_region(-0.10, -0.05, 0.05, 170.0, 180.0, 5.0)
     grid = {key(z, a) for z, a in app.scene.region.ports()}
+    assert len(grid) == 6
     a_id = app.run_search(resilience=True)
     assert app.wait_until(lambda: app.state.snapshot()["done"] >= 3, 90), "tab A got no results"
     assert app.state.running, "tab A's search must still run when tab B presses Run"
@@ -394,3 +406,59 @@ def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanl
     assert key(plain["z_m"], plain["alpha_deg"]) == key(
         st.document["best_plain"]["z_m"], st.document["best_plain"]["alpha_deg"]
     )
+
+
+def _case_of(scene) -> str:
+    from portopt_core.simulate import ControllerConfig
+    from portopt_core.store import case_key
+
+    return case_key(scene.to_dict(), ControllerConfig().to_dict())
+
+
+def test_a_stored_case_reopens_with_its_region_and_results_and_no_simulation(app, store_path):
+    from app.stored_cases import NO_CASE
+    from portopt_core.store import ResultStore
+
+    app.set_case(default_scene(), "reset")
+    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    searched = app.scene
+    app.run_search(resilience=True)
+    assert app.wait_until(lambda: _finished(app), 120), app.state.snapshot()
+    before = app.state.document
+    assert app.store_path == store_path and "runs.db" in app.stored.where.content
+    # Another case replaces it in the page: other region, no results.
+    app.set_case(default_scene(), "reset")
+    assert app.state.document is None and app.scene.region != searched.region
+    cases = app.stored.refresh()
+    assert cases and app.stored.dropdown.value != NO_CASE and not app.stored.open.disabled
+    ck = _case_of(searched)
+    assert app.stored.select(ck)
+    label = app.stored.dropdown.value
+    assert label.startswith("default · ") and "2-port region" in label, label
+    with ResultStore(store_path) as store:
+        n_stored = store.count(ck)
+    assert f"{n_stored} simulations stored" in label
+    run_id = app.open_stored_case(app.stored.selected_key())
+    assert run_id == app.state.run_id and not app.state.running
+    after = app.state.document
+    assert app.scene == searched  # the region came back with the case
+    assert after["stats"]["simulations"] == 0
+    assert after["stats"]["reused"] == after["stats"]["unique_locations"] == 26
+    assert after["ports"] == before["ports"] and after["best"] == before["best"]
+    assert after["table"] == before["table"]
+    assert set(app.state.summaries) == {key(p["z_m"], p["alpha_deg"]) for p in before["ports"]} | {
+        key(*n) for p in before["ports"] for n in neighbours(p["z_m"], p["alpha_deg"])
+    }
+    assert "26 stored simulations shown, 0 new." in app.stored.status.content
+    assert app.search_panel.resilience.value is True
+    # The reopened search is the one Export port uses.
+    b = after["best"] or after["best_plain"]
+    app.select(key(b["z_m"], b["alpha_deg"]))
+    assert app.export_document()["z_m"] == b["z_m"]
+    assert "stored search (reopened)" in app.port_info.content
+
+
+def test_an_unknown_case_key_is_refused_in_the_folder_and_the_page_keeps_its_case(app):
+    scene = app.scene
+    assert app.open_stored_case("no-such-case") is None
+    assert "no-such-case" in app.stored.status.content and app.scene == scene
