@@ -15,11 +15,21 @@ import numpy as np
 _SIMS: dict[str, Any] = {}
 
 
-def warm_up() -> bool:
-    """Import the engine (so that the first real request is quick)."""
+def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
+    """Import the engine and replay one reachable port of ``scene_doc`` (default: the
+    shipped scene), so that the first real request does not pay the one-off costs
+    (imports, the compiled control step's load)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import portopt_core.simulate  # noqa: F401
+    from portopt_core.scene import default_scene
 
+    sim = _simulator(scene_doc if scene_doc is not None else default_scene().to_dict())
+    ports = list(sim.scene.region.ports())
+    zc = sum(z for z, _ in ports) / len(ports)
+    ac = sum(a for _, a in ports) / len(ports)
+    ports.sort(key=lambda p: (p[0] - zc) ** 2 / 0.01 + (p[1] - ac) ** 2 / 100.0)
+    for z, a in ports[:12]:  # centre outwards, until one is reached (tracking runs too)
+        if sim.run(z, a, record=True).steps > 0:
+            break
     return True
 
 

@@ -89,6 +89,8 @@ FAULT_KINDS = ("raise", "exit", "kill", "segv", "qpfail")
 QPFAIL_STEP = 40
 #: Exit status of a worker killed by the ``exit`` fault.
 FAULT_EXIT_CODE = 86
+#: Ports a worker tries, at most, to find one that warms the tracking code too.
+WARM_TRIES = 12
 #: Simulators a worker process keeps (one per case key, least recently used dropped).
 SIMULATORS_PER_WORKER = 4
 
@@ -265,9 +267,16 @@ def _init_worker(announce_dir: str, warm: tuple[dict, dict] | None) -> None:
     if warm is not None:
         # Build the case's Simulator and run one port: the first run pays one-off costs
         # (lazy imports, caches) that would otherwise delay the first result.
+        # A port the arm reaches, so that the tracking code runs too: from the region's
+        # centre outwards (an unreachable port stops after the reach phase).
         sim = _simulator_for(*warm)
-        z, a = next(iter(sim.scene.region.ports()))
-        sim.run(z, a)
+        ports = list(sim.scene.region.ports())
+        zc = sum(z for z, _ in ports) / len(ports)
+        ac = sum(a for _, a in ports) / len(ports)
+        ports.sort(key=lambda p: (p[0] - zc) ** 2 / 0.01 + (p[1] - ac) ** 2 / 100.0)
+        for z, a in ports[:WARM_TRIES]:
+            if sim.run(z, a).steps > 0:
+                break
     with open(os.path.join(announce_dir, f"ready-{os.getpid()}"), "w"):
         pass
 
