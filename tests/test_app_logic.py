@@ -462,3 +462,29 @@ def test_an_unknown_case_key_is_refused_in_the_folder_and_the_page_keeps_its_cas
     scene = app.scene
     assert app.open_stored_case("no-such-case") is None
     assert "no-such-case" in app.stored.status.content and app.scene == scene
+
+
+def test_a_cancelled_case_reopens_with_what_finished_and_simulates_nothing(app):
+    app.set_case(default_scene(), "reset")
+    # 15 ports, ~170 simulations: cancelled long before the end.
+    assert app.region.set_region(-0.15, -0.05, 0.05, 120.0, 160.0, 10.0)
+    searched = app.scene
+    app.run_search(resilience=True)
+    assert app.wait_until(lambda: app.state.snapshot()["done"] >= 5, 90), "no results"
+    app.cancel_search()
+    assert app.wait_until(lambda: _finished(app), 60), app.state.snapshot()
+    assert app.state.document["cancelled"]
+    app.set_case(default_scene(), "reset")
+    app.stored.refresh()
+    run_id = app.open_stored_case(_case_of(searched))
+    assert run_id is not None and app.scene == searched
+    st = app.state.document["stats"]
+    assert st["simulations"] == 0 and 5 <= st["reused"] < st["unique_locations"]
+    missing = st["unique_locations"] - st["reused"]
+    assert f"{missing} not stored (Run search computes only those)" in app.stored.status.content
+    assert len(app.state.summaries) == st["reused"]
+    # Run search then computes only the missing ones.
+    app.run_search(resilience=True)
+    assert app.wait_until(lambda: _finished(app), 180), app.state.snapshot()
+    again = app.state.document["stats"]
+    assert again["reused"] == st["reused"] and again["simulations"] == missing

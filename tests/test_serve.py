@@ -54,7 +54,7 @@ def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, int, list[str]
     lines: list[str] = []
     end = time.monotonic() + 90
     port = None
-    while time.monotonic() < end and port is None:
+    while time.monotonic() < end:
         line = proc.stdout.readline()
         if not line:
             break
@@ -62,6 +62,8 @@ def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, int, list[str]
         m = re.match(r"portopt app: open http://\S+:(\d+)$", lines[-1])
         if m:
             port = int(m.group(1))
+        if lines[-1].startswith("portopt app: result store "):  # the last start-up line
+            break
     if port is None:
         proc.kill()
         proc.wait()
@@ -130,6 +132,7 @@ def test_default_serve_listens_on_loopback_only(tmp_path):
         print(f"listening address of a default portopt serve: {sorted(where)} port {port}")
         assert where == {"127.0.0.1"}, where
         assert f"portopt app: listening on 127.0.0.1:{port}" in lines
+        assert f"portopt app: result store {tmp_path / 'store.db'}" in lines  # $PORTOPT_STORE
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
             assert r.status == 200 and b"<html" in r.read().lower()
         ip = _network_ipv4()
