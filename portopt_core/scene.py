@@ -163,7 +163,7 @@ SCHEMA_JSON: dict[str, Any] = {
                 "items": _obj(
                     {
                         "name": _name("unique organ id"),
-                        "center_m": _vec3("centre of the bounding sphere [m]"),
+                        "center_m": _vec3("centre of the bounding sphere [m]", MAX_POSITION_M),
                         "radius_m": _num(
                             "radius of the bounding sphere [m]", exclusiveMinimum=0, maximum=0.5
                         ),
@@ -174,7 +174,7 @@ SCHEMA_JSON: dict[str, Any] = {
             },
             "tumor": _obj(
                 {
-                    "center_m": _vec3("target point [m]"),
+                    "center_m": _vec3("target point [m]", MAX_POSITION_M),
                     "contour_radius_m": _num(
                         "radius of the circular contour to cut [m]",
                         exclusiveMinimum=0,
