@@ -1,59 +1,69 @@
-"""Time single simulations of the default case: median wall time per run and per control step.
+"""Time single simulations of the default case in one process: median time per control step.
 
-    python benchmarks/bench_simulation.py [--repeats 7] [--backend daqp|proxsuite|both]
+    python benchmarks/bench_simulation.py [--repeats 5] [--impl fast,reference,naive,proxsuite]
 
-Reports medians (these machines are noisy) and, with --backend both, the ratio.
+Implementations (the same controller; tests check fast == reference to 1e-8):
+  fast       compiled step arithmetic (numba) + daqp called directly (the default);
+  reference  readable numpy + daqp through qpsolvers;
+  proxsuite  readable numpy + persistent warm-started proxsuite dense QPs;
+  naive      readable numpy + every level through qpsolvers.solve_qp(solver="proxqp"),
+             fresh arrays each step (the baseline of the speed issue).
+Per-step time = the whole run (reach + plan + tracking) / tracked steps, so it is a
+slight over-estimate of the control step alone. Medians over ports × repeats; ratios
+are to ``fast``. Machines here are noisy: compare ratios from one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import statistics
 import time
 
 from portopt_core.scene import default_scene
 from portopt_core.simulate import ControllerConfig, Simulator
 
-PORTS = ((0.0, 95.0), (-0.15, 165.0), (0.1, 120.0), (-0.05, 155.0))
+PORTS = ((0.10, 100.0), (0.0, 95.0), (-0.15, 165.0), (0.10, 120.0), (-0.05, 155.0))
+CONFIGS = {
+    "fast": ControllerConfig(),
+    "reference": ControllerConfig(implementation="reference"),
+    "proxsuite": ControllerConfig(implementation="reference", qp_backend="proxsuite"),
+    "naive": ControllerConfig(implementation="reference", qp_backend="qpsolvers-proxqp"),
+}
 
 
-def bench(backend: str, repeats: int) -> dict[str, float]:
-    sim = Simulator(default_scene(), ControllerConfig(qp_backend=backend))
-    sim.run(*PORTS[0])  # warm-up (imports, first QP objects)
-    per_run, per_step, fallbacks = [], [], 0
+def bench(config: ControllerConfig, repeats: int) -> dict[str, float]:
+    sim = Simulator(default_scene(), config)
+    sim.run(*PORTS[0])  # warm-up: imports, compiled code, first QP objects
+    per_step, fallbacks = [], 0
     for _ in range(repeats):
         for z, a in PORTS:
             t = time.perf_counter()
             r = sim.run(z, a)
             dt = time.perf_counter() - t
-            per_run.append(dt)
             if r.steps:
                 per_step.append(dt / r.steps)
             fallbacks += r.qp_fallbacks
-    return {
-        "run_s": statistics.median(per_run),
-        "step_ms": 1e3 * statistics.median(per_step),
-        "fallbacks": fallbacks,
-    }
+    return {"step_us": 1e6 * statistics.median(per_step), "fallbacks": fallbacks}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--backend", default="daqp", choices=("daqp", "proxsuite", "both"))
+    ap.add_argument("--impl", default="fast,reference,naive")
     args = ap.parse_args()
-    backends = ("daqp", "proxsuite") if args.backend == "both" else (args.backend,)
-    res = {}
-    for b in backends:
-        res[b] = bench(b, args.repeats)
-        print(
-            f"{b:10s} median {res[b]['run_s']:.3f} s/run, {res[b]['step_ms']:.3f} ms/step, "
-            f"QP fallbacks {res[b]['fallbacks']} (ports {PORTS}, {args.repeats} repeats)"
-        )
-    if len(res) == 2:
-        print(
-            f"proxsuite / daqp time ratio: {res['proxsuite']['run_s'] / res['daqp']['run_s']:.2f}"
-        )
+    names = [n.strip() for n in args.impl.split(",") if n.strip()]
+    for n in names:
+        if n not in CONFIGS:
+            ap.error(f"--impl: unknown implementation {n!r} (choose from {', '.join(CONFIGS)})")
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"load {os.getloadavg()[0]:.2f}; ports {PORTS}, {args.repeats} repeats")  # fmt: skip
+    res = {n: bench(CONFIGS[n], args.repeats) for n in names}
+    base = res.get("fast")
+    for n, r in res.items():
+        ratio = f"  ×{r['step_us'] / base['step_us']:.2f} of fast" if base and n != "fast" else ""
+        print(f"{n:10s} median {r['step_us']:8.1f} µs/step  QP fallbacks {r['fallbacks']}{ratio}")
 
 
 if __name__ == "__main__":

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import daqp
 import numpy as np
-import qpsolvers
+import pinocchio as pin
 
 from .robot import LIMIT_MARGIN_RAD, N_ARM, Robot
+from .step_kernel import reach_terms
 
 #: Ready postures [rad] of the arm (tool pointing down over the patient, elbow up),
 #: tried in order.
@@ -28,6 +30,10 @@ READY_POSTURES = (
     np.deg2rad([30.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
     np.deg2rad([-30.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
 )
+
+
+_NO_ROWS = np.zeros((0, N_ARM))
+_SENSE = np.zeros(N_ARM, dtype=np.int32)
 
 
 @dataclass(frozen=True)
@@ -87,30 +93,34 @@ def solve_reach_from(
     x[:N_ARM] = seed
     lo = robot.lower[:N_ARM] + LIMIT_MARGIN_RAD
     hi = robot.upper[:N_ARM] - LIMIT_MARGIN_RAD
+    # The IGES stays at motor 0 throughout: its joint values are fixed.
+    q = robot.joint_config(x)
+    model, data = robot.model, robot.data
+    tip = model.frames[robot.tip_frame]
+    tip_off = np.ascontiguousarray(tip.placement.translation)
+    tip_rot = np.ascontiguousarray(tip.placement.rotation)
+    port = np.ascontiguousarray(port, dtype=float)
+    direction = np.ascontiguousarray(direction, dtype=float)
+    seed = np.ascontiguousarray(seed, dtype=float)
+    P = np.empty((N_ARM, N_ARM))
+    g, lb, ub = np.empty(N_ARM), np.empty(N_ARM), np.empty(N_ARM)
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
-        robot.update(x)
-        M = robot.tip_pose()
-        z = M.rotation[:, 2]
-        J = robot.tip_jacobian()[:, :N_ARM]
-        e_p = port - M.translation
-        e_w = _cross(z, direction)
-        if z @ direction < 0:  # beyond 90°: push at full strength along the same axis
-            e_w = e_w / max(np.linalg.norm(e_w), 1e-9)
-        N = _perp_basis(z)
-        A = np.vstack([J[:3], N.T @ J[3:]])
-        b = np.concatenate([e_p, N.T @ e_w])
-        if np.linalg.norm(e_p) < tol and np.linalg.norm(e_w) < tol:
+        q[:N_ARM] = x[:N_ARM]
+        pin.computeJointJacobians(model, data, q)
+        # Tip on the port (3 rows) and tool axis along the direction (2 rows ⟂ the axis);
+        # the pull towards the seed keeps the IK branch and is released near the target
+        # so that it does not bias the converged solution (step_kernel.reach_terms).
+        done = reach_terms(
+            data.J, data.oMi[tip.parentJoint].homogeneous, tip_off, tip_rot, port, direction,
+            x[:N_ARM], seed, lo, hi, damping, posture_weight, max_step, tol, P, g, lb, ub,
+        )  # fmt: skip
+        if done:
             break
-        # The pull towards the seed keeps the branch; it is released near the target
-        # so that it does not bias the converged solution.
-        w = posture_weight if np.linalg.norm(b) > 1e-2 else 0.0
-        P = A.T @ A + (damping**2 + w**2) * np.eye(N_ARM)
-        q = -A.T @ b - w**2 * (seed - x[:N_ARM])
-        lb = np.maximum(lo - x[:N_ARM], -max_step)
-        ub = np.minimum(hi - x[:N_ARM], max_step)
-        dq = qpsolvers.solve_qp(P, q, lb=lb, ub=ub, solver="daqp")
-        if dq is None:
+        # daqp directly (simple bounds only): qpsolvers' generic wrapper cost as much as
+        # the solve itself on this 7-variable problem.
+        dq, _, flag, _ = daqp.solve(P, g, _NO_ROWS, ub, lb, _SENSE)
+        if flag <= 0:
             break
         x[:N_ARM] += dq
     robot.update(x)

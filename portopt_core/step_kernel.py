@@ -619,3 +619,48 @@ def record_layout(n_org: int) -> dict[str, slice | int]:
         "tip_error": b + 5,
         "width": b + 6,
     }
+
+
+@njit(cache=True)
+def reach_terms(
+    J, M11, tip_off, tip_rot, port, direction, x7, seed, lo, hi,
+    damping, posture_weight, max_step, tol, P, g, lb, ub,
+):  # fmt: skip
+    """One Gauss–Newton iteration's QP of the reach IK (see :mod:`.reach`), arm only.
+
+    Writes P (7×7), g, lb, ub of min ½dqᵀP dq + gᵀdq, lb ≤ dq ≤ ub; returns True when
+    the tip is on the port and the axis along ``direction`` (both errors < tol).
+    J: pinocchio's WORLD-frame joint Jacobian; M11: placement of joint 11 (the tip's
+    parent); x7: arm joints [rad]; lo, hi: arm limits with the margin [rad].
+    """
+    R11 = np.ascontiguousarray(M11[:3, :3])
+    p = R11 @ tip_off + M11[:3, 3]
+    R = R11 @ tip_rot
+    z = np.ascontiguousarray(R[:, 2])
+    A = np.empty((5, N_ARM))
+    Nb = _perp_basis(z)
+    for c in range(N_ARM):
+        wx, wy, wz = J[3, c], J[4, c], J[5, c]
+        A[0, c] = J[0, c] + wy * p[2] - wz * p[1]
+        A[1, c] = J[1, c] + wz * p[0] - wx * p[2]
+        A[2, c] = J[2, c] + wx * p[1] - wy * p[0]
+        A[3, c] = Nb[0, 0] * wx + Nb[1, 0] * wy + Nb[2, 0] * wz
+        A[4, c] = Nb[0, 1] * wx + Nb[1, 1] * wy + Nb[2, 1] * wz
+    e_p = port - p
+    e_w = np.empty(3)
+    _cross(z, direction, e_w)
+    if z @ direction < 0.0:  # beyond 90°: push at full strength along the same axis
+        e_w = e_w / max(np.sqrt(e_w @ e_w), 1e-9)
+    b = np.empty(5)
+    b[:3] = e_p
+    b[3:] = Nb.T @ e_w
+    if np.sqrt(e_p @ e_p) < tol and np.sqrt(e_w @ e_w) < tol:
+        return True
+    w = posture_weight if np.sqrt(b @ b) > 1e-2 else 0.0
+    P[:] = A.T @ A
+    for i in range(N_ARM):
+        P[i, i] += damping * damping + w * w
+    g[:] = -(A.T @ b) - w * w * (seed - x7)
+    lb[:] = np.maximum(lo - x7, -max_step)
+    ub[:] = np.minimum(hi - x7, max_step)
+    return False
