@@ -14,6 +14,7 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
+import sqlite3
 import sys
 import tempfile
 import threading
@@ -868,9 +869,10 @@ def run_search(
 
     steps = 0
     faults = 0
+    store_broken = False
 
     def deliver(summary: dict[str, Any]) -> None:
-        nonlocal done, steps, faults
+        nonlocal done, steps, faults, store_broken
         k = key(summary["z_m"], summary["alpha_deg"])
         if k in results:  # a lost batch's partner already arrived (never twice)
             return
@@ -879,8 +881,17 @@ def run_search(
         steps += summary.get("steps") or 0
         if summary.get("fault"):
             faults += 1
-        elif store is not None:
-            store.put(case, *k, {kk: vv for kk, vv in summary.items() if kk != "grid"})
+        elif store is not None and not store_broken:
+            try:
+                store.put(case, *k, {kk: vv for kk, vv in summary.items() if kk != "grid"})
+            except sqlite3.Error as err:
+                # Disk full, file locked for longer than the busy timeout...: the search
+                # is worth more than its cache. Say so once and go on without storing.
+                store_broken = True
+                sys.stderr.write(
+                    f"warning: result store {store_path}: cannot write ({err}); the search "
+                    "goes on without storing its results\n"
+                )
         done += 1
         if bar is not None:
             bar.update(1)

@@ -151,6 +151,9 @@ class ResultStore:
             raise StoreError(f"cannot open {self.path}: {err}") from None
         try:
             self._open()
+        except sqlite3.OperationalError as err:  # read-only, locked, disk full, ...
+            self.con.close()
+            raise StoreError(f"cannot use {self.path}: {err}") from None
         except sqlite3.DatabaseError as err:
             self.con.close()
             raise StoreError(

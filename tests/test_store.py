@@ -26,11 +26,10 @@ from portopt_core.store import (
     open_case,
 )
 
-#: 3 × 3 ports, no resilience: 9 simulations (a few seconds on 2 workers).
+#: 3 × 3 ports with resilience: 9 + their neighbours (long enough to be killed mid-way).
 REGION = (
     "--z-min", "-0.05", "--z-max", "0.05", "--z-step", "0.05",
     "--alpha-min", "95", "--alpha-max", "105", "--alpha-step", "5",
-    "--no-resilience",
 )  # fmt: skip
 #: Stats that legitimately differ between a resumed and a clean run.
 RUN_DEPENDENT = {"wall_s", "reused", "simulations", "steps", "worker_deaths", "pool_restarts"}
@@ -245,7 +244,7 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-@pytest.mark.parametrize("kill_after_stored", [0, 4])
+@pytest.mark.parametrize("kill_after_stored", [0, 4, 30])
 def test_a_search_killed_with_sigkill_resumes_and_ends_like_a_clean_run(
     tmp_path: Path, clean_run: dict, kill_after_stored: int
 ) -> None:
@@ -296,7 +295,8 @@ def test_a_search_killed_with_sigkill_resumes_and_ends_like_a_clean_run(
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     st = doc["stats"]
-    assert st["reused"] == before and st["simulations"] == 9 - before
+    n = clean_run["stats"]["unique_locations"]
+    assert st["reused"] == before and st["simulations"] == n - before
     if kill_after_stored:
         assert st["reused"] > 0
     assert _comparable(doc) == _comparable(clean_run)
@@ -304,5 +304,5 @@ def test_a_search_killed_with_sigkill_resumes_and_ends_like_a_clean_run(
     r3 = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert r3.returncode == 0, r3.stderr
     doc3 = json.loads(out.read_text())
-    assert doc3["stats"]["reused"] == 9 and doc3["stats"]["simulations"] == 0
+    assert doc3["stats"]["reused"] == n and doc3["stats"]["simulations"] == 0
     assert _comparable(doc3) == _comparable(clean_run)
