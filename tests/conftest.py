@@ -1,0 +1,39 @@
+"""Test-wide isolation: no test reads or writes the user's real result store.
+
+The app and ``portopt serve`` default to :func:`portopt_core.store.default_store_path`
+(the user's data directory). A test run that wrote there would reuse its earlier runs
+on the next one (a search that should take seconds would finish at once) and would mix
+test cases into the user's stored cases. ``PORTOPT_STORE`` points every test, and every
+subprocess a test starts, at a fresh store (one per module, one per test) instead; a
+test that needs its own store passes one or sets the variable itself.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+
+def _point_store_at(path: str):
+    old = os.environ.get("PORTOPT_STORE")
+    os.environ["PORTOPT_STORE"] = path
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("PORTOPT_STORE", None)
+        else:
+            os.environ["PORTOPT_STORE"] = old
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_result_store(tmp_path_factory: pytest.TempPathFactory):
+    """A fresh store per test module (module-scoped apps are built with this one)."""
+    yield from _point_store_at(str(tmp_path_factory.mktemp("store") / "runs.db"))
+
+
+@pytest.fixture(autouse=True)
+def _test_result_store(tmp_path_factory: pytest.TempPathFactory):
+    """And a fresh one per test, so no test reuses another's simulations."""
+    yield from _point_store_at(str(tmp_path_factory.mktemp("store") / "runs.db"))
