@@ -36,6 +36,9 @@ from .task_plan import PortGeometry, TaskPlan, build_plan, min_jerk, port_geomet
 if TYPE_CHECKING:
     from .scene import Scene
 
+#: Rotation axis (0 x, 1 y, 2 z) of pinocchio's single-axis revolute joints.
+_AXIS = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
+
 #: IGES state indices pulled to straight during insertion: elbow 1, elbow 2, wrist.
 POSTURE_INDICES = np.array([N_ARM + 1, N_ARM + 2, N_ARM + 3])
 
@@ -432,7 +435,9 @@ class Simulator:
                 )
             return got
 
-        lo, hi, x, q, Lu, origins = v["lo"], v["hi"], v["x"], v["q"], v["Lu"], v["origins"]
+        lo, hi, x, q, Lu = v["lo"], v["hi"], v["x"], v["q"], v["Lu"]
+        placements, axes = k["placements"], k["axes"]
+        chain = np.empty((5, 4, 4))
         J_obs = np.zeros((3 * n_org, N_DOF))
         v_full = np.zeros((n_org, 3))
         x[:] = reach.x
@@ -446,12 +451,8 @@ class Simulator:
                 q[:] = robot.joint_config(x)
                 Lu[:] = mm.jacobian(x[N_ARM:])
             pin.computeJointJacobians(model, data, q)
-            origins[0] = oMi[8].translation
-            origins[1] = oMi[9].translation
-            origins[2] = oMi[10].translation
-            origins[3] = oMi[12].translation
             m1, m2 = sk.stage_tasks(
-                F, J_obs, v_full, data.J, oMi[7].homogeneous, oMi[11].homogeneous, t,
+                F, J_obs, v_full, data.J, oMi[7].homogeneous, chain, placements, axes, t,
                 p_ref, R_ref, v_ref, w_ref, rcm_vel, port, organ_c, organ_r,
                 shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture[t],
             )  # fmt: skip
@@ -532,6 +533,10 @@ class Simulator:
                      cfg.k1, cfg.k2, 0.0]
                 ),  # fmt: skip
                 "damp2": cfg.damping() ** 2,
+                "placements": np.array(
+                    [robot.model.jointPlacements[j].homogeneous for j in range(8, 13)]
+                ),
+                "axes": np.array([_AXIS[robot.model.joints[j].shortname()] for j in range(8, 13)]),
             }
         return self._kconst
 

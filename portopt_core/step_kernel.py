@@ -45,6 +45,11 @@ SEGMENT_JOINT = np.array([7, 8, 9, 10, 11], dtype=np.int64)
 
 
 @njit(cache=True)
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True)
 def _cross(a, b, out):
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
@@ -84,6 +89,45 @@ def log3(R):
     if a[0] * w[0] + a[1] * w[1] + a[2] * w[2] < 0.0:
         a = -a
     return th * a / np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
+
+
+@njit(cache=True)
+def _mul44(A, B, out):
+    """out = A·B for 4×4 homogeneous transforms (scalar loops: no BLAS call overhead)."""
+    for i in range(3):
+        for j in range(4):
+            acc = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+            out[i, j] = acc + A[i, 3] if j == 3 else acc
+    out[3, 0] = 0.0
+    out[3, 1] = 0.0
+    out[3, 2] = 0.0
+    out[3, 3] = 1.0
+
+
+@njit(cache=True)
+def iges_chain(M7, q, placements, axes, out):
+    """World placements (5, 4, 4) of joints 8–12 (roll … jaws) from joint 7's, M7.
+
+    out[k] = out[k−1]·placements[k]·Rot(axis_k, q[7 + k]) with axes 0/1/2 = x/y/z —
+    the same product pinocchio's forward kinematics forms (tested against data.oMi);
+    done here so that one placement, not six, crosses from pinocchio to Python per step.
+    """
+    T = np.empty((4, 4))
+    Rq = np.eye(4)
+    prev = M7
+    for k in range(5):
+        _mul44(prev, placements[k], T)
+        c, s = np.cos(q[N_ARM + k]), np.sin(q[N_ARM + k])
+        Rq[:3, :3] = 0.0
+        a = axes[k]
+        i1, i2 = (a + 1) % 3, (a + 2) % 3
+        Rq[a, a] = 1.0
+        Rq[i1, i1] = c
+        Rq[i2, i2] = c
+        Rq[i1, i2] = -s
+        Rq[i2, i1] = s
+        _mul44(T, Rq, out[k])
+        prev = out[k]
 
 
 @njit(cache=True)
@@ -363,19 +407,22 @@ def _views(F):
 
 @njit(cache=True)
 def stage_tasks(
-    F, J_obs, v_full, J, M7, M11, t, p_ref, R_ref, v_ref, w_ref, rcm_vel, port,
-    organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture,
+    F, J_obs, v_full, J, M7, chain, placements, axes, t, p_ref, R_ref, v_ref, w_ref,
+    rcm_vel, port, organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec,
+    posture,
 ):  # fmt: skip
     """Everything of step t that does not need a QP solution; returns (m1, m2), the
     dimensions of the null spaces of level 1 and of levels 1–2.
 
     Args:
-        F: workspace (see WS_LAYOUT) holding x, Lu, origins on entry (origins: joints 8,
-            9, 10, 12 [m]); J_rcm … Hr3, lb, ub, qdot (= clip(0, lb, ub)) are written.
+        F: workspace (see WS_LAYOUT) holding x, q, Lu on entry; J_rcm … Hr3, lb, ub,
+            qdot (= clip(0, lb, ub)) are written.
         J_obs (3k×12), v_full (k, 3): written: per organ the nearest point's Jacobian and
             v_rep [m/s].
-        J: pinocchio's WORLD-frame joint Jacobian (6×12); M7, M11: placements (4×4) of
-            joints 7 and 11; t: step; p_ref … rcm_vel: the plan's arrays; port [m].
+        J: pinocchio's WORLD-frame joint Jacobian (6×12); M7: placement (4×4) of joint 7;
+            chain (5, 4, 4): scratch for joints 8–12's placements; placements, axes: their
+            joint placements and axes (see :func:`iges_chain`); t: step; p_ref … rcm_vel:
+            the plan's arrays; port [m].
         organ_c (k, 3), organ_r (k,) [m]; shaft_off (28, 3), tip_off (3,) [m] in their
             joints' frames, tip_rot (3×3); lim (5, 12): lower and upper limits with the
             margin applied, speed limits, raw lower and upper limits; gains: k_rcm,
@@ -384,20 +431,23 @@ def stage_tasks(
         posture: whether the posture term is active (insertion).
     """
     (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
-     J_rcm, v_rcm, J_tip, v_p, x, _q, Lu, origins) = _views(F)  # fmt: skip
+     J_rcm, v_rcm, J_tip, v_p, x, q, Lu, _origins) = _views(F)  # fmt: skip
+    iges_chain(M7, q, placements, axes, chain)
+    M11 = chain[3]
     k_rcm, k_pos, k_ori = gains[0], gains[1], gains[2]
     k1, k2, dt = gains[5], gains[6], gains[7]
     n_org = organ_c.shape[0]
     # --- tool points (34, 3)
     P = np.empty((N_SHAFT + 6, 3))
-    R7 = np.ascontiguousarray(M7[:3, :3])
+    # Scalar loops, not `@`: numba sends every small product to BLAS (~0.2 µs a call).
     for i in range(N_SHAFT):
-        P[i] = R7 @ shaft_off[i] + M7[:3, 3]
-    P[N_SHAFT + 0] = origins[0]
-    P[N_SHAFT + 1] = origins[1]
-    P[N_SHAFT + 2] = origins[2]
-    P[N_SHAFT + 3] = M11[:3, 3]
-    P[N_SHAFT + 4] = origins[3]
+        for r in range(3):
+            P[i, r] = (
+                M7[r, 0] * shaft_off[i, 0] + M7[r, 1] * shaft_off[i, 1]
+                + M7[r, 2] * shaft_off[i, 2] + M7[r, 3]
+            )  # fmt: skip
+    for k in range(5):  # roll, elbow 1, elbow 2, wrist, jaws: the joints' origins
+        P[N_SHAFT + k] = chain[k, :3, 3]
     R11 = np.ascontiguousarray(M11[:3, :3])
     p = R11 @ tip_off + M11[:3, 3]
     P[N_SHAFT + 5] = p
@@ -420,10 +470,11 @@ def stage_tasks(
     for s_i in range(5):
         a = verts[s_i]
         ab = verts[s_i + 1] - a
-        L2 = ab @ ab
-        tt = min(1.0, max(0.0, ((port - a) @ ab) / max(L2, 1e-18)))
+        L2 = _dot3(ab, ab)
+        tt = min(1.0, max(0.0, _dot3(port - a, ab) / max(L2, 1e-18)))
         cpt = a + ab * tt
-        d = (cpt - port) @ (cpt - port)
+        dc = cpt - port
+        d = _dot3(dc, dc)
         if d < d_best:
             d_best, seg_best = d, s_i
             c_best = cpt
@@ -437,9 +488,9 @@ def stage_tasks(
     s_sum = 0.0
     for k in range(n_org):
         i_best, dd_best = 0, np.inf
+        cx, cy, cz = organ_c[k, 0], organ_c[k, 1], organ_c[k, 2]
         for i in range(P.shape[0]):
-            dv = P[i] - organ_c[k]
-            dd = dv @ dv
+            dd = (P[i, 0] - cx) ** 2 + (P[i, 1] - cy) ** 2 + (P[i, 2] - cz) ** 2
             if dd < dd_best:
                 dd_best, i_best = dd, i
         dv = P[i_best] - organ_c[k]
@@ -448,7 +499,7 @@ def stage_tasks(
             v_full[k] = 0.0
         else:
             v_full[k] = k1 * np.exp(-k2 * dd_best / organ_r[k] ** 2) * dv / nrm
-        s_sum += np.sqrt(v_full[k] @ v_full[k])
+        s_sum += np.sqrt(_dot3(v_full[k], v_full[k]))
         J_obs[3 * k : 3 * k + 3] = _point_jacobian(J, Lu, _point_joint(i_best), P[i_best])
         rec[t, 18 + 3 * k : 21 + 3 * k] = P[i_best]
         rec[t, 18 + 3 * n_org + 3 * k : 21 + 3 * n_org + 3 * k] = v_full[k]

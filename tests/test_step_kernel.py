@@ -124,3 +124,15 @@ def test_fast_path_keeps_the_accuracy_bounds(sims):
     assert run.rcm_reach_m <= 1e-3
     assert run.rcm_max_m <= 1e-3
     assert run.tip_cut_max_m <= 2e-3
+
+
+def test_iges_chain_equals_pinocchio_forward_kinematics(sims):
+    robot = sims[0].robot
+    k = sims[0]._kernel_constants()
+    for _ in range(30):
+        q = RNG.uniform(robot.model.lowerPositionLimit, robot.model.upperPositionLimit)
+        pin.forwardKinematics(robot.model, robot.data, q)
+        out = np.empty((5, 4, 4))
+        sk.iges_chain(robot.data.oMi[7].homogeneous, q, k["placements"], k["axes"], out)
+        for i, j in enumerate(range(8, 13)):
+            np.testing.assert_allclose(out[i], robot.data.oMi[j].homogeneous, atol=1e-13)
