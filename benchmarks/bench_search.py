@@ -1,6 +1,6 @@
 """Time whole searches of the default case on this machine's worker processes.
 
-    python benchmarks/bench_search.py full    [--repeats 3] [--workers N]
+    python benchmarks/bench_search.py full    [--repeats 3] [--workers N] [--dask ADDRESS]
     python benchmarks/bench_search.py naive   [--workers N]
     python benchmarks/bench_search.py scaling [--workers-list 1,2] [--sizes 175,637,3751]
     ... [--out FILE.json]
@@ -69,7 +69,10 @@ def timed(scene: Scene, **kw: Any) -> dict[str, Any]:
 
 
 def full(args: argparse.Namespace) -> dict[str, Any]:
-    rows = [timed(default_scene(), workers=args.workers) for _ in range(args.repeats)]
+    rows = [
+        timed(default_scene(), workers=args.workers, dask_address=args.dask)
+        for _ in range(args.repeats)
+    ]
     med = statistics.median(r["wall_s"] for r in rows)
     r0 = rows[0]
     walls = ", ".join(f"{r['wall_s']:.1f}" for r in rows)
@@ -122,6 +125,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="175,637,3751")
     ap.add_argument("--workers-list", default="1,2")
+    ap.add_argument("--dask", default=None, metavar="ADDRESS", help="full: on this scheduler")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     args.workers = args.workers or default_workers()
