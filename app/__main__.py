@@ -1,30 +1,14 @@
-"""``python -m app [--host H] [--port P] [--scene FILE] [--workers N]``: as ``portopt serve``."""
+"""``python -m app [serve flags]``: exactly ``portopt serve`` (same flags, errors, exit codes)."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from portopt_core.errors import PortOptError
-from portopt_core.scene import default_scene, load_scene
+from portopt_core.cli import main as cli_main
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m app", description="Serve the portopt page.")
-    ap.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
-    ap.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 = any)")
-    ap.add_argument("--scene", help="scene JSON (default: the shipped default scene)")
-    ap.add_argument("--workers", type=int, default=None, help="search worker processes")
-    args = ap.parse_args(argv)
-    try:
-        scene = load_scene(args.scene) if args.scene else default_scene()
-    except PortOptError as err:
-        print(f"error: --scene: {err}", file=sys.stderr)
-        return 2
-    from .server import serve
-
-    serve(scene, host=args.host, port=args.port, workers=args.workers, block=True)
-    return 0
+    return cli_main(["serve", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
