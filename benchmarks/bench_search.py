@@ -11,6 +11,9 @@ naive    the default grid without resilience, with the compiled implementation a
          the naive one (numpy + every level through qpsolvers' proxqp) one after the
          other, both on all workers; per-step cost = wall × workers / steps (CPU time per
          simulated step with every core busy) and the ratio.
+equal    the full resilient search with the reference implementation and with the
+         compiled one, written to --out-dir, then compared location by location
+         (benchmarks/compare_runs.py): the results must agree to solver tolerance.
 scaling  wall time against the number of ports (the default region at 5 cm/5°,
          2.5 cm/2.5° and 1 cm/1°: 175, 637 and 3751 ports; no resilience, so the grid
          alone sets the work) and against the number of workers.
@@ -33,6 +36,7 @@ from portopt_core.search import default_workers, run_search
 from portopt_core.simulate import ControllerConfig
 
 NAIVE = ControllerConfig(implementation="reference", qp_backend="qpsolvers-proxqp")
+REFERENCE = ControllerConfig(implementation="reference")
 #: Region steps (z [m], α [deg]) of the scaling rows, keyed by the grid size they give.
 GRIDS = {175: (0.05, 5.0), 637: (0.025, 2.5), 3751: (0.01, 1.0)}
 
@@ -98,6 +102,24 @@ def naive(args: argparse.Namespace) -> dict[str, Any]:
     return {"mode": "naive", "compiled": fast, "naive": slow, "ratio": ratio}
 
 
+def equal(args: argparse.Namespace) -> dict[str, Any]:
+    from pathlib import Path
+
+    import compare_runs
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    walls = {}
+    for name, cfg in (("reference", REFERENCE), ("compiled", ControllerConfig())):
+        t = time.perf_counter()
+        res = run_search(default_scene(), workers=args.workers, config=cfg)
+        walls[name] = time.perf_counter() - t
+        (out / f"{name}.json").write_text(json.dumps(res.to_dict()))
+        print(f"{name:9s} full resilient search {walls[name]:.1f} s wall", flush=True)
+    code = compare_runs.compare(out / "reference.json", out / "compiled.json")
+    return {"mode": "equal", "wall_s": walls, "compare_exit": code}
+
+
 def scaling(args: argparse.Namespace) -> dict[str, Any]:
     sizes = [int(s) for s in args.sizes.split(",")]
     workers = [int(w) for w in args.workers_list.split(",")]
@@ -120,18 +142,22 @@ def scaling(args: argparse.Namespace) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("mode", choices=("full", "naive", "scaling"))
+    ap.add_argument("mode", choices=("full", "naive", "equal", "scaling"))
     ap.add_argument("--workers", type=int, default=None, help="default: all cores")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="175,637,3751")
     ap.add_argument("--workers-list", default="1,2")
     ap.add_argument("--dask", default=None, metavar="ADDRESS", help="full: on this scheduler")
+    ap.add_argument("--out-dir", default="out/equal", help="equal: where the two runs go")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     args.workers = args.workers or default_workers()
     info = machine()
     print(f"# {info}")
-    out = {"machine": info, **{"full": full, "naive": naive, "scaling": scaling}[args.mode](args)}
+    out = {
+        "machine": info,
+        **{"full": full, "naive": naive, "equal": equal, "scaling": scaling}[args.mode](args),
+    }
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)

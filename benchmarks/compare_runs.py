@@ -42,7 +42,12 @@ def main() -> int:
     if len(sys.argv) != 3:
         print(__doc__, file=sys.stderr)
         return 2
-    A, B = (json.loads(Path(f).read_text()) for f in sys.argv[1:])
+    return compare(Path(sys.argv[1]), Path(sys.argv[2]))
+
+
+def compare(path_a: Path, path_b: Path) -> int:
+    """Print the comparison of two search files; 1 when they disagree (see module doc)."""
+    A, B = (json.loads(Path(f).read_text()) for f in (path_a, path_b))
     la, lb = locations(A), locations(B)
     common = la.keys() & lb.keys()
     bad = len(la) != len(common) or len(lb) != len(common)

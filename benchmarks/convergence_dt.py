@@ -69,7 +69,7 @@ def main() -> None:
         rho = float(np.corrcoef(ranks(F), ranks(Fr))[0, 1])
         rcm = max(runs[k].rcm_max_m for k in ok) * 1e3
         tip = statistics.median(runs[k].tip_cut_max_m for k in ok) * 1e3
-        print(f"{dt:6.3f} {steps:6d} {results[dt]['wall']:7.1f} {rcm:10.3f} {tip:10.3f} "
+        print(f"{dt:6.4f} {steps:6d} {results[dt]['wall']:7.1f} {rcm:10.3f} {tip:10.3f} "
               + " ".join(f"{c:>15}" for c in cols) + f"  {rho:.4f}")  # fmt: skip
     print("columns per measure: median / largest relative difference to the finest dt;"
           " tip cut = median over ports of the largest cut error")  # fmt: skip
