@@ -30,7 +30,6 @@ from typing import NamedTuple
 
 import numpy as np
 import proxsuite
-import qpsolvers
 
 from .errors import SolverError
 
@@ -192,6 +191,8 @@ class HQPSolver:
     def _qpsolvers(
         H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray, solver: str
     ) -> np.ndarray | None:
+        import qpsolvers  # here: it pulls in scipy.sparse (~0.1 s) for the reference paths only
+
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])

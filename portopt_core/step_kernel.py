@@ -357,9 +357,8 @@ WS_LAYOUT = (
     ("x", 1244, (12,)),
     ("q", 1256, (12,)),
     ("Lu", 1268, (5, 5)),
-    ("origins", 1293, (4, 3)),
 )
-WS_SIZE = 1305
+WS_SIZE = 1293
 
 
 def workspace() -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -401,7 +400,6 @@ def _views(F):
         F[1244:1256],
         F[1256:1268],
         F[1268:1293].reshape((5, 5)),
-        F[1293:1305].reshape((4, 3)),
     )
 
 
@@ -431,7 +429,7 @@ def stage_tasks(
         posture: whether the posture term is active (insertion).
     """
     (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
-     J_rcm, v_rcm, J_tip, v_p, x, q, Lu, _origins) = _views(F)  # fmt: skip
+     J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = _views(F)  # fmt: skip
     iges_chain(M7, q, placements, axes, chain)
     M11 = chain[3]
     k_rcm, k_pos, k_ori = gains[0], gains[1], gains[2]
@@ -559,7 +557,7 @@ def stage_level2(F, w, ok, m1):
     Level n+1 is min ½wᵀ(ZᵀHZ)w + (Zᵀ(H q̇ₙ + g))ᵀw s.t. lb − q̇ₙ ≤ Z w ≤ ub − q̇ₙ.
     """
     (_H1, _g1, _l1, _u1, qdot, H2, g2, _H3, Z1, _Hr2, gr2, lo, hi, _Z2, _Hr3, _gr3, lb, ub,
-     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu, _origins) = _views(F)  # fmt: skip
+     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu) = _views(F)  # fmt: skip
     if ok:
         qdot += w
     z1 = Z1[: N * m1].reshape((N, m1))
@@ -577,7 +575,7 @@ def stage_level3(F, J_obs, v_full, w, ok, posture, gains, m1, m2):
     during insertion the posture term pulls the IGES elbows and wrist to straight.
     """
     (_H1, _g1, _l1, _u1, qdot, _H2, _g2, H3, Z1, _Hr2, _gr2, lo, hi, Z2, _Hr3, gr3, lb, ub,
-     _J_rcm, _v_rcm, _J_tip, _v_p, x, _q, _Lu, _origins) = _views(F)  # fmt: skip
+     _J_rcm, _v_rcm, _J_tip, _v_p, x, _q, _Lu) = _views(F)  # fmt: skip
     if ok:
         qdot += Z1[: N * m1].reshape((N, m1)) @ w
     n_org = v_full.shape[0]
@@ -610,7 +608,7 @@ def stage_finish(F, w, ok, dt, t, rec, map_params, m2):
     evaluates its own map).
     """
     (_H1, _g1, _l1, _u1, qdot, _H2, _g2, _H3, _Z1, _Hr2, _gr2, _lo, _hi, Z2, _Hr3, _gr3,
-     _lb, _ub, J_rcm, v_rcm, J_tip, v_p, x, q, Lu, _origins) = _views(F)  # fmt: skip
+     _lb, _ub, J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = _views(F)  # fmt: skip
     if ok:
         qdot += Z2[: N * m2].reshape((N, m2)) @ w
     return finish_step(qdot, J_rcm, v_rcm, J_tip, v_p, x, dt, t, rec, map_params, q, Lu)
