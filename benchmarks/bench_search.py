@@ -10,7 +10,9 @@ full     the full resilient search (175 ports + 12 neighbours each; coincident
 naive    the default grid without resilience, with the compiled implementation and with
          the naive one (numpy + every level through qpsolvers' proxqp) one after the
          other, both on all workers; per-step cost = wall × workers / steps (CPU time per
-         simulated step with every core busy) and the ratio.
+         simulated step with every core busy) and the ratio; once "cold" (each search
+         starts its worker processes, as the CLI) and once "warm" (a pool kept alive and
+         warmed beforehand, as the app).
 equal    the full resilient search with the reference implementation and with the
          compiled one, written to --out-dir, then compared location by location
          (benchmarks/compare_runs.py): the results must agree to solver tolerance.
@@ -32,7 +34,7 @@ import time
 from typing import Any
 
 from portopt_core.scene import Scene, default_scene, scene_from_dict
-from portopt_core.search import default_workers, run_search
+from portopt_core.search import WorkerPool, default_workers, run_search
 from portopt_core.simulate import ControllerConfig
 
 NAIVE = ControllerConfig(implementation="reference", qp_backend="qpsolvers-proxqp")
@@ -89,17 +91,29 @@ def full(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def naive(args: argparse.Namespace) -> dict[str, Any]:
+    """Cold (each search spawns its workers, as the CLI does) and warm (one pool kept
+    alive, as the app does), compiled then naive, on the same grid."""
     sc = default_scene()
-    fast = timed(sc, resilience=False, workers=args.workers)
-    slow = timed(sc, resilience=False, workers=args.workers, config=NAIVE)
-    ratio = fast["cpu_us_per_step"] / slow["cpu_us_per_step"]
-    for name, r in (("compiled", fast), ("naive", slow)):
-        print(
-            f"{name:9s} {r['ports']} ports, {r['steps']} steps, {r['wall_s']:.1f} s wall on "
-            f"{r['workers']} workers: {r['cpu_us_per_step']:.1f} µs per step"
-        )
-    print(f"compiled / naive per-step cost: {ratio:.3f} ({100 * ratio:.1f} %)")
-    return {"mode": "naive", "compiled": fast, "naive": slow, "ratio": ratio}
+    out: dict[str, Any] = {"mode": "naive"}
+    for how in ("cold", "warm"):
+        pool = WorkerPool(args.workers) if how == "warm" else None
+        if pool is not None:
+            pool.wait_ready()
+        try:
+            fast = timed(sc, resilience=False, workers=args.workers, pool=pool)
+            slow = timed(sc, resilience=False, workers=args.workers, config=NAIVE, pool=pool)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+        ratio = fast["cpu_us_per_step"] / slow["cpu_us_per_step"]
+        for name, r in (("compiled", fast), ("naive", slow)):
+            print(
+                f"{how} {name:9s} {r['ports']} ports, {r['steps']} steps, {r['wall_s']:.1f} s "
+                f"wall on {r['workers']} workers: {r['cpu_us_per_step']:.1f} µs per step"
+            )
+        print(f"{how} compiled / naive per-step cost: {ratio:.3f} ({100 * ratio:.1f} %)")
+        out[how] = {"compiled": fast, "naive": slow, "ratio": ratio}
+    return out
 
 
 def equal(args: argparse.Namespace) -> dict[str, Any]:
