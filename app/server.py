@@ -42,7 +42,7 @@ from portopt_core.files import safe_filename
 from portopt_core.human import BODY_COLOR
 from portopt_core.resilience import neighbours
 from portopt_core.scene import Scene, default_scene, scene_from_dict
-from portopt_core.search import Key, key, run_search
+from portopt_core.search import Key, key, run_search, stop_executor
 from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import worker
@@ -803,14 +803,7 @@ class App:
 
     def _stop_helper(self, grace_s: float) -> None:
         """Stop the helper process: let a running job finish for ``grace_s``, then kill it."""
-        procs = list(getattr(self.helper, "_processes", {}).values())
-        self.helper.shutdown(wait=False, cancel_futures=True)
-        end = time.monotonic() + grace_s
-        for p in procs:
-            p.join(max(0.0, end - time.monotonic()))
-            if p.is_alive():
-                p.terminate()
-                p.join(2.0)
+        stop_executor(self.helper, grace_s)
 
 
 def listen_addresses(host: str) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:

@@ -320,6 +320,19 @@ def _exit_text(code: int | None) -> str:
     return f"exit code {code}"
 
 
+def stop_executor(ex: ProcessPoolExecutor, grace_s: float) -> None:
+    """Shut a process pool down: pending work dropped, running work gets ``grace_s`` [s],
+    then its processes are terminated (so none outlives its owner)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    end = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, end - time.monotonic()))
+        if p.is_alive():
+            p.terminate()
+            p.join(2.0)
+
+
 class WorkerPool:
     """A reusable pool of spawned worker processes for :func:`run_search`.
 
@@ -443,14 +456,7 @@ class WorkerPool:
             ex, self._executor = self._executor, None
         if ex is None:
             return
-        procs = list((getattr(ex, "_processes", None) or {}).values())
-        ex.shutdown(wait=False, cancel_futures=True)
-        end = time.monotonic() + grace_s
-        for p in procs:
-            p.join(max(0.0, end - time.monotonic()))
-            if p.is_alive():
-                p.terminate()
-                p.join(2.0)
+        stop_executor(ex, grace_s)
         shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> WorkerPool:
