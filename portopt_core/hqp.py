@@ -15,10 +15,16 @@ linearly dependent, which active-set and ALM solvers handle poorly).
 Building a level (:func:`build_level`) is kept apart from solving it
 (:meth:`HQPSolver.solve`): a built level can be inspected and tested.
 
-Solver: proxsuite's dense ProxQP, one persistent object per problem size, warm
-started from the previous call's solution. Fallback when a level fails (status not
-solved, NaN, or the box violated by more than 1e-7): the same QP with daqp (through
-qpsolvers); if that fails too, the level keeps the higher level's solution, which
+This is the readable reference implementation of the controller's QPs; the default,
+compiled path (:mod:`.step_kernel`, driven by :mod:`.simulate`) solves the same
+reduced problems with daqp called directly, and tests hold the two equal.
+
+Backends (``BACKENDS``): "daqp" through qpsolvers (the default); "proxsuite", dense
+ProxQP with one persistent object per problem size, warm started from the previous
+call's solution; "qpsolvers-proxqp", a fresh ProxQP problem per call through
+qpsolvers (the naive baseline of the benchmarks). Fallback when a level fails (status
+not solved, NaN, or — for proxsuite — the box violated by more than 1e-7): the same QP
+with daqp; if that fails too, the level keeps the higher level's solution, which
 satisfies every constraint and every higher level exactly. Fallbacks are counted.
 """
 
