@@ -12,6 +12,12 @@ Levels (highest first), solved every control step by :class:`~portopt_core.hqp.H
    solution. During insertion a weighted posture term (IGES elbows and wrist to
    straight) is added to this last level: with 2 organs the obstacle rows already
    use the 4 DOF left by levels 1–2, so a separate 4th level would have no freedom.
+
+Two implementations of the same controller (``ControllerConfig.implementation``):
+"fast" (default) — pinocchio kinematics, the arithmetic compiled in
+:mod:`.step_kernel`, daqp called directly (~44 µs a step); "reference" — readable numpy
+over :mod:`.hqp` (~500 µs a step). Tests compare them port by port; a full search
+agrees to 1.6e-10 (docs/performance.md).
 """
 
 from __future__ import annotations
