@@ -427,11 +427,19 @@ class Simulator:
         H1, g1, l1, u1 = v["H1"], v["g1"], v["l1"], v["u1"]
         cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-        def reduced(level: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            """Contiguous (Z 12×m, Hr m×m, gr m) views of level 2's or 3's regions."""
+        no_w = np.zeros(0)  # "no solution": an array, so the stages keep one compiled type
+
+        def solve_reduced(level: int, m: int) -> tuple[np.ndarray, bool]:
+            """Level 2's or 3's reduced QP (null space of dimension m) by daqp: (w, ok).
+
+            Its arrays are contiguous views of the workspace regions (Z 12×m, Hr m×m,
+            gr m), cut once per size; m = 0 leaves nothing to solve (not a failure).
+            """
+            if m == 0:
+                return no_w, False
             got = cache.get((level, m))
             if got is None:
-                Zr, Hrr, grr = (v["Z1"], v["Hr2"], v["gr2"]) if level == 1 else (
+                Zr, Hrr, grr = (v["Z1"], v["Hr2"], v["gr2"]) if level == 2 else (
                     v["Z2"], v["Hr3"], v["gr3"]
                 )  # fmt: skip
                 got = cache[(level, m)] = (
@@ -439,7 +447,19 @@ class Simulator:
                     Hrr[: m * m].reshape(m, m),
                     grr[:m],
                 )
-            return got
+            w, _, flag, _ = solve(got[1], got[2], got[0], hi, lo, sense)
+            if flag > 0:
+                return w, True
+            failed(level)
+            return no_w, False
+
+        def failed(level: int) -> None:
+            """A level every solver failed: counted; levels 1–2 make the port infeasible."""
+            nonlocal fallbacks, failures, first_fail
+            fallbacks += 1
+            failures += 1
+            if level <= 2 and not first_fail:
+                first_fail = f"QP level {level} failed at step {t}"
 
         lo, hi, x, q, Lu = v["lo"], v["hi"], v["x"], v["q"], v["Lu"]
         placements, axes = k["placements"], k["axes"]
@@ -466,30 +486,13 @@ class Simulator:
             w, _, flag, _ = solve(H1, g1, no_rows, u1, l1, sense)
             ok = flag > 0
             if not ok:
-                fallbacks += 1
-                failures += 1
-                first_fail = first_fail or f"QP level 1 failed at step {t}"
+                failed(1)
             # Level 2 (tip), in the null space of level 1.
             sk.stage_level2(F, w, ok, m1)
-            ok = m1 > 0
-            if ok:
-                Z, Hr, gr = reduced(1, m1)
-                w, _, flag, _ = solve(Hr, gr, Z, hi, lo, sense)
-                ok = flag > 0
-                if not ok:
-                    fallbacks += 1
-                    failures += 1
-                    first_fail = first_fail or f"QP level 2 failed at step {t}"
+            w, ok = solve_reduced(2, m1)
             # Level 3 (obstacles, posture during insertion), in the null space of 1–2.
             sk.stage_level3(F, J_obs, v_full, w, ok, posture[t], gains, m1, m2)
-            ok = m2 > 0
-            if ok:
-                Z, Hr, gr = reduced(2, m2)
-                w, _, flag, _ = solve(Hr, gr, Z, hi, lo, sense)
-                ok = flag > 0
-                if not ok:
-                    fallbacks += 1
-                    failures += 1
+            w, ok = solve_reduced(3, m2)
             finite = sk.stage_finish(F, w, ok, dt, t, rec, map_params, m2)
             if not finite:
                 raise SolverError("HQP produced a non-finite velocity")
