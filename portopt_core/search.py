@@ -9,6 +9,7 @@ stream back in completion order through ``on_result`` for live displays.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
@@ -85,7 +86,7 @@ def summarise(run: PortRun) -> dict[str, Any]:
 #: QP backend is handed constraints no velocity satisfies, so the QP levels really fail).
 #: Read in the worker at every batch, so spawned workers see it through the environment.
 FAULT_ENV = "PORTOPT_FAULT"
-FAULT_KINDS = ("raise", "exit", "kill", "segv", "qpfail")
+FAULT_KINDS = ("raise", "exit", "kill", "segv", "qpfail", "hang")
 #: Control step (counted from the first tracked step) from which ``qpfail`` starts.
 QPFAIL_STEP = 40
 #: Exit status of a worker killed by the ``exit`` fault.
@@ -196,6 +197,9 @@ def _run_port(sim: Simulator, z_m: float, alpha_deg: float, faults: dict[Key, st
             import ctypes
 
             ctypes.string_at(0)  # a real segmentation fault
+        elif kind == "hang":
+            while True:  # a simulation that never returns (the watchdog's test)
+                time.sleep(1.0)
         elif kind == "raise":
             raise RuntimeError(
                 f"injected fault ({FAULT_ENV}) at z={z_m:g} m, alpha={alpha_deg:g} deg"
@@ -450,6 +454,23 @@ class WorkerPool:
             # then every task that was running is a suspect.
             return culprits or running
 
+    def running_since(self) -> dict[int, tuple[int, float]]:
+        """{task id: (worker pid, wall-clock time [s] the worker started it)} right now."""
+        out: dict[int, tuple[int, float]] = {}
+        for name in os.listdir(self._dir):
+            if not name.isdigit():
+                continue
+            path = os.path.join(self._dir, name)
+            try:
+                with open(path) as f:
+                    text = f.read().strip()
+                started = os.stat(path).st_mtime
+            except OSError:  # replaced or removed between listing and reading
+                continue
+            if text:
+                out[int(text)] = (int(name), started)
+        return out
+
     def shutdown(self, grace_s: float = 2.0) -> None:
         """Stop the workers: running batches get ``grace_s`` [s], then are terminated."""
         with self._lock:
@@ -614,6 +635,10 @@ class _Task:
 
 #: A batch whose worker died this many times is split; a port alone is then marked.
 MAX_DEATHS = 2
+#: Watchdog: a port whose simulation has not returned after this long [s] is stopped
+#: (its worker killed) and marked. Ports normally take 0.02–0.1 s (0.5–1 s with the
+#: reference implementation), so this only ever catches a hang.
+PORT_TIMEOUT_S = 120.0
 #: Pool breaks that no running task explains (workers dying at start-up) before giving up.
 MAX_UNEXPLAINED_BREAKS = 3
 
@@ -634,16 +659,24 @@ def _run_local(
     batches: list[list[Key]],
     deliver: Callable[[dict[str, Any]], None],
     should_stop: Callable[[], bool] | None,
+    port_timeout_s: float | None = PORT_TIMEOUT_S,
 ) -> tuple[bool, dict[str, int]]:
-    """Run the batches on ``pool``, surviving dying workers. Returns (cancelled, counts)."""
+    """Run the batches on ``pool``, surviving dying workers. Returns (cancelled, counts).
+
+    A batch still running ``port_timeout_s`` × its ports after its worker started it is
+    stopped by killing that worker (the dying-worker path then takes over); a timed-out
+    batch is split and its ports retried alone, and a port that times out alone is
+    marked ``"simulation timed out"``.
+    """
     ids = iter(range(1 << 62))
     queue: deque[_Task] = deque(_Task(next(ids), b) for b in batches)
     inflight: dict[Future, _Task] = {}
     # One queued batch beyond the running ones keeps every worker busy, and bounds what
     # a cancel has to wait for or drop.
     limit = pool.workers + 1
-    counts = {"worker_deaths": 0, "pool_restarts": 0}
+    counts = {"worker_deaths": 0, "pool_restarts": 0, "timeouts": 0}
     unexplained = 0
+    timed_out: set[int] = set()
 
     def fill() -> bool:
         while queue and len(inflight) < limit:
@@ -680,6 +713,17 @@ def _run_local(
                     ]
                 for summary in summaries:
                     deliver(summary)
+            if port_timeout_s is not None and inflight:
+                by_id = {t.id: t for t in inflight.values()}
+                now = time.time()
+                for tid, (pid, started) in pool.running_since().items():
+                    t = by_id.get(tid)
+                    if t is None or tid in timed_out:
+                        continue
+                    if now - started > port_timeout_s * len(t.keys):
+                        timed_out.add(tid)
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(pid, signal.SIGKILL)
         if broken:
             # Every future of a broken executor fails at once; keep what did finish.
             wait(inflight, timeout=30)
@@ -704,6 +748,23 @@ def _run_local(
                     )
             retry: list[_Task] = []
             for t in lost:
+                if t.id in timed_out:
+                    counts["timeouts"] += 1
+                    if len(t.keys) > 1:  # which port hangs? each alone
+                        retry.extend(_Task(next(ids), [k]) for k in t.keys)
+                        continue
+                    z, a = t.keys[0]
+                    deliver(
+                        fault_summary(
+                            scene,
+                            z,
+                            a,
+                            f"simulation timed out: no result after {port_timeout_s:g} s "
+                            "(its worker was stopped)",
+                            "timeout",
+                        )
+                    )
+                    continue
                 if t.id not in culprits:
                     retry.append(t)  # innocent: resubmit as it was
                     continue
@@ -793,6 +854,7 @@ def run_search(
     dask_address: str | None = None,
     pool: WorkerPool | None = None,
     compute: bool = True,
+    port_timeout_s: float | None = PORT_TIMEOUT_S,
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
@@ -816,6 +878,8 @@ def run_search(
         pool: a warm :class:`WorkerPool` to use (kept alive afterwards); by default a
             pool is created for this search and shut down at its end.
         compute: False to simulate nothing: only stored runs are used (reopen a case).
+        port_timeout_s: local workers only: a simulation not finished after this long
+            [s] is stopped and its port marked (``None``: wait for ever).
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
@@ -909,7 +973,7 @@ def run_search(
             on_result(dict(results[k], grid=k in grid_set), done, total)
 
     cancelled = False
-    counts = {"worker_deaths": 0, "pool_restarts": 0}
+    counts = {"worker_deaths": 0, "pool_restarts": 0, "timeouts": 0}
     try:
         if pending and client is not None:
             cancelled, workers = _run_dask(
@@ -921,8 +985,9 @@ def run_search(
             use = pool or WorkerPool(min(workers, len(batches)), warm=None)
             try:
                 cancelled, counts = _run_local(
-                    use, scene, scene_doc, config_doc, batches, deliver, should_stop
-                )
+                    use, scene, scene_doc, config_doc, batches, deliver, should_stop,
+                    port_timeout_s,
+                )  # fmt: skip
             finally:
                 if own:
                     # Our own pool: wait for the (≤ workers) running batches so that no
@@ -971,6 +1036,7 @@ def run_search(
         "faults": faults,
         "worker_deaths": counts["worker_deaths"],
         "pool_restarts": counts["pool_restarts"],
+        "timeouts": counts["timeouts"],
         "grid_ports": len(grid),
         "feasible_ports": sum(1 for p in ports if p["feasible"]),
         "dt_s": scene.task.dt_s,
