@@ -10,6 +10,7 @@ stream back in completion order through ``on_result`` for live displays.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import multiprocessing as mp
 import os
@@ -83,10 +84,17 @@ def summarise(run: PortRun) -> dict[str, Any]:
 #: worker fail at those (z [m], α [deg]) ports. Kinds: ``raise`` (the simulation raises),
 #: ``exit`` (the worker process calls ``os._exit(86)``), ``kill`` (it SIGKILLs itself),
 #: ``segv`` (it segfaults), ``qpfail`` (from control step :data:`QPFAIL_STEP` on, the real
-#: QP backend is handed constraints no velocity satisfies, so the QP levels really fail).
+#: QP backend is handed constraints no velocity satisfies, so the QP levels really fail),
+#: ``hang`` (the simulation never returns: the watchdog's test).
 #: Read in the worker at every batch, so spawned workers see it through the environment.
 FAULT_ENV = "PORTOPT_FAULT"
 FAULT_KINDS = ("raise", "exit", "kill", "segv", "qpfail", "hang")
+#: Watchdog: a port whose simulation has not returned after this long [s] is stopped
+#: (its worker killed) and marked. Ports normally take 0.02–0.1 s (0.5–1 s with the
+#: reference implementation), so this only ever catches a hang.
+PORT_TIMEOUT_S = 120.0
+#: How often the watchdog looks [s].
+WATCH_PERIOD_S = 0.5
 #: Control step (counted from the first tracked step) from which ``qpfail`` starts.
 QPFAIL_STEP = 40
 #: Exit status of a worker killed by the ``exit`` fault.
@@ -242,15 +250,16 @@ def _simulator_for(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Sim
     return sim
 
 
-def _announce(task_id: int | None) -> None:
-    """Tell the parent which task this process runs (a file per pid, replaced atomically),
-    so that when a worker dies the parent knows which batch killed it."""
+def _announce(task_id: int | None, n_ports: int = 1) -> None:
+    """Tell the parent which task this process runs and its size (a file per pid,
+    replaced atomically: its time is when the task started), so that when a worker dies
+    the parent knows which batch killed it, and the watchdog how long it has run."""
     if _ANNOUNCE_DIR is None:
         return
     path = os.path.join(_ANNOUNCE_DIR, str(os.getpid()))
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
-        f.write("" if task_id is None else str(task_id))
+        f.write("" if task_id is None else f"{task_id} {n_ports}")
     os.replace(tmp, path)
 
 
@@ -292,7 +301,7 @@ def _simulate_task(
     """Worker entry point: simulate a batch of ports of a case (faults per port caught)."""
     sim = _simulator_for(scene_doc, config_doc)
     faults = parse_faults(os.environ.get(FAULT_ENV))
-    _announce(task_id)
+    _announce(task_id, len(batch))
     out = [_run_port(sim, z, a, faults) for z, a in batch]
     _announce(None)
     return out
@@ -351,6 +360,7 @@ class WorkerPool:
         workers: processes (default: all cores).
         warm: a scene to warm the workers with, ``None`` for none, or ``True`` for the
             default scene. config: its controller config.
+        port_timeout_s: the watchdog's limit per port [s] (see :meth:`_watch`).
     """
 
     def __init__(
@@ -359,8 +369,14 @@ class WorkerPool:
         *,
         warm: Scene | bool | None = True,
         config: ControllerConfig | None = None,
+        port_timeout_s: float | None = PORT_TIMEOUT_S,
     ) -> None:
         self.workers = max(1, workers or default_workers())
+        #: Watchdog limit per port [s] (None: off); :func:`run_search` sets it per search.
+        self.port_timeout_s = port_timeout_s
+        #: Tasks the watchdog stopped.
+        self.stopped: set[int] = set()
+        self._closing = threading.Event()
         # One BLAS thread per worker: the matrices are 12×12 and processes already use
         # the cores. Set in the parent because spawned children load numpy before any
         # initializer runs (the parent's own BLAS is already loaded, so it is unaffected).
@@ -378,6 +394,7 @@ class WorkerPool:
         self._executor: ProcessPoolExecutor | None = None
         self.restarts = 0
         self._start()
+        threading.Thread(target=self._watch, name="portopt-pool-watchdog", daemon=True).start()
 
     def _start(self) -> None:
         for name in os.listdir(self._dir):
@@ -444,35 +461,56 @@ class WorkerPool:
                     text = ""
                 if not text:
                     continue
-                running[int(text)] = proc.exitcode
+                tid = int(text.split()[0])
+                running[tid] = proc.exitcode
                 # The executor SIGTERMs the survivors of a broken pool: those are innocent.
                 if proc.exitcode not in (None, 0, -signal.SIGTERM):
-                    culprits[int(text)] = proc.exitcode
+                    culprits[tid] = proc.exitcode
             self.restarts += 1
             self._start()
             # A worker killed by SIGTERM from outside looks like the innocent ones:
             # then every task that was running is a suspect.
             return culprits or running
 
-    def running_since(self) -> dict[int, tuple[int, float]]:
-        """{task id: (worker pid, wall-clock time [s] the worker started it)} right now."""
-        out: dict[int, tuple[int, float]] = {}
+    def running_since(self) -> dict[int, tuple[int, float, int]]:
+        """{task id: (worker pid, wall-clock time [s] it started, ports)} right now."""
+        out: dict[int, tuple[int, float, int]] = {}
         for name in os.listdir(self._dir):
             if not name.isdigit():
                 continue
             path = os.path.join(self._dir, name)
             try:
                 with open(path) as f:
-                    text = f.read().strip()
+                    text = f.read().split()
                 started = os.stat(path).st_mtime
             except OSError:  # replaced or removed between listing and reading
                 continue
-            if text:
-                out[int(text)] = (int(name), started)
+            if len(text) == 2:
+                out[int(text[0])] = (int(name), started, int(text[1]))
         return out
+
+    def _watch(self) -> None:
+        """The watchdog: a task running longer than port_timeout_s × its ports has its
+        worker killed (SIGKILL) and its id put in ``stopped``; the dying-worker path of
+        :func:`run_search` then splits or marks it. Runs between searches too, so a hung
+        batch left by a cancelled search does not hold a worker for ever."""
+        while not self._closing.wait(WATCH_PERIOD_S):
+            timeout = self.port_timeout_s
+            if timeout is None:
+                continue
+            with self._lock:
+                if self._executor is None:
+                    continue
+                now = time.time()
+                for tid, (pid, started, n_ports) in self.running_since().items():
+                    if tid not in self.stopped and now - started > timeout * n_ports:
+                        self.stopped.add(tid)
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(pid, signal.SIGKILL)
 
     def shutdown(self, grace_s: float = 2.0) -> None:
         """Stop the workers: running batches get ``grace_s`` [s], then are terminated."""
+        self._closing.set()
         with self._lock:
             ex, self._executor = self._executor, None
         if ex is None:
@@ -633,12 +671,11 @@ class _Task:
     deaths: int = 0
 
 
+#: Task ids, unique in this process: workers announce them, so a batch still running
+#: from a cancelled search on a warm pool is never taken for one of the next search's.
+_TASK_IDS = itertools.count()
 #: A batch whose worker died this many times is split; a port alone is then marked.
 MAX_DEATHS = 2
-#: Watchdog: a port whose simulation has not returned after this long [s] is stopped
-#: (its worker killed) and marked. Ports normally take 0.02–0.1 s (0.5–1 s with the
-#: reference implementation), so this only ever catches a hang.
-PORT_TIMEOUT_S = 120.0
 #: Pool breaks that no running task explains (workers dying at start-up) before giving up.
 MAX_UNEXPLAINED_BREAKS = 3
 
@@ -659,16 +696,14 @@ def _run_local(
     batches: list[list[Key]],
     deliver: Callable[[dict[str, Any]], None],
     should_stop: Callable[[], bool] | None,
-    port_timeout_s: float | None = PORT_TIMEOUT_S,
 ) -> tuple[bool, dict[str, int]]:
     """Run the batches on ``pool``, surviving dying workers. Returns (cancelled, counts).
 
-    A batch still running ``port_timeout_s`` × its ports after its worker started it is
-    stopped by killing that worker (the dying-worker path then takes over); a timed-out
-    batch is split and its ports retried alone, and a port that times out alone is
+    A batch the pool's watchdog stopped (running longer than ``pool.port_timeout_s`` ×
+    its ports) is split and its ports retried alone; a port that times out alone is
     marked ``"simulation timed out"``.
     """
-    ids = iter(range(1 << 62))
+    ids = _TASK_IDS  # unique across searches: a warm pool may still run an old one's batch
     queue: deque[_Task] = deque(_Task(next(ids), b) for b in batches)
     inflight: dict[Future, _Task] = {}
     # One queued batch beyond the running ones keeps every worker busy, and bounds what
@@ -676,7 +711,6 @@ def _run_local(
     limit = pool.workers + 1
     counts = {"worker_deaths": 0, "pool_restarts": 0, "timeouts": 0}
     unexplained = 0
-    timed_out: set[int] = set()
 
     def fill() -> bool:
         while queue and len(inflight) < limit:
@@ -713,17 +747,6 @@ def _run_local(
                     ]
                 for summary in summaries:
                     deliver(summary)
-            if port_timeout_s is not None and inflight:
-                by_id = {t.id: t for t in inflight.values()}
-                now = time.time()
-                for tid, (pid, started) in pool.running_since().items():
-                    t = by_id.get(tid)
-                    if t is None or tid in timed_out:
-                        continue
-                    if now - started > port_timeout_s * len(t.keys):
-                        timed_out.add(tid)
-                        with contextlib.suppress(ProcessLookupError):
-                            os.kill(pid, signal.SIGKILL)
         if broken:
             # Every future of a broken executor fails at once; keep what did finish.
             wait(inflight, timeout=30)
@@ -739,7 +762,7 @@ def _run_local(
             counts["pool_restarts"] += 1
             counts["worker_deaths"] += max(1, len(culprits))
             blamed = [t for t in lost if t.id in culprits]
-            if not blamed:
+            if not blamed and not (culprits and set(culprits) <= pool.stopped):
                 unexplained += 1
                 if unexplained > MAX_UNEXPLAINED_BREAKS:
                     raise RuntimeError(
@@ -748,7 +771,7 @@ def _run_local(
                     )
             retry: list[_Task] = []
             for t in lost:
-                if t.id in timed_out:
+                if t.id in pool.stopped:
                     counts["timeouts"] += 1
                     if len(t.keys) > 1:  # which port hangs? each alone
                         retry.extend(_Task(next(ids), [k]) for k in t.keys)
@@ -759,7 +782,7 @@ def _run_local(
                             scene,
                             z,
                             a,
-                            f"simulation timed out: no result after {port_timeout_s:g} s "
+                            f"simulation timed out: no result after {pool.port_timeout_s:g} s "
                             "(its worker was stopped)",
                             "timeout",
                         )
@@ -984,10 +1007,10 @@ def run_search(
             own = pool is None
             use = pool or WorkerPool(min(workers, len(batches)), warm=None)
             try:
+                use.port_timeout_s = port_timeout_s
                 cancelled, counts = _run_local(
-                    use, scene, scene_doc, config_doc, batches, deliver, should_stop,
-                    port_timeout_s,
-                )  # fmt: skip
+                    use, scene, scene_doc, config_doc, batches, deliver, should_stop
+                )
             finally:
                 if own:
                     # Our own pool: wait for the (≤ workers) running batches so that no

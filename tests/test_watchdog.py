@@ -51,3 +51,61 @@ def test_a_hanging_port_is_stopped_marked_and_the_rest_equals_a_clean_run(
     # The pair timed out (2 × 3 s) and was split; 105° alone timed out again (3 s).
     assert st["timeouts"] == 2 and st["faults"] == 1
     assert wall < 60, f"the watchdog took {wall:.0f} s"
+
+
+def test_a_hung_batch_left_by_a_cancelled_search_is_stopped_by_the_pool_watchdog(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On a warm pool (the app's), Cancel leaves running batches to finish; one that hangs
+    would hold a worker for ever. The pool's watchdog stops it once overdue, between
+    searches too, and the pool then serves the next search in full."""
+    from portopt_core.search import WorkerPool
+
+    rest = SCENE.with_region(
+        z_min_m=0.05, z_max_m=0.05, alpha_min_deg=100, alpha_max_deg=110, alpha_step_deg=5
+    )
+    clean = {
+        key(p["z_m"], p["alpha_deg"]): p
+        for p in run_search(rest, resilience=False, workers=2).ports
+    }
+    monkeypatch.setenv(FAULT_ENV, "hang@0.05,95")  # seen by the pool's workers from spawn
+    with WorkerPool(2, warm=None) as pool:
+        assert pool.wait_ready()
+        t0 = time.monotonic()
+        first = run_search(
+            SCENE.with_region(
+                z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95, alpha_max_deg=95,
+                alpha_step_deg=5,
+            ),
+            resilience=False, pool=pool, port_timeout_s=None,
+            should_stop=lambda: time.monotonic() - t0 > 1.0,
+        )  # fmt: skip
+        assert first.cancelled
+        stale = pool.running_since()
+        assert len(stale) == 1, "the hung batch still holds a worker after the cancel"
+        (tid, (pid, _, _)), = stale.items()
+        res = run_search(rest, resilience=False, pool=pool, port_timeout_s=TIMEOUT_S)
+        ports = {key(p["z_m"], p["alpha_deg"]): p for p in res.ports}
+        assert {k: _strip(p) for k, p in ports.items()} == {
+            k: _strip(p) for k, p in clean.items()
+        }
+        # Between searches, the pool's watchdog stops the stale batch once overdue.
+        deadline = time.monotonic() + 30
+        while _alive(pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _alive(pid), "the worker of the stale hung batch was never stopped"
+        assert tid in pool.stopped
+        # The pool (broken by that kill) serves the next search in full.
+        again = run_search(rest, resilience=False, pool=pool, port_timeout_s=TIMEOUT_S)
+        assert {key(p["z_m"], p["alpha_deg"]): _strip(p) for p in again.ports} == {
+            k: _strip(p) for k, p in clean.items()
+        }
+        assert again.stats["timeouts"] == 0
+
+
+def _alive(pid: int) -> bool:
+    psutil = pytest.importorskip("psutil")
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
