@@ -9,6 +9,7 @@ stream back in completion order through ``on_result`` for live displays.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import itertools
 import math
@@ -263,6 +264,13 @@ def _announce(task_id: int | None, n_ports: int = 1) -> None:
     os.replace(tmp, path)
 
 
+def _quick_exit() -> None:
+    """Leave a finished worker at once (registered with atexit in :func:`_init_worker`)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
 def _exit_with_parent(parent: Any) -> None:
     parent.join()
     os._exit(0)
@@ -278,6 +286,12 @@ def _init_worker(announce_dir: str, warm: tuple[dict, dict] | None) -> None:
     if parent is not None:
         threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     _ANNOUNCE_DIR = announce_dir
+    # A worker holds nothing to save (results go back through the pool's pipe, the store
+    # is the parent's): at a normal exit skip the interpreter's teardown of numba, LLVM
+    # and pinocchio (~0.15 s, paid at the end of every search). multiprocessing has run
+    # its own clean-up by then (the process bootstrap does it before sys.exit); exits by
+    # a signal or os._exit (the faults the pool tells apart) never reach atexit.
+    atexit.register(_quick_exit)
     if warm is not None:
         # Build the case's Simulator and run one port: the first run pays one-off costs
         # (lazy imports, caches) that would otherwise delay the first result.
