@@ -20,17 +20,6 @@ import pytest
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-LAUNCH_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--disable-dev-shm-usage",
-]
 #: A 2-port region with a full feasible neighbourhood on the default case (26 simulations).
 SMALL = dict(
     z_min_m=-0.10,
@@ -62,7 +51,9 @@ TWO_TABS = dict(
     alpha_step_deg=10.0,
 )
 
-if not os.path.exists(CHROMIUM):
+from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+
+if not HAVE_CHROMIUM:
     pytest.skip(
         f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)",
         allow_module_level=True,
@@ -107,12 +98,13 @@ def app(store_path):
     assert time.monotonic() - t0 < 40, "clean shutdown took too long"
 
 
+#: Page errors and console errors of every tab this module opens (checked after each test).
+ERRORS = PageErrors()
+
+
 def open_tab(browser, app: App, clients: int):
     """A new browser tab (own context) on ``app``'s page, loaded; ``clients`` then connected."""
-    ctx = browser.new_context(viewport={"width": 1024, "height": 700}, accept_downloads=True)
-    pg = ctx.new_page()
-    pg.set_default_timeout(30_000)
-    pg.goto(f"http://127.0.0.1:{app.server.get_port()}")
+    pg = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", ERRORS)
     pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
     pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
     wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the page's connection")
@@ -122,7 +114,7 @@ def open_tab(browser, app: App, clients: int):
 @pytest.fixture(scope="module")
 def page(app: App):
     with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS)
+        browser = launch(p)
         yield open_tab(browser, app, clients=1)
         browser.close()
 
@@ -219,6 +211,13 @@ def small_search(app: App, page):
     doc = app.state.document
     assert not doc["cancelled"]
     return {"doc": doc, "partial": seen_partial}
+
+
+@pytest.fixture(autouse=True)
+def no_page_errors():
+    """Every test fails on an uncaught page error or a console error, during it."""
+    yield
+    ERRORS.check()
 
 
 # ------------------------------------------------------------------------- tests
