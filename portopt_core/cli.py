@@ -213,6 +213,11 @@ def _read_json(path: str, flag: str) -> Any:
 
 
 def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
+    from .scene import check_alpha_deg
+
+    for flag, value in (("--alpha-min", args.alpha_min), ("--alpha-max", args.alpha_max)):
+        if value is not None:
+            check_alpha_deg(value, flag)
     return {
         "z_min_m": args.z_min,
         "z_max_m": args.z_max,
@@ -318,9 +323,11 @@ def cmd_search(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .export import trajectory_document
+    from .scene import check_alpha_deg
     from .simulate import Simulator
 
     out = _check_out(args.out)
+    check_alpha_deg(args.alpha, "--alpha")
     scene = _scene(args.scene)
     half = scene.torso.length_m / 2
     if abs(args.z) > half + 1e-12:
@@ -347,9 +354,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from .export import find_port, port_document
-    from .scene import scene_from_dict
+    from .scene import check_alpha_deg, scene_from_dict
 
     out = _check_out(args.out)
+    if args.alpha is not None:
+        check_alpha_deg(args.alpha, "--alpha")
     doc = _read_json(args.run, "--run")
     if not isinstance(doc, dict) or doc.get("schema") != "portopt.search/1":
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__

@@ -29,7 +29,7 @@ from typing import Any
 import jsonschema
 import numpy as np
 
-from .errors import SceneError
+from .errors import InputError, SceneError
 
 __all__ = [
     "MAX_JSON_DEPTH",
@@ -82,6 +82,11 @@ MAX_DESCRIPTION_CHARS = 10_000
 #: Largest |coordinate| of a position [m] (torso centre, robot base): the iiwa reaches
 #: 0.82 m, so anything beyond a few metres is a unit mistake (centimetres as metres).
 MAX_POSITION_M = 5.0
+#: The range of every port angle α [deg], wherever it is read (the scene's region, the
+#: CLI's --alpha flags, the page): one turn either way. Within it any value means what it
+#: says (280 is 280°, -90 is -90°); beyond it a value is a typo (1000 for 100), refused,
+#: never wrapped round the axis.
+ALPHA_LIMIT_DEG = 360.0
 #: |axis · alpha_zero_direction| allowed after normalising both.
 ORTHOGONALITY_TOL = 1e-6
 #: Grid values are rounded to this many decimals (1e-9 m, 1e-9 deg).
@@ -194,8 +199,12 @@ SCHEMA_JSON: dict[str, Any] = {
                         "highest z along the torso axis [m]", minimum=-1.5, maximum=1.5
                     ),
                     "z_step_m": _num("grid step in z [m]", exclusiveMinimum=0, maximum=3.0),
-                    "alpha_min_deg": _num("lowest alpha [deg]", minimum=-360.0, maximum=360.0),
-                    "alpha_max_deg": _num("highest alpha [deg]", minimum=-360.0, maximum=360.0),
+                    "alpha_min_deg": _num(
+                        "lowest alpha [deg]", minimum=-ALPHA_LIMIT_DEG, maximum=ALPHA_LIMIT_DEG
+                    ),
+                    "alpha_max_deg": _num(
+                        "highest alpha [deg]", minimum=-ALPHA_LIMIT_DEG, maximum=ALPHA_LIMIT_DEG
+                    ),
                     "alpha_step_deg": _num(
                         "grid step in alpha [deg]", exclusiveMinimum=0, maximum=360.0
                     ),
@@ -451,6 +460,17 @@ def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
+def check_alpha_deg(value: float, what: str) -> float:
+    """``value`` [deg] if it is a port angle the region could hold, else an InputError
+    naming ``what`` (a flag such as ``--alpha``, or a field) with the range."""
+    if not math.isfinite(value) or abs(value) > ALPHA_LIMIT_DEG:
+        raise InputError(
+            f"{what} must be within -{ALPHA_LIMIT_DEG:g}..{ALPHA_LIMIT_DEG:g} degrees "
+            f"(the range a scene's region accepts), got {value:g}"
+        )
+    return float(value)
+
+
 def _grid_count(lo: float, hi: float, step: float) -> int:
     """Number of values lo, lo+step, ... <= hi (tolerant to round-off)."""
     return int(math.floor((hi - lo) / step + _COUNT_TOL)) + 1
@@ -667,6 +687,14 @@ class Region(_ValueEq):
         for step in ("z_step_m", "alpha_step_deg"):
             if not getattr(self, step) > 0:
                 raise SceneError(f"region.{step} must be > 0, got {_show(raw[step])}")
+        # The same angle rule as the schema's and the CLI's --alpha (ALPHA_LIMIT_DEG), here
+        # too because the CLI's region flags and the page build a Region without the schema.
+        for name in ("alpha_min_deg", "alpha_max_deg"):
+            if abs(getattr(self, name)) > ALPHA_LIMIT_DEG:
+                raise SceneError(
+                    f"region.{name} must be within -{ALPHA_LIMIT_DEG:g}..{ALPHA_LIMIT_DEG:g} "
+                    f"degrees, got {_show(raw[name])}"
+                )
         for axis, unit in (("z", "m"), ("alpha", "deg")):
             lo_key, hi_key, step_key = (f"{axis}_{k}_{unit}" for k in ("min", "max", "step"))
             lo, hi, step = getattr(self, lo_key), getattr(self, hi_key), getattr(self, step_key)

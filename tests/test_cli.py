@@ -72,6 +72,12 @@ BAD_FLAGS = [
     (["search", "--bogus", "--out", "{o}"], "--bogus"),
     (["search"], "--out"),
     (["simulate", "--z", "0.5", "--alpha", "90", "--out", "{o}"], "--z"),
+    # An angle beyond one turn is a typo (1000 for 100), never wrapped to 280 (issue 9.4).
+    (["simulate", "--z", "0.1", "--alpha", "1000", "--out", "{o}"], "error: --alpha must be"),
+    (["simulate", "--z", "0.1", "--alpha", "-400", "--out", "{o}"], "error: --alpha must be"),
+    (["export", "--run", "{o}", "--z", "0", "--alpha", "1000", "--out", "{o}"], "--alpha"),
+    (["search", "--alpha-max", "1000", "--out", "{o}"], "error: --alpha-max must be"),
+    (["search", "--alpha-min", "-361", "--out", "{o}"], "error: --alpha-min must be"),
     (["export", "--run", "/nonexistent.json", "--out", "{o}"], "--run"),
     (["serve", "--port", "99999"], "--port"),
 ]

@@ -608,6 +608,23 @@ def test_dataclasses_validate_on_construction() -> None:
 # ---- with_region ----------------------------------------------------------------------
 
 
+def test_angles_within_one_turn_are_taken_as_given_and_beyond_it_refused() -> None:
+    from portopt_core.errors import InputError
+    from portopt_core.scene import ALPHA_LIMIT_DEG, check_alpha_deg
+
+    for a in (-360.0, -90.0, 0.0, 280.0, 360.0):
+        assert check_alpha_deg(a, "--alpha") == a
+    for a in (-360.5, 1000.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match=r"^--alpha must be within -360\.\.360 degrees"):
+            check_alpha_deg(a, "--alpha")
+    # The scene's own schema uses the same limit.
+    from portopt_core.scene import SCHEMA_JSON
+
+    reg = SCHEMA_JSON["properties"]["region"]["properties"]
+    assert reg["alpha_min_deg"]["minimum"] == -ALPHA_LIMIT_DEG
+    assert reg["alpha_max_deg"]["maximum"] == ALPHA_LIMIT_DEG
+
+
 def test_with_region_overrides_and_revalidates() -> None:
     s = default_scene()
     t = s.with_region(z_min_m=-0.05, alpha_step_deg=10, z_max_m=None)
@@ -626,6 +643,12 @@ def test_with_region_overrides_and_revalidates() -> None:
         ({"alpha_min_deg": "x"}, "region.alpha_min_deg must be a number, got 'x'"),
         ({"alpha_min_deg": float("nan")}, "region.alpha_min_deg must be a finite number, got NaN"),
         ({"z_stp_m": 0.1}, "unknown key 'z_stp_m' in region (did you mean 'z_step_m'?)"),
+        # One angle rule everywhere (issue 9.4): beyond one turn is refused, not wrapped.
+        (
+            {"alpha_min_deg": 1000, "alpha_max_deg": 1000},
+            "region.alpha_min_deg must be within -360..360 degrees, got 1000",
+        ),
+        ({"alpha_min_deg": -400}, "region.alpha_min_deg must be within -360..360 degrees"),
     ],
 )
 def test_with_region_errors_name_the_region_field(overrides: dict[str, Any], expected: str) -> None:
