@@ -19,10 +19,13 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from . import assets
 from .motor_map import MotorMap, default_motor_map
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-URDF_PATH = ASSETS / "robot" / "kuka_iiwa14_iges.urdf"
+#: The robot's folder (the URDF names its meshes relative to itself, so it is located as a
+#: whole): package data of portopt_core.assets, i.e. assets/robot/ in the checkout.
+ROBOT_DIR = assets.path("robot")
+URDF_PATH = ROBOT_DIR / "kuka_iiwa14_iges.urdf"
 
 N_ARM = 7
 N_DOF = 12

@@ -1328,8 +1328,14 @@ def load_scene(path: str | Path) -> Scene:
 
 
 def default_scene_path() -> Path:
-    """Path of the shipped default scene, ``assets/scenes/default.json``."""
-    return Path(__file__).resolve().parent.parent / "assets" / "scenes" / "default.json"
+    """Path of the shipped default scene, ``assets/scenes/default.json``.
+
+    Package data of ``portopt_core.assets``: in an installed wheel it is inside
+    ``portopt_core/``, not next to it, so it is looked up, not derived from ``__file__``.
+    """
+    from .assets import path
+
+    return path("scenes", "default.json")
 
 
 def default_scene() -> Scene:
