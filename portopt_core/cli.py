@@ -353,7 +353,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .export import find_port, port_document
+    from .export import find_port, port_document, search_summary
     from .scene import check_alpha_deg, scene_from_dict
 
     out = _check_out(args.out)
@@ -369,7 +369,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise InputError("--run: the search document has no 'scene'") from None
     try:
         port, is_best = find_port(doc, args.z, args.alpha)
-        port_doc = port_document(port, scene, is_best)
+        port_doc = port_document(port, scene, is_best, search=search_summary(doc, scene))
     except (KeyError, TypeError, AttributeError) as err:
         raise InputError(
             f"--run: malformed search document ({type(err).__name__}: {err})"

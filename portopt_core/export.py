@@ -61,15 +61,47 @@ def find_port(
     raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
 
 
+def search_summary(search_doc: dict[str, Any], scene: Scene | None = None) -> dict[str, Any]:
+    """How complete a ``portopt.search/1`` document is: the exported port's ``search``.
+
+    ``ports_total`` is the region's candidate ports, ``ports_scored`` those with their
+    ranking score (with resilience: the port and all 12 neighbours simulated);
+    ``complete`` is False for a cancelled search or one that lacks ports (a reopened
+    cancelled case), whose best is only the best so far.
+    """
+    from .scene import scene_from_dict
+
+    if scene is None:
+        scene = scene_from_dict(search_doc["scene"])
+    ports = search_doc.get("ports") or []
+    resilience = bool(search_doc.get("resilience_enabled"))
+    scored = sum(1 for p in ports if not resilience or p.get("resilience") is not None)
+    total = scene.region.size
+    cancelled = bool(search_doc.get("cancelled"))
+    return {
+        "complete": not cancelled and scored == total,
+        "cancelled": cancelled,
+        "ports_scored": scored,
+        "ports_total": total,
+    }
+
+
 def port_document(
-    port: dict[str, Any], scene: Scene, resilient: bool, created: str | None = None
+    port: dict[str, Any],
+    scene: Scene,
+    resilient: bool,
+    created: str | None = None,
+    search: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``portopt.port/1`` document of one port of a search.
 
-    ``resilient`` says whether this port is the search's resilient optimum.
+    ``resilient`` says whether this port is the search's resilient optimum; ``search``
+    (:func:`search_summary`) says whether that search was complete, so that the best
+    of a cancelled search is not taken for the answer.
     """
     m = port.get("metrics") or {}
     r = port.get("resilience") or {}
+    extra = {"search": dict(search)} if search is not None else {}
     return {
         "schema": PORT_SCHEMA,
         "scene": {"name": scene.name, "hash": scene.hash()},
@@ -101,6 +133,7 @@ def port_document(
         },
         "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "software": __version__,
+        **extra,
     }
 
 
