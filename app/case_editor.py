@@ -3,11 +3,16 @@
 An uploaded file goes through the engine's own reader
 (:func:`portopt_core.scene.scene_from_json`: size and depth limits, strict JSON, then the
 scene's validation), exactly as ``portopt --scene FILE`` reads one. Every edit builds a
-new scene document and passes it through the engine's own
-validation (:func:`portopt_core.scene.scene_from_dict`); a refused edit shows the
-engine's one-line message in the page and leaves the case as it was. Organs and
-the tumour can also be dragged in 3D (transform handles); a drag is validated when
-it ends and snaps back if refused.
+new scene document from the case in effect (its permitted region included: an edit
+never resets the region) and passes it through the engine's own validation
+(:func:`portopt_core.scene.scene_from_dict`). Nothing is clamped: the number boxes
+have no min/max (the browser would clamp a typed value on blur), so a refused value
+reaches that validation and is refused with the engine's message said in the page's
+words (:func:`app.messages.plain`), the value still in effect beside it; the box keeps
+what was typed (a box that jumped back while typing "0.5" would turn it into "5.5"),
+and :attr:`CaseEditor.invalid` holds the message, which keeps ``Run search`` off until
+the value is fixed. Organs and the tumour can also be dragged in 3D (transform
+handles); a drag is validated when it ends and snaps back if refused.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from portopt_core.errors import SceneError
 from portopt_core.files import safe_filename
 from portopt_core.scene import Scene, scene_from_dict, scene_from_json
 
+from .messages import case_changes, plain
+
 ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
 OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
 
@@ -34,6 +41,21 @@ def parse_scene_upload(name: str, content: bytes) -> Scene:
     The messages name the upload by its file name, as the command line names a file.
     """
     return scene_from_json(content, source=str(name))
+
+
+def _in_effect(scene: Scene, path: tuple) -> str:
+    """The value at a document path of ``scene``, as the boxes show it (metres)."""
+    node: Any = scene.to_dict()
+    for p in path:
+        node = node[p]
+    if isinstance(node, (list, tuple)):
+        return (
+            "("
+            + ", ".join(f"{float(x):.4g}" for x in node)
+            + ")"
+            + ("" if path[-1] == "plane_normal" else " m")
+        )
+    return f"{float(node):.4g} m"
 
 
 def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
@@ -52,7 +74,10 @@ def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
 class CaseEditor:
     """The ``Case`` folder: upload / save / reset, organ and tumour fields, drag handles.
 
-    ``on_change(scene, why)`` adopts a valid new case.
+    ``on_change(scene, why)`` adopts a valid new case (a loaded file, the default);
+    an edit calls ``on_change(scene, why, keep_results=True)``: the app keeps the
+    results on screen and marks them stale. ``current()`` is the case in effect, region
+    included (default: the last scene this editor was given).
     """
 
     def __init__(
@@ -63,10 +88,14 @@ class CaseEditor:
         on_change: Callable[[Scene, str], None],
         default: Callable[[], Scene],
         lock: threading.RLock | None = None,
+        current: Callable[[], Scene] | None = None,
     ) -> None:
         self.server = server
         self.folder = folder
         self.scene = scene
+        self._current = current or (lambda: self.scene)
+        #: Refused values still shown in their boxes: field path → message.
+        self._refused: dict[tuple, str] = {}
         self._on_change = on_change
         self._default = default
         self._lock = lock or threading.RLock()
@@ -115,6 +144,12 @@ class CaseEditor:
         body = html.escape(text)
         self.message.content = f"<div style='{style}'>{icon} {body}</div>" if text else ""
 
+    @property
+    def invalid(self) -> str:
+        """Why a box holds a value not in effect ("" when every box shows the case)."""
+        with self._lock:
+            return next(iter(self._refused.values()), "")
+
     def show_reach(self, html: str) -> None:
         self.reach.content = html
 
@@ -123,13 +158,37 @@ class CaseEditor:
         self._on_change(scene, why)  # the app calls set_scene back
         self.show_message(f"Case {why}: {scene.name}", True)
 
-    def _try(self, path: tuple, value: Any, why: str) -> bool:
+    def _try(self, path: tuple, value: Any, why: str, box: bool = True) -> bool:
+        old = self._current()
         try:
-            new = edited_scene(self.scene, path, value)
+            new = edited_scene(old, path, value)
         except SceneError as err:
-            self.show_message(str(err), False)
+            said = plain(str(err), old)
+            if box:  # the box keeps the refused value: say so, and hold Run search
+                self._refused[path] = said
+                tail = "Run search is off until this box holds a valid value."
+            else:  # a drag snaps back: nothing refused stays on screen
+                tail = "It is back where it was."
+            self.show_message(
+                f"Refused, not applied: {said} The case keeps {_in_effect(old, path)}. {tail}",
+                False,
+            )
             return False
-        self._apply(new, why)
+        self._refused.pop(path, None)
+        changes = case_changes(old, new)
+        if not changes:  # the value in effect typed back (e.g. after a refusal)
+            self.show_message(
+                f"The box shows the value in effect again ({_in_effect(old, path)}).", True
+            )
+            return True
+        self._on_change(new, why, keep_results=True)  # the app calls set_scene back
+        r = new.region
+        self.show_message(
+            f"Case edited: {'; '.join(changes)}. The permitted region is kept "
+            f"({r.size} candidate ports). Results searched before this edit are stale: "
+            "Run search to score the edited case.",
+            True,
+        )
         return True
 
     def _uploaded(self, event) -> None:
@@ -156,6 +215,7 @@ class CaseEditor:
         for h in self.handles:
             h.remove()
         self.fields, self.handles = [], []
+        self._refused.clear()
         gui = self.server.gui
         s = self.scene
         with self.folder:
@@ -169,8 +229,6 @@ class CaseEditor:
                 r = gui.add_number(
                     f"{o.name} δ [m]",
                     float(o.radius_m),
-                    min=0.001,
-                    max=0.5,
                     step=0.001,
                     hint="Bounding sphere radius (the field's δ).",
                 )
@@ -185,9 +243,7 @@ class CaseEditor:
                 self.fields += [c, r]
             t = s.tumor
             c = gui.add_vector3("tumour centre [m]", tuple(t.center_m), step=0.001)
-            r = gui.add_number(
-                "contour radius [m]", float(t.contour_radius_m), min=0.001, max=0.2, step=0.001
-            )
+            r = gui.add_number("contour radius [m]", float(t.contour_radius_m), step=0.001)
             n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
             c.on_update(
                 lambda _e, c=c: self._field(("tumor", "center_m"), [float(x) for x in c.value])
@@ -227,6 +283,7 @@ class CaseEditor:
                 h.value = v
         finally:
             self._syncing = False
+        self._refused.clear()  # every box shows the case in effect again
         points = [o.center_m for o in s.organs] + [s.tumor.center_m]
         for h, p in zip(self.handles, points, strict=True):
             h.position = p
@@ -242,7 +299,7 @@ class CaseEditor:
             p = [round(float(x), 4) for x in np.asarray(self.handles[j].position)]
             n_org = len(self.scene.organs)
             path = ("organs", j, "center_m") if j < n_org else ("tumor", "center_m")
-            if self._try(path, p, "edited by dragging"):
+            if self._try(path, p, "edited by dragging", box=False):
                 self._sync_fields()
             else:
                 old = self.scene.organs[j].center_m if j < n_org else self.scene.tumor.center_m

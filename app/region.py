@@ -9,6 +9,7 @@ engine's message and leaves the last valid region in place.
 
 from __future__ import annotations
 
+import html
 import math
 import threading
 from collections.abc import Callable
@@ -19,13 +20,30 @@ import viser
 from portopt_core.errors import SceneError
 from portopt_core.scene import Scene
 
+from .messages import plain
 from .scene_view import cylinder_patch
 
 PATCH_RGB = (0, 200, 230)
+#: The patch while the inputs hold a refused region (the markers still show the valid one).
+REFUSED_RGB = (230, 40, 40)
 HANDLE_LIFT_M = 0.004
 #: Each handle sits this far beyond its corner (z [m], α [deg]) so that it never covers
 #: the corner's port marker (which must stay clickable).
 HANDLE_OFFSET = (0.012, 4.0)
+
+
+def _slider_step(step: float) -> float:
+    """The slider's snap: the grid step (a step the engine refuses snaps to 0.1)."""
+    return float(step) if math.isfinite(step) and step > 0 else 0.1
+
+
+def _describe(r) -> str:
+    """The region in the page's units, with its port count."""
+    return (
+        f"<b>{r.size}</b> candidate ports = {r.n_z} z × {r.n_alpha} α · "
+        f"z {r.z_min_m * 100:+.4g} … {r.z_max_m * 100:+.4g} cm step {r.z_step_m * 100:.4g} cm, "
+        f"α {r.alpha_min_deg:g} … {r.alpha_max_deg:g}° step {r.alpha_step_deg:g}°"
+    )
 
 
 def project_to_torso(scene: Scene, p: np.ndarray, alpha_ref_deg: float) -> tuple[float, float]:
@@ -44,6 +62,14 @@ class RegionEditor:
     """GUI controls and 3D handles of the permitted region.
 
     ``on_change(scene)`` is called with the scene carrying the new (valid) region.
+
+    A value the engine refuses is never clamped and never applied: it stays where the
+    surgeon typed or slid it (so that typing "0.5", which passes through "0", works),
+    the patch turns red, the status line says what is wrong in cm and degrees and which
+    region is still in effect, and :attr:`invalid` holds that message; the app keeps
+    ``Run search`` disabled while it is set, so a search never runs a region other than
+    the one shown. The number inputs have no min/max: the browser would clamp a typed
+    value silently on blur.
     """
 
     def __init__(
@@ -58,41 +84,62 @@ class RegionEditor:
         self._on_change = on_change
         self._lock = lock or threading.RLock()
         self._syncing = False
+        #: The refused region values' message ("" when the inputs show the region in effect).
+        self.invalid = ""
         gui = server.gui
         half_cm = scene.torso.half_length_m * 100
         r = scene.region
         a_lo = min(0.0, math.floor(r.alpha_min_deg))
         a_hi = max(360.0, math.ceil(r.alpha_max_deg))
+        # The sliders snap to the grid step (a drag lands on 0, 5, 10 cm, not on -0.2);
+        # the typed "from / to" boxes below each set an end exactly.
         self.z_range = gui.add_multi_slider(
             "z range [cm]",
             min=-round(half_cm, 1),
             max=round(half_cm, 1),
-            step=0.1,
+            step=_slider_step(r.z_step_m * 100),
             initial_value=(round(r.z_min_m * 100, 1), round(r.z_max_m * 100, 1)),
-            hint="Along the torso axis from its centre; + towards the head.",
+            hint="Along the torso axis from its centre; + towards the head. Snaps to z step.",
+        )
+        self.z_ends = gui.add_vector2(
+            "z from / to [cm]",
+            (round(r.z_min_m * 100, 4), round(r.z_max_m * 100, 4)),
+            step=0.1,
+            hint="The two ends of the z range, typed exactly [cm].",
         )
         self.a_range = gui.add_multi_slider(
             "α range [°]",
             min=a_lo,
             max=a_hi,
-            step=1.0,
+            step=_slider_step(r.alpha_step_deg),
             initial_value=(r.alpha_min_deg, r.alpha_max_deg),
-            hint="Around the torso axis: 90° = top (anterior), 180° = flank facing the robot.",
+            hint="Around the torso axis: 90° = top (anterior), 180° = flank facing the robot. "
+            "Snaps to α step.",
         )
-        self.z_step = gui.add_number(
-            "z step [cm]", round(r.z_step_m * 100, 3), min=0.1, max=50.0, step=0.1
+        self.a_ends = gui.add_vector2(
+            "α from / to [°]",
+            (float(r.alpha_min_deg), float(r.alpha_max_deg)),
+            step=1.0,
+            hint="The two ends of the α range, typed exactly [°].",
         )
-        self.a_step = gui.add_number(
-            "α step [°]", float(r.alpha_step_deg), min=0.1, max=360.0, step=0.5
-        )
+        self.z_step = gui.add_number("z step [cm]", round(r.z_step_m * 100, 3), step=0.1)
+        self.a_step = gui.add_number("α step [°]", float(r.alpha_step_deg), step=0.5)
+        # The browser rounds a typed value to `precision` decimals: allow 0.001 cm / ° so
+        # that what is typed is what is validated (viser derives 1 decimal from the step).
+        for h in (self.z_ends, self.a_ends, self.z_step, self.a_step):
+            h.precision = 3
         self.drag = gui.add_checkbox(
             "Drag region on the skin",
             True,
             hint="Show two handles at opposite corners of the region.",
         )
         self.status = gui.add_html("")
-        for h in (self.z_range, self.a_range, self.z_step, self.a_step):
-            h.on_update(lambda _e: self._from_gui())
+        self.z_range.on_update(lambda _e: self._from_gui("z_range"))
+        self.a_range.on_update(lambda _e: self._from_gui("a_range"))
+        self.z_ends.on_update(lambda _e: self._from_gui("z_ends"))
+        self.a_ends.on_update(lambda _e: self._from_gui("a_ends"))
+        for h in (self.z_step, self.a_step):
+            h.on_update(lambda _e: self._from_gui("step"))
         self.drag.on_update(lambda _e: self._show_handles(self.drag.value))
         self.patch = None
         self.handles: list = []
@@ -103,7 +150,7 @@ class RegionEditor:
 
     # ------------------------------------------------------------- public
     def set_scene(self, scene: Scene) -> None:
-        """Adopt a new scene (upload, organ edit): its region and its torso."""
+        """Adopt a new scene (upload, organ edit, reopened case): its region and torso."""
         with self._lock:
             self.scene = scene
             r = scene.region
@@ -111,12 +158,9 @@ class RegionEditor:
             self._syncing = True
             try:
                 self.z_range.min, self.z_range.max = -half_cm, half_cm
-                self.z_range.value = (round(r.z_min_m * 100, 1), round(r.z_max_m * 100, 1))
                 self.a_range.min = min(0.0, math.floor(r.alpha_min_deg))
                 self.a_range.max = max(360.0, math.ceil(r.alpha_max_deg))
-                self.a_range.value = (r.alpha_min_deg, r.alpha_max_deg)
-                self.z_step.value = round(r.z_step_m * 100, 3)
-                self.a_step.value = float(r.alpha_step_deg)
+                self._show_values(r)
             finally:
                 self._syncing = False
             self._corners = [(r.z_min_m, r.alpha_min_deg), (r.z_max_m, r.alpha_max_deg)]
@@ -139,35 +183,73 @@ class RegionEditor:
         with self._lock:
             self._syncing = True
             try:
-                self.z_range.value = (round(z_min_m * 100, 1), round(z_max_m * 100, 1))
-                self.a_range.value = (alpha_min_deg, alpha_max_deg)
+                self.z_ends.value = (round(z_min_m * 100, 4), round(z_max_m * 100, 4))
+                self.a_ends.value = (float(alpha_min_deg), float(alpha_max_deg))
                 self.z_step.value = round(z_step_m * 100, 4)
                 self.a_step.value = alpha_step_deg
             finally:
                 self._syncing = False
-            return self._from_gui()
+            return self._from_gui("z_ends")
 
     def set_enabled(self, enabled: bool) -> None:
-        for h in (self.z_range, self.a_range, self.z_step, self.a_step):
+        for h in (self.z_range, self.a_range, self.z_ends, self.a_ends, self.z_step, self.a_step):
             h.disabled = not enabled
 
+    def revert(self) -> None:
+        """Put the region in effect back into every input (drops refused values)."""
+        with self._lock:
+            self._syncing = True
+            try:
+                self._show_values(self.scene.region)
+            finally:
+                self._syncing = False
+            r = self.scene.region
+            self._draw_patch(r.z_min_m, r.z_max_m, r.alpha_min_deg, r.alpha_max_deg)
+            self._status_ok(self.scene)
+
     # ------------------------------------------------------------ internals
+    def _show_values(self, r) -> None:
+        """All inputs show region ``r`` (call with ``_syncing`` set)."""
+        self.z_range.step = _slider_step(r.z_step_m * 100)
+        self.a_range.step = _slider_step(r.alpha_step_deg)
+        self.z_range.value = (round(r.z_min_m * 100, 4), round(r.z_max_m * 100, 4))
+        self.z_ends.value = (round(r.z_min_m * 100, 4), round(r.z_max_m * 100, 4))
+        self.a_range.value = (float(r.alpha_min_deg), float(r.alpha_max_deg))
+        self.a_ends.value = (float(r.alpha_min_deg), float(r.alpha_max_deg))
+        self.z_step.value = round(r.z_step_m * 100, 4)
+        self.a_step.value = float(r.alpha_step_deg)
+
     def _values(self) -> dict[str, float]:
-        z0, z1 = self.z_range.value
-        a0, a1 = self.a_range.value
+        """The region the typed boxes hold (the sliders are mirrored into them)."""
+        z0, z1 = (float(x) for x in self.z_ends.value)
+        a0, a1 = (float(x) for x in self.a_ends.value)
         return {
             "z_min_m": round(z0 / 100, 6),
             "z_max_m": round(z1 / 100, 6),
             "z_step_m": round(float(self.z_step.value) / 100, 6),
-            "alpha_min_deg": float(a0),
-            "alpha_max_deg": float(a1),
+            "alpha_min_deg": round(a0, 6),
+            "alpha_max_deg": round(a1, 6),
             "alpha_step_deg": float(self.a_step.value),
         }
 
-    def _from_gui(self) -> bool:
+    def _from_gui(self, source: str = "z_ends") -> bool:
         if self._syncing:
             return False
         with self._lock:
+            # Mirror the control that moved into its twin (slider <-> typed ends).
+            self._syncing = True
+            try:
+                if source == "z_range":
+                    self.z_ends.value = tuple(round(float(x), 4) for x in self.z_range.value)
+                elif source == "a_range":
+                    self.a_ends.value = tuple(round(float(x), 4) for x in self.a_range.value)
+                elif source == "z_ends":
+                    self.z_range.value = tuple(float(x) for x in self.z_ends.value)
+                    self.a_range.value = tuple(float(x) for x in self.a_ends.value)
+                elif source == "a_ends":
+                    self.a_range.value = tuple(float(x) for x in self.a_ends.value)
+            finally:
+                self._syncing = False
             v = self._values()
             self._draw_patch(v["z_min_m"], v["z_max_m"], v["alpha_min_deg"], v["alpha_max_deg"])
             ok = self._apply(v)
@@ -187,20 +269,36 @@ class RegionEditor:
         try:
             new = self.scene.with_region(**v)
         except SceneError as err:
-            self.status.content = f"<div style='color:#c92a2a;font-size:0.82em'>⚠ {err}</div>"
+            self._refused(str(err))
             return False
         self.scene = new
+        self._syncing = True
+        try:  # the sliders snap to the new steps
+            self.z_range.step = _slider_step(new.region.z_step_m * 100)
+            self.a_range.step = _slider_step(new.region.alpha_step_deg)
+        finally:
+            self._syncing = False
         self._status_ok(new)
         self._on_change(new)
         return True
 
-    def _status_ok(self, scene: Scene) -> None:
-        r = scene.region
+    def _refused(self, engine_message: str) -> None:
+        r = self.scene.region
+        self.invalid = plain(engine_message, self.scene)
+        if self.patch is not None:
+            self.patch.color = REFUSED_RGB
         self.status.content = (
-            "<div style='font-size:0.82em;color:#333'>"
-            f"<b>{r.size}</b> candidate ports = {r.n_z} z × {r.n_alpha} α · "
-            f"z {r.z_min_m * 100:+.1f} … {r.z_max_m * 100:+.1f} cm, "
-            f"α {r.alpha_min_deg:g} … {r.alpha_max_deg:g}°</div>"
+            "<div style='color:#c92a2a;font-size:0.82em'>⚠ <b>Refused, not applied</b>: "
+            f"{html.escape(self.invalid)}<br><span style='color:#333'>Still in effect: "
+            f"{_describe(r)}. Run search is off until the region is valid.</span></div>"
+        )
+
+    def _status_ok(self, scene: Scene) -> None:
+        self.invalid = ""
+        if self.patch is not None:
+            self.patch.color = PATCH_RGB
+        self.status.content = (
+            f"<div style='font-size:0.82em;color:#333'>{_describe(scene.region)}</div>"
         )
 
     def _draw_patch(self, z0: float, z1: float, a0: float, a1: float) -> None:
@@ -281,16 +379,22 @@ class RegionEditor:
             )
             z, a = z - sign * HANDLE_OFFSET[0], a - sign * HANDLE_OFFSET[1]
             half = self.scene.torso.half_length_m
-            z = float(np.clip(round(z, 3), -half, half))
-            a = round(a, 0)
+            # Snap to the grid steps, like the sliders: a corner lands on a round value.
+            zs, as_ = self.scene.region.z_step_m, self.scene.region.alpha_step_deg
+            z = round(round(z / zs) * zs, 6)
+            if abs(z) > half:  # the snapped end must stay on the torso
+                z = round(math.copysign(math.floor(half / zs + 1e-9) * zs, z), 6)
+            a = round(round(a / as_) * as_, 6)
             corners = list(self._corners)
             corners[i] = (z, a)
             z0, z1 = sorted((corners[0][0], corners[1][0]))
             a0, a1 = sorted((corners[0][1], corners[1][1]))
             self._syncing = True
             try:
-                self.z_range.value = (round(z0 * 100, 1), round(z1 * 100, 1))
+                self.z_range.value = (round(z0 * 100, 4), round(z1 * 100, 4))
+                self.z_ends.value = (round(z0 * 100, 4), round(z1 * 100, 4))
                 self.a_range.value = (a0, a1)
+                self.a_ends.value = (a0, a1)
             finally:
                 self._syncing = False
             self._draw_patch(z0, z1, a0, a1)

@@ -10,6 +10,8 @@ the result store. Callbacks never block: they set flags and start or signal that
 
 from __future__ import annotations
 
+import functools
+import html
 import threading
 import time
 import traceback
@@ -22,7 +24,8 @@ from portopt_core.errors import PortOptError
 from portopt_core.scene import Scene
 from portopt_core.search import WorkerPool, run_search
 
-from .state import SearchState
+from .messages import case_changes
+from .state import SearchState, search_size
 
 #: How long running simulations may take to finish when the app stops [s] (then killed).
 WORKER_GRACE_S = 2.0
@@ -171,29 +174,51 @@ class SearchPanel:
         self.status = gui.add_html(_status_html("Ready. Set the region, then Run search."))
         self._t0 = 0.0
 
-    def show(self, snap: dict, scene_note: str = "") -> None:
-        """Reflect a :meth:`SearchState.snapshot` in the widgets."""
+    def show(
+        self,
+        snap: dict,
+        scene_note: str = "",
+        *,
+        blocked: str = "",
+        stale: str = "",
+        plan: str = "",
+    ) -> None:
+        """Reflect a :meth:`SearchState.snapshot` in the widgets.
+
+        ``blocked``: why Run search must not start now (an input holds a refused value:
+        it would search something other than what the page shows), "" when it may.
+        ``stale``: what changed since the results on screen were computed, "" if nothing.
+        ``plan``: what Run search will simulate ("2 ports, 26 simulations").
+        """
         running = snap["running"]
-        self.run.disabled = running
+        self.run.disabled = running or bool(blocked)
         self.cancel.disabled = not running
         total, done = snap["total"], snap["done"]
         self.progress.value = 100.0 * done / total if total else 0.0
         self.progress.animated = running
+        scored = f"{snap.get('scored', snap['ports'])} of {snap['grid']} ports scored"
         if running:
             el = time.monotonic() - self._t0
             rate = done / el if el > 0 and done else 0.0
             eta = f" · ~{(total - done) / rate:.0f} s left" if rate > 0 else ""
-            text = f"Simulations: <b>{done} / {total}</b> · {el:.0f} s{eta}"
+            text = f"Simulations: <b>{done} / {total}</b> · {el:.0f} s{eta} · {scored}"
         elif snap["error"]:
             text = f"<span style='color:#c92a2a'>Search failed: {snap['error']}</span>"
         elif snap["finished"]:
             state = "cancelled" if snap["cancelled"] else "done"
-            text = (
-                f"Simulations: <b>{done} / {total}</b> · search {state} · "
-                f"{snap['ports']} of {snap['grid']} ports scored"
-            )
+            text = f"Simulations: <b>{done} / {total}</b> · search {state} · {scored}"
         else:
             text = "Ready. Set the region, then Run search."
+        if stale and not running:
+            text += (
+                "<div style='color:#b35c00'>⚠ <b>Stale results</b>: changed since this search: "
+                f"{html.escape(stale)}. The colours and the best port are of the previous "
+                "case or region; Run search to score the current one.</div>"
+            )
+        if blocked:
+            text += f"<div style='color:#c92a2a'>Run search is off: {html.escape(blocked)}</div>"
+        elif plan and not running:
+            text += f"<div style='color:#555'>Run search will simulate {plan}.</div>"
         self.status.content = _status_html(text + scene_note)
 
     def started(self) -> None:
@@ -202,3 +227,90 @@ class SearchPanel:
 
 def _status_html(text: str) -> str:
     return f"<div style='font-size:0.82em;color:#333;padding:0 4px'>{text}</div>"
+
+
+# ---------------------------------------------------------------------------------------
+# What the page says about the search on screen (pure functions: the App calls them).
+
+
+def run_blocker(region, case) -> str:
+    """Why Run search must not start: an input shows a value that is not in effect.
+
+    A search would run the last valid region and case, not what the page shows, so
+    the button is disabled while ``region.invalid`` or ``case.invalid`` is set.
+    """
+    if region.invalid:
+        return f"the permitted region holds a refused value: {region.invalid}"
+    if case.invalid:
+        return f"a Case box holds a refused value: {case.invalid}"
+    return ""
+
+
+def stale_reason(searched: Scene | None, current: Scene, has_results: bool) -> str:
+    """What changed between the case/region searched and the one in effect ("": none)."""
+    if searched is None or not has_results or searched is current:
+        return ""
+    return "; ".join(case_changes(searched, current))
+
+
+def case_stale(searched: Scene | None, current: Scene) -> bool:
+    """True when the case itself (not only the region) changed since the search: its
+    ports' numbers are then those of another case."""
+    if searched is None or searched is current:
+        return False
+    return any(c != "the permitted region" for c in case_changes(searched, current))
+
+
+@functools.lru_cache(maxsize=64)
+def _plan(region, resilience: bool) -> str:
+    n, sims = search_size(region, resilience)
+    extra = " with their 12 neighbours each" if resilience else ""
+    return f"{n} candidate ports{extra}: {sims} simulations (stored ones are reused)"
+
+
+def plan_text(scene: Scene, resilience: bool) -> str:
+    """What Run search will simulate for ``scene``'s region (cached per region)."""
+    return _plan(scene.region, resilience)
+
+
+def best_note(snap: dict, completeness: dict) -> str:
+    """ "" for a complete search; else what its best is: the best so far of N of M ports."""
+    n, m = completeness["ports_scored"], completeness["ports_total"]
+    if snap["running"]:
+        return f"best so far (search running: {n} of {m} ports)"
+    if snap["finished"] and snap["cancelled"]:
+        return f"best so far (search cancelled: {n} of {m} ports)"
+    if snap["finished"] and not completeness["complete"]:
+        return f"best so far ({n} of {m} ports scored)"
+    return ""
+
+
+def port_notes(
+    snap: dict, completeness: dict, stale: str, *, is_best: bool, is_plain: bool
+) -> tuple[str, bool]:
+    """(HTML notes above the Selected port panel, whether the optimum badges may show).
+
+    The badges "resilient optimum" / "plain optimum" are shown only for a complete,
+    current search; otherwise the note says "best so far (…)" and, for results of a
+    case or region changed since, that they are stale.
+    """
+    parts = []
+    note = best_note(snap, completeness)
+    if note and (is_best or is_plain):
+        mark = "★" if is_best else "◆"
+        which = "" if is_best else " by F"
+        parts.append(
+            "<span class='portopt-best-note' style='background:#ffe8a8;color:#222;"
+            f"border-radius:3px;padding:0 4px'>{mark} {note.replace('best', 'best' + which, 1)}"
+            "</span>"
+        )
+    if stale:
+        parts.append(
+            "<div class='portopt-stale-note' style='color:#b35c00'>⚠ stale: this port's "
+            f"results are from before a change ({html.escape(stale)}); Run search to "
+            "score it again.</div>"
+        )
+    ok = not note and not stale
+    if not parts:
+        return "", ok
+    return "<div style='font-size:0.8em;padding:0 4px 3px 4px'>" + "".join(parts) + "</div>", ok

@@ -37,7 +37,7 @@ import viser
 
 from portopt_core import __version__
 from portopt_core.errors import InputError, PortOptError
-from portopt_core.export import find_port, port_document
+from portopt_core.export import find_port, port_document, search_summary
 from portopt_core.files import safe_filename
 from portopt_core.human import BODY_COLOR
 from portopt_core.resilience import neighbours
@@ -71,7 +71,16 @@ from .scene_view import (
     CaseView,
     RobotView,
 )
-from .search_panel import SearchPanel, SearchRunner
+from .search_panel import (
+    SearchPanel,
+    SearchRunner,
+    best_note,
+    case_stale,
+    plan_text,
+    port_notes,
+    run_blocker,
+    stale_reason,
+)
 from .state import SearchState
 from .stored_cases import StoredCases
 
@@ -308,7 +317,13 @@ class App:
             self.stored = StoredCases(self.server, self.store_path, self.open_stored_case)
         case_folder = gui.add_folder("Case", expand_by_default=False)
         self.case = CaseEditor(
-            self.server, case_folder, self.scene, self.set_case, default_scene, self.lock
+            self.server,
+            case_folder,
+            self.scene,
+            self.set_case,
+            default_scene,
+            self.lock,
+            current=lambda: self.scene,  # edits keep the region in effect
         )
         with gui.add_folder("View", expand_by_default=False):
             self.skin = gui.add_slider("Skin opacity", 0.0, 1.0, 0.05, self.case_view.skin_opacity)
@@ -347,6 +362,11 @@ class App:
         self._dirty.set()
 
     def _on_run(self, event) -> None:
+        blocked = run_blocker(self.region, self.case)
+        if blocked:  # the button is disabled then; a click racing the redraw lands here
+            if event.client is not None:
+                event.client.add_notification("Run search is off", blocked, auto_close_seconds=6)
+            return
         self.run_search(resilience=bool(self.search_panel.resilience.value))
 
     def run_search(self, resilience: bool = True) -> int:
@@ -457,15 +477,23 @@ class App:
             self._request_reach()
             self._touch(map_too=True)
 
-    def set_case(self, scene: Scene, why: str = "changed", message: str | None = None) -> None:
-        """Adopt a new case (loaded or edited): old results are dropped, reach re-checked."""
+    def set_case(
+        self,
+        scene: Scene,
+        why: str = "changed",
+        message: str | None = None,
+        keep_results: bool = False,
+    ) -> None:
+        """Adopt a new case: reach re-checked; a loaded case drops the old results, an
+        edit (``keep_results``) keeps them on screen, marked stale until Run search."""
         # _run_lock first: a search being started concurrently is then either cancelled
         # here or starts after this, on the new case; never on the old case afterwards.
         with self._run_lock, self.lock:
             old = self.scene
             was_running = self.state.running
             self.runner.cancel()
-            self.state.clear()
+            if not keep_results:
+                self.state.clear()
             self.scene = scene
             self.selected = None
             self.replay.load(None, np.zeros((0, 3)))
@@ -484,7 +512,14 @@ class App:
             self._request_reach()
             self._touch(map_too=True)
         note = " The running search was cancelled." if was_running else ""
-        body = message or "Results were cleared; the robot's reach is being re-checked."
+        if keep_results:
+            default = (
+                "The permitted region is kept. Results on screen are from before the edit "
+                "(marked stale): Run search to score the edited case."
+            )
+        else:
+            default = "Results were cleared; the robot's reach is being re-checked."
+        body = message or default
         self._notify("Case " + why, body + note)
 
     def _on_select_best(self, event) -> None:
@@ -579,18 +614,32 @@ class App:
         best, plain = self.state.best()
         is_best = best is not None and k == key(best["z_m"], best["alpha_deg"])
         is_plain = plain is not None and k == key(plain["z_m"], plain["alpha_deg"])
-        self.port_info.content = port_html(
+        from_search = port is not None and not source.startswith("single")
+        # The best of an unfinished search, or of a case edited since, is not "the
+        # optimum": the note replaces the optimum badges then (search_panel.port_notes).
+        notes, optimum_ok = port_notes(
+            self.state.snapshot(),
+            self.state.completeness(),
+            stale_reason(self.state.scene, self.scene, True) if from_search else "",
+            is_best=is_best and self.state.resilience,
+            is_plain=is_plain,
+        )
+        self.port_info.content = notes + port_html(
             k,
             port,
             rank=self.state.rank_of(k) if k is not None else (None, 0),
-            is_best=is_best and self.state.resilience,
-            is_best_plain=is_plain,
+            is_best=is_best and self.state.resilience and optimum_ok,
+            is_best_plain=is_plain and optimum_ok,
             resilience=self.state.resilience,
             source="single run" if source.startswith("single") else source,
             pending=self._replay_pending == k,
         )
         exportable = (
-            k is not None and self.state.document is not None and self.state.port(k) is not None
+            k is not None
+            and self.state.document is not None
+            and self.state.port(k) is not None
+            # Numbers of a case edited since would be exported for the wrong case.
+            and not case_stale(self.state.scene, self.scene)
         )
         self.export.disabled = not exportable
 
@@ -602,7 +651,8 @@ class App:
             return None
         port, is_best = find_port(doc, *k)
         # The scene as the search document holds it: exactly what `portopt export` uses.
-        return port_document(port, scene_from_dict(doc["scene"]), is_best)
+        scene = scene_from_dict(doc["scene"])
+        return port_document(port, scene, is_best, search=search_summary(doc, scene))
 
     def _on_export(self, event) -> None:
         k = self.selected
@@ -710,7 +760,13 @@ class App:
             snap = self.state.snapshot()
             running_changed = snap["running"] != getattr(self, "_was_running", None)
             self._was_running = snap["running"]
-            self.search_panel.show(snap)
+            stale = stale_reason(self.state.scene, self.scene, snap["ports"] > 0)
+            self.search_panel.show(
+                snap,
+                blocked=run_blocker(self.region, self.case),
+                stale=stale,
+                plan=plan_text(self.scene, bool(self.search_panel.resilience.value)),
+            )
             if snap["version"] == self._version_drawn and not running_changed:
                 self._maybe_map()
                 return
@@ -729,9 +785,17 @@ class App:
                     scales[i] = 0.7
             self.markers.set_colours(colours, scales)
             resilient = self.state.resilience
-            self.markers.mark("best", self.scene, bk if resilient else None, "★ best F*")
+            # A best of an unfinished search, or of a case/region since changed, is not
+            # the answer: its label says so.
+            tail = (" so far" if best_note(snap, self.state.completeness()) else "") + (
+                " (stale)" if stale else ""
+            )
+            self.markers.mark("best", self.scene, bk if resilient else None, f"★ best F*{tail}")
             self.markers.mark(
-                "best_plain", self.scene, pk, "best F" if (pk != bk or not resilient) else None
+                "best_plain",
+                self.scene,
+                pk,
+                f"best F{tail}" if (pk != bk or not resilient) else None,
             )
             if pk == bk and resilient:
                 self.markers.mark("best_plain", self.scene, None)

@@ -29,6 +29,22 @@ rank_plain = rank_key_plain
 rank_resilient = rank_key_resilient
 
 
+def search_size(scene, resilience: bool) -> tuple[int, int]:
+    """(candidate ports, distinct simulations) a search of ``scene``'s region runs
+    (``scene`` may also be the Region itself).
+
+    With resilience each port's 12 neighbours are simulated too; a location shared by
+    several ports (or a neighbour that is a grid port) is simulated once.
+    """
+    region = getattr(scene, "region", scene)
+    grid = [key(z, a) for z, a in region.ports()]
+    seen = set(grid)
+    if resilience:
+        for g in grid:
+            seen.update(key(z, a) for z, a in neighbours(*g))
+    return len(grid), len(seen)
+
+
 class SearchState:
     """Results of the current (or last) search, keyed by (z [m], α [deg])."""
 
@@ -61,13 +77,7 @@ class SearchState:
             self.error = ""
             self.done = 0
             self.grid = [key(z, a) for z, a in scene.region.ports()]
-            n_unique = len(set(self.grid))
-            if resilience:
-                seen = set(self.grid)
-                for g in self.grid:
-                    seen.update(key(z, a) for z, a in neighbours(*g))
-                n_unique = len(seen)
-            self.total = n_unique
+            self.total = search_size(scene, resilience)[1]
             self.summaries = {}
             self.ports = {}
             self.result = None
@@ -103,6 +113,13 @@ class SearchState:
                 self.document = result.to_dict()
                 self.cancelled = result.cancelled
                 self.ports = {key(p["z_m"], p["alpha_deg"]): p for p in self.document["ports"]}
+                # The counters follow the search's own result: simulations that finished
+                # after Cancel are in it (and in its ports) although their live results
+                # were dropped, so the live count would read fewer simulations than the
+                # ports they scored.
+                st = result.stats
+                self.done = int(st["simulations"]) + int(st["reused"])
+                self.total = int(st["unique_locations"])
             self.version += 1
             return True
 
@@ -157,10 +174,30 @@ class SearchState:
             order = sorted(self.ports, key=lambda q: rk(self.ports[q]))
             return order.index(k) + 1, len(order)
 
+    def scored(self) -> int:
+        """Grid ports with their ranking score: with resilience, the port and all its 12
+        neighbours simulated (F* known, or known not to exist); without, the port itself."""
+        with self.lock:
+            if not self.resilience:
+                return len(self.ports)
+            return sum(1 for p in self.ports.values() if p.get("resilience") is not None)
+
+    def completeness(self) -> dict[str, Any]:
+        """``{"complete", "ports_scored", "ports_total"}`` of the current search (as
+        :func:`portopt_core.export.search_summary` says it of a search document)."""
+        with self.lock:
+            n, total = self.scored(), len(self.grid)
+            return {
+                "complete": self.document is not None and not self.cancelled and n == total,
+                "ports_scored": n,
+                "ports_total": total,
+            }
+
     def snapshot(self) -> dict[str, Any]:
         """A consistent copy of the counters for the UI."""
         with self.lock:
             return {
+                "scored": self.scored(),
                 "run_id": self.run_id,
                 "running": self.running,
                 "done": self.done,

@@ -61,7 +61,7 @@ if not HAVE_CHROMIUM:
 sync_api = pytest.importorskip("playwright.sync_api")
 
 from app.server import App, serve  # noqa: E402
-from portopt_core.export import find_port, port_document  # noqa: E402
+from portopt_core.export import find_port, port_document, search_summary  # noqa: E402
 from portopt_core.scene import default_scene, scene_from_dict  # noqa: E402
 from portopt_core.search import key  # noqa: E402
 
@@ -296,8 +296,15 @@ def test_export_port_downloads_what_portopt_export_writes(
     dl.value.save_as(got_path)
     got = json.loads(got_path.read_text())
     port, is_best = find_port(doc, target["z_m"], target["alpha_deg"])
-    want = port_document(port, scene_from_dict(doc["scene"]), is_best)
+    want = port_document(port, scene_from_dict(doc["scene"]), is_best, search=search_summary(doc))
     assert got["schema"] == "portopt.port/1"
+    # The file says whether its search was complete (issue 9.6.4): this one was.
+    assert got["search"] == {
+        "complete": True,
+        "cancelled": False,
+        "ports_scored": 2,
+        "ports_total": 2,
+    }
     assert got.pop("created") and want.pop("created")
     assert got == json.loads(json.dumps(want))
     assert got["resilient"] == (doc["best"] is not None)

@@ -3,6 +3,7 @@ case editing (validation messages), and the region's drag handles on a real serv
 
 from __future__ import annotations
 
+import html
 import json
 import math
 import threading
@@ -227,12 +228,16 @@ def test_editing_a_kidney_in_the_page_validates_and_redraws(app):
     case = app.case
     field = case.fields[0]  # the first organ's centre
     field.value = (2.0, 0.0, 0.0)  # outside the torso: refused, message in the page
-    assert "must lie inside the torso" in case.message.content
+    # Said in the page's terms, the engine's field path after it (issue 9.6.9).
+    shown = html.unescape(case.message.content)
+    assert "right kidney centre (2, 0, 0) m is outside the patient's torso" in shown
+    assert "(organs[0].center_m)" in shown
     assert app.scene.organs[0].center_m.tolist() != [2.0, 0.0, 0.0]
     field.value = (0.51, -0.01, 0.06)
     assert app.scene.organs[0].center_m.tolist() == [0.51, -0.01, 0.06]
     assert "✓" in case.message.content
-    assert app.state.document is None  # results of the old case are dropped
+    # An edit keeps the region in effect (results, if any, stay on screen marked stale).
+    assert "permitted region is kept" in case.message.content
     assert app.wait_until(lambda: "reachable" in case.reach.content, 60), case.reach.content
 
 
@@ -488,3 +493,178 @@ def test_a_cancelled_case_reopens_with_what_finished_and_simulates_nothing(app):
     assert app.wait_until(lambda: _finished(app), 180), app.state.snapshot()
     again = app.state.document["stats"]
     assert again["reused"] == st["reused"] and again["simulations"] == missing
+
+
+# ------------------------------------------------- issue 9.6: a surgeon's session
+def _wait_status(app, text: str, timeout: float = 5.0) -> str:
+    """The Search folder's status line once the UI loop has drawn ``text`` in it."""
+    app.wait_until(lambda: text in app.search_panel.status.content, timeout)
+    return app.search_panel.status.content
+
+
+def test_surgeon_messages_name_the_organ_the_problem_and_units_then_the_field():
+    from app.messages import plain
+
+    scene = default_scene()
+    cases = [
+        (("organs", 0, "center_m"), [2.0, 0.0, 0.0]),
+        (("organs", 1, "radius_m"), -1.0),
+        (("tumor", "center_m"), [0.55, 0.0, 0.5]),
+    ]
+    said = []
+    for path, value in cases:
+        with pytest.raises(SceneError) as err:
+            edited_scene(scene, path, value)
+        said.append(plain(str(err.value), scene))
+    assert said[0].startswith("right kidney centre (2, 0, 0) m is outside the patient's torso")
+    assert "cm from the torso's axis" in said[0] and said[0].endswith("(organs[0].center_m).")
+    assert said[1].startswith("left kidney δ must be larger than 0 m; -1.0 m is refused")
+    assert said[1].endswith("(organs[1].radius_m).")
+    assert said[2].startswith("tumour centre (0.55, 0, 0.5) m is outside")
+    with pytest.raises(SceneError) as err:
+        scene.with_region(alpha_min_deg=100.0, alpha_max_deg=101.0)
+    s = plain(str(err.value), scene)
+    assert s.startswith("α step 5° is larger than the α range it divides (1°)"), s
+    assert s.endswith("(region.alpha_step_deg).")
+    with pytest.raises(SceneError) as err:
+        scene.with_region(z_step_m=0.0)
+    assert plain(str(err.value)) == (
+        "z step must be larger than 0 cm; 0 cm is refused (region.z_step_m)."
+    )
+    # An upload's JSON error reads whole (the parser's "…starting at" looked cut off).
+    with pytest.raises(SceneError) as err:
+        parse_scene_upload("case.json", b'{"name": "abc')
+    assert plain(str(err.value)) == (
+        "case.json is not a valid scene file: a text in quotes is never closed; it starts "
+        "at line 1, column 10."
+    )
+    # A message it does not know is shown as the engine wrote it.
+    assert plain("something new went wrong") == "something new went wrong"
+
+
+def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app):
+    app.set_case(default_scene(), "reset")
+    assert app.region.set_region(-0.10, -0.10, 0.05, 200.0, 205.0, 5.0)
+    region = app.scene.region
+    app.run_search(resilience=False)
+    assert app.wait_until(lambda: _finished(app), 90), app.state.snapshot()
+    doc = app.state.document
+    b = doc["best_plain"]
+    app.select(key(b["z_m"], b["alpha_deg"]))
+    assert not app.export.disabled
+    tumour = app.case.fields[len(app.scene.organs) * 2]  # the tumour centre's box
+    tumour.value = (0.52, 0.025, 0.12)
+    assert app.scene.tumor.center_m.tolist() == [0.52, 0.025, 0.12]
+    # The region stays, and so do the results (not dropped, not recomputed).
+    assert app.scene.region == region and len(app.markers.keys) == 2
+    assert app.state.document is doc
+    msg = app.case.message.content
+    assert "tumour centre (0.515, 0.025, 0.12) → (0.52, 0.025, 0.12) m" in msg
+    assert "permitted region is kept (2 candidate ports)" in msg and "stale" in msg
+    status = _wait_status(app, "Stale results")
+    assert "tumour centre" in status and "Run search to score the current one" in status
+    # The port panel says it too, and a port of another case cannot be exported.
+    app.select(key(b["z_m"], b["alpha_deg"]))
+    assert "portopt-stale-note" in app.port_info.content
+    assert "plain optimum" not in app.port_info.content
+    assert app.export.disabled
+    # A new search of the edited case clears the mark.
+    app.run_search(resilience=False)
+    assert app.wait_until(lambda: _finished(app), 90), app.state.snapshot()
+    app.wait_until(lambda: "Stale" not in app.search_panel.status.content, 5)
+    assert "Stale" not in app.search_panel.status.content
+    # A region change marks the results of the old region stale (they were left as if
+    # current before): the status says what changed.
+    assert app.region.set_region(-0.10, -0.05, 0.05, 200.0, 205.0, 5.0)
+    assert "the permitted region" in _wait_status(app, "Stale results")
+    app.set_case(default_scene(), "reset")
+
+
+def test_refused_values_are_never_clamped_and_hold_run_search(app):
+    app.set_case(default_scene(), "reset")
+    case, region = app.case, app.region
+    delta = case.fields[1]  # the right kidney's δ box
+    # No client-side bounds: the browser would clamp a typed -1 to the minimum on blur.
+    for h in (delta, region.z_step, region.a_step, *case.fields):
+        assert getattr(h, "min", None) is None and getattr(h, "max", None) is None, h.label
+    before = app.scene
+    delta.value = -1.0
+    assert app.scene.organs[0].radius_m == before.organs[0].radius_m == 0.05
+    msg = case.message.content
+    assert "Refused, not applied" in msg and "right kidney δ must be larger than 0 m" in msg
+    assert "(organs[0].radius_m)" in msg and "The case keeps 0.05 m" in msg
+    assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+    assert "a Case box holds a refused value" in app.search_panel.status.content
+    delta.value = 0.05  # the value in effect typed back
+    assert app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    # A step of 0 or -5 is refused, not turned into 0.1: the region and its ports stay.
+    n_ports = len(app.markers.keys)
+    for bad in (0.0, -5.0):
+        region.z_step.value = bad
+        assert app.scene.region == before.region and len(app.markers.keys) == n_ports
+        assert "z step must be larger than 0 cm" in region.status.content
+        assert "Still in effect" in region.status.content and "step 5 cm" in region.status.content
+        assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+    # Run search cannot start what the page does not show (a click racing the redraw).
+    run_id = app.state.run_id
+    app._on_run(type("E", (), {"client": None})())
+    assert app.state.run_id == run_id and not app.state.running
+    region.z_step.value = 5.0
+    assert region.invalid == "" and app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    assert "Run search will simulate 175 candidate ports" in _wait_status(app, "will simulate")
+
+
+def test_ranges_are_typed_exactly_and_the_sliders_snap_to_the_step(app):
+    app.set_case(default_scene(), "reset")
+    region = app.region
+    assert region.z_range.step == 5.0 and region.a_range.step == 5.0
+    region.z_ends.value = (0.0, 15.0)
+    region.a_ends.value = (90.0, 130.0)
+    r = app.scene.region
+    assert (r.z_min_m, r.z_max_m, r.alpha_min_deg, r.alpha_max_deg) == (0.0, 0.15, 90.0, 130.0)
+    assert region.z_range.value == (0.0, 15.0) and region.a_range.value == (90.0, 130.0)
+    region.a_step.value = 10.0
+    assert region.a_range.step == 10.0 and app.scene.region.n_alpha == 5
+    # A slider moved in the page is mirrored into the typed ends.
+    region.z_range.value = (5.0, 15.0)
+    assert region.z_ends.value == (5.0, 15.0) and app.scene.region.z_min_m == 0.05
+    app.set_case(default_scene(), "reset")
+
+
+def test_a_cancelled_search_shows_its_best_as_best_so_far_with_consistent_counts(app):
+    app.set_case(default_scene(), "reset")
+    # 15 ports, ~170 simulations: cancelled long before the end.
+    assert app.region.set_region(-0.15, -0.05, 0.05, 110.0, 150.0, 10.0)
+    app.run_search(resilience=True)
+    assert app.wait_until(lambda: app.state.snapshot()["done"] >= 30, 120), "no results"
+    app.cancel_search()
+    assert app.wait_until(lambda: _finished(app), 60), app.state.snapshot()
+    doc = app.state.document
+    assert doc["cancelled"]
+    st = doc["stats"]
+    snap = app.state.snapshot()
+    # The counters are the search's own: every simulation it kept is counted, so no
+    # more ports can be scored than simulations ran.
+    assert snap["done"] == st["simulations"] + st["reused"] < snap["total"]
+    assert snap["total"] == st["unique_locations"]
+    scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
+    assert snap["scored"] == scored <= len(doc["ports"]) <= snap["done"]
+    status = _wait_status(app, "search cancelled")
+    assert f"<b>{snap['done']} / {snap['total']}</b>" in status
+    assert f"{scored} of 15 ports scored" in status
+    target = doc["best"] or doc["best_plain"]
+    assert target is not None, "no feasible port before the cancel"
+    app.select(key(target["z_m"], target["alpha_deg"]))
+    panel = app.port_info.content
+    # "★ best so far (…)" for the resilient best, "◆ best by F so far (…)" for the plain one.
+    assert f"so far (search cancelled: {scored} of 15 ports)" in panel, panel
+    assert "resilient optimum" not in panel and "plain optimum" not in panel
+    # The exported port says its search was incomplete.
+    pd = app.export_document()
+    assert pd["search"] == {
+        "complete": False,
+        "cancelled": True,
+        "ports_scored": scored,
+        "ports_total": 15,
+    }
+    app.set_case(default_scene(), "reset")
