@@ -19,8 +19,66 @@ from portopt_core.search import Key, key
 from .measures import INFEASIBLE_RGB, NO_VALUE_RGB, Measure, Scale, hex_rgb, raw_value
 from .replay import PHASE_RGB
 
+#: Run on every page once plotly.js is there (see :func:`guard_plotly`).
+PLOTLY_GUARD_JS = r"""
+(() => {
+  const guard = (P) => {
+    if (!P || P.__portoptGuard) return;
+    const react = P.react;
+    P.react = function (gd, ...rest) {
+      const drawn = react.call(this, gd, ...rest);
+      if (!drawn || typeof drawn.catch !== "function") return drawn;
+      return drawn.catch((err) => {
+        // The plot's div was purged while this draw was in flight: nothing is left
+        // to draw into, and plotly's last step reads the purged layout. Any other
+        // failure stays an uncaught rejection on the page.
+        if (gd && typeof gd === "object" && gd._fullLayout === undefined) return gd;
+        throw err;
+      });
+    };
+    P.__portoptGuard = true;
+  };
+  if (window.Plotly !== undefined) {
+    guard(window.Plotly);
+    return;
+  }
+  // plotly.js is not there yet (viser sends it with the first plot): guard it on arrival.
+  let plotly;
+  Object.defineProperty(window, "Plotly", {
+    configurable: true,
+    enumerable: true,
+    get: () => plotly,
+    set: (value) => {
+      plotly = value;
+      guard(value);
+    },
+  });
+})();
+"""
+
 _FONT = {"size": 10, "family": "DejaVu Sans, Arial, sans-serif"}
 _VIRIDIS = "Viridis"
+
+
+def guard_plotly(server) -> None:
+    """Make every page's plots survive being unmounted while they draw.
+
+    viser's plot component calls ``Plotly.react`` (a promise: every draw finishes
+    asynchronously, 25–170 ms in software rendering here) and, when the component
+    unmounts, ``Plotly.purge`` without waiting for it and without handling the
+    promise. The draw in flight then rejects with ``Cannot read properties of
+    undefined (reading '_redrawFromAutoMarginCount')`` (its ``emitAfterPlot`` reads
+    the purged ``_fullLayout``): an uncaught page error. It happens on every page load
+    (``main_panel.dock_right()`` remounts the control panel's content just after the
+    plots first draw: once per plot), and whenever a plot unmounts mid-draw (its
+    expanded view closed, the panel re-docked). The guard handles that rejection, and
+    only that one. Call it before the first ``gui.add_plotly`` (which sends plotly.js):
+    a page then wraps ``Plotly.react`` as soon as plotly.js defines it, before any plot
+    draws.
+    """
+    from .page import run_on_every_page
+
+    run_on_every_page(server, PLOTLY_GUARD_JS)
 
 
 def _layout(fig: go.Figure, title: str, height: int) -> None:

@@ -45,7 +45,7 @@ from portopt_core.scene import Scene, default_scene, scene_from_dict
 from portopt_core.search import Key, key, run_search, stop_executor
 from portopt_core.store import ResultStore, default_store_path, open_case
 
-from . import worker
+from . import serve_log, worker
 from .case_editor import CaseEditor
 from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
 from .measures import (
@@ -58,7 +58,8 @@ from .measures import (
     hex_rgb,
     port_colours,
 )
-from .plots import empty_figure, grid_map, step_curves
+from .page import set_page_title
+from .plots import empty_figure, grid_map, guard_plotly, step_curves
 from .port_panel import port_html
 from .region import PATCH_RGB, RegionEditor
 from .replay import NEAREST_RGB, PHASE_RGB, RCM_RGB, Replay
@@ -172,6 +173,7 @@ class App:
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         self._cases_dirty = True
         self._opened_run: int | None = None  # run id of a case reopened from the store
+        serve_log.install()  # a port probe is one quiet line, not 30 of traceback
         self.server = viser.ViserServer(host=host, port=port, label="portopt", verbose=False)
         self.url = _url(host, self.server.get_port())
         self.state = SearchState()
@@ -217,6 +219,8 @@ class App:
             brand_color=BRAND_RGB,
         )
         s.gui.set_panel_label("portopt — port planner")
+        set_page_title(s)  # the tab says "portopt", not viser's "Viser"
+        guard_plotly(s)  # before any plot: see app/plots.py
         # The default HDRI freezes software WebGL for seconds: plain lights instead.
         s.scene.configure_environment_map(None)
         s.scene.configure_default_lights(False)

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--disable-dev-shm-usage"]  # fmt: skip
+# The real-browser tests' Chromium launch and page-error watch (tests/browser_util.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from browser_util import PageErrors, launch, open_page  # noqa: E402
+
 GOAL_S = 1.0
 
 #: Installed before each click: records performance.now() of the Run search mousedown.
@@ -57,13 +58,13 @@ def main() -> None:
     app = serve(default_scene(), port=0, block=False, test_mode=True, workers=args.workers,
                 store_path=tmp / "app.db")  # fmt: skip
     times = []
+    errors = PageErrors()
     try:
         if not app.runner.wait_warm(300):
             raise SystemExit("the app's worker pool did not get warm in 300 s")
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-            page = browser.new_page(viewport={"width": 1024, "height": 700})
-            page.goto(f"http://127.0.0.1:{app.server.get_port()}")
+            browser = launch(p)
+            page = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", errors)
             run = page.get_by_role("button", name="Run search", exact=True)
             run.wait_for(timeout=60_000)
             time.sleep(5.0)  # let the first frames and the environment settle
@@ -92,6 +93,9 @@ def main() -> None:
         f"(min {min(times) * 1e3:.0f}, max {max(times) * 1e3:.0f}, {len(times)} runs); "
         f"goal < {GOAL_S:g} s: {'met' if med < GOAL_S else 'MISSED'}"
     )
+    if errors.errors:  # uncaught page errors and console errors during the runs
+        print(f"the page reported {len(errors.errors)} error(s):", *errors.errors, sep="\n  ")
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

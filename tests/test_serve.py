@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -161,3 +162,81 @@ def test_serving_on_every_interface_warns_once_that_the_page_has_no_login(tmp_pa
     warnings = [e for e in err if "warning" in e]
     assert warnings == [exposure_warning("0.0.0.0", port)], err
     assert f"0.0.0.0:{port}" in warnings[0] and "reverse proxy" in warnings[0]
+
+
+def _probe(port: int, payload: bytes | None = None) -> None:
+    """A TCP connection that sends ``payload`` (None: nothing) and closes, as a health
+    check, a port scanner or a load balancer would. With a payload it waits until the
+    server has dropped the connection (the server logs before it drops it)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        if payload is None:
+            return
+        s.sendall(payload)
+        s.shutdown(socket.SHUT_WR)
+        try:
+            while s.recv(4096):
+                pass
+        except (ConnectionResetError, TimeoutError):
+            pass
+
+
+#: What probes send: TLS to a plain port, a line that is not HTTP, half a request.
+GARBAGE = (
+    b"\x16\x03\x01\x00\xa5\x01\x00\x00\xa1\x03\x03garbage",
+    b"HELLO\r\n\r\n",
+    b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n",
+)
+
+
+def test_a_port_probe_or_garbage_leaves_at_most_one_quiet_line_in_the_log(tmp_path):
+    """Connections that open and close without HTTP, before and after a page load,
+    print no traceback and at most one line in all; the page is still served."""
+    proc, port, _ = _start(tmp_path)
+    try:
+        for _ in range(3):  # before any HTTP request (viser's own filter is not on yet)
+            _probe(port)
+        for payload in GARBAGE:
+            _probe(port, payload)
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+        for payload in (None, None, *GARBAGE):  # and after a page load
+            _probe(port, payload)
+        time.sleep(1.0)  # the bare connects are logged (or not) by now
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            assert r.status == 200
+    finally:
+        rc = _stop(proc)
+    assert rc == 0
+    err = (tmp_path / "stderr.txt").read_text()
+    print(f"stderr after 11 probes:\n{err}")
+    assert "Traceback" not in err and "handshake failed" not in err, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) <= 1, lines
+    if lines:
+        assert lines[0].startswith("portopt app: ignored a connection from 127.0.0.1:"), lines
+
+
+def test_a_request_the_server_fails_on_is_still_logged_with_its_traceback(tmp_path):
+    """A real error stays visible. viser's file server raises on a path longer than
+    the file system allows (OSError ENAMETOOLONG, answered with HTTP 500); viser itself
+    hides every failed handshake once a page has loaded, so this checks it is shown."""
+    proc, port, _ = _start(tmp_path)
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            assert r.status == 200
+        _probe(port)  # a probe in between stays quiet
+        with pytest.raises(urllib.error.HTTPError) as failed:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/{'a' * 300}.js", timeout=10)
+        assert failed.value.code == 500
+        failed.value.close()  # websockets logs the failure once the connection is closed
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            assert r.status == 200  # and the server goes on serving
+    finally:
+        rc = _stop(proc)
+    assert rc == 0
+    err = (tmp_path / "stderr.txt").read_text()
+    print(f"stderr:\n{err}")
+    assert err.count("portopt app: the server failed on a request from 127.0.0.1:") == 1, err
+    assert err.count("Traceback (most recent call last)") == 1, err
+    assert "OSError: [Errno 36] File name too long" in err, err
+    assert "ignored a connection" in err  # the probe's one line

@@ -1,0 +1,197 @@
+"""No uncaught JavaScript error and no console error through a whole session in the page.
+
+Real headless Chromium against a real viser server: load the page, run a search whose
+map redraws several times while results arrive, select the best port, play its replay,
+change ``Colour by``, export the port. Every step is checked with
+:class:`browser_util.PageErrors` (``pageerror`` and console messages of type
+``error``). Also: the browser tab is named "portopt". At 1280×720, a size the other
+browser module does not use.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+
+if not HAVE_CHROMIUM:
+    pytest.skip(
+        f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)",
+        allow_module_level=True,
+    )
+sync_api = pytest.importorskip("playwright.sync_api")
+
+from app.server import App, serve  # noqa: E402
+from portopt_core.scene import default_scene  # noqa: E402
+
+#: 20 ports (~215 simulations with resilience): a search of ~15 s here, long enough for
+#: the map (redrawn at most every 1.5 s) to be replaced several times while it runs.
+REGION = dict(
+    z_min_m=-0.10,
+    z_max_m=0.05,
+    z_step_m=0.05,
+    alpha_min_deg=150.0,
+    alpha_max_deg=190.0,
+    alpha_step_deg=10.0,
+)
+
+ERRORS = PageErrors()
+
+
+def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(period)
+    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
+
+
+def button(page, name: str):
+    return page.get_by_role("button", name=name, exact=True)
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    a = serve(
+        default_scene(),
+        host="127.0.0.1",
+        port=0,
+        workers=2,
+        block=False,
+        test_mode=True,
+        store_path=tmp_path_factory.mktemp("store") / "runs.db",
+    )
+    yield a
+    a.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as p:
+        b = launch(p)
+        yield b
+        b.close()
+
+
+@pytest.fixture(autouse=True)
+def no_page_errors():
+    yield
+    ERRORS.check()
+
+
+def set_region(page, app: App, region: dict) -> None:
+    """Steps typed into the page; the two ranges set on their slider handles."""
+    for label, value in (
+        ("z step [cm]", region["z_step_m"] * 100),
+        ("α step [°]", region["alpha_step_deg"]),
+    ):
+        box = page.get_by_label(label, exact=True)
+        box.fill(f"{value:g}")
+        box.press("Tab")
+    app.region.z_range.value = (region["z_min_m"] * 100, region["z_max_m"] * 100)
+    app.region.a_range.value = (region["alpha_min_deg"], region["alpha_max_deg"])
+    want = [region[k] for k in ("z_min_m", "z_max_m", "z_step_m")] + [
+        region[k] for k in ("alpha_min_deg", "alpha_max_deg", "alpha_step_deg")
+    ]
+
+    def have():
+        r = app.scene.region
+        return [
+            r.z_min_m,
+            r.z_max_m,
+            r.z_step_m,
+            r.alpha_min_deg,
+            r.alpha_max_deg,
+            r.alpha_step_deg,
+        ]
+
+    wait_for(lambda: np.allclose(have(), want), 10, f"region {want}, have {have()}")
+
+
+def plots_drawn(page) -> int:
+    """How many plotly figures the page shows, drawn (their SVG is there)."""
+    return page.locator(".js-plotly-plot .main-svg").count()
+
+
+def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, browser, tmp_path):
+    page = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", ERRORS, 1280, 720)
+    try:
+        # ---- load: the page, its two plots drawn, a moment for late draws to settle.
+        page.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
+        button(page, "Run search").wait_for(timeout=60_000)
+        wait_for(lambda: plots_drawn(page) >= 2, 30, "both plots drawn")
+        time.sleep(2.0)
+        ERRORS.check()
+        assert page.title() == "portopt"
+
+        # ---- a search: the map is replaced several times while results arrive.
+        set_region(page, app, REGION)
+        box = page.get_by_label("Resilience (12 neighbours)", exact=True)
+        if not box.is_checked():
+            box.click()
+        assert len(app.markers.keys) == 20
+        button(page, "Run search").click()
+        wait_for(lambda: app.state.running, 15, "the search to start")
+        maps = set()  # figures the map showed while the search ran
+        end = time.monotonic() + 300
+        while time.monotonic() < end and not (app.state.document and not app.state.running):
+            if app.state.running:
+                maps.add(id(app.map.figure))
+            time.sleep(0.05)
+        doc = app.state.document
+        assert doc is not None and not doc["cancelled"]
+        assert len(maps) >= 3, f"the map was redrawn only {len(maps)} times during the search"
+        total = doc["stats"]["unique_locations"]
+        page.get_by_text(f"{total} / {total}").first.wait_for(timeout=15_000)
+        time.sleep(1.0)
+        ERRORS.check()
+
+        # ---- select the best port: its step curves are drawn.
+        button(page, "Select best").click()
+        target = doc["best"] or doc["best_plain"]
+        assert target is not None
+        wait_for(lambda: app.replay.traj is not None, 120, "the selected port's replay")
+        page.get_by_text("Per step at z").first.wait_for(timeout=20_000)
+        ERRORS.check()
+
+        # ---- replay: play a few seconds, pause.
+        button(page, "Play").click()
+        wait_for(lambda: app.replay.playing, 10, "the replay to play")
+        time.sleep(3.0)
+        assert app.replay._frame > 0
+        button(page, "Pause").click()
+        wait_for(lambda: not app.replay.playing, 10, "the replay to pause")
+        ERRORS.check()
+
+        # ---- Colour by another measure: markers, colour bar and map follow.
+        page.get_by_label("Colour by", exact=True).click()
+        option = page.get_by_role("option").filter(has_text="mean cost").first
+        label = option.inner_text().strip()
+        option.click()
+        wait_for(lambda: app.colour_by.value == label, 10, "Colour by to change")
+        page.locator(".js-plotly-plot").get_by_text(f"Map of {label}").first.wait_for(
+            timeout=15_000
+        )
+        ERRORS.check()
+
+        # ---- export the selected port.
+        exp = button(page, "Export port")
+        wait_for(exp.is_enabled, 10, "Export port enabled")
+        with page.expect_download(timeout=20_000) as dl:
+            exp.click()
+        path = tmp_path / "port.json"
+        dl.value.save_as(path)
+        got = json.loads(path.read_text())
+        assert got["schema"] == "portopt.port/1"
+        time.sleep(1.0)
+    finally:
+        page.screenshot(path=str(Path("/tmp") / "portopt_session_end.png"))
+        page.context.close()
