@@ -1,8 +1,15 @@
-"""Candidate ports as small clickable discs on the skin, one batched mesh for all of them.
+"""Candidate ports as small discs on the skin, one batched mesh for all of them.
 
-A click reports the instance index; the owner maps it back to (z [m], α [deg]).
 Rings mark the resilient optimum (gold), the plain optimum (silver) and the selected
-port (cyan); labels name the two optima.
+port (cyan); labels on short pins name the two optima.
+
+Picking is done here, from the click's ray and the clicking tab's camera (one
+scene-level click callback), not by the discs' own hit test: a disc is only a few
+pixels wide, and a label (which WebGL cannot hit) used to let the click fall through
+to a neighbouring disc. In order: a click on an optimum's label selects that optimum;
+a click on a disc selects it; on a ring's band, the ring's port; any other click on
+the torso surface selects the port whose grid cell it falls in (the whole cell is the
+hit target, not only the disc).
 """
 
 from __future__ import annotations
@@ -24,6 +31,14 @@ BEST_PLAIN_RGB = (200, 205, 215)
 SELECTED_RGB = (0, 220, 255)
 #: Markers sit this far outside the cylinder [m] so that the skin does not hide half of them.
 LIFT_M = 0.0015
+#: The optima's labels float this far out along the skin normal [m], on a pin from their
+#: port, so that they sit clear of the neighbouring discs.
+PIN_M = 0.03
+#: Screen-mode label metrics of viser 1.1.1: a 12 CSS px em at font_screen_scale 1,
+#: glyphs about 0.62 em wide on average; the box gets this margin [px] around it.
+LABEL_EM_PX = 12.0
+LABEL_SCALE = 0.95
+LABEL_MARGIN_PX = 4.0
 
 
 def marker_radius(scene: Scene) -> float:
@@ -50,10 +65,30 @@ class PortMarkers:
         self._label_text: dict[str, str] = {}
         self._rings: dict[str, object] = {}
         self._labels: dict[str, object] = {}
+        self._pins: dict[str, object] = {}
+        #: Where each visible mark is: name -> (port key, label world point or None).
+        self.marked: dict[str, tuple[Key, np.ndarray | None]] = {}
+        self._scene: Scene | None = None
+        #: Called with the client (tab) of each click that selected a port.
+        self.on_pick_client: Callable[[object], None] | None = None
+
+        @server.scene.on_click()
+        def _(event) -> None:
+            k = self.pick(
+                np.asarray(event.ray_origin, dtype=float),
+                np.asarray(event.ray_direction, dtype=float),
+                event.screen_pos,
+                event.client.camera if event.client is not None else None,
+            )
+            if k is not None:
+                if self.on_pick_client is not None:
+                    self.on_pick_client(event.client)
+                self._on_click(k)
 
     def set_ports(self, scene: Scene, keys: Sequence[Key]) -> None:
         """Place one marker per port (z, α) of ``keys`` on the scene's torso."""
         t = scene.torso
+        self._scene = scene
         self.keys = list(keys)
         n = np.array([t.normal(a) for _, a in self.keys]).reshape(-1, 3)
         p = np.array([t.port(z, a) for z, a in self.keys]).reshape(-1, 3)
@@ -86,12 +121,7 @@ class PortMarkers:
             cast_shadow=False,
             receive_shadow=False,
         )
-
-        @self.handle.on_click
-        def _(event) -> None:
-            i = event.instance_index
-            if i is not None and 0 <= i < len(self.keys):
-                self._on_click(self.keys[i])
+        # No per-disc click handler: PortMarkers.pick answers every click (see above).
 
     def set_colours(self, colours: np.ndarray, scales: np.ndarray) -> None:
         """Per-marker colours (n, 3) uint8 and size factors (n,)."""
@@ -113,20 +143,27 @@ class PortMarkers:
         return None if i is None else self.positions[i].copy()
 
     def mark(self, name: str, scene: Scene, k: Key | None, text: str | None = None) -> None:
-        """Show ring ``name`` (best, best_plain, selected) around port k, or hide it."""
+        """Show ring ``name`` (best, best_plain, selected) around port k, or hide it.
+
+        With ``text`` the ring gets a label on a pin standing PIN_M out of the skin.
+        """
         colour = {"best": BEST_RGB, "best_plain": BEST_PLAIN_RGB, "selected": SELECTED_RGB}[name]
         ring = self._rings.get(name)
         label = self._labels.get(name)
+        pin = self._pins.get(name)
+        if k is None or not text:
+            for h in (label, pin):
+                if h is not None:
+                    h.visible = False
         if k is None:
             if ring is not None:
                 ring.visible = False
-            if label is not None:
-                label.visible = False
+            self.marked.pop(name, None)
             return
         t = scene.torso
         nrm = t.normal(k[1])
         p = t.port(*k) + (LIFT_M + 0.0008) * nrm
-        r = (self._radius or 0.004) * {"best": 1.65, "best_plain": 1.65, "selected": 2.1}[name]
+        r = self.ring_radius(name)
         if ring is None or self._ring_r.get(name) != r:
             if ring is not None:
                 ring.remove()
@@ -145,18 +182,165 @@ class PortMarkers:
         ring.position = p
         ring.wxyz = wxyz_from_z(nrm)
         ring.visible = True
-        if text:
-            if label is None or self._label_text.get(name) != text:
-                if label is not None:
-                    label.remove()
-                label = self.server.scene.add_label(
-                    f"/ports/label_{name}",
-                    text,
-                    position=p + 0.012 * nrm,
-                    font_screen_scale=0.75,
-                    anchor="bottom-center",
-                )
-                self._label_text[name] = text
-                self._labels[name] = label
-            label.position = p + 0.012 * nrm
-            label.visible = True
+        if not text:
+            self.marked[name] = (k, None)
+            return
+        top = p + PIN_M * nrm
+        if label is None or self._label_text.get(name) != text:
+            if label is not None:
+                label.remove()
+            label = self.server.scene.add_label(
+                f"/ports/label_{name}",
+                text,
+                position=top,
+                font_screen_scale=LABEL_SCALE,
+                anchor="bottom-center",
+            )
+            self._label_text[name] = text
+            self._labels[name] = label
+        pts = np.array([[p + r * nrm * 0.2, top]], dtype=np.float32)
+        if pin is None:
+            pin = self.server.scene.add_line_segments(
+                f"/ports/pin_{name}", pts, colors=colour, thickness=2.0, thickness_units="screen"
+            )
+            self._pins[name] = pin
+        pin.points = pts
+        pin.visible = True
+        label.position = top
+        label.visible = True
+        self.marked[name] = (k, top)
+
+    def ring_radius(self, name: str) -> float:
+        """Major radius [m] of ring ``name`` (it scales with the discs)."""
+        return (self._radius or 0.004) * {"best": 1.65, "best_plain": 1.65, "selected": 2.1}[name]
+
+    # ------------------------------------------------------------------ picking
+    def label_box(self, name: str, camera) -> tuple[float, float, float, float] | None:
+        """Screen box (u0, v0, u1, v1), OpenCV-normalised 0..1, of the label of ``name``
+        as the tab with ``camera`` draws it, margin included; None when not shown."""
+        mk = self.marked.get(name)
+        if mk is None or mk[1] is None or camera is None:
+            return None
+        w_px, h_px = float(camera.image_width), float(camera.image_height)
+        if w_px <= 0 or h_px <= 0:
+            return None
+        uv = project(mk[1], camera)
+        if uv is None:
+            return None
+        em = LABEL_EM_PX * LABEL_SCALE
+        text = self._label_text.get(name, "")
+        w = (0.62 * len(text) + 0.4) * em + 2 * LABEL_MARGIN_PX
+        h = 1.45 * em + 2 * LABEL_MARGIN_PX
+        u, v = uv
+        # anchor bottom-center: the text stands on the pin's top.
+        return (
+            u - 0.5 * w / w_px,
+            v - (h - LABEL_MARGIN_PX) / h_px,
+            u + 0.5 * w / w_px,
+            v + LABEL_MARGIN_PX / h_px,
+        )
+
+    def pick(
+        self,
+        origin: np.ndarray,
+        direction: np.ndarray,
+        screen_pos: tuple[float, float] | None = None,
+        camera=None,
+    ) -> Key | None:
+        """The port a click selects, or None: an optimum's label, else the disc under
+        the click, else a ring's band, else the grid cell the click falls in.
+
+        ``origin``/``direction``: the click's ray [m] (world); ``screen_pos``: where it
+        was, OpenCV-normalised; ``camera``: the clicking tab's camera.
+        """
+        scene = self._scene
+        if scene is None or not self.keys:
+            return None
+        if screen_pos is not None and camera is not None:
+            for name in ("best", "best_plain"):
+                box = self.label_box(name, camera)
+                if box is not None:
+                    u, v = float(screen_pos[0]), float(screen_pos[1])
+                    if box[0] <= u <= box[2] and box[1] <= v <= box[3]:
+                        return self.marked[name][0]
+        hit = ray_cylinder(scene, origin, direction, LIFT_M)
+        if hit is None:
+            return None
+        t = scene.torso
+        r = self._radius or 0.004
+        near = np.linalg.norm(self.positions - hit, axis=1)
+        i = int(np.argmin(near))
+        if near[i] <= 1.1 * r:  # on a disc: that disc, even under another port's ring
+            return self.keys[i]
+        rings = []
+        for name, (k, _top) in self.marked.items():
+            d = float(np.linalg.norm(hit - t.port(*k)))
+            rr = self.ring_radius(name)
+            if abs(d - rr) <= 0.18 * rr + 0.001:  # on the ring's band (1 mm of slack)
+                rings.append((d, k))
+        if rings:
+            return min(rings)[0]
+        return self.cell_port(scene, hit)
+
+    def cell_port(self, scene: Scene, point: np.ndarray) -> Key | None:
+        """The port whose grid cell holds the torso-surface ``point`` [m], or None.
+
+        A cell spans half a grid step on each side of its port (a region one port wide
+        in z or α gets 1.5 disc radii there); the nearest port wins.
+        """
+        t = scene.torso
+        R = t.frame()
+        d = np.asarray(point, dtype=float) - t.center_m
+        z = float(d @ t.axis)
+        a = np.degrees(np.arctan2(float(d @ R[:, 2]), float(d @ R[:, 0])))
+        keys = np.asarray(self.keys, dtype=float)
+        da = (a - keys[:, 1] + 180.0) % 360.0 - 180.0
+        reg = scene.region
+        r = self._radius or 0.004
+        half_z = max(0.5 * reg.z_step_m if reg.n_z > 1 else 0.0, 1.5 * r)
+        arc = np.radians(np.abs(da)) * t.radius_m
+        half_arc = max(
+            0.5 * np.radians(reg.alpha_step_deg) * t.radius_m if reg.n_alpha > 1 else 0.0, 1.5 * r
+        )
+        dz = np.abs(z - keys[:, 0])
+        inside = (dz <= half_z + 1e-9) & (arc <= half_arc + 1e-9)
+        if not np.any(inside):
+            return None
+        score = np.where(inside, (dz / half_z) ** 2 + (arc / half_arc) ** 2, np.inf)
+        return self.keys[int(np.argmin(score))]
+
+
+def project(p: np.ndarray, camera) -> tuple[float, float] | None:
+    """OpenCV-normalised screen point (u, v) of world point p [m] for a viser camera
+    (None when behind it)."""
+    import viser.transforms as tf
+
+    R = tf.SO3(np.asarray(camera.wxyz, dtype=float)).as_matrix()
+    pc = R.T @ (np.asarray(p, dtype=float) - np.asarray(camera.position, dtype=float))
+    if pc[2] <= 1e-9:
+        return None
+    f = 0.5 / np.tan(float(camera.fov) / 2)
+    return (0.5 + f * pc[0] / pc[2] / float(camera.aspect), 0.5 + f * pc[1] / pc[2])
+
+
+def ray_cylinder(
+    scene: Scene, origin: np.ndarray, direction: np.ndarray, lift_m: float = 0.0
+) -> np.ndarray | None:
+    """Where the ray first meets the torso cylinder (radius + ``lift_m``) from outside,
+    within the torso's length [m], or None."""
+    t = scene.torso
+    o = np.asarray(origin, dtype=float) - t.center_m
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    a = t.axis
+    op, dp = o - (o @ a) * a, d - (d @ a) * a
+    A, B, C = dp @ dp, 2 * (op @ dp), op @ op - (t.radius_m + lift_m) ** 2
+    disc = B * B - 4 * A * C
+    if A < 1e-12 or disc < 0:
+        return None
+    for s in sorted(((-B - np.sqrt(disc)) / (2 * A), (-B + np.sqrt(disc)) / (2 * A))):
+        if s > 0:
+            q = o + s * d
+            if abs(q @ a) <= t.half_length_m + 1e-9:
+                return q + t.center_m
+    return None

@@ -3,7 +3,9 @@
 Pure functions: no viser here. A port's values come from its ``portopt.search/1``
 entry (``metrics`` and ``resilience``). F and F* span ~27 decades across a grid, so
 they are always shown as log10|F|; a single measure is shown on a log scale when it
-is positive everywhere and spans more than two decades.
+is positive everywhere and spans more than two decades. With enough values the colour
+range is the 5–95 % quantile range (one outlier must not flatten every other colour);
+values beyond it take the end colours and the colour bar says how many.
 """
 
 from __future__ import annotations
@@ -105,7 +107,9 @@ class Scale:
     """A colour scale for one measure over a set of values.
 
     ``lo``/``hi`` are in display units: log10|v| when ``log`` else v. ``t`` maps a raw
-    value to [0, 1] with 1 the better end.
+    value to [0, 1] with 1 the better end. A robust scale (``robust``) spans the
+    5–95 % quantiles of the display values; ``below``/``above`` count the values
+    outside it (they are coloured as the nearer end).
     """
 
     measure: Measure
@@ -113,6 +117,9 @@ class Scale:
     lo: float
     hi: float
     count: int
+    robust: bool = False
+    below: int = 0
+    above: int = 0
 
     def display(self, v: float) -> float:
         """A raw value in display units (log10|v| with |v| floored at 1e-300)."""
@@ -129,17 +136,33 @@ class Scale:
         return u if self.measure.higher_is_better else 1.0 - u
 
 
+#: Quantiles [%] of the robust colour range, and the fewest values it is used for
+#: (with fewer, the 5 % and 95 % quantiles are only interpolations between extremes).
+ROBUST_QUANTILES = (5.0, 95.0)
+ROBUST_MIN_COUNT = 10
+
+
 def make_scale(measure: Measure, values: Sequence[float]) -> Scale | None:
-    """The colour scale of ``measure`` over raw ``values`` (None when there are none)."""
+    """The colour scale of ``measure`` over raw ``values`` (None when there are none).
+
+    With at least :data:`ROBUST_MIN_COUNT` values the range is their 5–95 % quantile
+    range (in display units), unless that would hide no value at all.
+    """
     vals = [v for v in values if v is not None and math.isfinite(v)]
     if not vals:
         return None
     log = measure.always_log
     if not log:
         pos = [v for v in vals if v > 0]
-        log = len(pos) == len(vals) and max(pos) / min(pos) > 100.0
-    disp = [math.log10(max(abs(v), 1e-300)) if log else v for v in vals]
-    return Scale(measure, log, min(disp), max(disp), len(vals))
+        log = bool(len(pos) == len(vals) and max(pos) / min(pos) > 100.0)
+    disp = np.array([math.log10(max(abs(v), 1e-300)) if log else v for v in vals])
+    lo, hi = float(disp.min()), float(disp.max())
+    if len(disp) >= ROBUST_MIN_COUNT:
+        qlo, qhi = (float(q) for q in np.percentile(disp, ROBUST_QUANTILES))
+        below, above = int(np.sum(disp < qlo)), int(np.sum(disp > qhi))
+        if qhi > qlo and (below or above):
+            return Scale(measure, log, qlo, qhi, len(vals), True, below, above)
+    return Scale(measure, log, lo, hi, len(vals))
 
 
 def port_colours(
@@ -207,11 +230,15 @@ _hex = hex_rgb
 
 
 def _ticks(scale: Scale, n: int = 5) -> list[tuple[float, str]]:
-    """(position 0..1 along the bar from the worse end, label) pairs."""
+    """(position 0..1 along the bar from the worse end, label) pairs.
+
+    On a robust scale the end ticks read "≤ lo" / "≥ hi" on the side where values were
+    clipped: the colour there stands for every value beyond it too.
+    """
     lo, hi = scale.lo, scale.hi
     vals = [lo] if hi - lo <= 0 else list(np.linspace(lo, hi, n))
     out = []
-    for d in vals:
+    for j, d in enumerate(vals):
         u = 0.5 if hi - lo <= 0 else (d - lo) / (hi - lo)
         pos = u if scale.measure.higher_is_better else 1 - u
         if scale.log:
@@ -219,8 +246,26 @@ def _ticks(scale: Scale, n: int = 5) -> list[tuple[float, str]]:
             label = f"{sign}{fmt(10.0**d, 2)}" if abs(d) < 300 else f"{sign}10<sup>{d:.0f}</sup>"
         else:
             label = fmt(d)
+        if len(vals) > 1 and j == 0 and scale.below:
+            label = "≤ " + label
+        if len(vals) > 1 and j == len(vals) - 1 and scale.above:
+            label = "≥ " + label
         out.append((pos, label))
     return sorted(out)
+
+
+def _tick_span(pos: float, label: str) -> str:
+    """One tick label, kept inside the bar: the end ones align to the bar's ends."""
+    if pos <= 0.001:
+        place = "left:0"
+    elif pos >= 0.999:
+        place = "right:0"
+    else:
+        place = f"left:{pos * 100:.1f}%;transform:translateX(-50%)"
+    return (
+        f"<span class='portopt-tick' style='position:absolute;{place};white-space:nowrap'>"
+        f"{label}</span>"
+    )
 
 
 def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
@@ -232,23 +277,29 @@ def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
             f"{unit}: no values yet. Run a search.</div>"
         )
     stops = ", ".join(f"{_hex(colormap(u))} {u * 100:.0f}%" for u in np.linspace(0, 1, 11))
-    ticks = "".join(
-        f"<span style='position:absolute;left:{p * 100:.1f}%;transform:translateX(-50%);"
-        f"white-space:nowrap'>{lab}</span>"
-        for p, lab in _ticks(scale)
-    )
+    ticks = "".join(_tick_span(p, lab) for p, lab in _ticks(scale))
     what = (
         f"log<sub>10</sub>|{measure.symbol}|"
         if scale.log and measure.always_log
         else (f"{measure.symbol}{unit}, log scale" if scale.log else f"{measure.symbol}{unit}")
     )
+    robust = ""
+    if scale.robust:
+        q0, q1 = ROBUST_QUANTILES
+        robust = (
+            f"<div style='color:#555'>Colours span the middle {q1 - q0:.0f} % of the values "
+            f"({q0:.0f}–{q1:.0f} % quantiles) so that an outlier does not wash them out: "
+            f"{scale.below + scale.above} port(s) beyond it take the end colour.</div>"
+        )
     return (
-        "<div style='font-size:0.78em;line-height:1.25;padding:2px 6px 0 6px'>"
+        "<div class='portopt-colour-bar' style='font-size:0.78em;line-height:1.25;"
+        "padding:2px 6px 0 6px'>"
         f"<div style='display:flex;justify-content:space-between'><span>◀ worse</span>"
         f"<b>{what}</b><span>better ▶</span></div>"
         f"<div style='height:12px;border-radius:3px;margin-top:2px;"
         f"background:linear-gradient(to right, {stops})'></div>"
-        f"<div style='position:relative;height:1.5em;margin:1px 10px 0 10px'>{ticks}</div>"
+        f"<div class='portopt-ticks' style='position:relative;height:1.5em;margin:1px 0 0 0'>"
+        f"{ticks}</div>{robust}"
         f"<div style='color:#555'>{scale.count} ports with a value · "
         f"<span style='color:{_hex(INFEASIBLE_RGB)}'>■</span> infeasible · "
         f"<span style='color:{_hex(NO_VALUE_RGB)}'>■</span> no value"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from portopt_core.search import Key
@@ -11,10 +12,10 @@ from .measures import fmt
 _DELTA_NAMES = ("c̄", "c<sub>M</sub>", "δ̄", "δ<sub>m</sub>", "s̄", "s<sub>M</sub>")
 
 
-def _vec(v: Any, digits: int = 3) -> str:
+def _vec(v: Any, scale: float = 1.0, digits: int = 1) -> str:
     if v is None:
         return "—"
-    return "(" + ", ".join(f"{float(x):.{digits}f}" for x in v) + ")"
+    return "(" + ", ".join(f"{float(x) * scale:.{digits}f}" for x in v) + ")"
 
 
 def _row(name: str, value: str, unit: str = "") -> str:
@@ -23,6 +24,37 @@ def _row(name: str, value: str, unit: str = "") -> str:
         f"<tr><td style='color:#555;padding:1px 8px 1px 0;white-space:nowrap'>{name}</td>"
         f"<td style='padding:1px 0'>{value}{u}</td></tr>"
     )
+
+
+def _section(title: str) -> str:
+    return (
+        "<tr><td colspan='2' style='padding:5px 0 1px 0;color:#777;font-size:0.92em;"
+        f"border-bottom:1px solid #e3e6ea'>{title}</td></tr>"
+    )
+
+
+def ordinal(n: int) -> str:
+    """1st, 2nd, 3rd, 4th, 11th, 12th, 13th, 21st…"""
+    if 10 <= n % 100 <= 20:
+        return f"{n}th"
+    suffix = {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def percentile(rank: int, n: int) -> int:
+    """The share [%] of the other ranked ports that port number ``rank`` of ``n`` beats."""
+    if n <= 1:
+        return 100
+    return int(round(100.0 * (n - rank) / (n - 1)))
+
+
+def fmt_mm_s(v_m_s: float | None) -> str:
+    """A speed given in m/s, written in mm/s; below 0.001 mm/s it is "≈ 0" (the field
+    is then far from every organ: 10⁻³² m/s is a number, not a motion)."""
+    if v_m_s is None or not math.isfinite(v_m_s):
+        return "—"
+    v = abs(v_m_s) * 1e3
+    return "≈ 0" if v < 1e-3 else fmt(v)
 
 
 def port_html(
@@ -37,6 +69,12 @@ def port_html(
     pending: bool = False,
 ) -> str:
     """The panel's HTML for port k.
+
+    What a surgeon compares comes first: the port's rank in this search and the share
+    of the other ports it beats (a percentile), with where it is (cm, °) and whether
+    the task can be done from it. The engine's raw values (F, F* in scientific
+    notation, the six measures, Δs) follow under *Raw values*. Lengths are cm or mm,
+    angles degrees, speeds mm/s.
 
     ``port`` is its search entry (or a replay's summary when no search covered it);
     ``source`` says which ("search", "live search", "single run", "").
@@ -58,58 +96,86 @@ def port_html(
             "<span style='background:#c8cdd7;color:#222;border-radius:3px;"
             "padding:0 4px'>◆ plain optimum (min F)</span>"
         )
-    rows = [
-        _row("z", f"<b data-z-m='{z:.9g}'>{z * 100:+.2f}</b>", "cm"),
-        _row("α", f"<b data-alpha-deg='{a:.9g}'>{a:.1f}</b>", "°"),
+    where = [
+        _row("z", f"<b data-z-m='{z:.9g}'>{z * 100:+.1f}</b>", "cm along the torso"),
+        _row("α", f"<b data-alpha-deg='{a:.9g}'>{a:.1f}</b>", "° around it"),
     ]
     if port is None:
         msg = "simulating…" if pending else "not simulated yet"
-        body = "".join(rows) + _row("status", msg)
+        body = "".join(where) + _row("status", msg)
         return _wrap(badges, body, source)
-    rows.append(_row("position", _vec(port.get("position_m")), "m (world)"))
-    rows.append(_row("direction", _vec(port.get("direction")), "(port → tumour)"))
-    if port.get("feasible"):
-        rows.append(_row("feasible", "<span style='color:#2b8a3e'>yes</span>"))
+    head: list[str] = []
+    r, n = rank
+    feasible = bool(port.get("feasible"))
+    if r is not None and source != "single run" and feasible:
+        by = "F*" if resilience else "F"
+        pct = percentile(r, n)
+        head.append(
+            _row(
+                "rank",
+                f"<b class='portopt-rank' style='font-size:1.15em'>{ordinal(r)}</b> of {n} "
+                "ports simulated",
+                f"(by {by})",
+            )
+        )
+        head.append(
+            _row(
+                "score",
+                f"<b class='portopt-percentile' style='font-size:1.15em'>{pct} %</b> "
+                f"<span style='color:#555'>better than {pct} % of the other ports "
+                "in this search</span>",
+            )
+        )
+    if feasible:
+        head.append(_row("feasible", "<span style='color:#2b8a3e'>yes</span>"))
     else:
         reason = port.get("reason") or "—"
-        rows.append(_row("feasible", f"<span style='color:#c92a2a'>no</span> — {reason}"))
-    r, n = rank
-    if r is not None and source != "single run":
-        by = "F*" if resilience else "F"
-        rows.append(_row("rank", f"{r} of {n}", f"(by {by})"))
-    m = port.get("metrics") or {}
-    res = port.get("resilience") or {}
-    rows += [
-        _row("c̄ / c<sub>M</sub>", f"{fmt(m.get('c_mean'))} / {fmt(m.get('c_max'))}", "cost"),
-        _row(
-            "δ̄ / δ<sub>m</sub>", f"{fmt(m.get('dex_mean'))} / {fmt(m.get('dex_min'))}", "dexterity"
-        ),
-        _row("s̄ / s<sub>M</sub>", f"{fmt(m.get('s_mean'))} / {fmt(m.get('s_max'))}", "m/s"),
-        _row("F", f"<b>{fmt(m.get('F'))}</b>"),
-    ]
-    if res:
-        rows.append(_row("F*", f"<b>{fmt(res.get('F_star'))}</b>"))
-        d = res.get("deltas")
-        if d:
-            rows.append(
-                _row(
-                    "Δ1…Δ6",
-                    " · ".join(f"{nm} {fmt(v, 2)}" for nm, v in zip(_DELTA_NAMES, d, strict=True)),
-                )
-            )
-        inf = res.get("infeasible_neighbours")
-        if inf is not None:
-            rows.append(
-                _row("neighbours", f"{12 - inf} of 12 feasible" + ("" if inf == 0 else " — no F*"))
-            )
-    elif resilience and source != "single run":
-        rows.append(_row("F*", "— (neighbours not all simulated)"))
+        head.append(
+            _row("feasible", f"<span style='color:#c92a2a'>no</span> — {reason} (not ranked)")
+        )
     err = port.get("errors") or {}
     if err.get("rcm_max_m") is not None:
         tip = err.get("tip_max_m")
         tip_s = f" · tip {err['tip_max_m'] * 1e3:.2f} mm" if tip is not None else ""
-        rows.append(_row("worst error", f"RCM {err['rcm_max_m'] * 1e3:.2f} mm{tip_s}"))
-    return _wrap(badges, "".join(rows), source)
+        head.append(_row("worst error", f"RCM {err['rcm_max_m'] * 1e3:.2f} mm{tip_s}"))
+    res = port.get("resilience") or {}
+    inf = res.get("infeasible_neighbours") if res else None
+    if inf is not None:
+        head.append(
+            _row("neighbours", f"{12 - inf} of 12 feasible" + ("" if inf == 0 else " — no F*"))
+        )
+    where.append(_row("position", _vec(port.get("position_m"), 100.0), "cm (world)"))
+    where.append(_row("direction", _vec(port.get("direction"), 1.0, 3), "(port → tumour)"))
+    m = port.get("metrics") or {}
+    raw = [
+        _section("Raw values (the engine's scores)"),
+        _row("F", f"{fmt(m.get('F'))}", "fitness, more negative is better"),
+    ]
+    if res:
+        raw.append(_row("F*", f"{fmt(res.get('F_star'))}", "resilient fitness"))
+    elif resilience and source != "single run":
+        raw.append(_row("F*", "— (neighbours not all simulated)"))
+    raw += [
+        _row("c̄ / c<sub>M</sub>", f"{fmt(m.get('c_mean'))} / {fmt(m.get('c_max'))}", "cost"),
+        _row(
+            "δ̄ / δ<sub>m</sub>", f"{fmt(m.get('dex_mean'))} / {fmt(m.get('dex_min'))}", "dexterity"
+        ),
+        _row(
+            "s̄ / s<sub>M</sub>",
+            f"{fmt_mm_s(m.get('s_mean'))} / {fmt_mm_s(m.get('s_max'))}",
+            "mm/s organ field",
+        ),
+    ]
+    d = res.get("deltas") if res else None
+    if d:
+        raw.append(
+            _row(
+                "Δ1…Δ6",
+                " · ".join(f"{nm} {fmt(v, 2)}" for nm, v in zip(_DELTA_NAMES, d, strict=True)),
+            )
+        )
+    body = "".join(head) + _section("Where") + "".join(where) + "".join(raw)
+    return _wrap(badges, body, source)
 
 
 def _wrap(badges: list[str], body: str, source: str) -> str:

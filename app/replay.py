@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import viser
 
-from .measures import fmt, hex_rgb
+from .measures import hex_rgb
+from .port_panel import fmt_mm_s
 
 PHASE_RGB = {
     "reach": (150, 150, 160),
@@ -28,6 +29,10 @@ RCM_RGB = (230, 30, 30)
 NEAREST_RGB = (255, 120, 0)
 ARROW_MAX_M = 0.05
 FPS = 12.0
+NO_REPLAY_HTML = (
+    "<div class='portopt-replay-info' style='font-size:0.8em;color:#666;padding:0 4px'>"
+    "No port selected: nothing to replay.</div>"
+)
 
 
 class Replay:
@@ -54,7 +59,7 @@ class Replay:
         )
         self.speed = gui.add_slider("Speed ×", min=0.1, max=4.0, step=0.1, initial_value=1.0)
         self.field = gui.add_checkbox("Show repulsive field", True)
-        self.info = gui.add_html("")
+        self.info = gui.add_html(NO_REPLAY_HTML)
         self.play.on_click(lambda _e: self.toggle())
         self.time.on_update(lambda _e: self._seek())
         self.field.on_update(lambda _e: self._show_field())
@@ -79,9 +84,18 @@ class Replay:
             self._clear_nodes()
             self._frame = -1
             if traj is None:
+                # Nothing to replay: the slider goes back to 0 on a blank 0–1 range (it
+                # kept the last run's time and length, e.g. "9 s", with no port selected).
+                self._syncing = True
+                try:
+                    self.time.value = 0.0
+                    self.time.max = 1.0
+                    self.time.step = 0.01
+                finally:
+                    self._syncing = False
                 self.play.disabled = True
                 self.time.disabled = True
-                self.info.content = ""
+                self.info.content = NO_REPLAY_HTML
                 self._set_play_label()
                 return
             n = len(traj["q"])
@@ -272,7 +286,7 @@ class Replay:
         if np.isfinite(err):
             parts.append(f"RCM error {err * 1e3:.2f} mm")
         if len(vrep) and np.all(np.isfinite(vrep)):
-            parts.append("|v_rep| " + ", ".join(f"{fmt(float(v))}" for v in vrep) + " m/s")
+            parts.append("|v_rep| " + ", ".join(fmt_mm_s(float(v)) for v in vrep) + " mm/s")
         legend = " ".join(
             f"<span style='color:{hex_rgb(c)}'>━</span> {n}" for n, c in PHASE_RGB.items()
         )
@@ -281,7 +295,7 @@ class Replay:
             + " · ".join(parts)
             + f"<br>tip path: {legend} · <span style='color:#e61e1e'>●</span> RCM point · "
             "<span style='color:#ff7800'>●→</span> nearest tool point and v_rep "
-            f"(length ∝ |v_rep|, 5 cm = {fmt(self._vmax)} m/s)</div>"
+            f"(length ∝ |v_rep|, 5 cm = {fmt_mm_s(self._vmax)} mm/s)</div>"
         )
 
     def _loop(self) -> None:

@@ -21,7 +21,7 @@ from portopt_core.scene import Scene
 
 # Display colours (RGB 0-255); the legend in the panel uses the same values.
 TORSO_RGB = (80, 150, 230)
-KIDNEY_RGB = (150, 52, 52)
+KIDNEY_RGB = (225, 45, 45)
 TUMOUR_RGB = (214, 40, 150)
 CONTOUR_RGB = (255, 220, 0)
 PLANE_RGB = (255, 170, 60)
@@ -85,6 +85,32 @@ def polyline_segments(points: np.ndarray) -> np.ndarray:
     return seg[keep].astype(np.float32)
 
 
+#: The drawn trunk skin stays this far inside the torso cylinder [m] (display only).
+SKIN_INSET_M = 0.001
+
+
+def trunk_under_cylinder(vertices: np.ndarray, scene: Scene) -> np.ndarray:
+    """The trunk's vertices [m] pulled radially to at most the torso radius − 1 mm.
+
+    Why: the ports, the region patch and the rings lie on the torso cylinder (the
+    search's body model), but the body mesh bulges up to ~1 cm beyond it. A translucent
+    mesh in WebGL still writes depth, so the skin in front of the patch hid it in
+    stripes and made the ports look as if under the skin. Drawn this way the skin
+    matches the model the search uses. Beyond the cylinder's ends the limit opens at
+    45° so that the chest and the pelvis keep their shape.
+    """
+    t = scene.torso
+    V = np.asarray(vertices, dtype=float)
+    d = V - t.center_m
+    z = d @ t.axis
+    radial = d - z[:, None] * t.axis
+    r = np.linalg.norm(radial, axis=1)
+    beyond = np.maximum(np.abs(z) - t.half_length_m, 0.0)
+    limit = t.radius_m - SKIN_INSET_M + beyond
+    f = np.where(r > limit, limit / np.maximum(r, 1e-12), 1.0)
+    return (t.center_m + z[:, None] * t.axis + radial * f[:, None]).astype(np.float32)
+
+
 class CaseView:
     """Draws the patient, the table, the torso cylinder, the kidneys and the tumour."""
 
@@ -124,6 +150,7 @@ class CaseView:
         # The trunk over the ports is drawn fainter than the rest of the body so that the
         # port colours and the organs read through the skin.
         trunk = trimesh.util.concatenate([p.mesh for p in parts if p.name in TORSO_PARTS])
+        trunk.vertices = trunk_under_cylinder(trunk.vertices, scene)
         rest = trimesh.util.concatenate([p.mesh for p in parts if p.name not in TORSO_PARTS])
         self.body_handles = [
             s.add_mesh_simple(
@@ -251,7 +278,11 @@ class CaseView:
                     f"/case/organs/{i}",
                     radius=o.radius_m,
                     color=KIDNEY_RGB,
-                    opacity=0.6,
+                    # Opaque on purpose: WebGL draws opaque meshes before translucent
+                    # ones, so the translucent skin and torso blend over the kidneys.
+                    # At opacity 0.6 they were sorted among the translucent meshes and
+                    # the skin or torso drawn first hid them (issue 9, 6.6).
+                    opacity=None,
                     subdivisions=3,
                     position=o.center_m,
                     cast_shadow=False,

@@ -84,6 +84,7 @@ from .search_panel import (
 )
 from .state import SearchState
 from .stored_cases import StoredCases
+from .viewers import Viewers
 
 BRAND_RGB = (0, 122, 140)
 UI_PERIOD_S = 0.25
@@ -113,8 +114,15 @@ def _url(host: str, port: int) -> str:
     return f"http://[{ip}]:{port}" if ip.version == 6 else f"http://{ip}:{port}"
 
 
-def legend_html() -> str:
-    """The legend of the 3D view (same colours as the drawing)."""
+#: A tab's canvas narrower than this [px] gets the one-column legend, this wide [px];
+#: one shorter than this [px] starts with the legend minimised.
+LEGEND_WIDE_CANVAS_PX = 900
+LEGEND_NARROW_PX = 250
+LEGEND_MIN_CANVAS_HEIGHT_PX = 560
+
+
+def legend_html(columns: int = 2) -> str:
+    """The legend of the 3D view (same colours as the drawing), in 1 or 2 columns."""
 
     def sw(rgb, shape="■") -> str:
         return (
@@ -142,9 +150,11 @@ def legend_html() -> str:
         f"{dot(RCM_RGB)} RCM point {sw(NEAREST_RGB, '→')} nearest tool point, v_rep",
     ]
     cells = "".join(f"<div>{t}</div>" for t in items)
+    cols = "1fr 1fr" if columns == 2 else "1fr"
     return (
-        "<div style='display:grid;grid-template-columns:1fr 1fr;column-gap:10px;"
-        f"font-size:0.72em;line-height:1.5;padding:2px 6px'>{cells}</div>"
+        f"<div class='portopt-legend' style='display:grid;grid-template-columns:{cols};"
+        f"column-gap:10px;font-size:0.72em;line-height:{1.5 if columns == 2 else 1.3};"
+        f"padding:2px 6px'>{cells}</div>"
         "<div style='font-size:0.72em;color:#555;padding:2px 6px 4px 6px'>World = robot base "
         "frame, z up, metres · port (z, α): z along the torso axis (+ to the head), α around "
         "it (90° top, 180° the flank facing the robot).</div>"
@@ -233,9 +243,19 @@ class App:
         s.scene.add_light_directional("/lights/fill", intensity=0.6, position=(1.5, 1.0, 1.5))
         self.set_home_camera()
 
+        self.viewers = Viewers(s)
+        self.legends: dict[int, Any] = {}  # client id -> that tab's legend panel
+
         @s.on_client_connect
         def _(client: viser.ClientHandle) -> None:
             self._camera_to(client)
+            self.viewers.connect(client)
+            self._legend_for(client)
+
+        @s.on_client_disconnect
+        def _(client: viser.ClientHandle) -> None:
+            self.viewers.disconnect(client)
+            self.legends.pop(client.client_id, None)
 
     def home_camera(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, look-at) [m] of the initial view: from the foot end, robot side."""
@@ -351,11 +371,63 @@ class App:
         main = gui.main_panel
         main.dock_right()
         main.set_width(410)
-        # The legend floats over the 3D view's bottom-left corner (minimisable).
-        self.legend = gui.add_panel()
-        with self.legend.add_tab("Legend", viser.Icon.INFO_CIRCLE):
-            gui.add_html(legend_html())
-        self.legend.float(x=12, y=-12, width=470)
+        self._track_changes()
+
+    def _legend_for(self, client: viser.ClientHandle) -> None:
+        """This tab's legend, floating over the 3D view's bottom-left corner.
+
+        Per tab because its size follows the tab's canvas (re-checked whenever the tab
+        reports its camera, which carries the canvas size): two columns where there is
+        room, one narrow column on a small canvas (at 1024 px wide a 470 px legend hid
+        most of the view), minimised on a short one. The tab can still expand it.
+        """
+        panel = client.gui.add_panel()
+        with panel.add_tab("Legend", viser.Icon.INFO_CIRCLE):
+            content = client.gui.add_html(legend_html(columns=2))
+        panel.float(x=12, y=-12, width=470)
+        state = {"mode": "wide"}
+        self.legends[client.client_id] = panel
+
+        def fit(_cam=None) -> None:
+            w, h = client.camera.image_width, client.camera.image_height
+            if w <= 0:
+                return
+            mode = "wide" if w >= LEGEND_WIDE_CANVAS_PX else "narrow"
+            if h < LEGEND_MIN_CANVAS_HEIGHT_PX:
+                mode = "short"
+            if mode == state["mode"]:
+                return
+            state["mode"] = mode
+            content.content = legend_html(columns=2 if mode == "wide" else 1)
+            panel.set_width(470 if mode == "wide" else LEGEND_NARROW_PX)
+            if mode == "short":
+                panel.minimize()
+
+        client.camera.on_update(fit)
+        fit()
+
+    def _track_changes(self) -> None:
+        """Tell every tab which tab made the last change (see app/viewers.py)."""
+        v = self.viewers
+        # Every input and drag handle of the region editor (whatever it holds).
+        for name, h in vars(self.region).items():
+            if name.startswith("_"):
+                continue
+            for one in h if isinstance(h, list) else [h]:
+                mod = type(one).__module__
+                if mod.startswith("viser._gui_handles") or isinstance(
+                    one, viser.TransformControlsHandle
+                ):
+                    v.track(one, "changed the region")
+        v.track(self.search_panel.run, "started a search")
+        v.track(self.search_panel.cancel, "cancelled the search")
+        v.track(self.search_panel.resilience, "switched resilience")
+        v.track(self.colour_by, "changed Colour by")
+        v.track(self.select_best, "selected the best port")
+        v.track(self.skin, "changed the skin opacity")
+        v.track(self.show_torso, "toggled the torso cylinder")
+        self.markers.on_pick_client = lambda c: v.changed(c, "selected a port")
+
 
     # ================================================================ actions
     def _touch(self, map_too: bool = False) -> None:
