@@ -20,15 +20,13 @@ import hashlib
 import html
 import ipaddress
 import json
-import multiprocessing as mp
-import signal
 import socket
 import sys
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +40,8 @@ from portopt_core.files import safe_filename
 from portopt_core.human import BODY_COLOR
 from portopt_core.resilience import neighbours
 from portopt_core.scene import Scene, default_scene, scene_from_dict
-from portopt_core.search import Key, key, run_search, stop_executor
+from portopt_core.search import Key, key, process_executor, run_search, stop_executor
+from portopt_core.signals import StopRequest, exit_now, signal_name
 from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import serve_log, worker
@@ -90,6 +89,10 @@ BRAND_RGB = (0, 122, 140)
 UI_PERIOD_S = 0.25
 PLOTLY_CONFIG = {"displayModeBar": False, "responsive": True}
 MAP_PERIOD_S = 1.5
+#: How long the helper's running job (a replay, a reach check, its warm-up) may take to
+#: finish when the app stops [s]; then the helper is terminated (the result would not
+#: be shown any more: this only spares a job about to end).
+HELPER_GRACE_S = 0.5
 
 
 _hex = hex_rgb
@@ -199,8 +202,9 @@ class App:
         self._replays: OrderedDict[tuple[str, Key], dict[str, Any]] = OrderedDict()
         self._replay_future: Future | None = None
         self._replay_pending: Key | None = None
-        self._ctx = mp.get_context("spawn")  # safe with the server's threads
-        self.helper = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx)
+        # Spawned (safe with the server's threads); init_helper: it leaves when this
+        # process is gone, however that ends.
+        self.helper = process_executor(1, initializer=worker.init_helper)
         self.helper.submit(worker.warm_up)
 
         self._setup_look()
@@ -930,15 +934,28 @@ class App:
         return predicate()
 
     def stop(self) -> None:
-        """Cancel the search, stop the worker processes and threads, then the server."""
+        """Cancel the search, stop the worker processes and threads, then the server.
+
+        Takes a few seconds at most (a stop signal relies on it): the helper process and
+        the search's workers are stopped at the same time, each given a moment
+        (:data:`HELPER_GRACE_S`, the runner's ``WORKER_GRACE_S``) to finish a running
+        job, then terminated. Nothing of value is lost: results are stored by this
+        process as they arrive, and a replay or reach check has no use once the page
+        closes.
+        """
         if self._closing:
             return
         self._closing = True
         self._dirty.set()
+        # In parallel with the runner: one after the other, the two graces added up.
+        helper = threading.Thread(
+            target=self._stop_helper, args=(HELPER_GRACE_S,), name="portopt-stop-helper"
+        )
+        helper.start()
         self.runner.stop(timeout=30.0)
         self.replay.stop()
         self._ui_thread.join(2.0)
-        self._stop_helper(grace_s=5.0)
+        helper.join()
         self.server.stop()
 
     def _stop_helper(self, grace_s: float) -> None:
@@ -1008,52 +1025,81 @@ def serve(
     block: bool = True,
     test_mode: bool = False,
     store_path: str | Path | None = None,
+    stop: StopRequest | None = None,
 ) -> App:
     """Start the app for ``scene`` (default: the shipped default scene) and print its URL.
 
     Binds to 127.0.0.1 unless ``host`` says otherwise; a host that is not loopback gets
     a one-line warning on stderr (the page has no login). ``store_path`` is the result
-    store (default: :func:`portopt_core.store.default_store_path`). With ``block`` it
-    serves until Ctrl-C, then shuts down cleanly (search cancelled, worker processes
-    stopped, server stopped). ``port=0`` picks a free port. Raises
-    :class:`~portopt_core.errors.InputError` for a host this machine cannot listen on.
+    store (default: :func:`portopt_core.store.default_store_path`). ``port=0`` picks a
+    free port. Raises :class:`~portopt_core.errors.InputError` for a host this machine
+    cannot listen on.
+
+    With ``block`` it serves until SIGINT (Ctrl-C), SIGTERM or SIGHUP, then stops
+    cleanly (:func:`run_until_stopped`) and returns the stopped app. The handlers are
+    in place before any process is started, so a signal during start-up stops the app
+    as soon as it is built, never half of it; a second signal while stopping exits at
+    once (the worker processes follow their parent on their own). ``stop``: a
+    :class:`~portopt_core.signals.StopRequest` the caller has already installed (the
+    CLI does, before the app's slow imports); by default ``serve`` installs one (main
+    thread only) and puts the old handlers back when it returns.
     """
-    addrs = listen_addresses(host)
-    loopback = all(a.is_loopback for a in addrs)
-    app = App(
-        scene if scene is not None else default_scene(),
-        host=host,
-        port=port,
-        workers=workers,
-        test_mode=test_mode,
-        store_path=store_path,
-    )
-    bound = app.server.get_port()  # viser takes the next port when the asked one is busy
-    print(
-        "portopt app: listening on " + ", ".join(_endpoint(a, bound) for a in addrs),
-        flush=True,
-    )
-    print(f"portopt app: open {app.url}", flush=True)
-    print(f"portopt app: result store {app.store_path}", flush=True)
-    if not loopback:
-        print(exposure_warning(host, bound), file=sys.stderr, flush=True)
-    if not block:
-        return app
-    if threading.current_thread() is threading.main_thread():
-        # Ctrl-C and a plain `kill` both end in the same clean shutdown (a background job
-        # may have inherited SIGINT as ignored; SIGTERM would otherwise orphan the workers).
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+    own = None
+    if block and stop is None:
+        stop = own = StopRequest(on_again=exit_now).install()
     try:
-        while True:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        print("portopt app: stopping", flush=True)
+        addrs = listen_addresses(host)
+        loopback = all(a.is_loopback for a in addrs)
+        try:
+            app = App(
+                scene if scene is not None else default_scene(),
+                host=host,
+                port=port,
+                workers=workers,
+                test_mode=test_mode,
+                store_path=store_path,
+            )
+        except Exception:
+            if stop is not None and stop.requested:
+                # The stop signal also reached the children while the app was being
+                # built (a service manager signalling the whole group, a terminal's
+                # hang-up): one died of it and its pool broke. That is the stop asked
+                # for, not a failure to report; the other children leave with us.
+                raise KeyboardInterrupt from None
+            raise
+        bound = app.server.get_port()  # viser takes the next port when the asked one is busy
+        print(
+            "portopt app: listening on " + ", ".join(_endpoint(a, bound) for a in addrs),
+            flush=True,
+        )
+        print(f"portopt app: open {app.url}", flush=True)
+        print(f"portopt app: result store {app.store_path}", flush=True)
+        if not loopback:
+            print(exposure_warning(host, bound), file=sys.stderr, flush=True)
+        if block:
+            assert stop is not None
+            run_until_stopped(app, stop)
     finally:
-        app.stop()
-        print("portopt app: stopped", flush=True)
+        if own is not None:
+            own.restore()
     return app
 
 
-def _raise_interrupt(signum, frame) -> None:  # noqa: ARG001
-    raise KeyboardInterrupt
+def run_until_stopped(app: App, stop: StopRequest) -> None:
+    """Serve until ``stop`` is requested (a stop signal, see
+    :class:`~portopt_core.signals.StopRequest`) or a KeyboardInterrupt arrives, then
+    :meth:`App.stop` (search cancelled, every worker process stopped, server stopped).
+
+    Polls the request every 0.5 s [s]: the signal handler only sets a flag, so a signal
+    can never interrupt the stop itself half-way.
+    """
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:  # SIGINT where no StopRequest was installed
+        pass
+    finally:
+        why = f" ({signal_name(stop.signum)})" if stop.signum is not None else ""
+        print(f"portopt app: stopping{why}", flush=True)
+        app.stop()
+        print("portopt app: stopped", flush=True)

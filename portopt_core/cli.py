@@ -10,16 +10,15 @@ import argparse
 import json
 import math
 import os
-import signal
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any, NoReturn
 
 from . import __version__
 from .errors import InputError, PortOptError, SceneError
+from .signals import StopRequest, exit_now, leave_now, signal_name
 
 FLAG_OF_FIELD = {
     "region.z_min_m": "--z-min",
@@ -255,6 +254,29 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
 
 def cmd_search(args: argparse.Namespace) -> int:
+    # First, before the slow imports: a signal during them would otherwise kill the
+    # command without a word, or be lost (a KeyboardInterrupt raised while the app's
+    # libraries import is swallowed: seen with `import app.server`). Until the search
+    # starts nothing runs: a signal then ends the command at once.
+    before = leave_now(130, 2, "error: interrupted ({signal}) before the search started\n")
+    with StopRequest(on_first=_search_interrupted, on_again=_abort, before_start=before) as stop:
+        return _search(args, stop)
+
+
+def _search_interrupted(signum: int) -> None:
+    sys.stderr.write(
+        f"\ninterrupted ({signal_name(signum)}): stopping the workers, then writing what "
+        "is done (Ctrl-C again to abort)\n"
+    )
+
+
+def _abort(signum: int) -> None:  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
+def _search(args: argparse.Namespace, stop: StopRequest) -> int:
+    """``portopt search``: SIGINT, SIGTERM and SIGHUP stop it the same way (what finished
+    is written, exit 130); a second one aborts (nothing written, exit 130)."""
     from .search import run_search
 
     out = _check_out(args.out)
@@ -275,32 +297,19 @@ def cmd_search(args: argparse.Namespace) -> int:
     except SceneError as err:
         raise _flagged(err) from None
 
-    stop = threading.Event()
-
-    def on_sigint(signum, frame):  # noqa: ARG001
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-        sys.stderr.write(
-            "\ninterrupted: finishing the running simulations, then writing "
-            "what is done (Ctrl-C again to abort)\n"
-        )
-
-    old = signal.signal(signal.SIGINT, on_sigint)
+    stop.started()  # from here a signal stops the search cleanly (what finished is kept)
     try:
         res = run_search(
             scene,
             resilience=not args.no_resilience,
             workers=args.workers,
             store_path=args.store,
-            should_stop=stop.is_set,
+            should_stop=stop.event.is_set,
             dask_address=args.dask,
             progress=not args.quiet,
         )
     except OSError as err:  # e.g. the dask scheduler cannot be reached
         raise InputError(f"--dask {args.dask}: {err}") from None
-    finally:
-        signal.signal(signal.SIGINT, old)
     _write_json(out, res.to_dict())
     st = res.stats
     best, plain = res.best, res.best_plain
@@ -410,18 +419,25 @@ def _check_store(path: str | None) -> Path:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.server import serve
+    """``portopt serve``: SIGINT, SIGTERM and SIGHUP, at any moment, stop it cleanly
+    (exit 0); a second one while stopping exits at once (128 + its number)."""
+    # Before importing the app (seconds): see cmd_search.
+    before = leave_now(0, 1, "portopt app: stopped before it started ({signal})\n")
+    with StopRequest(on_again=exit_now, before_start=before) as stop:
+        from app.server import serve
 
-    scene = _scene(args.scene)
-    store = _check_store(args.store)
-    serve(
-        scene,
-        host=args.host,
-        port=args.port,
-        workers=args.workers,
-        store_path=store,
-        block=True,
-    )
+        scene = _scene(args.scene)
+        store = _check_store(args.store)
+        stop.started()  # from here serve() builds the app: a signal stops it cleanly
+        serve(
+            scene,
+            host=args.host,
+            port=args.port,
+            workers=args.workers,
+            store_path=store,
+            block=True,
+            stop=stop,
+        )
     return 0
 
 
