@@ -432,7 +432,6 @@ class App:
         v.track(self.show_torso, "toggled the torso cylinder")
         self.markers.on_pick_client = lambda c: v.changed(c, "selected a port")
 
-
     # ================================================================ actions
     def _touch(self, map_too: bool = False) -> None:
         if map_too:
