@@ -100,6 +100,9 @@ class CaseEditor:
         self._default = default
         self._lock = lock or threading.RLock()
         self._syncing = False
+        #: Called with (the tab's client, what it did) when a tab edits the case; the app
+        #: tells the other tabs (app/viewers.py). Set after construction.
+        self.on_user_edit: Callable[[Any, str], None] | None = None
         gui = server.gui
         with folder:
             self.upload = gui.add_upload_button(
@@ -120,6 +123,14 @@ class CaseEditor:
         self.upload.on_upload(self._uploaded)
         self.save.on_click(self._save)
         self.reset.on_click(lambda _e: self._apply(self._default(), "reset to the default case"))
+        self._tell(self.reset)
+        self.upload.on_upload(
+            lambda e: (
+                self.on_user_edit is not None
+                and getattr(e, "client", None) is not None
+                and self.on_user_edit(e.client, "changed the case")
+            )
+        )
         self.drag.on_update(lambda _e: self._show_handles())
         self.fields: list = []
         self.handles: list = []
@@ -209,6 +220,20 @@ class CaseEditor:
         name = safe_filename(f"{self.scene.name}.scene.json")
         client.send_file_download(name, data, save_immediately=True)
 
+    def _tell(self, handle: Any, what: str = "changed the case") -> None:
+        """Report a tab's use of ``handle`` to :attr:`on_user_edit` (values the server sets
+        itself come with no client and are nobody's change)."""
+
+        def report(event: Any) -> None:
+            client = getattr(event, "client", None)
+            if client is not None and self.on_user_edit is not None:
+                self.on_user_edit(client, what)
+
+        if hasattr(handle, "on_click"):
+            handle.on_click(report)
+        else:
+            handle.on_update(report)
+
     def _build_fields(self) -> None:
         for h in self.fields:
             h.remove()
@@ -241,6 +266,8 @@ class CaseEditor:
                     lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"), float(r.value))
                 )
                 self.fields += [c, r]
+                self._tell(c)
+                self._tell(r)
             t = s.tumor
             c = gui.add_vector3("tumour centre [m]", tuple(t.center_m), step=0.001)
             r = gui.add_number("contour radius [m]", float(t.contour_radius_m), step=0.001)
@@ -253,6 +280,8 @@ class CaseEditor:
                 lambda _e, n=n: self._field(("tumor", "plane_normal"), [float(x) for x in n.value])
             )
             self.fields += [c, r, n]
+            for h in (c, r, n):
+                self._tell(h)
         points = [o.center_m for o in s.organs] + [t.center_m]
         for j, p in enumerate(points):
             h = self.server.scene.add_transform_controls(
@@ -265,6 +294,7 @@ class CaseEditor:
                 visible=bool(self.drag.value),
             )
             h.on_update(lambda e, j=j: getattr(e, "phase", "") == "end" and self._dragged(j))
+            self._tell(h)
             self.handles.append(h)
 
     def _sync_fields(self) -> None:

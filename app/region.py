@@ -13,9 +13,11 @@ import html
 import math
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import viser
+import viser.transforms as vtf
 
 from portopt_core.errors import SceneError
 from portopt_core.scene import Scene
@@ -30,6 +32,10 @@ HANDLE_LIFT_M = 0.004
 #: Each handle sits this far beyond its corner (z [m], α [deg]) so that it never covers
 #: the corner's port marker (which must stay clickable).
 HANDLE_OFFSET = (0.012, 4.0)
+#: Size of a handle's arrows (viser transform-controls scale, ~[m]).
+HANDLE_SCALE = 0.04
+#: Which of the handle's own axes (torso axis, round the skin, out of the skin) drag.
+HANDLE_AXES = (True, True, False)
 
 
 def _slider_step(step: float) -> float:
@@ -84,6 +90,8 @@ class RegionEditor:
         self._on_change = on_change
         self._lock = lock or threading.RLock()
         self._syncing = False
+        #: Called with (the tab's client, what it did) when a tab drags a handle.
+        self.on_user_edit: Callable[[Any, str], None] | None = None
         #: The refused region values' message ("" when the inputs show the region in effect).
         self.invalid = ""
         gui = server.gui
@@ -343,26 +351,56 @@ class RegionEditor:
         t = self.scene.torso
         return t.port(z, a) + HANDLE_LIFT_M * t.normal(a)
 
+    def _corner_wxyz(self, i: int, a: float) -> tuple[float, float, float, float]:
+        """The handle's orientation at corner ``i`` of angle ``a`` [deg]: its x arrow along
+        the torso axis, y along the skin round it (increasing α), z out of the skin.
+
+        Only x and y are active (HANDLE_AXES): a drag moves the corner over the skin,
+        and no arrow stands out of the skin where the optima's labels stand on their pins
+        (an outward arrow drawn over everything caught clicks meant for a label)."""
+        t = self.scene.torso
+        sign = -1.0 if i == 0 else 1.0
+        a = a + sign * HANDLE_OFFSET[1]
+        n = t.normal(a)
+        r = math.radians(a)
+        R = t.frame()
+        tangent = -math.sin(r) * R[:, 0] + math.cos(r) * R[:, 2]
+        # Columns [axis, tangent, normal]: right-handed, since axis × tangent = normal.
+        rot = np.column_stack([t.axis, tangent, n])
+        return tuple(float(c) for c in vtf.SO3.from_matrix(rot).wxyz)  # type: ignore[return-value]
+
     def _make_handles(self) -> None:
         self.handles = []
         for i, (z, a) in enumerate(self._corners):
             h = self.server.scene.add_transform_controls(
                 f"/region/handle_{i}",
-                scale=0.05,
+                scale=HANDLE_SCALE,
                 line_width=2.0,
                 disable_rotations=True,
+                active_axes=HANDLE_AXES,
                 depth_test=False,
                 opacity=0.9,
                 position=self._corner_point(i, z, a),
+                wxyz=self._corner_wxyz(i, a),
                 visible=bool(self.drag.value),
             )
             h.on_update(lambda e, i=i: self._dragged(i, final=getattr(e, "phase", "") == "end"))
+            # Handles are made again for every new case: report their drags from here, so
+            # that the new ones tell the other tabs too (app/viewers.py).
+            h.on_update(
+                lambda e: (
+                    self.on_user_edit is not None
+                    and getattr(e, "client", None) is not None
+                    and self.on_user_edit(e.client, "changed the region")
+                )
+            )
             self.handles.append(h)
 
     def _place_handles(self) -> None:
         with self.server.atomic():
             for i, (h, (z, a)) in enumerate(zip(self.handles, self._corners, strict=True)):
                 h.position = self._corner_point(i, z, a)
+                h.wxyz = self._corner_wxyz(i, a)
 
     def _show_handles(self, visible: bool) -> None:
         for h in self.handles:

@@ -418,10 +418,9 @@ class App:
             if name.startswith("_"):
                 continue
             for one in h if isinstance(h, list) else [h]:
-                mod = type(one).__module__
-                if mod.startswith("viser._gui_handles") or isinstance(
-                    one, viser.TransformControlsHandle
-                ):
+                # Its drag handles report themselves (region.on_user_edit): they are made
+                # again for every case.
+                if type(one).__module__.startswith("viser._gui_handles"):
                     v.track(one, "changed the region")
         v.track(self.search_panel.run, "started a search")
         v.track(self.search_panel.cancel, "cancelled the search")
@@ -431,6 +430,8 @@ class App:
         v.track(self.skin, "changed the skin opacity")
         v.track(self.show_torso, "toggled the torso cylinder")
         self.markers.on_pick_client = lambda c: v.changed(c, "selected a port")
+        self.region.on_user_edit = v.changed
+        self.case.on_user_edit = v.changed
 
     # ================================================================ actions
     def _touch(self, map_too: bool = False) -> None:

@@ -434,16 +434,18 @@ def test_clicking_an_optimums_label_selects_that_port(app, page, quick_search):
     cam = client.camera
     box = page.locator("canvas[data-engine]").bounding_box()
     x, y = screen_px(page, cam, top)
-    # The region's drag handles (another part of the page, drawn over everything) are
-    # hidden here: where a handle's arrows cross a label they still take the press.
-    app.region.drag.value = False
+    # The region's drag handles stay on (drawn over everything): they have no arrow out
+    # of the skin, where the label stands, so they must not take the label's press.
+    assert app.region.drag.value
     other = next(q for q in app.markers.keys if q != k)
     app.select(other)
     wait_for(lambda: app.selected == other, 5, "another port selected first")
     page.screenshot(path="/tmp/portopt_label_click.png")
     page.mouse.click(box["x"] + x, box["y"] + y - 6)  # on the label's text
     wait_for(lambda: app.selected == k, 15, f"the label's port {k} selected")
-    # A click in a port's cell, away from its disc, selects it too.
+    # A click in a port's cell, away from its disc, selects it too. The handles are hidden
+    # for this one: where a handle is drawn over a cell, a press there is the handle's.
+    app.region.drag.value = False
     q = next(q for q in app.markers.keys if q not in (k,) and q[0] == k[0])
     mid = t.port(q[0], q[1] + 0.35 * app.scene.region.alpha_step_deg)
     if np.linalg.norm(mid - t.port(*k)) > 0:
@@ -491,6 +493,19 @@ def test_a_tab_sees_the_other_tab_and_who_changed_the_region(app, browser, page)
         assert f"changed the region, by tab {n_b}" in line.text_content()
         own = tab_b.locator(".portopt-last-change").first
         wait_for(lambda: "by you" in (own.text_content() or ""), 10, "tab B's own line")
+        # A Case edit in tab B (the Case boxes are made again for every case, so they
+        # report themselves) is told in tab A's line and as a notification there.
+        tab_b.get_by_text("Case", exact=True).first.click()
+        radius = tab_b.get_by_label("contour radius [m]", exact=True)
+        radius.fill("0.013")
+        radius.press("Tab")
+        wait_for(lambda: app.scene.tumor.contour_radius_m == 0.013, 10, "tab B's case edit")
+        wait_for(
+            lambda: f"changed the case, by tab {n_b}" in (line.text_content() or ""),
+            10,
+            "tab A told of the case edit",
+        )
+        page.get_by_text(re.compile(r"Tab \d+ changed the case")).first.wait_for(timeout=10_000)
     finally:
         tab_b.context.close()
     wait_for(lambda: len(app.server.get_clients()) == 1, 20, "tab B to leave")
