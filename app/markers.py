@@ -10,6 +10,17 @@ to a neighbouring disc. In order: a click on an optimum's label selects that opt
 a click on a disc selects it; on a ring's band, the ring's port; any other click on
 the torso surface selects the port whose grid cell it falls in (the whole cell is the
 hit target, not only the disc).
+
+The discs are one ``add_batched_meshes_simple`` node that is created once and then
+updated in place: a new port set or disc radius changes its instance arrays and scales,
+never its geometry, and the node is never removed and re-added. viser's client (1.1.1,
+``mesh/BatchedMeshBase.tsx``) rebuilds its InstancedMesh2 in a React effect when a
+node's geometry changes (a re-add under the same name keeps the component and brings new
+vertices): it disposes the old mesh, deleting its ``uint instanceIndex`` attribute, while
+the old mesh stays in the three.js scene until React commits the new one. A frame drawn
+in that window (likely in a tab that is still loading) drew the disposed mesh and Chromium
+logged "GL_INVALID_OPERATION: glDrawElementsInstanced: Vertex shader input type does not
+match the type of the bound vertex attribute" (issue 9, 6.12; tests/test_app_gl.py).
 """
 
 from __future__ import annotations
@@ -39,6 +50,9 @@ PIN_M = 0.03
 LABEL_EM_PX = 12.0
 LABEL_SCALE = 0.95
 LABEL_MARGIN_PX = 4.0
+#: Every marker is this disc (radius 1, height 0.35) scaled per instance to the disc
+#: radius: the batched node's geometry never changes (see the module's note).
+UNIT_DISC = trimesh.creation.cylinder(radius=1.0, height=0.35, sections=20)
 
 
 def marker_radius(scene: Scene) -> float:
@@ -61,6 +75,8 @@ class PortMarkers:
         self.handle = None
         self._radius: float | None = None
         self._count = 0
+        #: Size factor of each marker (set_colours); the disc's scale is radius × factor.
+        self._factors = np.ones(0, dtype=np.float32)
         self._ring_r: dict[str, float] = {}
         self._label_text: dict[str, str] = {}
         self._rings: dict[str, object] = {}
@@ -86,7 +102,11 @@ class PortMarkers:
                 self._on_click(k)
 
     def set_ports(self, scene: Scene, keys: Sequence[Key]) -> None:
-        """Place one marker per port (z, α) of ``keys`` on the scene's torso."""
+        """Place one marker per port (z, α) of ``keys`` on the scene's torso.
+
+        The batched node is made once and then updated in place (instances, scales,
+        colours); see the module's note on why it is never removed and re-added.
+        """
         t = scene.torso
         self._scene = scene
         self.keys = list(keys)
@@ -94,42 +114,59 @@ class PortMarkers:
         p = np.array([t.port(z, a) for z, a in self.keys]).reshape(-1, 3)
         self.normals, self.positions = n, p + LIFT_M * n
         radius = marker_radius(scene)
+        count = len(self.keys)
+        if count == 0:  # never 0 instances: keep the last ones, hidden
+            self._radius, self._count = radius, 0
+            if self.handle is not None:
+                self.handle.visible = False
+            return
         wxyzs = np.array([wxyz_from_z(v) for v in n]).reshape(-1, 4).astype(np.float32)
         pos = self.positions.astype(np.float32)
-        count_same = self.handle is not None and len(self.keys) == self._count
-        if count_same and radius == self._radius:
-            with self.server.atomic():
-                self.handle.batched_positions = pos
-                self.handle.batched_wxyzs = wxyzs
+        if self.handle is None:
+            self._radius, self._count = radius, count
+            self._factors = np.ones(count, dtype=np.float32)
+            self.handle = self.server.scene.add_batched_meshes_simple(
+                "/ports/markers",
+                UNIT_DISC.vertices.astype(np.float32),
+                UNIT_DISC.faces.astype(np.int32),
+                batched_wxyzs=wxyzs,
+                batched_positions=pos,
+                batched_scales=self._scales(),
+                batched_colors=np.tile(np.array(PENDING_RGB, dtype=np.uint8), (count, 1)),
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            # No per-disc click handler: PortMarkers.pick answers every click (see above).
             return
-        if self.handle is not None:
-            self.handle.remove()
-            self.handle = None
-        self._radius, self._count = radius, len(self.keys)
-        if not self.keys:
-            return
-        disc = trimesh.creation.cylinder(radius=radius, height=0.35 * radius, sections=20)
-        self.handle = self.server.scene.add_batched_meshes_simple(
-            "/ports/markers",
-            disc.vertices.astype(np.float32),
-            disc.faces.astype(np.int32),
-            batched_wxyzs=wxyzs,
-            batched_positions=pos,
-            batched_scales=np.ones(len(self.keys), dtype=np.float32),
-            batched_colors=np.tile(np.array(PENDING_RGB, dtype=np.uint8), (len(self.keys), 1)),
-            lod="off",
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        # No per-disc click handler: PortMarkers.pick answers every click (see above).
+        with self.server.atomic():  # one update: the client never sees mixed lengths
+            rescale = count != self._count or radius != self._radius
+            if count != self._count:
+                self._count = count
+                self._factors = np.ones(count, dtype=np.float32)
+                self.handle.batched_colors = np.tile(
+                    np.array(PENDING_RGB, dtype=np.uint8), (count, 1)
+                )
+            self._radius = radius
+            self.handle.batched_positions = pos
+            self.handle.batched_wxyzs = wxyzs
+            if rescale:
+                self.handle.batched_scales = self._scales()
+            if not self.handle.visible:
+                self.handle.visible = True
+
+    def _scales(self) -> np.ndarray:
+        """Per-instance scales of the unit disc [m]: the radius times the size factor."""
+        return (float(self._radius or 0.004) * self._factors).astype(np.float32)
 
     def set_colours(self, colours: np.ndarray, scales: np.ndarray) -> None:
         """Per-marker colours (n, 3) uint8 and size factors (n,)."""
-        if self.handle is None or len(colours) != len(self.keys):
+        if self.handle is None or not self.keys or len(colours) != len(self.keys):
             return
+        self._factors = np.asarray(scales, dtype=np.float32).reshape(-1)
         with self.server.atomic():
             self.handle.batched_colors = np.asarray(colours, dtype=np.uint8)
-            self.handle.batched_scales = np.asarray(scales, dtype=np.float32)
+            self.handle.batched_scales = self._scales()
 
     def index(self, k: Key) -> int | None:
         try:
