@@ -353,7 +353,8 @@ class RegionEditor:
 
     def _corner_wxyz(self, i: int, a: float) -> tuple[float, float, float, float]:
         """The handle's orientation at corner ``i`` of angle ``a`` [deg]: its x arrow along
-        the torso axis, y along the skin round it (increasing α), z out of the skin.
+        the torso axis, y along the skin round it, both pointing out of the region, z out
+        of the skin.
 
         Only x and y are active (HANDLE_AXES): a drag moves the corner over the skin,
         and no arrow stands out of the skin where the optima's labels stand on their pins
@@ -365,8 +366,10 @@ class RegionEditor:
         r = math.radians(a)
         R = t.frame()
         tangent = -math.sin(r) * R[:, 0] + math.cos(r) * R[:, 2]
-        # Columns [axis, tangent, normal]: right-handed, since axis × tangent = normal.
-        rot = np.column_stack([t.axis, tangent, n])
+        # The arrows point away from the region (outwards from this corner), so that they
+        # never cover the corner's port. Columns [±axis, ±tangent, normal]: right-handed,
+        # since (±axis) × (±tangent) = axis × tangent = normal.
+        rot = np.column_stack([sign * t.axis, sign * tangent, n])
         return tuple(float(c) for c in vtf.SO3.from_matrix(rot).wxyz)  # type: ignore[return-value]
 
     def _make_handles(self) -> None:
