@@ -15,6 +15,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 CHROMIUM = "/usr/bin/chromium"
 LAUNCH_ARGS = [
     "--no-sandbox",
@@ -91,3 +93,82 @@ def open_page(browser, url: str, errors: PageErrors, width: int = 1024, height: 
     pg.set_default_timeout(30_000)
     pg.goto(url)
     return pg
+
+
+def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
+    """Poll ``predicate`` every ``period`` [s] until it holds; fail after ``timeout`` [s]."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(period)
+    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
+
+
+def button(page, name: str):
+    """The page's button labelled exactly ``name``."""
+    return page.get_by_role("button", name=name, exact=True)
+
+
+def start_app(store_path, workers: int = 2, scene=None):
+    """A real app on the default case (or ``scene``) on a free loopback port, in test mode
+    (no environment map), with its own result store; the caller stops it."""
+    from app.server import serve
+    from portopt_core.scene import default_scene
+
+    return serve(
+        scene if scene is not None else default_scene(),
+        host="127.0.0.1",
+        port=0,
+        workers=workers,
+        block=False,
+        test_mode=True,
+        store_path=store_path,
+    )
+
+
+def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, height=700):
+    """A new tab on ``app``'s page, watched by ``errors``, once its 3D view and controls
+    are shown and the server counts ``clients`` connected tabs."""
+    pg = open_page(browser, app.url, errors, width, height)
+    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
+    button(pg, "Run search").wait_for(timeout=60_000)
+    wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the tab's connection")
+    return pg
+
+
+def set_region_in_page(page, app, region: dict) -> None:
+    """Steps typed into the page; the two ranges set on their slider handles."""
+    for label, value in (
+        ("z step [cm]", region["z_step_m"] * 100),
+        ("α step [°]", region["alpha_step_deg"]),
+    ):
+        box = page.get_by_label(label, exact=True)
+        box.fill(f"{value:g}")
+        box.press("Tab")
+    app.region.z_range.value = (region["z_min_m"] * 100, region["z_max_m"] * 100)
+    app.region.a_range.value = (region["alpha_min_deg"], region["alpha_max_deg"])
+    r = app.scene.region
+    want = (
+        region["z_min_m"],
+        region["z_max_m"],
+        region["z_step_m"],
+        region["alpha_min_deg"],
+        region["alpha_max_deg"],
+        region["alpha_step_deg"],
+    )
+    wait_for(
+        lambda: np.allclose(
+            (
+                app.scene.region.z_min_m,
+                app.scene.region.z_max_m,
+                app.scene.region.z_step_m,
+                app.scene.region.alpha_min_deg,
+                app.scene.region.alpha_max_deg,
+                app.scene.region.alpha_step_deg,
+            ),
+            want,
+        ),
+        10,
+        f"region {want}, have {r}",
+    )

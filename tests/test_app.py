@@ -51,7 +51,16 @@ TWO_TABS = dict(
     alpha_step_deg=10.0,
 )
 
-from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+from browser_util import (  # noqa: E402
+    CHROMIUM,
+    HAVE_CHROMIUM,
+    PageErrors,
+    button,
+    launch,
+    open_ready_tab,
+    set_region_in_page,
+    wait_for,
+)
 
 if not HAVE_CHROMIUM:
     pytest.skip(
@@ -64,15 +73,6 @@ from app.server import App, serve  # noqa: E402
 from portopt_core.export import find_port, port_document, search_summary  # noqa: E402
 from portopt_core.scene import default_scene, scene_from_dict  # noqa: E402
 from portopt_core.search import key  # noqa: E402
-
-
-def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(period)
-    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +104,7 @@ ERRORS = PageErrors()
 
 def open_tab(browser, app: App, clients: int):
     """A new browser tab (own context) on ``app``'s page, loaded; ``clients`` then connected."""
-    pg = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", ERRORS)
-    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-    pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
-    wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the page's connection")
-    return pg
+    return open_ready_tab(browser, app, ERRORS, clients)
 
 
 @pytest.fixture(scope="module")
@@ -121,10 +117,6 @@ def page(app: App):
 
 def client_of(app: App):
     return next(iter(app.server.get_clients().values()))
-
-
-def button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
 
 
 def progress_now(page) -> float:
@@ -141,43 +133,6 @@ def selected_in_panel(page) -> tuple[float, float] | None:
         page.locator(".portopt-selected [data-alpha-deg]").first.get_attribute("data-alpha-deg")
     )
     return z, a
-
-
-def set_region_in_page(page, app: App, region: dict) -> None:
-    """Steps typed into the page; the two ranges set on their slider handles."""
-    for label, value in (
-        ("z step [cm]", region["z_step_m"] * 100),
-        ("α step [°]", region["alpha_step_deg"]),
-    ):
-        box = page.get_by_label(label, exact=True)
-        box.fill(f"{value:g}")
-        box.press("Tab")
-    app.region.z_range.value = (region["z_min_m"] * 100, region["z_max_m"] * 100)
-    app.region.a_range.value = (region["alpha_min_deg"], region["alpha_max_deg"])
-    r = app.scene.region
-    want = (
-        region["z_min_m"],
-        region["z_max_m"],
-        region["z_step_m"],
-        region["alpha_min_deg"],
-        region["alpha_max_deg"],
-        region["alpha_step_deg"],
-    )
-    wait_for(
-        lambda: np.allclose(
-            (
-                app.scene.region.z_min_m,
-                app.scene.region.z_max_m,
-                app.scene.region.z_step_m,
-                app.scene.region.alpha_min_deg,
-                app.scene.region.alpha_max_deg,
-                app.scene.region.alpha_step_deg,
-            ),
-            want,
-        ),
-        10,
-        f"region {want}, have {r}",
-    )
 
 
 def set_resilience(page, on: bool) -> None:

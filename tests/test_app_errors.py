@@ -14,12 +14,21 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 pytestmark = pytest.mark.browser
 
-from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+from browser_util import (  # noqa: E402
+    CHROMIUM,
+    HAVE_CHROMIUM,
+    PageErrors,
+    button,
+    launch,
+    open_page,
+    set_region_in_page,
+    start_app,
+    wait_for,
+)
 
 if not HAVE_CHROMIUM:
     pytest.skip(
@@ -28,8 +37,7 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App, serve  # noqa: E402
-from portopt_core.scene import default_scene  # noqa: E402
+from app.server import App  # noqa: E402
 
 #: 20 ports (~215 simulations with resilience): a search of ~15 s here, long enough for
 #: the map (redrawn at most every 1.5 s) to be replaced several times while it runs.
@@ -45,30 +53,9 @@ REGION = dict(
 ERRORS = PageErrors()
 
 
-def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(period)
-    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
-
-
-def button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    a = serve(
-        default_scene(),
-        host="127.0.0.1",
-        port=0,
-        workers=2,
-        block=False,
-        test_mode=True,
-        store_path=tmp_path_factory.mktemp("store") / "runs.db",
-    )
+    a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=2)
     yield a
     a.stop()
 
@@ -85,35 +72,6 @@ def browser():
 def no_page_errors():
     yield
     ERRORS.check()
-
-
-def set_region(page, app: App, region: dict) -> None:
-    """Steps typed into the page; the two ranges set on their slider handles."""
-    for label, value in (
-        ("z step [cm]", region["z_step_m"] * 100),
-        ("α step [°]", region["alpha_step_deg"]),
-    ):
-        box = page.get_by_label(label, exact=True)
-        box.fill(f"{value:g}")
-        box.press("Tab")
-    app.region.z_range.value = (region["z_min_m"] * 100, region["z_max_m"] * 100)
-    app.region.a_range.value = (region["alpha_min_deg"], region["alpha_max_deg"])
-    want = [region[k] for k in ("z_min_m", "z_max_m", "z_step_m")] + [
-        region[k] for k in ("alpha_min_deg", "alpha_max_deg", "alpha_step_deg")
-    ]
-
-    def have():
-        r = app.scene.region
-        return [
-            r.z_min_m,
-            r.z_max_m,
-            r.z_step_m,
-            r.alpha_min_deg,
-            r.alpha_max_deg,
-            r.alpha_step_deg,
-        ]
-
-    wait_for(lambda: np.allclose(have(), want), 10, f"region {want}, have {have()}")
 
 
 def plots_drawn(page) -> int:
@@ -133,7 +91,7 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         assert page.title() == "portopt"
 
         # ---- a search: the map is replaced several times while results arrive.
-        set_region(page, app, REGION)
+        set_region_in_page(page, app, REGION)
         box = page.get_by_label("Resilience (12 neighbours)", exact=True)
         if not box.is_checked():
             box.click()

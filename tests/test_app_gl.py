@@ -101,7 +101,14 @@ def test_marker_node_is_updated_in_place_when_the_ports_change():
 
 # ================================================================== in the browser
 
-from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+from browser_util import (  # noqa: E402
+    CHROMIUM,
+    HAVE_CHROMIUM,
+    PageErrors,
+    launch,
+    open_page,
+    start_app,
+)
 
 needs_chromium = pytest.mark.skipif(
     not HAVE_CHROMIUM, reason=f"browser tests need Chromium at {CHROMIUM}"
@@ -111,17 +118,7 @@ ERRORS = PageErrors()
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    from app.server import serve
-
-    a = serve(
-        default_scene(),
-        host="127.0.0.1",
-        port=0,
-        workers=1,
-        block=False,
-        test_mode=True,
-        store_path=tmp_path_factory.mktemp("store") / "runs.db",
-    )
+    a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=1)
     yield a
     a.stop()
 

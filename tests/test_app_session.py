@@ -10,7 +10,6 @@ an uncaught page error or a console error (``tests/browser_util.py``).
 from __future__ import annotations
 
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,16 @@ import pytest
 
 pytestmark = pytest.mark.browser
 
-from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+from browser_util import (  # noqa: E402
+    CHROMIUM,
+    HAVE_CHROMIUM,
+    PageErrors,
+    button,
+    launch,
+    open_ready_tab,
+    start_app,
+    wait_for,
+)
 
 if not HAVE_CHROMIUM:
     pytest.skip(
@@ -27,33 +35,15 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App, serve  # noqa: E402
-from portopt_core.scene import default_scene  # noqa: E402
+from app.server import App  # noqa: E402
 
 SHOTS = Path("/tmp")
 ERRORS = PageErrors()
 
 
-def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(period)
-    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    a = serve(
-        default_scene(),
-        host="127.0.0.1",
-        port=0,
-        workers=2,
-        block=False,
-        test_mode=True,
-        store_path=tmp_path_factory.mktemp("store") / "runs.db",
-    )
+    a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=2)
     yield a
     a.stop()
 
@@ -62,11 +52,7 @@ def app(tmp_path_factory):
 def page(app: App):
     with sync_api.sync_playwright() as p:
         browser = launch(p)
-        pg = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", ERRORS, 1280, 900)
-        pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-        button(pg, "Run search").wait_for(timeout=60_000)
-        wait_for(lambda: len(app.server.get_clients()) == 1, 20, "the page's connection")
-        yield pg
+        yield open_ready_tab(browser, app, ERRORS, 1, 1280, 900)
         browser.close()
 
 
@@ -74,10 +60,6 @@ def page(app: App):
 def no_page_errors():
     yield
     ERRORS.check()
-
-
-def button(page, name: str):
-    return page.get_by_role("button", name=name, exact=True)
 
 
 def shows(page, text: str, timeout: float = 15.0) -> None:

@@ -261,7 +261,15 @@ def test_a_click_anywhere_in_a_ports_cell_or_on_its_label_selects_that_port(serv
 
 # ================================================================== in the browser
 
-from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors, launch, open_page  # noqa: E402
+from browser_util import (  # noqa: E402
+    CHROMIUM,
+    HAVE_CHROMIUM,
+    PageErrors,
+    launch,
+    open_ready_tab,
+    start_app,
+    wait_for,
+)
 
 needs_chromium = pytest.mark.skipif(
     not HAVE_CHROMIUM, reason=f"browser tests need Chromium at {CHROMIUM}"
@@ -279,28 +287,9 @@ QUICK = dict(
 )
 
 
-def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(period)
-    assert predicate(), f"timed out after {timeout:g} s waiting for {what}"
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    from app.server import serve
-
-    a = serve(
-        default_scene(),
-        host="127.0.0.1",
-        port=0,
-        workers=2,
-        block=False,
-        test_mode=True,
-        store_path=tmp_path_factory.mktemp("store") / "runs.db",
-    )
+    a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=2)
     yield a
     a.stop()
 
@@ -315,11 +304,7 @@ def browser():
 
 
 def open_tab(browser, app, clients: int, width: int = 1280, height: int = 720):
-    pg = open_page(browser, app.url, ERRORS, width, height)
-    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-    pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
-    wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the tab's connection")
-    return pg
+    return open_ready_tab(browser, app, ERRORS, clients, width, height)
 
 
 @pytest.fixture(scope="module")
@@ -394,9 +379,7 @@ def quick_search(app, page):
     assert app.region.set_region(*QUICK.values())
     app.search_panel.resilience.value = False
     app.run_search(resilience=False)
-    wait_for(
-        lambda: app.state.document is not None and not app.state.running, 120, "the search"
-    )
+    wait_for(lambda: app.state.document is not None and not app.state.running, 120, "the search")
     wait_for(lambda: "best_plain" in app.markers.marked, 10, "the optimum's ring")
     return app.state.document
 
@@ -405,16 +388,25 @@ def quick_search(app, page):
 @pytest.mark.browser
 def test_the_colour_bar_tick_labels_stay_inside_the_bar(app, page, quick_search):
     page.locator(".portopt-tick").first.wait_for(timeout=15_000)
-    bar = page.locator(".portopt-colour-bar").first.bounding_box()
-    ticks = page.locator(".portopt-tick")
-    assert ticks.count() == 5
-    for i in range(ticks.count()):
-        b = ticks.nth(i).bounding_box()
-        assert b["x"] >= bar["x"] - 0.5 and b["x"] + b["width"] <= bar["x"] + bar["width"] + 0.5, (
-            i,
-            b,
-            bar,
-        )
+    # The bar and its ticks measured in one page call: the bar's HTML is replaced when the
+    # scale changes, and boxes read one by one could come from two renderings (or from a
+    # node already gone: a None box).
+    measure = """() => {
+        const bar = document.querySelector('.portopt-colour-bar');
+        if (!bar) return null;
+        const r = (e) => { const b = e.getBoundingClientRect(); return [b.left, b.right]; };
+        return {bar: r(bar), ticks: [...bar.querySelectorAll('.portopt-tick')].map(r)};
+    }"""
+    wait_for(
+        lambda: (m := page.evaluate(measure)) is not None and len(m["ticks"]) == 5,
+        15,
+        "the colour bar's 5 ticks",
+    )
+    m = page.evaluate(measure)
+    (left, right), ticks = m["bar"], m["ticks"]
+    assert len(ticks) == 5
+    for i, (a, b) in enumerate(ticks):
+        assert a >= left - 0.5 and b <= right + 0.5, (i, (a, b), (left, right))
 
 
 @needs_chromium
