@@ -614,6 +614,22 @@ def test_refused_values_are_never_clamped_and_hold_run_search(app):
     assert "Run search will simulate 175 candidate ports" in _wait_status(app, "will simulate")
 
 
+def test_an_angle_beyond_one_turn_typed_in_the_page_is_refused_not_wrapped(app):
+    """The CLI's angle rule (issue 9.4) in the page: α 1000 is refused, not read as 280."""
+    app.set_case(default_scene(), "reset")
+    region = app.region
+    before = app.scene.region
+    # One port at 1000° (a span of 0) would pass every other rule: only the angle rule
+    # refuses it (before it, the page searched α = 1000° as 280°).
+    region.a_ends.value = (1000.0, 1000.0)
+    assert app.scene.region == before, "the region must not change"
+    assert "1000.0° is outside -360…360°" in region.status.content
+    assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+    region.a_ends.value = (before.alpha_min_deg, before.alpha_max_deg)
+    assert app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    assert region.invalid == ""
+
+
 def test_ranges_are_typed_exactly_and_the_sliders_snap_to_the_step(app):
     app.set_case(default_scene(), "reset")
     region = app.region
