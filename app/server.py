@@ -57,6 +57,7 @@ from .measures import (
     hex_rgb,
     port_colours,
 )
+from .messages import case_changes
 from .page import set_page_title
 from .plots import empty_figure, grid_map, guard_plotly, step_curves
 from .port_panel import port_html
@@ -600,7 +601,12 @@ class App:
         else:
             default = "Results were cleared; the robot's reach is being re-checked."
         body = message or default
-        self._notify("Case " + why, body + note)
+        title = "Case " + why
+        if keep_results:  # an edit: name what changed in the page's words, not a field path
+            changes = case_changes(old, scene)
+            if changes:
+                title = "Case edited: " + changes[0] + (" …" if len(changes) > 1 else "")
+        self._notify(title, body + note)
 
     def _on_select_best(self, event) -> None:
         best, plain = self.state.best()

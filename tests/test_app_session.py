@@ -117,6 +117,10 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app: Ap
     # The page says what changed, that the region stayed, and what to rerun.
     shows(page, "tumour centre (0.515, 0.025, 0.12) → (0.52, 0.025, 0.12) m")
     shows(page, "The permitted region is kept (2 candidate ports)")
+    # The notification names the change in the page's words, not as a field path (9.6.9).
+    title = re.compile(r"^Case edited: tumour centre \(0\.515, 0\.025, 0\.12\) → .* m$")
+    page.get_by_text(title).first.wait_for(state="visible", timeout=15_000)
+    assert page.get_by_text("tumor.center_m").count() == 0
     shows(page, "Stale results")
     shows(page, "2 candidate ports = 1 z × 2 α")  # the region line, unchanged
     assert app.state.document is doc  # the results stay (marked stale), not dropped
