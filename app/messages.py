@@ -28,7 +28,7 @@ REGION_FIELDS = {
 #: Python's JSON parser messages in plain words (the engine quotes them verbatim; one of
 #: them, "Unterminated string starting at", reads as if it were cut off).
 _JSON = {
-    "Unterminated string starting at": "a text in quotes is never closed; it starts",
+    "Unterminated string (it starts there)": "a text in quotes is never closed; it starts",
     "Expecting ',' delimiter": "a comma is missing",
     "Expecting ':' delimiter": "a colon is missing after a key",
     "Expecting property name enclosed in double quotes": "a key is not in double quotes",

@@ -190,6 +190,8 @@ def _write_json(out: Path, doc: Any) -> None:
 
 
 def _read_json(path: str, flag: str) -> Any:
+    from .scene import json_error_text
+
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{flag}: file not found: {path}")
@@ -197,7 +199,8 @@ def _read_json(path: str, flag: str) -> Any:
         return json.loads(p.read_bytes().decode("utf-8"))
     except json.JSONDecodeError as err:
         raise InputError(
-            f"{flag}: {path} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
+            f"{flag}: {path} is not valid JSON: line {err.lineno} column {err.colno}: "
+            f"{json_error_text(err.msg)}"
         ) from None
     except UnicodeDecodeError as err:
         raise InputError(

@@ -460,6 +460,15 @@ def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
+def json_error_text(msg: str) -> str:
+    """Python's JSON parser message ``msg`` as a whole sentence: "Unterminated string
+    starting at" names its position after the words, so with the position put first
+    (``line L column C: …``) it reads as if it were cut off."""
+    if msg.endswith(" starting at"):
+        return msg.removesuffix(" starting at") + " (it starts there)"
+    return msg
+
+
 def check_alpha_deg(value: float, what: str) -> float:
     """``value`` [deg] if it is a port angle the region could hold, else an InputError
     naming ``what`` (a flag such as ``--alpha``, or a field) with the range."""
@@ -1282,7 +1291,8 @@ def scene_from_json(text: str | bytes, source: str = "<upload>") -> Scene:
         )
     except json.JSONDecodeError as err:
         raise SceneError(
-            f"{where} is not valid JSON: line {err.lineno} column {err.colno}: {err.msg}"
+            f"{where} is not valid JSON: line {err.lineno} column {err.colno}: "
+            f"{json_error_text(err.msg)}"
         ) from None
     except _DuplicateKey as err:
         raise SceneError(f"{where} is not valid JSON: {err}") from None

@@ -705,6 +705,16 @@ def test_invalid_json_names_line_and_column(tmp_path: Path) -> None:
     assert f"scene file {path} is not valid JSON: line 3 column 5: " in str(info.value)
 
 
+def test_an_unterminated_string_is_said_whole_with_where_it_starts(tmp_path: Path) -> None:
+    # Python says "Unterminated string starting at": after "line L column C:" that read as
+    # if the message were cut off (issue 9.6.9).
+    path = tmp_path / "x.json"
+    path.write_text('{"schema": "portopt.scene/1", "name": "abc', encoding="utf-8")
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    assert str(info.value).endswith("line 1 column 39: Unterminated string (it starts there)")
+
+
 def test_duplicate_keys_in_a_file_are_refused(tmp_path: Path) -> None:
     path = tmp_path / "dup.json"
     path.write_text('{"schema": "portopt.scene/1", "schema": "portopt.scene/1"}', encoding="utf-8")
