@@ -203,9 +203,9 @@ class App:
         self._replays: OrderedDict[tuple[str, Key], dict[str, Any]] = OrderedDict()
         self._replay_future: Future | None = None
         self._replay_pending: Key | None = None
-        # Spawned (safe with the server's threads); init_helper: it leaves when this
-        # process is gone, however that ends.
-        self.helper = process_executor(1, initializer=worker.init_helper)
+        # Spawned (safe with the server's threads), with process_executor's default
+        # initializer (init_child): it ignores Ctrl-C and leaves when this process is gone.
+        self.helper = process_executor(1)
         self.helper.submit(worker.warm_up)
 
         self._setup_look()
@@ -593,20 +593,19 @@ class App:
             self._request_reach()
             self._touch(map_too=True)
         note = " The running search was cancelled." if was_running else ""
+        title = "Case " + why
         if keep_results:
             default = (
                 "The permitted region is kept. Results on screen are from before the edit "
                 "(marked stale): Run search to score the edited case."
             )
-        else:
-            default = "Results were cleared; the robot's reach is being re-checked."
-        body = message or default
-        title = "Case " + why
-        if keep_results:  # an edit: name what changed in the page's words, not a field path
+            # An edit: name what changed in the page's words, not a field path.
             changes = case_changes(old, scene)
             if changes:
                 title = "Case edited: " + changes[0] + (" …" if len(changes) > 1 else "")
-        self._notify(title, body + note)
+        else:
+            default = "Results were cleared; the robot's reach is being re-checked."
+        self._notify(title, (message or default) + note)
 
     def _on_select_best(self, event) -> None:
         best, plain = self.state.best()

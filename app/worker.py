@@ -15,23 +15,6 @@ import numpy as np
 _SIMS: dict[str, Any] = {}
 
 
-def init_helper() -> None:
-    """Initializer of the helper process (run once in it, before any job).
-
-    Ctrl-C in a terminal reaches the whole process group: the server handles it (a
-    clean stop that ends this process too), so the helper ignores SIGINT instead of
-    dying with a traceback in the middle of a replay. And it leaves as soon as the
-    server's process is gone, however that ended: without this a server stopped in its
-    first seconds left the helper waiting on its job queue for ever. See
-    :func:`portopt_core.search.init_child`.
-    """
-    # Imported here like the engine everywhere in this module: importing app.worker stays
-    # cheap (the helper loads the engine in warm_up).
-    from portopt_core.search import init_child
-
-    init_child()
-
-
 def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
     """Import the engine and replay one reachable port of ``scene_doc`` (default: the
     shipped scene), so that the first real request does not pay the one-off costs
