@@ -37,3 +37,16 @@ def _module_result_store(tmp_path_factory: pytest.TempPathFactory):
 def _test_result_store(tmp_path_factory: pytest.TempPathFactory):
     """And a fresh one per test, so no test reuses another's simulations."""
     yield from _point_store_at(str(tmp_path_factory.mktemp("store") / "runs.db"))
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium per test module (tests/browser_util.py); modules that drive
+    the page ask for it (or open their own in their ``page`` fixture)."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    from browser_util import launch
+
+    with sync_api.sync_playwright() as p:
+        b = launch(p)
+        yield b
+        b.close()

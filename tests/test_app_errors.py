@@ -23,7 +23,6 @@ from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
     PageErrors,
     button,
-    launch,
     open_page,
     set_region_in_page,
     start_app,
@@ -58,14 +57,6 @@ def app(tmp_path_factory):
     a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=2)
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_api.sync_playwright() as p:
-        b = launch(p)
-        yield b
-        b.close()
 
 
 @pytest.fixture(autouse=True)

@@ -105,7 +105,6 @@ from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
     PageErrors,
-    launch,
     open_page,
     start_app,
 )
@@ -121,15 +120,6 @@ def app(tmp_path_factory):
     a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=1)
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = launch(p)
-        yield b
-        b.close()
 
 
 @needs_chromium

@@ -265,7 +265,6 @@ from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
     PageErrors,
-    launch,
     open_ready_tab,
     start_app,
     wait_for,
@@ -292,15 +291,6 @@ def app(tmp_path_factory):
     a = start_app(tmp_path_factory.mktemp("store") / "runs.db", workers=2)
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = launch(p)
-        yield b
-        b.close()
 
 
 def open_tab(browser, app, clients: int, width: int = 1280, height: int = 720):
