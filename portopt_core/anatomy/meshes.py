@@ -1,0 +1,492 @@
+"""Organ and skin meshes read from files, checked, and put in the robot base frame.
+
+:func:`read_mesh` reads one STL, OBJ, PLY or GLB file and returns a :class:`MeshData`: a
+closed, outward-oriented triangle mesh in metres in the base frame, the sha256 of the
+file's bytes, and one warning line for each repair it made. Anything that is not such a
+mesh is refused with a one-line :class:`~portopt_core.errors.SceneError`
+``"<where> <file name>: <what is wrong> (<what to do>)"``.
+
+Frames: a file's coordinates are multiplied by ``UNITS[units]`` (the scene's frame, in
+metres), then moved by the rigid ``to_base`` (4x4, row-major): ``p_base = R p + t``.
+
+Choices:
+
+* A file over :data:`MAX_MESH_FACES` triangles is refused, not decimated: the mesh that
+  is scored must be the one the surgeon exported, and the message says how to decimate.
+* An open mesh is closed with trimesh (merge vertices, fill each hole with a fan, fix the
+  winding) and accepted only if that makes it watertight; the warning says how many
+  holes and how much surface was added, since a fan across a large opening is a guess.
+* Triangles whose vertices coincide after merging, and exact duplicates, are dropped
+  (they carry no surface and would break the edge count); zero-area triangles with three
+  distinct vertices are kept, since removing them would open the mesh.
+* A mesh more than :data:`MAX_EXTENT_M` across is refused: no body part is, and it is
+  what a file in millimetres read as metres looks like.
+* The loader gets no file resolver, so an OBJ's ``mtllib`` or a GLB's external buffer
+  ``uri`` is never opened: only the named file is read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+import stat
+import struct
+import threading
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+import trimesh
+import trimesh.repair
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ..errors import SceneError
+
+__all__ = [
+    "MAX_EXTENT_M",
+    "MAX_MESH_BYTES",
+    "MAX_MESH_FACES",
+    "MAX_TRANSLATION_M",
+    "MESH_SUFFIXES",
+    "MIN_EXTENT_M",
+    "MIN_VOLUME_M3",
+    "UNITS",
+    "MeshData",
+    "check_rigid",
+    "read_mesh",
+]
+
+#: Length of one file unit [m].
+UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}
+#: File name endings read (compared in lower case).
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".glb")
+#: Most triangles a file may hold (a 3D Slicer organ export is ~10k-100k).
+MAX_MESH_FACES = 200_000
+#: Largest file read [bytes]; checked with stat before reading.
+MAX_MESH_BYTES = 50 * 2**20
+#: Smallest enclosed volume accepted [m^3] (1 mm^3).
+MIN_VOLUME_M3 = 1e-9
+#: Smallest extent accepted along each base-frame axis [m] (0.1 mm).
+MIN_EXTENT_M = 1e-4
+#: Largest extent accepted along any base-frame axis [m].
+MAX_EXTENT_M = 3.0
+#: Largest translation of a rigid ``to_base`` [m].
+MAX_TRANSLATION_M = 5.0
+#: Tolerance on R^T R = I of a rigid transform (each entry).
+RIGID_TOL = 1e-6
+
+_FORMATS = {".stl": "STL", ".obj": "OBJ", ".ply": "PLY", ".glb": "GLB"}
+_EXPORT_HINT = "export the surface again as a triangle mesh: STL, OBJ, PLY or GLB"
+_CLOSE_HINT = (
+    "close the surface, e.g. with 3D Slicer's Surface Toolbox 'Fill holes' or MeshLab, "
+    "and export it again"
+)
+# trimesh's loaders and repairs talk through these loggers and through warnings.
+_QUIET_LOGGERS = ("trimesh", "charset_normalizer")
+_QUIET_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True, eq=False)
+class MeshData:
+    """A closed, outward-oriented triangle mesh in the robot base frame.
+
+    Attributes:
+        vertices: (n, 3) float64 vertices [m], base frame (units and ``to_base`` applied),
+            read-only.
+        faces: (m, 3) int64 vertex indices, counter-clockwise seen from outside, read-only.
+        sha256: hex sha256 of the file's bytes (the store keys cases by it).
+        path: the file, resolved.
+        warnings: one line per repair made while reading (the caller prints them).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    sha256: str
+    path: Path
+    warnings: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        v = np.array(self.vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.array(self.faces, dtype=np.int64).reshape(-1, 3)
+        v.setflags(write=False)
+        f.setflags(write=False)
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "faces", f)
+        object.__setattr__(self, "path", Path(self.path))
+        object.__setattr__(self, "warnings", tuple(self.warnings))
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        """A trimesh copy of the triangles (``process=False``: vertices and faces as they are)."""
+        return trimesh.Trimesh(self.vertices.copy(), self.faces.copy(), process=False)
+
+    @cached_property
+    def _mass(self) -> tuple[float, np.ndarray]:
+        # Signed tetrahedra from the bounds' centre (not the origin, which may lie metres
+        # away in the base frame and cost digits).
+        ref = 0.5 * (self.vertices.min(axis=0) + self.vertices.max(axis=0))
+        tri = self.vertices[self.faces] - ref
+        six_vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+        volume = float(six_vol.sum() / 6.0)
+        centre = (six_vol[:, None] * tri.sum(axis=1)).sum(axis=0) / (24.0 * volume) + ref
+        centre.setflags(write=False)
+        return volume, centre
+
+    @property
+    def volume_m3(self) -> float:
+        """Enclosed volume [m^3] (> 0: the mesh is closed and outward-oriented)."""
+        return self._mass[0]
+
+    @property
+    def centroid_m(self) -> np.ndarray:
+        """(3,) centre of the enclosed volume (uniform density) [m], base frame."""
+        return self._mass[1]
+
+    @property
+    def bounds_m(self) -> np.ndarray:
+        """(2, 3) axis-aligned bounds [m], base frame: row 0 the minimum, row 1 the maximum."""
+        return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    def translated(self, offset_m: Any) -> MeshData:
+        """The same mesh moved by ``offset_m`` (3,) [m] in the base frame.
+
+        The hash, path and warnings stay those of the file (the offset is the scene's).
+        """
+        off = np.asarray(offset_m, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(off)):
+            raise SceneError(f"offset_m must be 3 finite numbers, got {off.tolist()}")
+        return MeshData(self.vertices + off, self.faces, self.sha256, self.path, self.warnings)
+
+
+def check_rigid(matrix: Any, where: str) -> np.ndarray:
+    """A rigid 4x4 transform (list of 4 rows or array) as float64, checked.
+
+    Refused (:class:`SceneError` naming ``where``): not 4x4 finite numbers, last row not
+    ``[0, 0, 0, 1]``, rotation part not orthonormal within :data:`RIGID_TOL`, determinant
+    -1 (a reflection would turn meshes inside out), translation beyond
+    :data:`MAX_TRANSLATION_M`.
+    """
+    try:
+        T = np.array(matrix, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise SceneError(f"{where} must be a 4x4 matrix of numbers (4 rows of 4)") from err
+    if T.shape != (4, 4):
+        raise SceneError(f"{where} must be a 4x4 matrix (4 rows of 4), got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise SceneError(f"{where} must hold finite numbers, got NaN or infinity")
+    if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise SceneError(f"{where} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > RIGID_TOL:
+        raise SceneError(
+            f"{where} rotation part must be orthonormal (rigid: no scale or shear), "
+            f"|R^T R - I| = {err:.3g} > {RIGID_TOL:g}"
+        )
+    if np.linalg.det(R) < 0.0:
+        raise SceneError(
+            f"{where} is a reflection (det R = -1), not a rigid motion "
+            "(a mirrored frame turns the meshes inside out; use a right-handed frame)"
+        )
+    shift = float(np.linalg.norm(T[:3, 3]))
+    if shift > MAX_TRANSLATION_M:
+        raise SceneError(
+            f"{where} translation must be at most {MAX_TRANSLATION_M:g} m, got {shift:.3g} m "
+            "(are its values in mm? the matrix is in metres)"
+        )
+    return T
+
+
+def read_mesh(
+    path: str | Path, *, units: str = "m", to_base: np.ndarray | None = None, where: str
+) -> MeshData:
+    """Read, check and repair one mesh file; its triangles in the base frame [m].
+
+    Args:
+        path: the STL, OBJ, PLY or GLB file. Several geometries in it (GLB nodes, OBJ
+            objects) are joined, each moved by its scene-graph transform.
+        units: the file's length unit, a key of :data:`UNITS`.
+        to_base: rigid 4x4 transform from the scene's frame to the base frame (None:
+            identity); checked with :func:`check_rigid` as ``frame.to_base``.
+        where: the field naming the file in messages, e.g. ``organs[2].mesh``.
+
+    Raises:
+        SceneError: one line naming ``where`` and the file, for any file that is not a
+            closed, non-flat triangle mesh within the size limits.
+    """
+    name = _printable(Path(path).name or str(path))
+
+    def fail(what: str, todo: str) -> NoReturn:
+        raise SceneError(f"{where} {name}: {what} ({todo})")
+
+    if units not in UNITS:
+        fail(f"units must be one of {', '.join(map(repr, UNITS))}, got {_printable(units)!r}",
+             "say in which unit the file's coordinates are")  # fmt: skip
+    T = np.eye(4) if to_base is None else check_rigid(to_base, "frame.to_base")
+    suffix = Path(path).suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        fail(f"unknown mesh file type {_printable(Path(path).suffix or '(none)')!r}",
+             f"use one of {', '.join(MESH_SUFFIXES)}")  # fmt: skip
+    resolved, data = _read_bytes(Path(path), fail)
+    digest = hashlib.sha256(data).hexdigest()
+    notes: list[str] = []
+    with _quiet():
+        vertices, faces = _load_triangles(data, suffix, fail)
+        vertices = vertices * UNITS[units] @ T[:3, :3].T + T[:3, 3]
+        mesh = _closed_outward(vertices, faces, fail, lambda w: notes.append(f"{where} {name} {w}"))
+    _check_extent(mesh, units, fail)
+    return MeshData(mesh.vertices, mesh.faces, digest, resolved, tuple(notes))
+
+
+# --------------------------------------------------------------------------------------
+# Steps of read_mesh.
+
+
+def _read_bytes(path: Path, fail: Any) -> tuple[Path, bytes]:
+    """The file's bytes, after refusing what is not a regular file of a sane size."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        fail("no such file", "check the path; a relative path is from the scene file's folder")
+    except OSError as err:
+        fail(f"cannot be read ({_oneline(err.strerror or err)})", "check the path and rights")
+    _check_stat(st, fail)
+    try:
+        # O_NONBLOCK: if the path became a FIFO since the stat, opening must not hang.
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except OSError as err:
+        fail(f"cannot be opened ({_oneline(err.strerror or err)})", "check the file's rights")
+    with os.fdopen(fd, "rb") as fh:
+        _check_stat(os.fstat(fh.fileno()), fail)  # the file opened, not the one stat'ed
+        data = fh.read(MAX_MESH_BYTES + 1)
+    if not data:
+        fail("the file is empty", _EXPORT_HINT)
+    if len(data) > MAX_MESH_BYTES:
+        fail(f"is larger than {MAX_MESH_BYTES // 2**20} MiB", "decimate the mesh")
+    return path.resolve(), data
+
+
+def _check_stat(st: os.stat_result, fail: Any) -> None:
+    if stat.S_ISDIR(st.st_mode):
+        fail("is a folder, not a file", "name the mesh file inside it")
+    if not stat.S_ISREG(st.st_mode):
+        fail("is not a regular file (a device, pipe or socket)", "name a mesh file")
+    if st.st_size == 0:
+        fail("the file is empty", _EXPORT_HINT)
+    if st.st_size > MAX_MESH_BYTES:
+        fail(
+            f"is {st.st_size / 2**20:.1f} MiB, more than {MAX_MESH_BYTES // 2**20} MiB",
+            f"decimate it to at most {MAX_MESH_FACES:,} triangles, "
+            "e.g. with 3D Slicer's Surface Toolbox 'Decimation'",
+        )
+
+
+def _load_triangles(data: bytes, suffix: str, fail: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle of the file, scene-graph transforms applied: (n, 3) float64, (m, 3) int64."""
+    kind = _FORMATS[suffix]
+    try:
+        scene = trimesh.load_scene(
+            file_obj=io.BytesIO(data), file_type=suffix[1:], resolver=_NoFiles(), process=False
+        )
+        geometries = scene.dump()
+    except MemoryError:
+        fail(f"is not a valid {kind} file (its header asks for more memory than there is)",
+             _EXPORT_HINT)  # fmt: skip
+    except Exception as err:  # trimesh's loaders raise anything from IndexError to KeyError
+        fail(f"is not a valid {kind} file ({_oneline(err)})", _EXPORT_HINT)
+    vertices, faces, count, points = [], [], 0, False
+    for g in geometries:
+        if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
+            points = points or isinstance(g, trimesh.PointCloud) or len(g.vertices) > 0
+            continue
+        v = np.asarray(g.vertices, dtype=np.float64)
+        f = np.asarray(g.faces, dtype=np.int64)
+        if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+            fail(f"is not a valid {kind} file (triangles name vertices it does not have)",
+                 _EXPORT_HINT)  # fmt: skip
+        vertices.append(v)
+        faces.append(f + count)
+        count += len(v)
+    if not faces:
+        if points:
+            fail("holds points but no triangles (a point cloud, not a surface)", _EXPORT_HINT)
+        if kind == "STL":
+            fail(f"is not a mesh file ({_stl_diagnosis(data)})", _EXPORT_HINT)
+        fail(f"is not a mesh file (no triangles found in it as {kind})", _EXPORT_HINT)
+    v, f = np.concatenate(vertices), np.concatenate(faces)
+    if len(f) > MAX_MESH_FACES:
+        fail(
+            f"has {len(f):,} triangles, more than {MAX_MESH_FACES:,}",
+            "decimate it, e.g. with 3D Slicer's Surface Toolbox 'Decimation' "
+            "or MeshLab's 'Quadric Edge Collapse Decimation'",
+        )
+    bad = ~np.isfinite(v[np.unique(f)]).all(axis=1)
+    if bad.any() or not np.isfinite(v).all():
+        fail(f"has vertices with NaN or infinite coordinates ({int(bad.sum())} in triangles)",
+             _EXPORT_HINT)  # fmt: skip
+    return v, f
+
+
+def _stl_diagnosis(data: bytes) -> str:
+    """Why an STL file gave no triangles, in words."""
+    if len(data) < 84:
+        return f"{len(data)} bytes: shorter than an STL header"
+    (count,) = struct.unpack_from("<I", data, 80)
+    want = 84 + 50 * count
+    if data[:5].lower() == b"solid" and b"facet" in data[:4096].lower():
+        return "an ASCII STL whose facets could not be read"
+    if want != len(data):
+        return (
+            f"a binary STL announces {count:,} triangles, {want:,} bytes, "
+            f"but the file has {len(data):,}: truncated, or not an STL"
+        )
+    return "no triangles found in it as STL"
+
+
+def _closed_outward(
+    vertices: np.ndarray, faces: np.ndarray, fail: Any, warn: Any
+) -> trimesh.Trimesh:
+    """The triangles as one closed, consistently wound, outward mesh (repaired if need be)."""
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    # STL is a triangle soup: vertices shared by triangles must become one index.
+    mesh.merge_vertices()
+    f = mesh.faces
+    distinct = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    keep = distinct & _first_of_duplicates(f)
+    if not np.any(keep & (mesh.area_faces > 0.0)):
+        fail("has only degenerate triangles (no area)", _EXPORT_HINT)
+    mesh.update_faces(keep)
+    mesh.remove_unreferenced_vertices()
+
+    if not mesh.is_watertight:
+        holes, shared = _open_edges(mesh)
+        if shared:
+            fail(
+                f"is not closed: {shared:,} edges are shared by more than two triangles "
+                "(a non-manifold surface; trimesh cannot repair that)",
+                _CLOSE_HINT,
+            )
+        area = mesh.area
+        trimesh.repair.fill_holes(mesh, use_fan=True)
+        trimesh.repair.fix_winding(mesh)
+        if not mesh.is_watertight:
+            fail(f"is not closed ({_count(holes, 'hole')}) and trimesh could not close it",
+                 _CLOSE_HINT)  # fmt: skip
+        added = (mesh.area - area) / mesh.area
+        warn(
+            f"was not closed ({_count(holes, 'hole')}, {added:.1%} of its surface added): "
+            "repaired with trimesh"
+        )
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+        if not mesh.is_winding_consistent:
+            fail("cannot be oriented (its surface has no inside and outside)", _CLOSE_HINT)
+        warn("had triangles wound against their neighbours: reoriented with trimesh")
+    if mesh.volume < 0.0:
+        mesh.invert()
+        warn("was inside out (negative volume): its triangles were turned to face outwards")
+    return mesh
+
+
+def _first_of_duplicates(faces: np.ndarray) -> np.ndarray:
+    """Mask keeping the first of triangles with the same three vertices (any order)."""
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    mask = np.zeros(len(faces), dtype=bool)
+    mask[first] = True
+    return mask
+
+
+def _open_edges(mesh: trimesh.Trimesh) -> tuple[int, int]:
+    """(number of holes = loops of boundary edges, number of edges in > 2 triangles)."""
+    edges, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    boundary = edges[counts == 1]
+    shared = int(np.count_nonzero(counts > 2))
+    if len(boundary) == 0:
+        return 0, shared
+    nodes, local = np.unique(boundary, return_inverse=True)
+    local = local.reshape(-1, 2)
+    graph = coo_matrix(
+        (np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(len(nodes), len(nodes))
+    )
+    return connected_components(graph, directed=False)[0], shared
+
+
+def _check_extent(mesh: trimesh.Trimesh, units: str, fail: Any) -> None:
+    extent = mesh.extents
+    volume = mesh.volume
+    other = "mm" if units == "m" else "m"
+    if extent.max() > MAX_EXTENT_M:
+        fail(f"is {extent.max():.3g} m across, more than {MAX_EXTENT_M:g} m for a body part",
+             f"are its coordinates in {other}? set \"units\": \"{other}\"")  # fmt: skip
+    if extent.min() < MIN_EXTENT_M:
+        fail(
+            f"is flat: {extent.min() * 1e3:.3g} mm thick, less than {MIN_EXTENT_M * 1e3:g} mm",
+            f"a surface of a solid is needed; or are its coordinates in {other}?",
+        )
+    if volume < MIN_VOLUME_M3:
+        fail(
+            f"encloses {volume * 1e9:.3g} mm³, less than {MIN_VOLUME_M3 * 1e9:g} mm³",
+            f"a flat or empty surface; or are its coordinates in {other}?",
+        )
+
+
+# --------------------------------------------------------------------------------------
+# Helpers.
+
+
+class _NoFiles(trimesh.resolvers.Resolver):
+    """A resolver that opens nothing: references to other files stay unread."""
+
+    def __init__(self) -> None:
+        pass
+
+    def get(self, key: str) -> bytes:
+        raise FileNotFoundError(f"portopt reads only the named mesh file, not {key!r}")
+
+    def write(self, name: str, data: Any) -> None:
+        raise PermissionError("read only")
+
+    def namespaced(self, namespace: str) -> _NoFiles:
+        return self
+
+    def keys(self) -> list[str]:
+        return []
+
+
+@contextmanager
+def _quiet() -> Iterator[None]:
+    """No trimesh log record or Python warning reaches the user (portopt prints its own)."""
+    with _QUIET_LOCK:
+        loggers = [logging.getLogger(n) for n in _QUIET_LOGGERS]
+        levels = [lg.level for lg in loggers]
+        for lg in loggers:
+            lg.setLevel(logging.CRITICAL + 1)
+        try:
+            with warnings.catch_warnings(), np.errstate(all="ignore"):
+                warnings.simplefilter("ignore")
+                yield
+        finally:
+            for lg, level in zip(loggers, levels, strict=True):
+                lg.setLevel(level)
+
+
+def _count(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def _oneline(value: object, limit: int = 120) -> str:
+    text = " ".join(str(value).split()) or type(value).__name__
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _printable(text: str, limit: int = 80) -> str:
+    """A file name fit for a one-line message: control characters escaped, length capped."""
+    shown = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+    return shown if len(shown) <= limit else shown[: limit - 1] + "…"
