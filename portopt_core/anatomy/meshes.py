@@ -14,8 +14,10 @@ Choices:
 * A file over :data:`MAX_MESH_FACES` triangles is refused, not decimated: the mesh that
   is scored must be the one the surgeon exported, and the message says how to decimate.
 * An open mesh is closed with trimesh (merge vertices, fill each hole with a fan, fix the
-  winding) and accepted only if that makes it watertight; the warning says how many
-  holes and how much surface was added, since a fan across a large opening is a guess.
+  winding) and accepted only if that makes it watertight and no hole was larger than
+  :data:`MAX_HOLE_FRACTION` of the mesh: a fan across a large opening (an open sheet, a
+  skin cut open at the scan's ends) is a guess, not a repair. The warning says how many
+  holes and how much surface was added.
 * Triangles whose vertices coincide after merging, and exact duplicates, are dropped
   (they carry no surface and would break the edge count); zero-area triangles with three
   distinct vertices are kept, since removing them would open the mesh.
@@ -35,7 +37,7 @@ import stat
 import struct
 import threading
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
@@ -52,6 +54,7 @@ from ..errors import SceneError
 
 __all__ = [
     "MAX_EXTENT_M",
+    "MAX_HOLE_FRACTION",
     "MAX_MESH_BYTES",
     "MAX_MESH_FACES",
     "MAX_TRANSLATION_M",
@@ -78,6 +81,9 @@ MIN_VOLUME_M3 = 1e-9
 MIN_EXTENT_M = 1e-4
 #: Largest extent accepted along any base-frame axis [m].
 MAX_EXTENT_M = 3.0
+#: Largest hole filled when closing an open mesh, as a fraction of the diagonal of the
+#: mesh's bounds (the hole's size is the diagonal of its boundary's bounds).
+MAX_HOLE_FRACTION = 0.25
 #: Largest translation of a rigid ``to_base`` [m].
 MAX_TRANSLATION_M = 5.0
 #: Tolerance on R^T R = I of a rigid transform (each entry).
@@ -92,6 +98,8 @@ _CLOSE_HINT = (
 # trimesh's loaders and repairs talk through these loggers and through warnings.
 _QUIET_LOGGERS = ("trimesh", "charset_normalizer")
 _QUIET_LOCK = threading.Lock()
+# How the steps of read_mesh refuse a file: fail(what is wrong, what to do).
+_Fail = Callable[[str, str], NoReturn]
 
 
 @dataclass(frozen=True, eq=False)
@@ -184,11 +192,11 @@ def check_rigid(matrix: Any, where: str) -> np.ndarray:
     if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
         raise SceneError(f"{where} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > RIGID_TOL:
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    if off > RIGID_TOL:
         raise SceneError(
             f"{where} rotation part must be orthonormal (rigid: no scale or shear), "
-            f"|R^T R - I| = {err:.3g} > {RIGID_TOL:g}"
+            f"|R^T R - I| = {off:.3g} > {RIGID_TOL:g}"
         )
     if np.linalg.det(R) < 0.0:
         raise SceneError(
@@ -226,8 +234,8 @@ def read_mesh(
     def fail(what: str, todo: str) -> NoReturn:
         raise SceneError(f"{where} {name}: {what} ({todo})")
 
-    if units not in UNITS:
-        fail(f"units must be one of {', '.join(map(repr, UNITS))}, got {_printable(units)!r}",
+    if not isinstance(units, str) or units not in UNITS:
+        fail(f"units must be one of {', '.join(map(repr, UNITS))}, got {_printable(str(units))!r}",
              "say in which unit the file's coordinates are")  # fmt: skip
     T = np.eye(4) if to_base is None else check_rigid(to_base, "frame.to_base")
     suffix = Path(path).suffix.lower()
@@ -239,7 +247,7 @@ def read_mesh(
     notes: list[str] = []
     with _quiet():
         vertices, faces = _load_triangles(data, suffix, fail)
-        vertices = vertices * UNITS[units] @ T[:3, :3].T + T[:3, 3]
+        vertices = (vertices * UNITS[units]) @ T[:3, :3].T + T[:3, 3]  # p_base = R p + t
         mesh = _closed_outward(vertices, faces, fail, lambda w: notes.append(f"{where} {name} {w}"))
     _check_extent(mesh, units, fail)
     return MeshData(mesh.vertices, mesh.faces, digest, resolved, tuple(notes))
@@ -249,20 +257,20 @@ def read_mesh(
 # Steps of read_mesh.
 
 
-def _read_bytes(path: Path, fail: Any) -> tuple[Path, bytes]:
+def _read_bytes(path: Path, fail: _Fail) -> tuple[Path, bytes]:
     """The file's bytes, after refusing what is not a regular file of a sane size."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
         fail("no such file", "check the path; a relative path is from the scene file's folder")
     except OSError as err:
-        fail(f"cannot be read ({_oneline(err.strerror or err)})", "check the path and rights")
+        fail(f"cannot be read: {_oneline(err.strerror or err)}", "check the path and rights")
     _check_stat(st, fail)
     try:
         # O_NONBLOCK: if the path became a FIFO since the stat, opening must not hang.
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except OSError as err:
-        fail(f"cannot be opened ({_oneline(err.strerror or err)})", "check the file's rights")
+        fail(f"cannot be opened: {_oneline(err.strerror or err)}", "check the file's rights")
     with os.fdopen(fd, "rb") as fh:
         _check_stat(os.fstat(fh.fileno()), fail)  # the file opened, not the one stat'ed
         data = fh.read(MAX_MESH_BYTES + 1)
@@ -273,11 +281,11 @@ def _read_bytes(path: Path, fail: Any) -> tuple[Path, bytes]:
     return path.resolve(), data
 
 
-def _check_stat(st: os.stat_result, fail: Any) -> None:
+def _check_stat(st: os.stat_result, fail: _Fail) -> None:
     if stat.S_ISDIR(st.st_mode):
         fail("is a folder, not a file", "name the mesh file inside it")
     if not stat.S_ISREG(st.st_mode):
-        fail("is not a regular file (a device, pipe or socket)", "name a mesh file")
+        fail("is a device, pipe or socket, not a regular file", "name a mesh file")
     if st.st_size == 0:
         fail("the file is empty", _EXPORT_HINT)
     if st.st_size > MAX_MESH_BYTES:
@@ -288,7 +296,7 @@ def _check_stat(st: os.stat_result, fail: Any) -> None:
         )
 
 
-def _load_triangles(data: bytes, suffix: str, fail: Any) -> tuple[np.ndarray, np.ndarray]:
+def _load_triangles(data: bytes, suffix: str, fail: _Fail) -> tuple[np.ndarray, np.ndarray]:
     """Every triangle of the file, scene-graph transforms applied: (n, 3) float64, (m, 3) int64."""
     kind = _FORMATS[suffix]
     try:
@@ -297,29 +305,29 @@ def _load_triangles(data: bytes, suffix: str, fail: Any) -> tuple[np.ndarray, np
         )
         geometries = scene.dump()
     except MemoryError:
-        fail(f"is not a valid {kind} file (its header asks for more memory than there is)",
+        fail(f"is not a valid {kind} file: its header asks for more memory than there is",
              _EXPORT_HINT)  # fmt: skip
     except Exception as err:  # trimesh's loaders raise anything from IndexError to KeyError
-        fail(f"is not a valid {kind} file ({_oneline(err)})", _EXPORT_HINT)
+        fail(f"is not a valid {kind} file: trimesh says {_oneline(err)!r}", _EXPORT_HINT)
     vertices, faces, count, points = [], [], 0, False
     for g in geometries:
         if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
-            points = points or isinstance(g, trimesh.PointCloud) or len(g.vertices) > 0
+            points = points or len(getattr(g, "vertices", ())) > 0
             continue
         v = np.asarray(g.vertices, dtype=np.float64)
         f = np.asarray(g.faces, dtype=np.int64)
         if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
-            fail(f"is not a valid {kind} file (triangles name vertices it does not have)",
+            fail(f"is not a valid {kind} file: its triangles name vertices it does not have",
                  _EXPORT_HINT)  # fmt: skip
         vertices.append(v)
         faces.append(f + count)
         count += len(v)
     if not faces:
         if points:
-            fail("holds points but no triangles (a point cloud, not a surface)", _EXPORT_HINT)
+            fail("holds points but no triangles: a point cloud, not a surface", _EXPORT_HINT)
         if kind == "STL":
-            fail(f"is not a mesh file ({_stl_diagnosis(data)})", _EXPORT_HINT)
-        fail(f"is not a mesh file (no triangles found in it as {kind})", _EXPORT_HINT)
+            fail(f"is not a mesh file: {_stl_diagnosis(data)}", _EXPORT_HINT)
+        fail(f"is not a mesh file: no triangles found in it as {kind}", _EXPORT_HINT)
     v, f = np.concatenate(vertices), np.concatenate(faces)
     if len(f) > MAX_MESH_FACES:
         fail(
@@ -327,21 +335,24 @@ def _load_triangles(data: bytes, suffix: str, fail: Any) -> tuple[np.ndarray, np
             "decimate it, e.g. with 3D Slicer's Surface Toolbox 'Decimation' "
             "or MeshLab's 'Quadric Edge Collapse Decimation'",
         )
-    bad = ~np.isfinite(v[np.unique(f)]).all(axis=1)
-    if bad.any() or not np.isfinite(v).all():
-        fail(f"has vertices with NaN or infinite coordinates ({int(bad.sum())} in triangles)",
+    bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
+    if bad:
+        fail(f"has {_count(bad, 'vertex', 'vertices')} with NaN or infinite coordinates",
              _EXPORT_HINT)  # fmt: skip
     return v, f
 
 
 def _stl_diagnosis(data: bytes) -> str:
     """Why an STL file gave no triangles, in words."""
+    head = data[:4096]
+    if head[:5].lower() == b"solid" and b"facet" in head.lower():
+        return "an ASCII STL whose facets could not be read"
+    if all(32 <= c < 127 or c in b"\t\n\r" for c in head):
+        return "text, but not an ASCII STL (no 'solid' and 'facet' lines)"
     if len(data) < 84:
-        return f"{len(data)} bytes: shorter than an STL header"
+        return f"{len(data)} bytes, shorter than a binary STL's header"
     (count,) = struct.unpack_from("<I", data, 80)
     want = 84 + 50 * count
-    if data[:5].lower() == b"solid" and b"facet" in data[:4096].lower():
-        return "an ASCII STL whose facets could not be read"
     if want != len(data):
         return (
             f"a binary STL announces {count:,} triangles, {want:,} bytes, "
@@ -351,7 +362,7 @@ def _stl_diagnosis(data: bytes) -> str:
 
 
 def _closed_outward(
-    vertices: np.ndarray, faces: np.ndarray, fail: Any, warn: Any
+    vertices: np.ndarray, faces: np.ndarray, fail: _Fail, warn: Callable[[str], None]
 ) -> trimesh.Trimesh:
     """The triangles as one closed, consistently wound, outward mesh (repaired if need be)."""
     mesh = trimesh.Trimesh(vertices, faces, process=False)
@@ -361,16 +372,22 @@ def _closed_outward(
     distinct = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
     keep = distinct & _first_of_duplicates(f)
     if not np.any(keep & (mesh.area_faces > 0.0)):
-        fail("has only degenerate triangles (no area)", _EXPORT_HINT)
+        fail("has only degenerate triangles, of no area", _EXPORT_HINT)
     mesh.update_faces(keep)
     mesh.remove_unreferenced_vertices()
 
     if not mesh.is_watertight:
-        holes, shared = _open_edges(mesh)
+        holes, shared, size = _open_edges(mesh)
         if shared:
             fail(
-                f"is not closed: {shared:,} edges are shared by more than two triangles "
-                "(a non-manifold surface; trimesh cannot repair that)",
+                f"is not closed: {_count(shared, 'edge')} in more than two triangles, "
+                "a non-manifold surface that trimesh cannot repair",
+                _CLOSE_HINT,
+            )
+        if size > MAX_HOLE_FRACTION * float(np.linalg.norm(mesh.extents)):
+            fail(
+                f"is open with a hole {size * 1e3:.3g} mm across, more than "
+                f"{MAX_HOLE_FRACTION:.0%} of the mesh's size: too large to fill reliably",
                 _CLOSE_HINT,
             )
         area = mesh.area
@@ -384,56 +401,82 @@ def _closed_outward(
             f"was not closed ({_count(holes, 'hole')}, {added:.1%} of its surface added): "
             "repaired with trimesh"
         )
-    if not mesh.is_winding_consistent:
+        repaired = True
+    elif not mesh.is_winding_consistent:
         trimesh.repair.fix_winding(mesh)
-        if not mesh.is_winding_consistent:
-            fail("cannot be oriented (its surface has no inside and outside)", _CLOSE_HINT)
         warn("had triangles wound against their neighbours: reoriented with trimesh")
+        repaired = True
+    else:
+        repaired = False
+    if not mesh.is_winding_consistent:
+        fail("cannot be oriented: its surface has no inside and outside", _CLOSE_HINT)
     if mesh.volume < 0.0:
+        # After a repair the orientation is trimesh's pick (its warning already stands);
+        # only a file that was whole and wound inwards gets this line.
         mesh.invert()
-        warn("was inside out (negative volume): its triangles were turned to face outwards")
+        if not repaired:
+            warn("was inside out (negative volume): its triangles were turned to face outwards")
     return mesh
 
 
 def _first_of_duplicates(faces: np.ndarray) -> np.ndarray:
-    """Mask keeping the first of triangles with the same three vertices (any order)."""
-    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    """Mask keeping the first of triangles with the same vertices in the same turn.
+
+    Triangles wound the other way round are kept: with their twin they close a
+    zero-thickness wall, which the volume check then names for what it is.
+    """
+    # Rotate each row (which keeps its turn) to start at its smallest index.
+    rolled = np.take_along_axis(
+        faces, (np.argmin(faces, axis=1)[:, None] + np.arange(3)) % 3, axis=1
+    )
+    _, first = np.unique(rolled, axis=0, return_index=True)
     mask = np.zeros(len(faces), dtype=bool)
     mask[first] = True
     return mask
 
 
-def _open_edges(mesh: trimesh.Trimesh) -> tuple[int, int]:
-    """(number of holes = loops of boundary edges, number of edges in > 2 triangles)."""
+def _open_edges(mesh: trimesh.Trimesh) -> tuple[int, int, float]:
+    """Holes (loops of boundary edges), edges in > 2 triangles, largest hole's size [m].
+
+    A hole's size is the diagonal of its boundary's axis-aligned bounds.
+    """
     edges, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
     boundary = edges[counts == 1]
     shared = int(np.count_nonzero(counts > 2))
     if len(boundary) == 0:
-        return 0, shared
+        return 0, shared, 0.0
     nodes, local = np.unique(boundary, return_inverse=True)
     local = local.reshape(-1, 2)
     graph = coo_matrix(
         (np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(len(nodes), len(nodes))
     )
-    return connected_components(graph, directed=False)[0], shared
+    holes, label = connected_components(graph, directed=False)
+    pts = mesh.vertices[nodes]
+    lo = np.full((holes, 3), np.inf)
+    hi = np.full((holes, 3), -np.inf)
+    np.minimum.at(lo, label, pts)
+    np.maximum.at(hi, label, pts)
+    return holes, shared, float(np.linalg.norm(hi - lo, axis=1).max())
 
 
-def _check_extent(mesh: trimesh.Trimesh, units: str, fail: Any) -> None:
+def _check_extent(mesh: trimesh.Trimesh, units: str, fail: _Fail) -> None:
     extent = mesh.extents
     volume = mesh.volume
-    other = "mm" if units == "m" else "m"
+    # Files in mm read as m come out 1000x too large, files in m read as mm 1000x too small.
+    small = '; or are its coordinates in m? then set "units": "m"' if units == "mm" else ""
     if extent.max() > MAX_EXTENT_M:
         fail(f"is {extent.max():.3g} m across, more than {MAX_EXTENT_M:g} m for a body part",
-             f"are its coordinates in {other}? set \"units\": \"{other}\"")  # fmt: skip
+             "are its coordinates in mm? then set \"units\": \"mm\"" if units == "m"
+             else "check its coordinates")  # fmt: skip
     if extent.min() < MIN_EXTENT_M:
         fail(
             f"is flat: {extent.min() * 1e3:.3g} mm thick, less than {MIN_EXTENT_M * 1e3:g} mm",
-            f"a surface of a solid is needed; or are its coordinates in {other}?",
+            f"the closed surface of a solid is needed{small}",
         )
     if volume < MIN_VOLUME_M3:
         fail(
             f"encloses {volume * 1e9:.3g} mm³, less than {MIN_VOLUME_M3 * 1e9:g} mm³",
-            f"a flat or empty surface; or are its coordinates in {other}?",
+            f"the closed surface of a solid is needed{small}",
         )
 
 
@@ -477,8 +520,8 @@ def _quiet() -> Iterator[None]:
                 lg.setLevel(level)
 
 
-def _count(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+def _count(n: int, word: str, words: str | None = None) -> str:
+    return f"{n:,} {word}" if n == 1 else f"{n:,} {words or word + 's'}"
 
 
 def _oneline(value: object, limit: int = 120) -> str:

@@ -231,7 +231,7 @@ class SkinSurface:
             [np.bincount(row[smooth], weights[:, k], minlength=len(corners)) for k in range(3)],
             axis=1,
         )
-        corner /= np.linalg.norm(corner, axis=1, keepdims=True)
+        corner = corner / np.linalg.norm(corner, axis=1, keepdims=True)
         normal = (corner.reshape(-1, 3, 3) * bary[:, :, None]).sum(axis=1)
         return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
