@@ -11,9 +11,10 @@ its length capped at the origin — which is the last hit of the forward ray. Th
 point is then recomputed in float64 on the triangle Embree named (ray-plane
 intersection), so float32 costs no precision; only the choice of triangle near an edge
 is float32's, and either triangle there holds the same point to ~1e-7 m.
-Measured (2 shared cores, 51,712-face skin): 53 ms to build, 0.2 ms for 175 rays and
-1.0 ms for 3,731; trimesh's float64 numpy ``ray_triangle`` (with rtree) took 250 ms to
-build and 37 ms / 950 ms for all hits of those rays.
+Measured once (2 shared cores, a 51,712-face skin, medians): 47 ms to build, a cast of
+175 rays 0.6 ms and of 3,751 rays 7.4 ms (Embree itself ~0.5 ms of it, float64 refinement
+and normals the rest); trimesh's float64 numpy ``ray_triangle`` (which needs rtree) took
+250 ms to build its index and 37 ms / 950 ms for the hits of 175 / 3,731 rays.
 
 Normals: barycentric interpolation of the triangle's three corner normals, each the
 area-weighted mean of the normals of the triangles around that vertex — of those whose
@@ -165,7 +166,8 @@ class SkinSurface:
 
         The generalised winding number (sum of the triangles' signed solid angles over
         4π, Van Oosterom–Strackee): 1 inside, 0 outside for a closed mesh, with no ray
-        to graze an edge. Exact but O(points × triangles): ~1 ms a point on 50k faces.
+        to graze an edge. Exact but O(points × triangles): ~2.5 ms a point within the
+        bounds on 50k faces (points outside the bounds cost nothing).
         Points on the surface may go either way.
         """
         p = np.atleast_2d(np.asarray(points, dtype=np.float64)) - self._centre
