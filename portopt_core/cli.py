@@ -151,7 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _scene(path: str | None):
     from .scene import default_scene, load_scene
 
-    return default_scene() if path is None else load_scene(path)
+    scene = default_scene() if path is None else load_scene(path)
+    for line in scene.warnings():  # meshes repaired while reading: said once, not hidden
+        print(f"warning: {line}", file=sys.stderr)
+    return scene
 
 
 def _check_out(path: str, flag: str = "--out") -> Path:

@@ -108,6 +108,8 @@ def port_document(
         "z_m": port["z_m"],
         "alpha_deg": port["alpha_deg"],
         "position_base_m": port["position_m"],
+        # A skin port's outward skin normal (the hole frame's z); absent for cylinder ports.
+        **({"skin_normal": port["normal"]} if "normal" in port else {}),
         "insertion_direction": port["direction"],
         "resilient": bool(resilient),
         "feasible": port["feasible"],

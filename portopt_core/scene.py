@@ -17,28 +17,34 @@ import difflib
 import hashlib
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import InitVar, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .anatomy.meshes import MeshData, check_rigid
 from .errors import SceneError
-from .scene_schema import SCHEMA_JSON, _check_document
+from .scene_anatomy import MeshOrgan, Skin, resolve
+from .scene_schema import SCHEMA_JSON, SCHEMA_JSON_V2, _check_document
 from .scene_values import (
     _COUNT_TOL,
     _GRID_DECIMALS,
     ALPHA_LIMIT_DEG,
+    MAX_CONTOUR_POINTS,
     MAX_JSON_DEPTH,
     MAX_NAME_CHARS,
     MAX_ORGANS,
+    MAX_ORGANS_V2,
     MAX_PHASE_STEPS,
     MAX_PORTS,
     MAX_POSITION_M,
     MAX_SCENE_BYTES,
+    MIN_CONTOUR_POINTS,
     ORTHOGONALITY_TOL,
     SCHEMA,
+    SCHEMA_V2,
     _direction,
     _fmt_vec,
     _number,
@@ -53,6 +59,11 @@ from .scene_values import (
 )
 
 __all__ = [
+    "SCHEMA_JSON_V2",
+    "SCHEMA_V2",
+    "MeshOrgan",
+    "Skin",
+    "identity_doc",
     "MAX_JSON_DEPTH",
     "MAX_NAME_CHARS",
     "MAX_ORGANS",
@@ -90,6 +101,10 @@ def _grid(lo: float, hi: float, step: float) -> np.ndarray:
     return values
 
 
+#: Fields that say where a scene came from, not what it is (left out of equality).
+_NOT_COMPARED = frozenset({"base_dir"})
+
+
 class _ValueEq:
     """Equality and hashing by field values (numpy arrays compared element-wise)."""
 
@@ -97,6 +112,8 @@ class _ValueEq:
         if type(other) is not type(self):
             return NotImplemented
         for f in fields(self):  # type: ignore[arg-type]
+            if f.name in _NOT_COMPARED:
+                continue
             a, b = getattr(self, f.name), getattr(other, f.name)
             if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
                 if not np.array_equal(a, b):
@@ -108,6 +125,8 @@ class _ValueEq:
     def __hash__(self) -> int:
         items = []
         for f in fields(self):  # type: ignore[arg-type]
+            if f.name in _NOT_COMPARED:
+                continue
             v = getattr(self, f.name)
             items.append(tuple(v.tolist()) if isinstance(v, np.ndarray) else v)
         return hash((type(self).__name__, *items))
@@ -199,42 +218,87 @@ class Organ(_ValueEq):
         center_m: centre of the bounding sphere [m], world frame.
         radius_m: radius δ of the bounding sphere [m] (the repulsive field's scale).
         where: (init only) how error messages name this organ, e.g. ``organs[1]``.
+        hosts_tumor: the tumour sits on this organ: its field fades near the tumour (see
+            :mod:`.anatomy.fields`); a /2 field, false in every /1 scene.
     """
 
     name: str
     center_m: np.ndarray
     radius_m: float
     where: InitVar[str] = "organ"
+    hosts_tumor: bool = False
 
     def __post_init__(self, where: str) -> None:
         _text(self.name, f"{where}.name")
         _set(self, "center_m", _vector(self.center_m, f"{where}.center_m"))
         _set(self, "radius_m", _positive(self.radius_m, f"{where}.radius_m"))
+        if not isinstance(self.hosts_tumor, bool):
+            raise SceneError(
+                f"{where}.hosts_tumor must be true or false, got {_show(self.hosts_tumor)}"
+            )
+
+    @property
+    def field_extent_m(self) -> float:
+        """Extent δ of the repulsive field [m]: the sphere's radius (the paper's field)."""
+        return self.radius_m
+
+    def to_dict(self) -> dict[str, Any]:
+        """The organ's entry of the scene document."""
+        doc: dict[str, Any] = {
+            "name": self.name,
+            "center_m": self.center_m.tolist(),
+            "radius_m": self.radius_m,
+        }
+        if self.hosts_tumor:
+            doc["hosts_tumor"] = True
+        return doc
 
 
 @dataclass(frozen=True, eq=False)
 class Tumor(_ValueEq):
-    """The tumour: a target point and a circular contour to cut in a plane.
+    """The tumour: a target point and the contour to cut round it.
+
+    The contour is either a circle (``contour_radius_m``, the paper's) in the plane of
+    ``plane_normal``, or a closed polyline (``contour_m``, /2: an irregular resection
+    margin). For a polyline the plane is the least-squares plane of its points and
+    ``plane_normal`` only chooses its side: the fitted normal is flipped to agree with it
+    (the effective normal is stored, so a written scene reads back the same).
 
     Attributes:
-        center_m: target point [m], world frame; centre of the contour.
-        contour_radius_m: radius of the contour [m].
+        center_m: target point [m], world frame; where the insertion ends.
+        contour_radius_m: radius of a circular contour [m]; None for a polyline.
         plane_normal: unit normal of the contour's plane; the cutting orientation is
             perpendicular to the plane (the tool points along −normal).
+        contour_m: (n, 3) points [m] of a closed polyline (the last joins the first), or
+            None for a circle.
     """
 
     center_m: np.ndarray
-    contour_radius_m: float
+    contour_radius_m: float | None
     plane_normal: np.ndarray
+    contour_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _set(self, "center_m", _vector(self.center_m, "tumor.center_m"))
-        _set(
-            self,
-            "contour_radius_m",
-            _positive(self.contour_radius_m, "tumor.contour_radius_m"),
-        )
-        _set(self, "plane_normal", _direction(self.plane_normal, "tumor.plane_normal"))
+        hint = _direction(self.plane_normal, "tumor.plane_normal")
+        if self.contour_m is None:
+            if self.contour_radius_m is None:
+                raise SceneError("tumor needs contour_radius_m or contour_m (a closed polyline)")
+            _set(
+                self,
+                "contour_radius_m",
+                _positive(self.contour_radius_m, "tumor.contour_radius_m"),
+            )
+            _set(self, "plane_normal", hint)
+            return
+        if self.contour_radius_m is not None:
+            raise SceneError(
+                "tumor gives both contour_radius_m and contour_m: give one (a circle's "
+                "radius or the polyline)"
+            )
+        pts = _polyline(self.contour_m, "tumor.contour_m")
+        _set(self, "contour_m", pts)
+        _set(self, "plane_normal", _fitted_normal(pts, hint))
 
     def plane_basis(self) -> tuple[np.ndarray, np.ndarray]:
         """Two unit in-plane vectors (u, v) with u × v = normal.
@@ -250,14 +314,29 @@ class Tumor(_ValueEq):
         v /= np.linalg.norm(v)
         return u, v
 
+    @property
+    def size_m(self) -> float:
+        """Largest distance [m] from the centre to the contour (the circle's radius)."""
+        if self.contour_m is None:
+            return float(self.contour_radius_m)  # type: ignore[arg-type]
+        return float(np.max(np.linalg.norm(self.contour_m - self.center_m, axis=1)))
+
     def contour_at(self, theta_rad: float | np.ndarray) -> np.ndarray:
-        """Contour point(s) [m] at angle θ [rad] from u towards v: c + r(cos θ·u + sin θ·v)."""
+        """Contour point(s) [m] at angle θ [rad] from u towards v: c + r(cos θ·u + sin θ·v).
+
+        For a polyline θ/2π is the fraction of its length from its first point (in the
+        order given), so θ = 0 and 2π both give the first point.
+        """
+        th = np.asarray(theta_rad, dtype=float)
+        if self.contour_m is not None:
+            return _along_polyline(self.contour_m, th / (2 * np.pi))
         u, v = self.plane_basis()
-        th = np.asarray(theta_rad, dtype=float)[..., None]
+        th = th[..., None]
         return self.center_m + self.contour_radius_m * (np.cos(th) * u + np.sin(th) * v)
 
     def contour(self, n: int, closed: bool = True) -> np.ndarray:
-        """(n, 3) points [m] of the contour, starting at c + r·u and turning towards v.
+        """(n, 3) points [m] of the contour, starting at c + r·u and turning towards v
+        (a polyline: from its first point, equally spaced along its length).
 
         With ``closed`` (the default) θ runs over [0, 2π] inclusive, so the last point
         equals the first (a full cut); otherwise n distinct points θ_k = 2πk/n.
@@ -269,6 +348,64 @@ class Tumor(_ValueEq):
         if closed:
             pts[-1] = pts[0]
         return pts
+
+    def to_dict(self) -> dict[str, Any]:
+        """The tumour's entry of the scene document."""
+        doc: dict[str, Any] = {"center_m": self.center_m.tolist()}
+        if self.contour_m is None:
+            doc["contour_radius_m"] = self.contour_radius_m
+        else:
+            doc["contour_m"] = self.contour_m.tolist()
+        doc["plane_normal"] = self.plane_normal.tolist()
+        return doc
+
+
+def _polyline(value: Any, name: str) -> np.ndarray:
+    """A closed polyline: (n, 3) finite points [m], n in 8..512, no zero-length side.
+
+    A last point equal to the first is dropped (the polyline is closed either way).
+    """
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, (Sequence, np.ndarray)):
+        raise SceneError(f"{name} must be a list of points, got {_show(value)}")
+    pts = np.array([_vector(p, f"{name}[{i}]") for i, p in enumerate(value)]).reshape(-1, 3)
+    if len(pts) > 1 and np.array_equal(pts[0], pts[-1]):
+        pts = pts[:-1]
+    if not MIN_CONTOUR_POINTS <= len(pts) <= MAX_CONTOUR_POINTS:
+        raise SceneError(
+            f"{name} must hold {MIN_CONTOUR_POINTS} to {MAX_CONTOUR_POINTS} distinct points "
+            f"(a closed polyline), got {len(pts)}"
+        )
+    sides = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
+    if np.min(sides) <= 1e-6:
+        i = int(np.argmin(sides))
+        raise SceneError(
+            f"{name}[{i}] and the next point coincide (sides must be longer than 1 µm)"
+        )
+    size = float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
+    _, sv, _ = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+    if sv[1] <= 1e-3 * sv[0] * np.sqrt(len(pts)) or size <= 1e-4:
+        raise SceneError(f"{name} must enclose an area: its points lie on a line or a point")
+    pts.setflags(write=False)
+    return pts
+
+
+def _fitted_normal(pts: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """Unit normal of the least-squares plane of ``pts`` (n, 3), on the side of ``side``."""
+    _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+    n = vt[2] / np.linalg.norm(vt[2])
+    if n @ side < 0:
+        n = -n
+    n.setflags(write=False)
+    return n
+
+
+def _along_polyline(pts: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """Point(s) [m] of the closed polyline ``pts`` at fractions ``frac`` of its length."""
+    ring = np.vstack([pts, pts[:1]])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ring, axis=0), axis=1))])
+    s = np.mod(np.asarray(frac, dtype=float), 1.0) * cum[-1]
+    out = np.stack([np.interp(s, cum, ring[:, k]) for k in range(3)], axis=-1)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -467,16 +604,24 @@ class Scene(_ValueEq):
 
     The controller uses one nearest tool point per organ, so each organ adds one row
     block to the obstacle-avoidance level; at least one organ is required.
+
+    Attributes beyond the /1 document's (all optional, /2):
+        skin: the body surface; ports lie on it (else on the torso cylinder).
+        frame_to_base: rigid 4×4 taking mesh-file coordinates (after units) to the base.
+        base_dir: the scene file's folder (relative mesh paths); not part of equality.
     """
 
     name: str
     torso: Torso
-    organs: tuple[Organ, ...]
+    organs: tuple[Organ | MeshOrgan, ...]
     tumor: Tumor
     region: Region
     robot: RobotPlacement = field(default_factory=RobotPlacement)
     task: TaskTiming = field(default_factory=TaskTiming)
     description: str = ""
+    skin: Skin | None = None
+    frame_to_base: np.ndarray | None = None
+    base_dir: Path | None = None
 
     def __post_init__(self) -> None:
         _text(self.name, "name")
@@ -493,12 +638,47 @@ class Scene(_ValueEq):
                     f"{attr} must be a {cls.__name__}, got {type(getattr(self, attr)).__name__}"
                 )
         organs = tuple(self.organs) if isinstance(self.organs, (list, tuple)) else None
-        if organs is None or not all(isinstance(o, Organ) for o in organs):
+        if organs is None or not all(isinstance(o, (Organ, MeshOrgan)) for o in organs):
             raise SceneError(f"organs must be a sequence of Organ, got {_show(self.organs)}")
         if not organs:
             raise SceneError("organs must hold at least 1 organ, got 0")
+        if self.uses_v2 and len(organs) > MAX_ORGANS_V2:
+            raise SceneError(f"organs must hold at most {MAX_ORGANS_V2} organs, got {len(organs)}")
         _set(self, "organs", organs)
+        if self.skin is not None and not isinstance(self.skin, Skin):
+            raise SceneError(f"skin must be a Skin, got {type(self.skin).__name__}")
         self._check_geometry()
+        if self.uses_v2:
+            from .scene_checks import check_anatomy
+
+            check_anatomy(self)
+
+    @property
+    def uses_v2(self) -> bool:
+        """Whether any /2 field is used (then the document is written as /2)."""
+        return (
+            self.skin is not None
+            or self.frame_to_base is not None
+            or self.tumor.contour_m is not None
+            or any(isinstance(o, MeshOrgan) or o.hosts_tumor for o in self.organs)
+        )
+
+    @property
+    def schema(self) -> str:
+        """The version tag the scene is written with: /1 unless it uses a /2 field."""
+        return SCHEMA_V2 if self.uses_v2 else SCHEMA
+
+    def meshes(self) -> list[tuple[str, MeshData]]:
+        """(where, data) of every mesh file of the scene (``organs[2].mesh``, ``skin.mesh``)."""
+        out = [(f"organs[{i}].mesh", o.data) for i, o in enumerate(self.organs)
+               if isinstance(o, MeshOrgan)]  # fmt: skip
+        if self.skin is not None:
+            out.append(("skin.mesh", self.skin.data))
+        return out
+
+    def warnings(self) -> list[str]:
+        """One line per thing repaired while reading the meshes (printed by the CLI)."""
+        return [w for _, data in self.meshes() for w in data.warnings]
 
     def _check_geometry(self) -> None:
         torso = self.torso
@@ -510,18 +690,24 @@ class Scene(_ValueEq):
                     " (organ names must be unique)"
                 )
             seen[organ.name] = i
+            if isinstance(organ, MeshOrgan):
+                continue  # its place is checked against the body in scene_checks
             if not torso.contains(organ.center_m):
                 raise SceneError(
                     f"organs[{i}].center_m {_fmt_vec(organ.center_m)} must lie inside the "
                     f"torso cylinder{self._outside_detail(organ.center_m)}"
                 )
         c = self.tumor.center_m
-        if not torso.contains(c):
+        # With a skin the tumour is checked against the skin (scene_checks): a real body
+        # is not its fitted cylinder.
+        if self.skin is None and not torso.contains(c):
             raise SceneError(
                 f"tumor.center_m {_fmt_vec(c)} must lie inside the torso cylinder"
                 f"{self._outside_detail(c)}"
             )
-        if not torso.contains_many(self.tumor.contour(64)).all():
+        if self.skin is None and not torso.contains_many(self.tumor.contour(64)).all():
+            if self.tumor.contour_m is not None:
+                raise SceneError("tumor.contour_m: the contour must lie inside the torso cylinder")
             raise SceneError(
                 f"tumor.contour_radius_m ({_show(self.tumor.contour_radius_m)}): the contour "
                 "must lie inside the torso cylinder"
@@ -569,10 +755,17 @@ class Scene(_ValueEq):
         given = {k: v for k, v in overrides.items() if v is not None}
         return dataclasses.replace(self, region=dataclasses.replace(self.region, **given))
 
-    def to_dict(self) -> dict[str, Any]:
-        """The scene as its JSON document; ``scene_from_dict(s.to_dict()) == s``."""
+    def to_dict(self, mesh_paths: str = "absolute") -> dict[str, Any]:
+        """The scene as its JSON document; ``scene_from_dict(s.to_dict()) == s``.
+
+        A /1 scene gives exactly the /1 document. A /2 scene's mesh entries carry the
+        file's ``sha256`` (checked when read back: a plan names the exact meshes) and, with
+        ``mesh_paths="absolute"`` (the default: a document any process can rebuild, as the
+        search's workers and the store do), the resolved path; ``"as_written"`` keeps the
+        paths as the scene file gave them (relative to ``base_dir``).
+        """
         t, tu, rb, tk = self.torso, self.tumor, self.robot, self.task
-        doc: dict[str, Any] = {"schema": SCHEMA, "name": self.name}
+        doc: dict[str, Any] = {"schema": self.schema, "name": self.name}
         if self.description:
             doc["description"] = self.description
         doc["torso"] = {
@@ -582,15 +775,17 @@ class Scene(_ValueEq):
             "radius_m": t.radius_m,
             "length_m": t.length_m,
         }
+        if self.frame_to_base is not None:
+            doc["frame"] = {"to_base": self.frame_to_base.tolist()}
+        if self.skin is not None:
+            doc["skin"] = self._mesh_entry(self.skin.to_dict(), self.skin.data, mesh_paths)
         doc["organs"] = [
-            {"name": o.name, "center_m": o.center_m.tolist(), "radius_m": o.radius_m}
+            self._mesh_entry(o.to_dict(), o.data, mesh_paths)
+            if isinstance(o, MeshOrgan)
+            else o.to_dict()
             for o in self.organs
         ]
-        doc["tumor"] = {
-            "center_m": tu.center_m.tolist(),
-            "contour_radius_m": tu.contour_radius_m,
-            "plane_normal": tu.plane_normal.tolist(),
-        }
+        doc["tumor"] = tu.to_dict()
         doc["region"] = self.region.to_dict()
         doc["robot"] = {
             "name": rb.name,
@@ -600,16 +795,30 @@ class Scene(_ValueEq):
         doc["task"] = {f.name: getattr(tk, f.name) for f in fields(tk)}
         return doc
 
+    def _mesh_entry(self, entry: dict[str, Any], data: MeshData, mesh_paths: str) -> dict[str, Any]:
+        if mesh_paths == "absolute":
+            entry["mesh"] = str(resolve(entry["mesh"], self.base_dir).resolve())
+        elif mesh_paths != "as_written":
+            raise ValueError(f"mesh_paths must be 'absolute' or 'as_written', got {mesh_paths!r}")
+        entry["sha256"] = data.sha256
+        return entry
+
     def to_json(self, indent: int | None = 2) -> str:
         """The scene document as JSON text."""
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
 
     def hash(self) -> str:
-        """First 16 hex digits of the sha256 of the canonical JSON (sorted keys, compact)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
+        """First 16 hex digits of the sha256 of the canonical JSON (sorted keys, compact).
+
+        A mesh counts by its content (``sha256``), not by where its file is: the same
+        meshes in another folder are the same scene.
+        """
+        blob = json.dumps(
+            identity_doc(self.to_dict()), sort_keys=True, separators=(",", ":"), allow_nan=False
+        )
         return hashlib.sha256(blob.encode("utf-8")).hexdigest()[:16]
 
-    def organ(self, name: str) -> Organ:
+    def organ(self, name: str) -> Organ | MeshOrgan:
         """The organ called ``name``."""
         for o in self.organs:
             if o.name == name:
@@ -617,8 +826,30 @@ class Scene(_ValueEq):
         raise KeyError(name)
 
 
-def scene_from_dict(doc: Mapping[str, Any]) -> Scene:
+def identity_doc(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """``doc`` without what names where its mesh files are (their ``mesh`` path when a
+    ``sha256`` says what they hold): what the scene's hash and the store's case key see.
+    A /1 document is returned unchanged (a copy)."""
+    out = dict(doc)
+    if "skin" in out and isinstance(out["skin"], Mapping) and "sha256" in out["skin"]:
+        out["skin"] = {k: v for k, v in out["skin"].items() if k != "mesh"}
+    if isinstance(out.get("organs"), list):
+        out["organs"] = [
+            {k: v for k, v in o.items() if k != "mesh"}
+            if isinstance(o, Mapping) and "sha256" in o
+            else o
+            for o in out["organs"]
+        ]
+    return out
+
+
+def scene_from_dict(doc: Mapping[str, Any], base_dir: str | Path | None = None) -> Scene:
     """Build and validate a :class:`Scene` from its JSON document (not modified).
+
+    Args:
+        doc: the document (/1 or /2).
+        base_dir: the folder relative mesh paths are read from (the scene file's); None:
+            the working directory.
 
     Raises:
         SceneError: the document is invalid; the message names the field.
@@ -627,22 +858,92 @@ def scene_from_dict(doc: Mapping[str, Any]) -> Scene:
     t, tu, rg = doc["torso"], doc["tumor"], doc["region"]
     robot = doc.get("robot", {})
     task = doc.get("task", {})
-    organs = tuple(
-        Organ(o["name"], o["center_m"], o["radius_m"], f"organs[{i}]")
-        for i, o in enumerate(doc["organs"])
-    )
+    folder = Path(base_dir) if base_dir is not None else None
+    torso = Torso(t["center_m"], t["axis"], t["alpha_zero_direction"], t["radius_m"], t["length_m"])
+    to_base = None
+    if "frame" in doc:
+        to_base = check_rigid(doc["frame"]["to_base"], "frame.to_base")
+    skin = None
+    if "skin" in doc:
+        skin = Skin.load(dict(doc["skin"]), folder, to_base)
+        _check_sha(doc["skin"], skin.data, "skin")
+    organs: list[Organ | MeshOrgan] = []
+    for i, o in enumerate(doc["organs"]):
+        organs.append(_organ(o, f"organs[{i}]", folder, to_base))
     return Scene(
         name=doc["name"],
         description=doc.get("description", ""),
-        torso=Torso(
-            t["center_m"], t["axis"], t["alpha_zero_direction"], t["radius_m"], t["length_m"]
-        ),
-        organs=organs,
-        tumor=Tumor(tu["center_m"], tu["contour_radius_m"], tu["plane_normal"]),
+        torso=torso,
+        organs=tuple(organs),
+        tumor=_tumor(tu, torso),
         region=Region(**rg),
         robot=RobotPlacement(**robot),
         task=TaskTiming(**task),
+        skin=skin,
+        frame_to_base=to_base,
+        base_dir=folder,
     )
+
+
+_SPHERE_KEYS = ("center_m", "radius_m")
+_MESH_KEYS = ("mesh", "units", "field_extent_m", "offset_m", "sha256")
+
+
+def _organ(
+    o: Mapping[str, Any], where: str, folder: Path | None, to_base: np.ndarray | None
+) -> Organ | MeshOrgan:
+    """One organ entry: a sphere (center_m, radius_m) or a mesh (mesh, …), not both."""
+    if "mesh" in o:
+        both = [k for k in _SPHERE_KEYS if k in o]
+        if both:
+            raise SceneError(
+                f"{where} gives both a mesh and {both[0]}: a mesh organ has no {both[0]} "
+                "(give a sphere's center_m and radius_m, or a mesh)"
+            )
+        organ = MeshOrgan.load(dict(o), where, folder, to_base)
+        _check_sha(o, organ.data, where)
+        return organ
+    extra = [k for k in _MESH_KEYS if k in o]
+    if extra:
+        raise SceneError(f"{where}.{extra[0]} needs {where}.mesh (it belongs to a mesh organ)")
+    missing = [k for k in _SPHERE_KEYS if k not in o]
+    if missing:
+        raise SceneError(
+            f"missing key {missing[0]!r} in {where} (a sphere organ needs center_m and "
+            "radius_m; a mesh organ needs mesh)"
+        )
+    return Organ(o["name"], o["center_m"], o["radius_m"], where, o.get("hosts_tumor", False))
+
+
+def _check_sha(entry: Mapping[str, Any], data: MeshData, where: str) -> None:
+    want = entry.get("sha256")
+    if want is not None and want != data.sha256:
+        raise SceneError(
+            f"{where}.mesh {data.path.name} has changed since the scene was written "
+            f"(sha256 {data.sha256[:12]}…, the scene says {str(want)[:12]}…)"
+        )
+
+
+def _tumor(tu: Mapping[str, Any], torso: Torso) -> Tumor:
+    """The tumour entry: a circle (contour_radius_m + plane_normal) or a polyline."""
+    if "contour_m" not in tu:
+        for k in ("contour_radius_m", "plane_normal"):
+            if k not in tu:
+                raise SceneError(f"missing key {k!r} in tumor")
+        return Tumor(tu["center_m"], tu["contour_radius_m"], tu["plane_normal"])
+    if "contour_radius_m" in tu:
+        raise SceneError(
+            "tumor gives both contour_radius_m and contour_m: give one (a circle's radius "
+            "or the polyline)"
+        )
+    side = tu.get("plane_normal")
+    if side is None:
+        # No side given: the fitted plane's normal points away from the torso axis, out of
+        # the body, where the tool comes from.
+        c = np.asarray(_vector(tu["center_m"], "tumor.center_m")) - torso.center_m
+        radial = c - (c @ torso.axis) * torso.axis
+        side = radial if np.linalg.norm(radial) > 1e-9 else torso.frame()[:, 2]
+    return Tumor(tu["center_m"], None, side, tu["contour_m"])
 
 
 def default_scene_path() -> Path:

@@ -75,7 +75,9 @@ def _max_depth(data: bytes) -> int:
     return int(np.cumsum(step).max())
 
 
-def scene_from_json(text: str | bytes, source: str = "<upload>") -> Scene:
+def scene_from_json(
+    text: str | bytes, source: str = "<upload>", base_dir: str | Path | None = None
+) -> Scene:
     """Parse and validate a scene document given as JSON text or UTF-8 bytes.
 
     What the command line (:func:`load_scene`) and the app's upload both use. Before
@@ -87,6 +89,7 @@ def scene_from_json(text: str | bytes, source: str = "<upload>") -> Scene:
     Args:
         text: the document.
         source: how messages name it, e.g. ``scene file case.json`` or an upload's name.
+        base_dir: the folder a /2 scene's relative mesh paths are read from.
 
     Raises:
         SceneError: one line naming the source or the field.
@@ -141,7 +144,7 @@ def scene_from_json(text: str | bytes, source: str = "<upload>") -> Scene:
         ) from None
     from .scene import scene_from_dict
 
-    return scene_from_dict(doc)
+    return scene_from_dict(doc, base_dir)
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -174,4 +177,5 @@ def load_scene(path: str | Path) -> Scene:
             data = f.read(MAX_SCENE_BYTES + 1)
     except OSError as err:
         raise SceneError(f"cannot read {where}: {err.strerror or err}") from None
-    return scene_from_json(data, where)
+    # Mesh files are named relative to the scene file's folder.
+    return scene_from_json(data, where, Path(path).resolve().parent)

@@ -7,6 +7,7 @@ torso radius is no patient. The meaning of the values (geometry, files) is check
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 from collections.abc import Mapping, Sequence
@@ -19,11 +20,16 @@ from .scene_values import (
     _MAX_LIST_ITEMS,
     _NON_FINITE_WORDS,
     ALPHA_LIMIT_DEG,
+    MAX_CONTOUR_POINTS,
     MAX_DESCRIPTION_CHARS,
     MAX_NAME_CHARS,
     MAX_ORGANS,
+    MAX_ORGANS_V2,
+    MAX_PATH_CHARS,
     MAX_POSITION_M,
+    MIN_CONTOUR_POINTS,
     SCHEMA,
+    SCHEMA_V2,
     _BadNumber,
     _field_of,
     _is_vec_item,
@@ -179,11 +185,111 @@ SCHEMA_JSON: dict[str, Any] = {
     ),
 }
 
-_VALIDATOR = jsonschema.Draft202012Validator(SCHEMA_JSON)
+
+def _mesh_ref(description: str) -> dict[str, Any]:
+    return {
+        "type": "string",
+        "minLength": 1,
+        "maxLength": MAX_PATH_CHARS,
+        "description": description,
+    }
+
+
+def _sha() -> dict[str, Any]:
+    return {
+        "type": "string",
+        "pattern": "^[0-9a-f]{64}$",
+        "description": "sha256 of the mesh file (written by portopt; checked on reading)",
+    }
+
+
+def _units() -> dict[str, Any]:
+    return {"type": "string", "description": "unit of the mesh file's coordinates: m or mm"}
+
+
+def _v2_schema(v1: dict[str, Any]) -> dict[str, Any]:
+    """The /2 schema: /1 plus mesh organs, a skin, a frame and a contour polyline.
+
+    An organ item allows the fields of both kinds; which kind it is (a sphere needs
+    ``center_m`` and ``radius_m``, a mesh ``mesh``) is checked when it is built, where the
+    message can say which field is missing for which kind.
+    """
+    doc = copy.deepcopy(v1)
+    doc["$id"] = "https://portopt.invalid/schemas/portopt.scene-2.json"
+    props = doc["properties"]
+    props["schema"] = {"const": SCHEMA_V2, "description": "document version tag"}
+    organs = props["organs"]
+    organs["maxItems"] = MAX_ORGANS_V2
+    organs["description"] = "organs to avoid: spheres or closed surface meshes"
+    item = organs["items"]
+    item["required"] = ["name"]
+    item["description"] = "one organ: a sphere (center_m, radius_m) or a mesh (mesh, ...)"
+    item["properties"].update(
+        {
+            "mesh": _mesh_ref("STL/OBJ/PLY/GLB file; relative to the scene file"),
+            "units": _units(),
+            "field_extent_m": _num(
+                "extent δ of the repulsive field [m] (default 0.05)",
+                exclusiveMinimum=0,
+                maximum=0.5,
+            ),
+            "offset_m": _vec3(
+                "translation of the mesh [m], base frame, after frame.to_base", MAX_POSITION_M
+            ),
+            "hosts_tumor": {
+                "type": "boolean",
+                "description": "the organ carries the tumour: its field fades near the contour",
+            },
+            "sha256": _sha(),
+        }
+    )
+    props["skin"] = _obj(
+        {
+            "mesh": _mesh_ref("the body surface: STL/OBJ/PLY/GLB"),
+            "units": _units(),
+            "sha256": _sha(),
+        },
+        ["mesh"],
+        "the patient's skin: ports lie where the ray from the torso axis leaves it",
+    )
+    row = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
+    props["frame"] = _obj(
+        {
+            "to_base": {
+                "type": "array",
+                "description": "rigid 4x4, row-major: mesh coordinates (after units) to base",
+                "items": row,
+                "minItems": 4,
+                "maxItems": 4,
+            }
+        },
+        ["to_base"],
+        "where the mesh files' coordinates are",
+    )
+    tumor = props["tumor"]
+    tumor["required"] = ["center_m"]
+    tumor["properties"]["contour_m"] = {
+        "type": "array",
+        "description": "closed 3-D polyline of the contour to cut [m] (instead of a radius)",
+        "items": _vec3("a contour point [m]", MAX_POSITION_M),
+        "minItems": MIN_CONTOUR_POINTS,
+        "maxItems": MAX_CONTOUR_POINTS,
+    }
+    return doc
+
+
+SCHEMA_JSON_V2: dict[str, Any] = _v2_schema(SCHEMA_JSON)
+
+_VALIDATORS = {
+    SCHEMA: jsonschema.Draft202012Validator(SCHEMA_JSON),
+    SCHEMA_V2: jsonschema.Draft202012Validator(SCHEMA_JSON_V2),
+}
+_SCHEMAS = {SCHEMA: SCHEMA_JSON, SCHEMA_V2: SCHEMA_JSON_V2}
 jsonschema.Draft202012Validator.check_schema(SCHEMA_JSON)
+jsonschema.Draft202012Validator.check_schema(SCHEMA_JSON_V2)
 
 
-def _scan(doc: Any) -> None:
+def _scan(doc: Any, root: Mapping[str, Any] = SCHEMA_JSON) -> None:
     """Refuse non-finite numbers and over-long lists in the known fields of ``doc``.
 
     Runs before the JSON Schema (whose cost grows with every list it walks, and which
@@ -191,7 +297,7 @@ def _scan(doc: Any) -> None:
     unknown keys are not entered, the schema refuses them by name. Iterative (a nested
     Python object may be deeper than the recursion limit).
     """
-    stack: list[tuple[Any, list[str | int], Mapping[str, Any]]] = [(doc, [], SCHEMA_JSON)]
+    stack: list[tuple[Any, list[str | int], Mapping[str, Any]]] = [(doc, [], root)]
     while stack:
         value, parts, schema = stack.pop()
         kind = schema.get("type")
@@ -211,7 +317,12 @@ def _scan(doc: Any) -> None:
             props = schema.get("properties", {})
             children = [(v, [*parts, k], props[k]) for k, v in value.items() if k in props]
         elif isinstance(value, list) and kind == "array":
-            if len(value) > _MAX_LIST_ITEMS:
+            longest = max(_MAX_LIST_ITEMS, int(schema.get("maxItems", 0)))
+            if longest > _MAX_LIST_ITEMS and len(value) > longest:
+                raise SceneError(
+                    f"{_path(parts)} must be a list of at most {longest} items, got {len(value)}"
+                )
+            if len(value) > longest:
                 raise SceneError(
                     f"{_path(parts)} must be a short list (at most {MAX_ORGANS} organs, "
                     f"3 values per vector), got {len(value)} items"
@@ -266,9 +377,13 @@ def _message(err: jsonschema.ValidationError, doc: Any) -> str:
         return f"{name or 'scene document'} must be {expected}, got {_show(value)}"
     if kind in ("minItems", "maxItems"):
         if parts == ["organs"]:
-            bound = "at least 1 organ" if kind == "minItems" else f"at most {MAX_ORGANS} organs"
+            most = MAX_ORGANS_V2 if doc.get("schema") == SCHEMA_V2 else MAX_ORGANS
+            bound = "at least 1 organ" if kind == "minItems" else f"at most {most} organs"
             return f"organs must hold {bound}, got {len(value)}"
-        return f"{name} must have 3 values, got {len(value)}"
+        if schema.get("maxItems") == 3:
+            return f"{name} must have 3 values, got {len(value)}"
+        word = "at least" if kind == "minItems" else "at most"
+        return f"{name} must have {word} {err.validator_value} items, got {len(value)}"
     # A bound on one component of a vector names the component: torso.center_m[0].
     bounded = _path(parts)
     unit = ""
@@ -294,10 +409,11 @@ def _check_document(doc: Any) -> None:
         raise SceneError(f"scene document must be a JSON object, got {_show(doc)}")
     if "schema" not in doc:
         raise SceneError("missing key 'schema' at top level")
-    if doc["schema"] != SCHEMA:
-        raise SceneError(f"schema must be {SCHEMA!r}, got {_show(doc['schema'])}")
-    _scan(doc)
-    errors = list(_VALIDATOR.iter_errors(doc))
+    version = doc["schema"]
+    if not isinstance(version, str) or version not in _VALIDATORS:
+        raise SceneError(f"schema must be {SCHEMA!r} or {SCHEMA_V2!r}, got {_show(doc['schema'])}")
+    _scan(doc, _SCHEMAS[version])
+    errors = list(_VALIDATORS[version].iter_errors(doc))
     if errors:
         errors.sort(key=lambda e: (len(e.absolute_path), _PRIORITY.get(str(e.validator), 9)))
         raise SceneError(_message(errors[0], doc))

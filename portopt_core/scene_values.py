@@ -19,6 +19,17 @@ from .errors import InputError, SceneError
 
 #: Version tag of the scene document.
 SCHEMA = "portopt.scene/1"
+#: Version tag of a scene that uses any patient-anatomy field (mesh organs, skin, frame,
+#: a contour polyline, ``hosts_tumor``); a /1 document still loads and means what it did.
+SCHEMA_V2 = "portopt.scene/2"
+#: Largest number of organs of a /2 scene (the /1 limit, MAX_ORGANS, stays as it was so
+#: that every old file still loads).
+MAX_ORGANS_V2 = 16
+#: Fewest and most points of a tumour contour polyline (``tumor.contour_m``).
+MIN_CONTOUR_POINTS = 8
+MAX_CONTOUR_POINTS = 512
+#: Longest mesh path [characters].
+MAX_PATH_CHARS = 1000
 #: Largest number of candidate ports a region may hold.
 MAX_PORTS = 20_000
 #: Largest number of control steps one phase of the task may take.

@@ -60,7 +60,7 @@ def _finite(v: float | None) -> float | None:
 def summarise(run: PortRun) -> dict[str, Any]:
     """The JSON-ready summary of one simulation (no trajectory)."""
     g = run.geometry
-    return {
+    out: dict[str, Any] = {
         "z_m": g.z_m,
         "alpha_deg": g.alpha_deg,
         "position_m": [float(v) for v in g.position_m],
@@ -79,6 +79,11 @@ def summarise(run: PortRun) -> dict[str, Any]:
         "steps": run.steps,
         "qp_fallbacks": run.qp_fallbacks,
     }
+    if g.on_skin:
+        # A skin port: its outward normal (a /1 or cylinder port's is n(α), not written, so
+        # old documents stay byte-identical).
+        out["normal"] = [float(v) for v in g.normal]
+    return out
 
 
 # --------------------------------------------------------------------- workers

@@ -52,15 +52,28 @@ class StoreError(PortOptError):
 
 
 def case_key(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> str:
-    """Hash of everything but the region (and name) that a simulation depends on."""
-    doc = {k: v for k, v in scene_doc.items() if k not in ("region", "name", "description")}
+    """Hash of everything but the region (and name) that a simulation depends on.
+
+    A mesh counts by its content (``sha256``), not its path (see ``identity_doc``).
+    """
+    from .scene import identity_doc
+
+    doc = {
+        k: v
+        for k, v in identity_doc(scene_doc).items()
+        if k not in ("region", "name", "description")
+    }
     blob = json.dumps({"scene": doc, "config": config_doc}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:24]
 
 
 def scene_hash(scene_doc: dict[str, Any]) -> str:
     """The same hash as :meth:`portopt_core.scene.Scene.hash` of the scene ``scene_doc``."""
-    blob = json.dumps(scene_doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    from .scene import identity_doc
+
+    blob = json.dumps(
+        identity_doc(scene_doc), sort_keys=True, separators=(",", ":"), allow_nan=False
+    )
     return hashlib.sha256(blob.encode("utf-8")).hexdigest()[:16]
 
 

@@ -65,6 +65,9 @@ class PortGeometry:
         position_m: the port on the skin [m]; normal: outward skin normal (unit).
         direction: insertion direction, port → tumour centre (unit).
         depth_m: distance port → tumour centre [m].
+        off_skin: why there is no port at (z, α) (the ray misses the skin), else "". Then
+            position and normal are the torso cylinder's, for display only.
+        on_skin: the port is a skin point (position and normal from the skin mesh).
     """
 
     z_m: float
@@ -73,15 +76,55 @@ class PortGeometry:
     normal: np.ndarray
     direction: np.ndarray
     depth_m: float
+    off_skin: str = ""
+    on_skin: bool = False
+
+
+#: Skin ports kept per scene (a search asks for each port and its 12 neighbours).
+_SKIN_CACHE_PORTS = 20_000
 
 
 def port_geometry(scene: Scene, z_m: float, alpha_deg: float) -> PortGeometry:
-    """Position, normal and insertion direction of the port (z, α)."""
+    """Position, normal and insertion direction of the port (z, α).
+
+    Without a skin the port is the torso cylinder's point. With one it is where the ray
+    from the torso axis at z, along n(α), leaves the skin (its outermost hit), and the
+    normal is the skin's there; a ray that misses gives ``off_skin``.
+    """
     p = scene.torso.port(z_m, alpha_deg)
     n = scene.torso.normal(alpha_deg)
+    off = ""
+    on_skin = False
+    if scene.skin is not None:
+        hit = skin_port(scene, z_m, alpha_deg)
+        if hit is None:
+            off = (
+                f"skin: the ray from the torso axis at z {z_m * 100:+.1f} cm along "
+                f"alpha {alpha_deg:g} deg does not leave the skin mesh (no skin there)"
+            )
+        else:
+            (p, n), on_skin = hit, True
     d = scene.tumor.center_m - p
     depth = float(np.linalg.norm(d))
-    return PortGeometry(float(z_m), float(alpha_deg), p, n, d / depth, depth)
+    return PortGeometry(float(z_m), float(alpha_deg), p, n, d / depth, depth, off, on_skin)
+
+
+def skin_port(scene: Scene, z_m: float, alpha_deg: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(point [m], outward unit normal) where the ray of port (z, α) leaves the skin, or
+    None when it misses; cached per scene skin (the ray cast is the costly part)."""
+    assert scene.skin is not None
+    cache = scene.skin.__dict__.setdefault("_ports", {})
+    key = (round(float(z_m), 9), round(float(alpha_deg), 9))
+    if key not in cache:
+        torso = scene.torso
+        origin = torso.center_m + z_m * torso.axis
+        hits = scene.skin.surface().cast(
+            origin.reshape(1, 3), torso.normal(alpha_deg).reshape(1, 3)
+        )
+        if len(cache) >= _SKIN_CACHE_PORTS:
+            cache.clear()
+        cache[key] = (hits.points[0].copy(), hits.normals[0].copy()) if hits.hit[0] else None
+    return cache[key]
 
 
 @dataclass(frozen=True)
@@ -121,6 +164,23 @@ class TaskPlan:
         return out
 
 
+def _along_contour(
+    pts: np.ndarray, frac: np.ndarray, dfrac: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points [m] and velocities [m/s] along the closed polyline ``pts`` (n, 3) at arc-length
+    fractions ``frac`` moving at ``dfrac`` [1/s]; the side a point is on gives its direction."""
+    ring = np.vstack([pts, pts[:1]])
+    sides = np.diff(ring, axis=0)
+    lengths = np.linalg.norm(sides, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    arc = np.clip(frac, 0.0, 1.0) * cum[-1]
+    k = np.clip(np.searchsorted(cum, arc, side="right") - 1, 0, len(sides) - 1)
+    t = (arc - cum[k]) / lengths[k]
+    p = ring[k] + t[:, None] * sides[k]
+    v = (sides[k] / lengths[k][:, None]) * (cum[-1] * dfrac)[:, None]
+    return p, v
+
+
 def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPlan:
     """Reference for insert → orient → cut, starting with the tip at the port at R_start."""
     task = scene.task
@@ -146,14 +206,16 @@ def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPla
 
     # Orientation: smallest rotation of the tool axis to −normal, tip to contour start.
     u, v = scene.tumor.plane_basis()
-    r = scene.tumor.contour_radius_m
+    r = scene.tumor.contour_radius_m or 0.0
     R_cut = rotation_between(R_start[:, 2], -scene.tumor.plane_normal) @ R_start
     phi = pin.log3(R_start.T @ R_cut)
     tau = np.arange(n_ori) / n_ori
     s, ds = min_jerk(tau)
     sl = slice(n_ins, n_ins + n_ori)
-    p_ref[sl] = c + np.outer(s, r * u)
-    v_ref[sl] = np.outer(ds / task.orient_s, r * u)
+    # To the contour's start: c + r·u on a circle, the polyline's first point otherwise.
+    start = r * u if scene.tumor.contour_m is None else scene.tumor.contour_m[0] - c
+    p_ref[sl] = c + np.outer(s, start)
+    v_ref[sl] = np.outer(ds / task.orient_s, start)
     R_ref[sl] = np.array([R_start @ pin.exp3(si * phi) for si in s])
     w_ref[sl] = np.outer(ds / task.orient_s, R_start @ phi)
     phase[sl] = 2
@@ -164,8 +226,13 @@ def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPla
     ang = 2.0 * np.pi * s
     dang = 2.0 * np.pi * ds / task.cut_s
     sl = slice(n_ins + n_ori, N)
-    p_ref[sl] = c + r * (np.outer(np.cos(ang), u) + np.outer(np.sin(ang), v))
-    v_ref[sl] = r * (np.outer(-np.sin(ang) * dang, u) + np.outer(np.cos(ang) * dang, v))
+    if scene.tumor.contour_m is None:
+        p_ref[sl] = c + r * (np.outer(np.cos(ang), u) + np.outer(np.sin(ang), v))
+        v_ref[sl] = r * (np.outer(-np.sin(ang) * dang, u) + np.outer(np.cos(ang) * dang, v))
+    else:
+        # Along the polyline at constant speed in its arc length, min-jerk in time:
+        # p = contour(s), v = (side direction) · length · ds/dt.
+        p_ref[sl], v_ref[sl] = _along_contour(scene.tumor.contour_m, s, ds / task.cut_s)
     R_ref[sl] = R_cut
     phase[sl] = 3
 

@@ -46,7 +46,7 @@ BAD_SCENES = [
     (_set("torso.radius_m", "abc"), "torso.radius_m must be a number"),
     (_set("tumor.center_m", [2.0, 0.0, 0.1]), "tumor.center_m"),
     (_set("torso.colour", "red"), "unknown key 'colour' in torso"),
-    (_set("schema", "portopt.scene/2"), "schema must be 'portopt.scene/1'"),
+    (_set("schema", "portopt.scene/3"), "schema must be 'portopt.scene/1' or"),
 ]
 
 

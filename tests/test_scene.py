@@ -146,8 +146,8 @@ BAD_INPUTS: list[tuple[str, Callable[[Doc], None], str]] = [
     ),
     (
         "wrong schema version",
-        _set("schema", "portopt.scene/2"),
-        "schema must be 'portopt.scene/1', got 'portopt.scene/2'",
+        _set("schema", "portopt.scene/3"),
+        "schema must be 'portopt.scene/1' or 'portopt.scene/2', got 'portopt.scene/3'",
     ),
     ("missing schema", _delete("schema"), "missing key 'schema' at top level"),
     ("missing torso radius", _delete("torso.radius_m"), "missing key 'radius_m' in torso"),
@@ -865,7 +865,7 @@ def test_a_parser_recursion_error_is_reported_as_a_depth_error() -> None:
         (b"\xff{}", "<upload> is not valid JSON: not UTF-8 text (invalid start byte at byte 0)"),
         (b"", "<upload> is not valid JSON: line 1 column 1: Expecting value"),
         ('{"a": 1, "a": 2}', "<upload> is not valid JSON: duplicate key 'a'"),
-        ('{"schema": NaN}', "schema must be 'portopt.scene/1', got NaN"),
+        ('{"schema": NaN}', "schema must be 'portopt.scene/1' or 'portopt.scene/2', got NaN"),
         (42, "<upload>: a scene must be JSON text, got int"),
     ],
 )
