@@ -31,9 +31,10 @@ import numpy as np
 import pinocchio as pin
 
 from . import step_kernel as sk
+from .anatomy.fields import nearest_and_field, organ_fields
 from .errors import SolverError
 from .hqp import HQPSolver, Level
-from .metrics import Aggregates, aggregate, multitask_dexterity, repulsive_velocity, step_cost
+from .metrics import Aggregates, aggregate, multitask_dexterity, step_cost
 from .motor_map import TendonCouplingMap
 from .reach import ReachResult, _perp_basis, solve_reach
 from .robot import LIMIT_MARGIN_RAD, N_ARM, N_DOF, Robot
@@ -214,8 +215,11 @@ class Simulator:
         self.config = config or ControllerConfig()
         self.robot = Robot(base_transform=scene.robot.base_transform())
         self.solver = HQPSolver(self.config.damping(), backend=self.config.qp_backend)
-        self._organ_c = np.array([o.center_m for o in scene.organs])
-        self._organ_r = np.array([o.radius_m for o in scene.organs])
+        # Per organ: a sphere's centre and radius, or a mesh's distance grid (built once per
+        # case, from the disk cache when another process built it already).
+        self.fields = organ_fields(scene)
+        self._organ_c = self.fields.center
+        self._organ_r = self.fields.delta
         self._kconst: dict[str, np.ndarray] | None = None
         if self.config.implementation not in ("fast", "reference"):
             raise ValueError(
@@ -228,6 +232,9 @@ class Simulator:
         cfg = self.config
         robot = self.robot
         geom = port_geometry(self.scene, z_m, alpha_deg)
+        if geom.off_skin:
+            nan = float("nan")
+            return PortRun(geom, False, geom.off_skin, None, nan, nan, nan, nan, 0)
         reach = solve_reach(robot, geom.position_m, geom.direction)
         reach_ok = (
             reach.position_error_m <= cfg.reach_tol_m
@@ -355,10 +362,8 @@ class Simulator:
             v_full = np.empty((n_org, 3))
             idx = np.empty(n_org, dtype=int)
             for k in range(n_org):
-                dvec = P - self._organ_c[k]
-                i = int(np.argmin(np.einsum("ij,ij->i", dvec, dvec)))
+                i, v_full[k] = nearest_and_field(self.fields, k, P, cfg.k1, cfg.k2)
                 idx[k] = i
-                v_full[k] = repulsive_velocity(dvec[i], cfg.k1, cfg.k2, self._organ_r[k])
                 J_obs[3 * k : 3 * k + 3] = robot.point_jacobian(robot.points[i].joint_id, P[i])
             extra = None
             if plan.phase[t] == 1:
@@ -415,6 +420,7 @@ class Simulator:
         lim, damp2 = k["lim"], k["damp2"]
         shaft_off, tip_off, tip_rot = k["shaft_off"], k["tip_off"], k["tip_rot"]
         organ_c, organ_r = self._organ_c, self._organ_r
+        fld = self.fields
         p_ref, R_ref, v_ref, w_ref = plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref
         rcm_vel, port = plan.rcm_velocity, np.ascontiguousarray(plan.rcm_m, dtype=float)
         posture = (plan.phase == 1).tolist()
@@ -481,6 +487,7 @@ class Simulator:
                 F, J_obs, v_full, data.J, oMi[7].homogeneous, chain, placements, axes, t,
                 p_ref, R_ref, v_ref, w_ref, rcm_vel, port, organ_c, organ_r,
                 shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture[t],
+                fld.kind, fld.grid_meta, fld.grid_data, fld.fade, fld.fade_params,
             )  # fmt: skip
             # Level 1 (RCM): box bounds only.
             w, _, flag, _ = solve(H1, g1, no_rows, u1, l1, sense)
@@ -538,8 +545,16 @@ class Simulator:
                     ]
                 ),
                 "gains": np.array(
-                    [cfg.k_rcm, cfg.k_pos, cfg.k_ori, cfg.k_posture, cfg.w_posture,
-                     cfg.k1, cfg.k2, 0.0]
+                    [
+                        cfg.k_rcm,
+                        cfg.k_pos,
+                        cfg.k_ori,
+                        cfg.k_posture,
+                        cfg.w_posture,
+                        cfg.k1,
+                        cfg.k2,
+                        0.0,
+                    ]
                 ),  # fmt: skip
                 "damp2": cfg.damping() ** 2,
                 "placements": np.array(

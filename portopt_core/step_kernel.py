@@ -26,43 +26,11 @@ Pinocchio joint ids used below (serial chain, id j drives velocity column j − 
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
 import numpy as np
-import platformdirs
 from numba import njit
-from numba.core import config as _numba_config
 
-
-def _writable(d: Path) -> bool:
-    """Whether files can be created in ``d`` (made if missing), tested as numba does."""
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=d).close()
-    except OSError:
-        return False
-    return True
-
-
-def _give_numba_a_cache_dir() -> None:
-    """Point numba at a writable cache when the installed package's folder is read-only.
-
-    cache=True stores next to this file; numba's only fallback is the user's cache
-    directory, and with that unwritable too (a read-only install and home, e.g. a
-    container's worker) every ``@njit(cache=True)`` below raised "no locator available"
-    at import and nothing could simulate. Then: portopt's user cache directory, else a
-    new private temporary one (never a fixed shared path: a cache is loaded as code).
-    """
-    if _numba_config.CACHE_DIR or _writable(Path(__file__).parent / "__pycache__"):
-        return  # NUMBA_CACHE_DIR set by the user, or the usual place works
-    user = Path(platformdirs.user_cache_dir("portopt")) / "numba"
-    _numba_config.CACHE_DIR = (
-        str(user) if _writable(user) else tempfile.mkdtemp(prefix="portopt-numba-")
-    )
-
-
-_give_numba_a_cache_dir()
+from . import numba_cache  # noqa: F401  (first: a writable cache before any @njit(cache=True))
+from .anatomy.sdf import sample_packed
 
 #: Null-space rank tolerance on singular values (as in :mod:`.hqp`).
 RANK_TOL = 1e-10
@@ -439,10 +407,24 @@ def _views(F):
 
 
 @njit(cache=True)
+def fade_weight(p, fade_params):
+    """Weight in [0, 1] of a host organ's field at point p [m]: 0 within r_in of the tumour
+    centre, 1 beyond r_out, a smoothstep between (C¹, so the field stays smooth).
+
+    fade_params = (cx, cy, cz, r_in, r_out) [m]; see :mod:`.anatomy.fields`.
+    """
+    dx, dy, dz = p[0] - fade_params[0], p[1] - fade_params[1], p[2] - fade_params[2]
+    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+    u = (d - fade_params[3]) / (fade_params[4] - fade_params[3])
+    u = min(1.0, max(0.0, u))
+    return u * u * (3.0 - 2.0 * u)
+
+
+@njit(cache=True)
 def stage_tasks(
     F, J_obs, v_full, J, M7, chain, placements, axes, t, p_ref, R_ref, v_ref, w_ref,
     rcm_vel, port, organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec,
-    posture,
+    posture, organ_kind, grid_meta, grid_data, fade, fade_params,
 ):  # fmt: skip
     """Everything of step t that does not need a QP solution; returns (m1, m2), the
     dimensions of the null spaces of level 1 and of levels 1–2.
@@ -456,12 +438,18 @@ def stage_tasks(
             chain (5, 4, 4): scratch for joints 8–12's placements; placements, axes: their
             joint placements and axes (see :func:`iges_chain`); t: step; p_ref … rcm_vel:
             the plan's arrays; port [m].
-        organ_c (k, 3), organ_r (k,) [m]; shaft_off (28, 3), tip_off (3,) [m] in their
+        organ_c (k, 3), organ_r (k,) [m]: a sphere organ's centre and radius δ; a mesh
+            organ's δ (its centre row unused); shaft_off (28, 3), tip_off (3,) [m] in their
             joints' frames, tip_rot (3×3); lim (5, 12): lower and upper limits with the
             margin applied, speed limits, raw lower and upper limits; gains: k_rcm,
             k_pos, k_ori, k_posture, w_posture, k1, k2, dt; damp2: Λ² diagonal.
         rec: (N_steps, K) per-step record, written at row t (see ``record_layout``).
         posture: whether the posture term is active (insertion).
+        organ_kind (k,) int64: 0 a sphere (the paper's field from its centre), 1 a mesh
+            (signed-distance grid k of grid_meta / grid_data, see :mod:`.anatomy.sdf`).
+        fade (k,): 1.0 for an organ that hosts the tumour (its field faded near it, see
+            :func:`fade_weight`), else 0.0; fade_params (5,): tumour centre [m], r_in,
+            r_out [m].
     """
     (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
      J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = _views(F)  # fmt: skip
@@ -519,19 +507,35 @@ def stage_tasks(
     v_rcm[:] = Nb.T @ (rcm_vel[t] - k_rcm * e_perp)
     # --- level 3 ingredients: per organ the nearest tool point and its field
     s_sum = 0.0
+    sd = np.empty(4)
+    g_best = np.empty(3)
     for k in range(n_org):
-        i_best, dd_best = 0, np.inf
-        cx, cy, cz = organ_c[k, 0], organ_c[k, 1], organ_c[k, 2]
-        for i in range(P.shape[0]):
-            dd = (P[i, 0] - cx) ** 2 + (P[i, 1] - cy) ** 2 + (P[i, 2] - cz) ** 2
-            if dd < dd_best:
-                dd_best, i_best = dd, i
-        dv = P[i_best] - organ_c[k]
-        nrm = np.sqrt(dd_best)
-        if nrm < 1e-12:
-            v_full[k] = 0.0
+        if organ_kind[k] == 0:
+            # A sphere: exactly the paper's field (and today's arithmetic, bit for bit).
+            i_best, dd_best = 0, np.inf
+            cx, cy, cz = organ_c[k, 0], organ_c[k, 1], organ_c[k, 2]
+            for i in range(P.shape[0]):
+                dd = (P[i, 0] - cx) ** 2 + (P[i, 1] - cy) ** 2 + (P[i, 2] - cz) ** 2
+                if dd < dd_best:
+                    dd_best, i_best = dd, i
+            dv = P[i_best] - organ_c[k]
+            nrm = np.sqrt(dd_best)
+            if nrm < 1e-12:
+                v_full[k] = 0.0
+            else:
+                v_full[k] = k1 * np.exp(-k2 * dd_best / organ_r[k] ** 2) * dv / nrm
         else:
-            v_full[k] = k1 * np.exp(-k2 * dd_best / organ_r[k] ** 2) * dv / nrm
+            # A mesh: the point of smallest signed distance; ρ = sdf + δ along ∇sdf.
+            i_best, s_best = 0, np.inf
+            for i in range(P.shape[0]):
+                sample_packed(grid_meta, grid_data, k, P[i, 0], P[i, 1], P[i, 2], sd)
+                if sd[0] < s_best:
+                    s_best, i_best = sd[0], i
+                    g_best[0], g_best[1], g_best[2] = sd[1], sd[2], sd[3]
+            rho = s_best + organ_r[k]
+            v_full[k] = k1 * np.exp(-k2 * rho * rho / organ_r[k] ** 2) * g_best
+        if fade[k] > 0.0:
+            v_full[k] = v_full[k] * fade_weight(P[i_best], fade_params)
         s_sum += np.sqrt(_dot3(v_full[k], v_full[k]))
         J_obs[3 * k : 3 * k + 3] = _point_jacobian(J, Lu, _point_joint(i_best), P[i_best])
         rec[t, 18 + 3 * k : 21 + 3 * k] = P[i_best]

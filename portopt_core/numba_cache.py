@@ -1,0 +1,46 @@
+"""A writable numba cache before any ``@njit(cache=True)`` of portopt is decorated.
+
+Import this module first in every module that compiles with ``cache=True``
+(:mod:`.step_kernel`, :mod:`.anatomy.sdf`).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import platformdirs
+from numba.core import config as _numba_config
+
+#: Folders whose modules compile with cache=True (numba caches next to the source).
+_COMPILED_DIRS = (Path(__file__).parent, Path(__file__).parent / "anatomy")
+
+
+def _writable(d: Path) -> bool:
+    """Whether files can be created in ``d`` (made if missing), tested as numba does."""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=d).close()
+    except OSError:
+        return False
+    return True
+
+
+def _give_numba_a_cache_dir() -> None:
+    """Point numba at a writable cache when the installed package's folder is read-only.
+
+    cache=True stores next to this file; numba's only fallback is the user's cache
+    directory, and with that unwritable too (a read-only install and home, e.g. a
+    container's worker) every ``@njit(cache=True)`` below raised "no locator available"
+    at import and nothing could simulate. Then: portopt's user cache directory, else a
+    new private temporary one (never a fixed shared path: a cache is loaded as code).
+    """
+    if _numba_config.CACHE_DIR or all(_writable(d / "__pycache__") for d in _COMPILED_DIRS):
+        return  # NUMBA_CACHE_DIR set by the user, or the usual place works
+    user = Path(platformdirs.user_cache_dir("portopt")) / "numba"
+    _numba_config.CACHE_DIR = (
+        str(user) if _writable(user) else tempfile.mkdtemp(prefix="portopt-numba-")
+    )
+
+
+_give_numba_a_cache_dir()
