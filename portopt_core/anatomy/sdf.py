@@ -64,11 +64,22 @@ SWEEPS = ((1, 1, 1), (-1, -1, -1))
 #: Up-sweep neighbours a node tries in a sweep: 3 (along the axes) or 7 (with diagonals).
 SWEEP_NEIGHBOURS = 3
 #: A node whose closest point is more than this many spacings from an axis neighbour's is
-#: near the medial axis: its closest point is taken from libigl's exact query instead.
-MEDIAL_JUMP_CELLS = 2.0
+#: near the medial axis (or deep inside, where closest points spread out): its closest
+#: point is taken from libigl's exact query instead. At 2 spacings 2 nodes of a 50k-face
+#: kidney kept a wrong local minimum (0.13 µm too far); at 1.5 none of the test meshes'.
+MEDIAL_JUMP_CELLS = 1.5
 #: Below this distance [m] to the surface the direction p − c is rounding noise: the
 #: gradient is the closest face's normal instead.
 ON_SURFACE_M = 1e-9
+#: How the sdf is interpolated: trilinearly, plus ½·h·Σ_n w_n g_n·(t − d_n) over the 8
+#: corner nodes n (weights w_n, unit offsets d_n ∈ {0,1}³, exact node gradients g_n).
+#: Trilinear interpolation alone over-estimates a convex distance by ½·Σ_a f_aa t_a(1−t_a)h²
+#: and the nodes' first-order Taylor values Σ w_n (f_n + g_n·(p − n)) under-estimate it by
+#: the same amount, so their average — this formula — is exact for every quadratic field
+#: (the cross terms vanish under the product weights). Measured: on an icosphere of radius
+#: 5 cm at a 3 mm spacing the error drops from ~16 µm to ~1 µm; the field's exponent is so
+#: steep (d ln v/dρ = −2k2ρ/δ² ≈ −280 /m at ρ = 1.4δ) that 16 µm moved s̄ by 0.5 %.
+GRADIENT_CORRECTION = True
 #: Environment variable that replaces platformdirs' user cache folder as the cache root.
 CACHE_ENV = "PORTOPT_CACHE_DIR"
 
@@ -163,6 +174,21 @@ class SdfGrid:
         c1 = c01 * (1.0 - ty) + c11 * ty
         c = c0 * (1.0 - tz) + c1 * tz
         s = c[:, 0].copy()
+        # Gradient correction (see GRADIENT_CORRECTION), in sample_packed's order.
+        corr = np.zeros(len(p))
+        for dx in range(2):
+            wx = t[:, 0] if dx else 1.0 - t[:, 0]
+            for dy in range(2):
+                wy = t[:, 1] if dy else 1.0 - t[:, 1]
+                for dz in range(2):
+                    wz = t[:, 2] if dz else 1.0 - t[:, 2]
+                    node = flat[base + dx * sx + dy * sy + dz]
+                    corr += (wx * wy * wz) * (
+                        node[:, 1] * (t[:, 0] - dx)
+                        + node[:, 2] * (t[:, 1] - dy)
+                        + node[:, 3] * (t[:, 2] - dz)
+                    )
+        s = s + 0.5 * h * corr
         g = c[:, 1:4].copy()
         nrm = np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
         ok = nrm > 0.0
@@ -239,6 +265,19 @@ def sample_packed(meta, data, k, px, py, pz, out):
         c0 = c00 * (1.0 - ty) + c10 * ty
         c1 = c01 * (1.0 - ty) + c11 * ty
         out[c] = c0 * (1.0 - tz) + c1 * tz
+    # Gradient correction (see GRADIENT_CORRECTION): + ½·h·Σ w_n g_n·(t − d_n).
+    corr = 0.0
+    for dx in range(2):
+        wx = tx if dx else 1.0 - tx
+        for dy in range(2):
+            wy = ty if dy else 1.0 - ty
+            for dz in range(2):
+                wz = tz if dz else 1.0 - tz
+                n = b + dx * sx + dy * sy + dz
+                corr += (wx * wy * wz) * (
+                    data[n, 1] * (tx - dx) + data[n, 2] * (ty - dy) + data[n, 3] * (tz - dz)
+                )
+    out[0] += 0.5 * h * corr
     gx, gy, gz = out[1], out[2], out[3]
     nrm = np.sqrt(gx * gx + gy * gy + gz * gz)
     if nrm > 0.0:
