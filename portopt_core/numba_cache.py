@@ -44,3 +44,41 @@ def _give_numba_a_cache_dir() -> None:
 
 
 _give_numba_a_cache_dir()
+
+
+def _drop_stale_step_cache() -> None:
+    """Delete the compiled step's cache files when a module it inlines has changed.
+
+    numba invalidates a cached function only when its *own* source file changes; the
+    step (``step_kernel.stage_tasks``) inlines ``anatomy/sdf.py``'s ``sample_packed``, so an
+    edit there would silently leave the old compiled step in ``__pycache__`` (seen while
+    developing: the old interpolation kept running). The sources' hash is recorded next to
+    the cache; when it differs, step_kernel's cache files go. Installed copies never
+    change, so this only matters in a working tree.
+    """
+    import hashlib
+
+    here = Path(__file__).parent
+    cache = here / "__pycache__"
+    digest = hashlib.sha256()
+    for src in (here / "step_kernel.py", here / "anatomy" / "sdf.py"):
+        try:
+            digest.update(src.read_bytes())
+        except OSError:
+            return
+    stamp = cache / "step_kernel.sources.sha256"
+    want = digest.hexdigest()
+    try:
+        if stamp.read_text() == want:
+            return
+    except OSError:
+        pass
+    try:
+        for f in cache.glob("step_kernel.*.nb[ic]"):
+            f.unlink(missing_ok=True)
+        stamp.write_text(want)
+    except OSError:
+        return  # a read-only install: nothing was compiled there, nothing to drop
+
+
+_drop_stale_step_cache()

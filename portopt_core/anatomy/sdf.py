@@ -12,21 +12,26 @@ Building the grid (:func:`build_sdf_grid`) — a closest-point transform:
 1. *Band*: every triangle is tried against the nodes in its bounding box grown by
    ``BAND_CELLS`` spacings, so every node within that distance of the surface gets its
    exact closest triangle.
-2. *Sweeps*: 2 × 8 fast sweeps (Bridson's ``makelevelset3`` / Zhao's sweeping order)
-   carry closest-triangle candidates to every other node: a node tries the closest
-   triangles of its 7 up-sweep neighbours and keeps the nearest. The distance stored is
-   always the exact distance to a real triangle, so it is exact or an over-estimate;
-   against libigl's exact query on every node it is exact to rounding (measured: see
-   docs/performance.md, "Mesh organs: distance field").
-3. *Sign*: the generalised winding number (libigl's fast winding number, Barill et al.
+2. *Sweeps*: two passes over the grid, (+, +, +) then (−, −, −) (the sweeping order of
+   Zhao's fast sweeping and Bridson's ``makelevelset3``), carry closest-triangle
+   candidates to every other node: a node tries its up-sweep axis neighbours' triangles,
+   then *walks* from the best over vertex-sharing triangles to a local minimum of the
+   distance to the surface.
+3. *Medial axis*: a local minimum can be the wrong one where closest points jump, near
+   the medial axis; nodes whose closest point lies more than ``MEDIAL_JUMP_CELLS``
+   spacings from an axis neighbour's (~1 % of the nodes) take libigl's exact query.
+   Against libigl's exact query at every node the result is exact to rounding (≤ 2e-14 m
+   on the test meshes, tests/test_sdf.py; kidneys in docs/performance.md).
+4. *Sign*: the generalised winding number (libigl's fast winding number, Barill et al.
    2018): inside where it exceeds 1/2, robust to small defects of the surface.
-4. *Gradient*: sign · (p − c)/‖p − c‖ from the exact closest point c (within 1 nm of the
+5. *Gradient*: sign · (p − c)/‖p − c‖ from the exact closest point c (within 1 nm of the
    surface, where that direction is rounding noise: the closest face's normal).
 
-Why not the library query on every node: with the default 6 cm margin most nodes are far
-from the surface, where a bounding-volume query visits many near-equidistant triangles;
-libigl took 9 s for 400k nodes of a 50k-face mesh on the project's 2-core machine, fcpw
-1.6 s on both cores; the transform above takes ~0.3 s (figures in docs/performance.md).
+Why not a library's exact query at every node: with the default 6 cm margin most nodes
+are far from the surface, where a bounding-volume query visits many near-equidistant
+triangles. For the ~400k nodes of a 50k-face kidney libigl took 8.3 s and fcpw 2.5 s
+(both cores, unsigned) on the project's 2-core machine, the transform 0.8 s
+(docs/performance.md, "Mesh organs: distance field").
 
 All arrays are float64 and in the robot's base frame; :meth:`SdfGrid.translated` is the
 only frame change (a pure translation, the organ dragged in the app).
