@@ -81,9 +81,11 @@ ON_SURFACE_M = 1e-9
 #: Trilinear interpolation alone over-estimates a convex distance by ½·Σ_a f_aa t_a(1−t_a)h²
 #: and the nodes' first-order Taylor values Σ w_n (f_n + g_n·(p − n)) under-estimate it by
 #: the same amount, so their average — this formula — is exact for every quadratic field
-#: (the cross terms vanish under the product weights). Measured: on an icosphere of radius
-#: 5 cm at a 3 mm spacing the error drops from ~16 µm to ~1 µm; the field's exponent is so
-#: steep (d ln v/dρ = −2k2ρ/δ² ≈ −280 /m at ρ = 1.4δ) that 16 µm moved s̄ by 0.5 %.
+#: (the cross terms vanish under the product weights). Measured against trimesh's exact
+#: distance on an icosphere (subdivision 4, radius 5 cm, spacing 3.06 mm, 3000 points 0–5 cm
+#: outside): trilinear median 19.7 µm, 95th percentile 44 µm, mean +21 µm (biased);
+#: corrected median 3.4 µm, 95th percentile 13 µm, mean −0.1 µm. The field's exponent is so
+#: steep (d ln v/dρ = −2k2ρ/δ² ≈ −280 /m at ρ = 1.4δ) that a 20 µm bias moved s̄ by ~0.6 %.
 GRADIENT_CORRECTION = True
 #: Environment variable that replaces platformdirs' user cache folder as the cache root.
 CACHE_ENV = "PORTOPT_CACHE_DIR"
