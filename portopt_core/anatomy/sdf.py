@@ -29,9 +29,9 @@ Building the grid (:func:`build_sdf_grid`) — a closest-point transform:
 
 Why not a library's exact query at every node: with the default 6 cm margin most nodes
 are far from the surface, where a bounding-volume query visits many near-equidistant
-triangles. For the ~400k nodes of a 50k-face kidney libigl took 8.3 s and fcpw 2.5 s
-(both cores, unsigned) on the project's 2-core machine, the transform 0.8 s
-(docs/performance.md, "Mesh organs: distance field").
+triangles. For the ~400k nodes of a 50k-face kidney libigl took 8.3 s and fcpw 2.5 s (on
+both cores, unsigned) on the project's 2-core machine, this transform 0.8 s, all signs
+and gradients included (docs/performance.md, "Mesh organs: distance field").
 
 All arrays are float64 and in the robot's base frame; :meth:`SdfGrid.translated` is the
 only frame change (a pure translation, the organ dragged in the app).
