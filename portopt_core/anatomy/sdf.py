@@ -222,9 +222,11 @@ def sample_packed(meta, data, k, px, py, pz, out):
         meta (K, 8), data (total, 4): from :func:`pack_grids`.
         out (4,): written: sdf [m], gx, gy, gz.
 
-    Inside the grid box: trilinear interpolation of the 4 node channels, the gradient
-    normalised afterwards (0 where the interpolated gradient vanishes, e.g. on a medial
-    point between opposite faces: no preferred direction, so no push). Outside the box
+    Inside the grid box: trilinear interpolation of the 4 node channels, sdf plus the
+    gradient correction (see GRADIENT_CORRECTION; 0 at the nodes and continuous across
+    cells), the gradient normalised afterwards (0 where the interpolated gradient
+    vanishes, e.g. on a medial point between opposite faces: no preferred direction, so
+    no push). Outside the box
     (a tool point far from the organ), with q the point clamped into the box and
     e = p − q:
 
