@@ -1,35 +1,49 @@
-"""Case files in the page: load a scene JSON, edit the organs and the tumour, save it.
+"""Case files in the page: load a scene (with its meshes), edit the organs and the tumour,
+save it.
 
-An uploaded file goes through the engine's own reader
-(:func:`portopt_core.scene.scene_from_json`: size and depth limits, strict JSON, then the
-scene's validation), exactly as ``portopt --scene FILE`` reads one. Every edit builds a
-new scene document from the case in effect (its permitted region included: an edit
+An uploaded file goes through the engine's own reader, exactly as ``portopt --scene FILE``
+reads one: a scene JSON without meshes through
+:func:`portopt_core.scene.scene_from_json` (size and depth limits, strict JSON, then the
+scene's validation), a case with mesh files through :mod:`app.upload` (its files laid
+out in a private case folder, then :func:`portopt_core.scene.load_scene`). Every edit
+builds a new scene from the case in effect (its permitted region included: an edit
 never resets the region) and passes it through the engine's own validation
-(:func:`portopt_core.scene.scene_from_dict`). Nothing is clamped: the number boxes
+(:func:`edited_scene`). Nothing is clamped: the number boxes
 have no min/max (the browser would clamp a typed value on blur), so a refused value
 reaches that validation and is refused with the engine's message said in the page's
 words (:func:`app.messages.plain`), the value still in effect beside it; the box keeps
 what was typed (a box that jumped back while typing "0.5" would turn it into "5.5"),
 and :attr:`CaseEditor.invalid` holds the message, which keeps ``Run search`` off until
 the value is fixed. Organs and the tumour can also be dragged in 3D (transform
-handles); a drag is validated when it ends and snaps back if refused.
+handles; a mesh organ is translated whole, ``MeshOrgan.moved``); a drag is validated
+when it ends and snaps back if refused.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import html
+import io
+import json
 import threading
+import zipfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import viser
 
+from portopt_core.anatomy.meshes import MESH_SUFFIXES
 from portopt_core.errors import SceneError
 from portopt_core.files import safe_filename
-from portopt_core.scene import Scene, scene_from_dict, scene_from_json
+from portopt_core.scene import Organ, Scene, Tumor, scene_from_dict, scene_from_json
+from portopt_core.scene_anatomy import MeshOrgan
+from portopt_core.scene_values import _positive, _vector
 
-from .messages import case_changes, plain
+from .messages import case_changes, plain, pretty_name
+from .page import allow_multiple_files, file_received
+from .upload import CaseUploads, Outcome
 
 ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
 OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
@@ -43,11 +57,26 @@ def parse_scene_upload(name: str, content: bytes) -> Scene:
     return scene_from_json(content, source=str(name))
 
 
-def _in_effect(scene: Scene, path: tuple) -> str:
-    """The value at a document path of ``scene``, as the boxes show it (metres)."""
+def _value_at(scene: Scene, path: tuple) -> Any:
+    """The value at a document path of ``scene``, read from its parts (a mesh organ's
+    ``offset_m`` is shown as its centre, which is what the page's box holds)."""
+    if path[0] == "organs" and len(path) == 3:
+        o = scene.organs[path[1]]
+        if path[2] == "offset_m":
+            return o.center_m.tolist()
+        return getattr(o, path[2]).tolist() if path[2] == "center_m" else getattr(o, path[2])
+    if path[0] == "tumor" and len(path) == 2:
+        v = getattr(scene.tumor, path[1])
+        return v.tolist() if isinstance(v, np.ndarray) else v
     node: Any = scene.to_dict()
     for p in path:
         node = node[p]
+    return node
+
+
+def _in_effect(scene: Scene, path: tuple) -> str:
+    """The value at a document path of ``scene``, as the boxes show it (metres)."""
+    node = _value_at(scene, path)
     if isinstance(node, (list, tuple)):
         return (
             "("
@@ -61,14 +90,93 @@ def _in_effect(scene: Scene, path: tuple) -> str:
 def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
     """``scene`` with one document field replaced, e.g. ``("organs", 0, "center_m")``.
 
+    A case without mesh files goes through its document (``scene_from_dict``: exactly
+    the file reader's validation). A case with meshes is rebuilt from its parts instead
+    (the organ ``moved``, the tumour rebuilt; then the scene's own validation): its
+    mesh files are not read again at every drag, and an edit keeps the skin's ray
+    caster and its cached ports. A mesh organ is moved by its ``offset_m`` [m].
+
     Raises SceneError (naming the field) when the result is not a valid scene.
     """
-    doc = scene.to_dict()
-    node = doc
-    for p in path[:-1]:
-        node = node[p]
-    node[path[-1]] = value
-    return scene_from_dict(doc)
+    if not scene.meshes():
+        doc = scene.to_dict()
+        node = doc
+        for p in path[:-1]:
+            node = node[p]
+        node[path[-1]] = value
+        return scene_from_dict(doc, scene.base_dir)
+    return _edited_parts(scene, path, value)
+
+
+def _edited_parts(scene: Scene, path: tuple, value: Any) -> Scene:
+    """:func:`edited_scene` of a case with mesh files (see there)."""
+    organs = list(scene.organs)
+    tumor = scene.tumor
+    if path[0] == "organs" and len(path) == 3:
+        i, what = int(path[1]), path[2]
+        o = organs[i]
+        where = f"organs[{i}]"
+        if isinstance(o, MeshOrgan):
+            if what == "offset_m":
+                organs[i] = o.moved(_vector(value, f"{where}.offset_m"))
+            elif what == "field_extent_m":
+                delta = _positive(value, f"{where}.field_extent_m")
+                organs[i] = dataclasses.replace(o, field_extent_m=delta)
+            else:
+                raise SceneError(f"{where}.{what} cannot be edited for a mesh organ")
+        else:
+            centre = value if what == "center_m" else o.center_m
+            radius = value if what == "radius_m" else o.radius_m
+            if what not in ("center_m", "radius_m"):
+                raise SceneError(f"{where}.{what} cannot be edited here")
+            organs[i] = Organ(o.name, centre, radius, where, o.hosts_tumor)
+    elif path[0] == "tumor" and len(path) == 2:
+        what = path[1]
+        if what == "center_m":
+            c = _vector(value, "tumor.center_m")
+            # A polyline margin moves with its tumour.
+            contour = None if tumor.contour_m is None else tumor.contour_m + (c - tumor.center_m)
+            tumor = Tumor(c, tumor.contour_radius_m, tumor.plane_normal, contour)
+        elif what == "contour_radius_m" and tumor.contour_m is None:
+            tumor = Tumor(tumor.center_m, value, tumor.plane_normal)
+        elif what == "plane_normal" and tumor.contour_m is None:
+            tumor = Tumor(tumor.center_m, tumor.contour_radius_m, value)
+        else:
+            raise SceneError(f"tumor.{what} cannot be edited for this tumour")
+    else:
+        raise SceneError(f"{'.'.join(map(str, path))} cannot be edited here")
+    return dataclasses.replace(scene, organs=tuple(organs), tumor=tumor)
+
+
+def case_zip(scene: Scene) -> bytes:
+    """A case with mesh files as one zip: ``scene.json`` naming each mesh by its file
+    name, and the files (as read: their sha256 stays in the JSON). The page's upload
+    takes it back as it is."""
+    doc = scene.to_dict(mesh_paths="as_written")
+    absolute = scene.to_dict()
+    out = io.BytesIO()
+    used: set[str] = {"scene.json"}
+
+    def arcname(path: str) -> str:
+        stem, suffix = Path(path).stem, Path(path).suffix.lower()
+        name, k = f"{safe_filename(stem, 'mesh')}{suffix}", 2
+        while name.lower() in used:
+            name, k = f"{safe_filename(stem, 'mesh')}_{k}{suffix}", k + 1
+        used.add(name.lower())
+        return name
+
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        entries = []
+        if "skin" in doc:
+            entries.append((doc["skin"], absolute["skin"]["mesh"]))
+        for o, a in zip(doc["organs"], absolute["organs"], strict=True):
+            if "mesh" in o:
+                entries.append((o, a["mesh"]))
+        for entry, path in entries:
+            entry["mesh"] = arcname(path)
+            zf.write(path, entry["mesh"])
+        zf.writestr("scene.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    return out.getvalue()
 
 
 class CaseEditor:
@@ -77,7 +185,9 @@ class CaseEditor:
     ``on_change(scene, why)`` adopts a valid new case (a loaded file, the default);
     an edit calls ``on_change(scene, why, keep_results=True)``: the app keeps the
     results on screen and marks them stale. ``current()`` is the case in effect, region
-    included (default: the last scene this editor was given).
+    included (default: the last scene this editor was given). ``uploads`` takes the
+    uploaded files (a scene with its meshes, or a zip; :mod:`app.upload`); without it
+    only a scene JSON without meshes is taken.
     """
 
     def __init__(
@@ -89,10 +199,12 @@ class CaseEditor:
         default: Callable[[], Scene],
         lock: threading.RLock | None = None,
         current: Callable[[], Scene] | None = None,
+        uploads: CaseUploads | None = None,
     ) -> None:
         self.server = server
         self.folder = folder
         self.scene = scene
+        self.uploads = uploads
         self._current = current or (lambda: self.scene)
         #: Refused values still shown in their boxes: field path → message.
         self._refused: dict[tuple, str] = {}
@@ -103,34 +215,42 @@ class CaseEditor:
         #: Called with (the tab's client, what it did) when a tab edits the case; the app
         #: tells the other tabs (app/viewers.py). Set after construction.
         self.on_user_edit: Callable[[Any, str], None] | None = None
+        #: Names of the organs hidden in the view: their drag handles are hidden too.
+        self.hidden: set[str] = set()
         gui = server.gui
         with folder:
             self.upload = gui.add_upload_button(
                 "Load scene JSON",
                 icon=viser.Icon.UPLOAD,
-                mime_type="application/json",
-                hint="A portopt.scene/1 document (see docs/scene.md).",
+                mime_type=",".join([".json", ".zip", *MESH_SUFFIXES]),
+                hint="A scene file (docs/scene.md). A case with meshes: choose scene.json and "
+                "its mesh files together (or one after the other), or one .zip of them.",
             )
-            self.save = gui.add_button("Save scene JSON", icon=viser.Icon.DOWNLOAD)
+            gui.add_html(
+                "<div style='font-size:0.72em;color:#666;padding:0 4px 4px 4px'>Takes a "
+                "<code>scene.json</code>; for a case with meshes choose it <b>with its mesh "
+                "files</b> (several at once) or one <b>.zip</b> of them.</div>"
+            )
+            self.save = gui.add_button(
+                "Save scene JSON",
+                icon=viser.Icon.DOWNLOAD,
+                hint="The case as a scene file; a case with meshes as a .zip of scene.json "
+                "and its mesh files (the upload takes it back).",
+            )
             self.reset = gui.add_button("Reset to default case", icon=viser.Icon.REFRESH)
             self.drag = gui.add_checkbox(
                 "Drag organs and tumour",
                 False,
-                hint="Show 3D handles on the kidneys and the tumour.",
+                hint="Show 3D handles on the organs and the tumour; a drag moves a mesh organ "
+                "whole.",
             )
             self.message = gui.add_html("")
             self.reach = gui.add_html("")
+        allow_multiple_files(server, self.upload)
         self.upload.on_upload(self._uploaded)
         self.save.on_click(self._save)
         self.reset.on_click(lambda _e: self._apply(self._default(), "reset to the default case"))
         self._tell(self.reset)
-        self.upload.on_upload(
-            lambda e: (
-                self.on_user_edit is not None
-                and getattr(e, "client", None) is not None
-                and self.on_user_edit(e.client, "changed the case")
-            )
-        )
         self.drag.on_update(lambda _e: self._show_handles())
         self.fields: list = []
         self.handles: list = []
@@ -142,7 +262,7 @@ class CaseEditor:
         with self._lock:
             old = self.scene
             self.scene = scene
-            if [o.name for o in old.organs] != [o.name for o in scene.organs] or not self.fields:
+            if _layout(old) != _layout(scene) or not self.fields:
                 self._build_fields()
             else:
                 self._sync_fields()
@@ -164,10 +284,56 @@ class CaseEditor:
     def show_reach(self, html: str) -> None:
         self.reach.content = html
 
+    def set_hidden(self, name: str, hidden: bool) -> None:
+        """Hide (or show again) organ ``name``'s drag handle with the organ."""
+        with self._lock:
+            if hidden:
+                self.hidden.add(name)
+            else:
+                self.hidden.discard(name)
+            self._show_handles()
+
+    def receive(self, name: str, content: bytes) -> Outcome:
+        """Take one uploaded file (what the upload button does; tests call it directly)."""
+        if self.uploads is None:
+            try:
+                scene = parse_scene_upload(name, content)
+            except SceneError as err:
+                out = Outcome(error=str(err), source=name)
+            else:
+                out = Outcome(scene=scene, source=name)
+        else:
+            out = self.uploads.receive(name, content)
+        if out.error:
+            self.show_message(
+                f"{out.source or name} refused: {out.error}"
+                + (" Nothing was changed: the case on screen stays." if out.source else ""),
+                False,
+            )
+        elif out.scene is not None:
+            with self._lock:
+                self._apply(out.scene, f"loaded from {out.source}", out.warnings)
+        elif out.waiting:
+            self.show_message(
+                f"{out.source} received; waiting for {len(out.waiting)} mesh file"
+                f"{'s' if len(out.waiting) > 1 else ''} it names: {', '.join(out.waiting)}. "
+                "Upload them with the same button (several at once), or the whole case as "
+                "one .zip. The case on screen stays until then.",
+                True,
+            )
+        else:
+            self.show_message(
+                f"{out.source} received ({len(out.held)} file(s) waiting): now upload the "
+                "scene JSON that names it.",
+                True,
+            )
+        return out
+
     # ------------------------------------------------------------ internals
-    def _apply(self, scene: Scene, why: str) -> None:
+    def _apply(self, scene: Scene, why: str, warnings: tuple[str, ...] = ()) -> None:
         self._on_change(scene, why)  # the app calls set_scene back
-        self.show_message(f"Case {why}: {scene.name}", True)
+        note = "".join(f" Repaired on reading: {w}." for w in warnings)
+        self.show_message(f"Case {why}: {scene.name}.{note}", True)
 
     def _try(self, path: tuple, value: Any, why: str, box: bool = True) -> bool:
         old = self._current()
@@ -204,20 +370,24 @@ class CaseEditor:
 
     def _uploaded(self, event) -> None:
         f = self.upload.value
+        client = getattr(event, "client", None)
         try:
-            scene = parse_scene_upload(f.name, f.content)
-        except SceneError as err:
-            self.show_message(f"{f.name} refused: {err}", False)
-            return
-        with self._lock:
-            self._apply(scene, f"loaded from {f.name}")
+            out = self.receive(f.name, f.content)
+        finally:
+            file_received(client)  # the page may send its next file
+        if out.scene is not None and client is not None and self.on_user_edit is not None:
+            self.on_user_edit(client, "changed the case")
 
     def _save(self, event) -> None:
         client = event.client
         if client is None:
             return
-        data = (self.scene.to_json() + "\n").encode("utf-8")
-        name = safe_filename(f"{self.scene.name}.scene.json")
+        if self.scene.meshes():
+            data = case_zip(self.scene)
+            name = safe_filename(f"{self.scene.name}.case.zip")
+        else:
+            data = (self.scene.to_json() + "\n").encode("utf-8")
+            name = safe_filename(f"{self.scene.name}.scene.json")
         client.send_file_download(name, data, save_immediately=True)
 
     def _tell(self, handle: Any, what: str = "changed the case") -> None:
@@ -245,43 +415,71 @@ class CaseEditor:
         s = self.scene
         with self.folder:
             for i, o in enumerate(s.organs):
-                c = gui.add_vector3(
-                    f"{o.name} centre [m]",
-                    tuple(o.center_m),
-                    step=0.001,
-                    hint="Centre of the organ's bounding sphere, world frame.",
-                )
-                r = gui.add_number(
-                    f"{o.name} δ [m]",
-                    float(o.radius_m),
-                    step=0.001,
-                    hint="Bounding sphere radius (the field's δ).",
-                )
-                c.on_update(
-                    lambda _e, i=i, c=c: self._field(
-                        ("organs", i, "center_m"), [float(x) for x in c.value]
+                if isinstance(o, MeshOrgan):
+                    c = gui.add_vector3(
+                        f"{o.name} position [m]",
+                        tuple(o.center_m),
+                        step=0.001,
+                        hint=f"Centre (volume centroid) of {pretty_name(o.name)}'s mesh, world "
+                        "frame; a new value moves the whole mesh.",
                     )
-                )
-                r.on_update(
-                    lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"), float(r.value))
-                )
+                    r = gui.add_number(
+                        f"{o.name} δ [m]",
+                        float(o.field_extent_m),
+                        step=0.001,
+                        hint="Extent δ of the organ's repulsive field beyond its surface.",
+                    )
+                    c.on_update(lambda _e, i=i, c=c: self._mesh_position(i, c.value))
+                    r.on_update(
+                        lambda _e, i=i, r=r: self._field(
+                            ("organs", i, "field_extent_m"), float(r.value)
+                        )
+                    )
+                else:
+                    c = gui.add_vector3(
+                        f"{o.name} centre [m]",
+                        tuple(o.center_m),
+                        step=0.001,
+                        hint="Centre of the organ's bounding sphere, world frame.",
+                    )
+                    r = gui.add_number(
+                        f"{o.name} δ [m]",
+                        float(o.radius_m),
+                        step=0.001,
+                        hint="Bounding sphere radius (the field's δ).",
+                    )
+                    c.on_update(
+                        lambda _e, i=i, c=c: self._field(
+                            ("organs", i, "center_m"), [float(x) for x in c.value]
+                        )
+                    )
+                    r.on_update(
+                        lambda _e, i=i, r=r: self._field(("organs", i, "radius_m"), float(r.value))
+                    )
                 self.fields += [c, r]
                 self._tell(c)
                 self._tell(r)
             t = s.tumor
             c = gui.add_vector3("tumour centre [m]", tuple(t.center_m), step=0.001)
-            r = gui.add_number("contour radius [m]", float(t.contour_radius_m), step=0.001)
-            n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
             c.on_update(
                 lambda _e, c=c: self._field(("tumor", "center_m"), [float(x) for x in c.value])
             )
-            r.on_update(lambda _e, r=r: self._field(("tumor", "contour_radius_m"), float(r.value)))
-            n.on_update(
-                lambda _e, n=n: self._field(("tumor", "plane_normal"), [float(x) for x in n.value])
-            )
-            self.fields += [c, r, n]
-            for h in (c, r, n):
-                self._tell(h)
+            self.fields.append(c)
+            self._tell(c)
+            if t.contour_m is None:  # a polyline's plane is fitted to it: nothing to type
+                r = gui.add_number("contour radius [m]", float(t.contour_radius_m), step=0.001)
+                n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
+                r.on_update(
+                    lambda _e, r=r: self._field(("tumor", "contour_radius_m"), float(r.value))
+                )
+                n.on_update(
+                    lambda _e, n=n: self._field(
+                        ("tumor", "plane_normal"), [float(x) for x in n.value]
+                    )
+                )
+                self.fields += [r, n]
+                for h in (r, n):
+                    self._tell(h)
         points = [o.center_m for o in s.organs] + [t.center_m]
         for j, p in enumerate(points):
             h = self.server.scene.add_transform_controls(
@@ -291,7 +489,7 @@ class CaseEditor:
                 disable_rotations=True,
                 depth_test=False,
                 position=p,
-                visible=bool(self.drag.value),
+                visible=self._handle_visible(j),
             )
             h.on_update(lambda e, j=j: getattr(e, "phase", "") == "end" and self._dragged(j))
             self._tell(h)
@@ -301,12 +499,10 @@ class CaseEditor:
         s = self.scene
         vals: list[Any] = []
         for o in s.organs:
-            vals += [tuple(o.center_m), float(o.radius_m)]
-        vals += [
-            tuple(s.tumor.center_m),
-            float(s.tumor.contour_radius_m),
-            tuple(s.tumor.plane_normal),
-        ]
+            vals += [tuple(o.center_m), float(o.field_extent_m)]
+        vals.append(tuple(s.tumor.center_m))
+        if s.tumor.contour_m is None:
+            vals += [float(s.tumor.contour_radius_m), tuple(s.tumor.plane_normal)]
         self._syncing = True
         try:
             for h, v in zip(self.fields, vals, strict=True):
@@ -324,17 +520,58 @@ class CaseEditor:
         with self._lock:
             self._try(path, value, f"edited ({'.'.join(str(p) for p in path)})")
 
+    def _mesh_position(self, i: int, value: Any) -> None:
+        """A typed centre of mesh organ i: the mesh moves by the change."""
+        if self._syncing:
+            return
+        with self._lock:
+            o = self._current().organs[i]
+            try:
+                typed = np.array([float(x) for x in value], dtype=float)
+            except (TypeError, ValueError):
+                typed = np.full(3, np.nan)
+            # The box shows 3 decimals: a coordinate sent back as shown is not an edit (it
+            # would move the organ by the rounding when another coordinate is typed).
+            delta = np.where(np.abs(typed - o.center_m) <= 0.0005 + 1e-12, 0.0, typed - o.center_m)
+            offset = (o.offset_m + delta).tolist()
+            self._try(("organs", i, "offset_m"), offset, f"edited (organs.{i}.position)")
+
     def _dragged(self, j: int) -> None:
         with self._lock:
-            p = [round(float(x), 4) for x in np.asarray(self.handles[j].position)]
+            raw = np.asarray(self.handles[j].position, dtype=float)
+            p = np.array([round(float(x), 4) for x in raw])
             n_org = len(self.scene.organs)
-            path = ("organs", j, "center_m") if j < n_org else ("tumor", "center_m")
-            if self._try(path, p, "edited by dragging", box=False):
+            if j < n_org and isinstance(self.scene.organs[j], MeshOrgan):
+                o = self._current().organs[j]
+                # A mesh's centre is no round number: the move is rounded to 0.1 mm, and
+                # an axis the drag did not move (the handle's float32 echo) stays put.
+                delta = np.round(raw - o.center_m, 4)
+                delta[np.abs(raw - o.center_m) < 1e-5] = 0.0
+                path: tuple = ("organs", j, "offset_m")
+                value: Any = (o.offset_m + delta).tolist()
+            elif j < n_org:
+                path, value = ("organs", j, "center_m"), p.tolist()
+            else:
+                path, value = ("tumor", "center_m"), p.tolist()
+            if self._try(path, value, "edited by dragging", box=False):
                 self._sync_fields()
             else:
                 old = self.scene.organs[j].center_m if j < n_org else self.scene.tumor.center_m
                 self.handles[j].position = old
 
+    def _handle_visible(self, j: int) -> bool:
+        organs = self.scene.organs
+        hidden = j < len(organs) and organs[j].name in self.hidden
+        return bool(self.drag.value) and not hidden
+
     def _show_handles(self) -> None:
-        for h in self.handles:
-            h.visible = bool(self.drag.value)
+        for j, h in enumerate(self.handles):
+            h.visible = self._handle_visible(j)
+
+
+def _layout(scene: Scene) -> tuple:
+    """What the editor's boxes depend on: the organs' names and kinds, the contour's kind."""
+    return (
+        tuple((o.name, isinstance(o, MeshOrgan)) for o in scene.organs),
+        scene.tumor.contour_m is None,
+    )

@@ -36,6 +36,7 @@ from portopt_core.search import Key
 
 from .measures import PENDING_RGB
 from .scene_view import wxyz_from_z
+from .skin_surface import port_points, skin_picker
 
 BEST_RGB = (255, 190, 0)
 BEST_PLAIN_RGB = (200, 205, 215)
@@ -72,6 +73,8 @@ class PortMarkers:
         self.keys: list[Key] = []
         self.positions = np.zeros((0, 3))
         self.normals = np.zeros((0, 3))
+        #: Per port, the engine's reason when its ray misses the skin ("" on the skin).
+        self.off_skin: dict[Key, str] = {}
         self.handle = None
         self._radius: float | None = None
         self._count = 0
@@ -107,11 +110,14 @@ class PortMarkers:
         The batched node is made once and then updated in place (instances, scales,
         colours); see the module's note on why it is never removed and re-added.
         """
-        t = scene.torso
         self._scene = scene
         self.keys = list(keys)
-        n = np.array([t.normal(a) for _, a in self.keys]).reshape(-1, 3)
-        p = np.array([t.port(z, a) for z, a in self.keys]).reshape(-1, 3)
+        # The engine's port geometry: on the skin mesh when the scene has one (its normal
+        # there), else on the torso cylinder. A port whose ray misses the skin is drawn at
+        # the cylinder's point; it is infeasible (off_skin says why).
+        body = port_points(scene, self.keys)
+        n, p = body.normals, body.points
+        self.off_skin = dict(zip(self.keys, body.off_skin, strict=True))
         self.normals, self.positions = n, p + LIFT_M * n
         radius = marker_radius(scene)
         count = len(self.keys)
@@ -179,6 +185,15 @@ class PortMarkers:
         i = self.index(k)
         return None if i is None else self.positions[i].copy()
 
+    def port_point(self, scene: Scene, k: Key) -> tuple[np.ndarray, np.ndarray]:
+        """(point on the body [m], outward normal) of port k, as its disc is drawn."""
+        i = self.index(k) if scene is self._scene else None
+        if i is not None:
+            n = self.normals[i]
+            return self.positions[i] - LIFT_M * n, n
+        body = port_points(scene, [k])
+        return body.points[0], body.normals[0]
+
     def mark(self, name: str, scene: Scene, k: Key | None, text: str | None = None) -> None:
         """Show ring ``name`` (best, best_plain, selected) around port k, or hide it.
 
@@ -197,9 +212,8 @@ class PortMarkers:
                 ring.visible = False
             self.marked.pop(name, None)
             return
-        t = scene.torso
-        nrm = t.normal(k[1])
-        p = t.port(*k) + (LIFT_M + 0.0008) * nrm
+        p, nrm = self.port_point(scene, k)
+        p = p + (LIFT_M + 0.0008) * nrm
         r = self.ring_radius(name)
         if ring is None or self._ring_r.get(name) != r:
             if ring is not None:
@@ -300,18 +314,19 @@ class PortMarkers:
                     u, v = float(screen_pos[0]), float(screen_pos[1])
                     if box[0] <= u <= box[2] and box[1] <= v <= box[3]:
                         return self.marked[name][0]
-        hit = ray_cylinder(scene, origin, direction, LIFT_M)
+        hit = body_hit(scene, origin, direction)
         if hit is None:
             return None
-        t = scene.torso
         r = self._radius or 0.004
-        near = np.linalg.norm(self.positions - hit, axis=1)
+        # A skin hit lies on the skin itself, a cylinder hit at the discs' lifted height.
+        drawn = self.positions - (LIFT_M * self.normals if scene.skin is not None else 0.0)
+        near = np.linalg.norm(drawn - hit, axis=1)
         i = int(np.argmin(near))
         if near[i] <= 1.1 * r:  # on a disc: that disc, even under another port's ring
             return self.keys[i]
         rings = []
         for name, (k, _top) in self.marked.items():
-            d = float(np.linalg.norm(hit - t.port(*k)))
+            d = float(np.linalg.norm(hit - self.port_point(scene, k)[0]))
             rr = self.ring_radius(name)
             if abs(d - rr) <= 0.18 * rr + 0.001:  # on the ring's band (1 mm of slack)
                 rings.append((d, k))
@@ -358,6 +373,15 @@ def project(p: np.ndarray, camera) -> tuple[float, float] | None:
         return None
     f = 0.5 / np.tan(float(camera.fov) / 2)
     return (0.5 + f * pc[0] / pc[2] / float(camera.aspect), 0.5 + f * pc[1] / pc[2])
+
+
+def body_hit(scene: Scene, origin: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """Where a click's ray first meets the body [m]: the skin mesh when the scene has one,
+    else the torso cylinder (lifted to the discs' height), or None."""
+    picker = skin_picker(scene)
+    if picker is None:
+        return ray_cylinder(scene, origin, direction, LIFT_M)
+    return picker.first_hit(origin, direction)
 
 
 def ray_cylinder(

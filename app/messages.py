@@ -13,7 +13,10 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
+
 from portopt_core.scene import Scene
+from portopt_core.scene_anatomy import MeshOrgan
 
 #: Region fields: (what the page calls it, unit on screen, factor from the document's unit).
 REGION_FIELDS = {
@@ -72,12 +75,15 @@ def pretty_name(name: str) -> str:
 
 def _thing(path: str, scene: Scene | None) -> str | None:
     """What the page calls the field at a document path (None: not a field it edits)."""
-    m = re.fullmatch(r"organs\[(\d+)\]\.(center_m|radius_m|name)", path)
+    m = re.fullmatch(r"organs\[(\d+)\]\.(center_m|radius_m|name|offset_m|field_extent_m)", path)
     if m:
         organ = organ_label(scene, int(m.group(1)))
-        return {"center_m": f"{organ} centre", "radius_m": f"{organ} δ"}.get(
-            m.group(2), f"{organ} name"
-        )
+        return {
+            "center_m": f"{organ} centre",
+            "radius_m": f"{organ} δ",
+            "offset_m": f"{organ} position",
+            "field_extent_m": f"{organ} δ",
+        }.get(m.group(2), f"{organ} name")
     return {
         "tumor.center_m": "tumour centre",
         "tumor.contour_radius_m": "tumour contour radius",
@@ -151,6 +157,10 @@ def plain(message: str, scene: Scene | None = None) -> str:
     if m and m.group(1) in REGION_FIELDS:
         name = REGION_FIELDS[m.group(1)][0]
         return f"{name} {m.group(4)}° is outside {m.group(2)}…{m.group(3)}° (region.{m.group(1)})."
+    # ---- ports on a skin mesh, mesh organs moved where a body does not hold them
+    said = _anatomy(msg, scene)
+    if said:
+        return said
     # ---- case fields
     m = re.fullmatch(
         r"(\S+) \(([^)]*)\) must lie inside the torso cylinder "
@@ -205,6 +215,86 @@ def plain(message: str, scene: Scene | None = None) -> str:
     return msg
 
 
+def _organ_at(scene: Scene | None, index: str, name: str | None = None) -> str:
+    """The page's name of organ ``index`` (a string of digits), else of ``name``."""
+    i = int(index)
+    if scene is not None and 0 <= i < len(scene.organs):
+        return organ_label(scene, i)
+    return pretty_name(name) if name else f"organ {i + 1}"
+
+
+def _anatomy(msg: str, scene: Scene | None) -> str | None:
+    """Messages of a /2 case (skin rays, mesh organs, the tumour's host) in plain words."""
+    m = re.fullmatch(
+        rf"skin: the ray from the torso axis at z ({_NUM}) cm along alpha ({_NUM}) deg "
+        r"does not leave the skin mesh.*",
+        msg,
+    )
+    if m:
+        return (
+            f"no skin here: the line out from the torso axis at z {_f(m.group(1)):+.1f} cm, "
+            f"α {_f(m.group(2)):g}° never comes out through the patient's skin, so there "
+            "is no port to place (skin.mesh)."
+        )
+    m = re.fullmatch(
+        rf"organs\[(\d+)\]\.mesh .*?: the organ's centre \(([^)]*)\) m lies (outside the skin|"
+        rf"more than ({_NUM}) cm outside the torso cylinder).*",
+        msg,
+    )
+    if m:
+        where = "the patient's skin" if m.group(3) == "outside the skin" else "the torso"
+        return (
+            f"{_organ_at(scene, m.group(1))} would lie outside {where} (its centre "
+            f"({m.group(2)}) m): move it back into the body (organs[{m.group(1)}])."
+        )
+    m = re.fullmatch(
+        r"organs\[(\d+)\]\.offset_m \(([^)]*)\) m puts the centre of .*? at \(([^)]*)\) m, "
+        r"(outside the skin|more than .* outside the torso cylinder) \(without the offset.*",
+        msg,
+    )
+    if m:
+        where = "the patient's skin" if m.group(4) == "outside the skin" else "the torso"
+        return (
+            f"{_organ_at(scene, m.group(1))} would lie outside {where} (its centre would be "
+            f"at ({m.group(3)}) m): move it back into the body (organs[{m.group(1)}].offset_m)."
+        )
+    m = re.fullmatch(
+        rf"tumor\.center_m \(([^)]*)\) lies ({_NUM}) cm inside organs\[(\d+)\] (\S+), "
+        r"which does not host it.*",
+        msg,
+    )
+    if m:
+        organ = _organ_at(scene, m.group(3), m.group(4))
+        return (
+            f"the tumour centre would lie {_f(m.group(2)):.1f} cm inside the {organ}, which "
+            "does not carry it: the tool would have to pass through it; move the organ or "
+            f"the tumour (tumor.center_m, organs[{m.group(3)}])."
+        )
+    m = re.fullmatch(
+        rf"organs\[(\d+)\]\.hosts_tumor: the tumour centre is ({_NUM}) cm from (\S+)'s "
+        rf"surface; a host organ carries the tumour \(within ({_NUM}) cm\)",
+        msg,
+    )
+    if m:
+        organ = _organ_at(scene, m.group(1), m.group(3))
+        return (
+            f"the {organ} carries the tumour, so the tumour must stay within "
+            f"{_f(m.group(4)):g} cm of its surface; it would be {_f(m.group(2)):.1f} cm away "
+            f"(organs[{m.group(1)}].hosts_tumor)."
+        )
+    m = re.fullmatch(r"tumor\.center_m \(([^)]*)\) must lie inside the skin", msg)
+    if m:
+        return (
+            f"the tumour centre ({m.group(1)}) m would lie outside the patient's skin "
+            "(tumor.center_m)."
+        )
+    m = re.fullmatch(r"(tumor\.contour_m|tumor\.contour_radius_m): the contour must lie inside "
+                     r"the skin", msg)  # fmt: skip
+    if m:
+        return f"the tumour contour would reach outside the patient's skin ({m.group(1)})."
+    return None
+
+
 def _vec(v) -> str:
     return "(" + ", ".join(f"{float(x):.4g}" for x in v) + ")"
 
@@ -221,6 +311,23 @@ def case_changes(old: Scene, new: Scene) -> list[str]:
     else:
         for i, (a, b) in enumerate(zip(old.organs, new.organs, strict=True)):
             name = organ_label(new, i)
+            if isinstance(a, MeshOrgan) != isinstance(b, MeshOrgan):
+                out.append(f"{name} (sphere ↔ mesh)")
+                continue
+            if isinstance(a, MeshOrgan) and isinstance(b, MeshOrgan):
+                if a.data.sha256 != b.data.sha256 or a.units != b.units:
+                    out.append(f"{name} mesh")
+                elif not (a.center_m == b.center_m).all():
+                    mm = (b.offset_m - a.offset_m) * 1e3
+                    out.append(
+                        f"{name} moved by ({', '.join(f'{x:.1f}' for x in mm)}) mm, centre "
+                        f"{_vec(a.center_m)} → {_vec(b.center_m)} m"
+                    )
+                if a.field_extent_m != b.field_extent_m:
+                    out.append(f"{name} δ {a.field_extent_m:.4g} → {b.field_extent_m:.4g} m")
+                if a.hosts_tumor != b.hosts_tumor:
+                    out.append(f"{name} carries the tumour: {a.hosts_tumor} → {b.hosts_tumor}")
+                continue
             if not (a.center_m == b.center_m).all():
                 out.append(f"{name} centre {_vec(a.center_m)} → {_vec(b.center_m)} m")
             if a.radius_m != b.radius_m:
@@ -228,12 +335,22 @@ def case_changes(old: Scene, new: Scene) -> list[str]:
     ta, tb = old.tumor, new.tumor
     if not (ta.center_m == tb.center_m).all():
         out.append(f"tumour centre {_vec(ta.center_m)} → {_vec(tb.center_m)} m")
-    if ta.contour_radius_m != tb.contour_radius_m:
+    if (ta.contour_m is None) != (tb.contour_m is None) or (
+        ta.contour_m is not None
+        and tb.contour_m is not None
+        and not np.array_equal(ta.contour_m - ta.center_m, tb.contour_m - tb.center_m)
+    ):
+        out.append("the tumour contour")
+    elif ta.contour_radius_m != tb.contour_radius_m:
         out.append(f"tumour contour radius {ta.contour_radius_m:.4g} → {tb.contour_radius_m:.4g} m")
     if not (ta.plane_normal == tb.plane_normal).all():
         out.append(f"cutting plane normal {_vec(ta.plane_normal)} → {_vec(tb.plane_normal)}")
     if old.torso != new.torso:
         out.append("the torso")
+    if old.skin != new.skin:
+        out.append("the skin mesh")
+    if not _same_frame(old, new):
+        out.append("the mesh frame (frame.to_base)")
     if old.robot != new.robot:
         out.append("the robot's placement")
     if old.task != new.task:
@@ -243,3 +360,10 @@ def case_changes(old: Scene, new: Scene) -> list[str]:
     if old.region != new.region:
         out.append("the permitted region")
     return out
+
+
+def _same_frame(a: Scene, b: Scene) -> bool:
+    fa, fb = a.frame_to_base, b.frame_to_base
+    if fa is None or fb is None:
+        return fa is None and fb is None
+    return bool(np.array_equal(fa, fb))

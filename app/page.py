@@ -25,3 +25,75 @@ def run_on_every_page(server: viser.ViserServer, source: str) -> None:
 def set_page_title(server: viser.ViserServer, title: str = PAGE_TITLE) -> None:
     """Name the browser tab ``title`` on every page."""
     run_on_every_page(server, f"document.title = {json.dumps(title)};")
+
+
+def run_on_page(client: viser.ClientHandle, source: str) -> None:
+    """Run JavaScript ``source`` on one tab only (not replayed to other tabs)."""
+    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=source))
+
+
+#: The page counts the files the server has taken in this global (see
+#: :func:`allow_multiple_files`); the server bumps it after each upload.
+RECEIVED_GLOBAL = "__portoptUploadsReceived"
+
+
+def allow_multiple_files(server: viser.ViserServer, upload: viser.GuiUploadButtonHandle) -> None:
+    """Let ``upload``'s file chooser pick several files, and send them one by one.
+
+    viser 1.1.1's upload button has a hidden ``<input type=file id=file_upload_<uuid>>``
+    whose change handler uploads ``files[0]`` only, and one progress state per button:
+    two uploads at once would leave one notification spinning. This script marks that
+    input ``multiple``; a change with several files is stopped before React sees it
+    (a capturing listener on the document) and the files are handed to the input one
+    at a time (the scene JSON first), each as its own change event, the next only after
+    the server has taken the previous one (it calls :func:`file_received` on that tab)
+    or after 120 s.
+    """
+    uuid = json.dumps(upload._impl.uuid)
+    source = f"""
+(() => {{
+  const uuid = {uuid}, inputId = "file_upload_" + {uuid}, key = {json.dumps(RECEIVED_GLOBAL)};
+  window[key] = window[key] || 0;
+  const mark = () => {{
+    const input = document.getElementById(inputId);
+    if (input && !input.multiple) input.multiple = true;
+  }};
+  new MutationObserver(mark).observe(document.documentElement, {{childList: true, subtree: true}});
+  mark();
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+  const send = async (input, files) => {{
+    input.dataset.portoptSending = "1";
+    try {{
+      for (const f of files) {{
+        const before = window[key];
+        const dt = new DataTransfer();
+        dt.items.add(f);
+        input.files = dt.files;
+        input.dispatchEvent(new Event("change", {{bubbles: true}}));
+        const t0 = Date.now();
+        while (window[key] === before && Date.now() - t0 < 120000) await sleep(50);
+      }}
+    }} finally {{
+      delete input.dataset.portoptSending;
+    }}
+  }};
+  document.addEventListener("change", (e) => {{
+    const input = e.target;
+    if (!input || input.id !== inputId || !input.files || input.files.length < 2) return;
+    e.stopImmediatePropagation();
+    e.preventDefault();
+    if (input.dataset.portoptSending) return;
+    const files = Array.from(input.files);
+    const isScene = (f) => f.name.toLowerCase().endsWith(".json") ? 0 : 1;
+    files.sort((a, b) => isScene(a) - isScene(b));
+    send(input, files);
+  }}, true);
+}})();
+"""
+    run_on_every_page(server, source)
+
+
+def file_received(client: viser.ClientHandle | None) -> None:
+    """Tell the tab that sent an upload that the server has it (its next file may go)."""
+    if client is not None:
+        run_on_page(client, f"window[{json.dumps(RECEIVED_GLOBAL)}] += 1;")

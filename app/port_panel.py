@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import math
 from typing import Any
 
@@ -67,6 +68,7 @@ def port_html(
     resilience: bool,
     source: str,
     pending: bool = False,
+    off_skin: str = "",
 ) -> str:
     """The panel's HTML for port k.
 
@@ -77,7 +79,8 @@ def port_html(
     angles degrees, speeds mm/s.
 
     ``port`` is its search entry (or a replay's summary when no search covered it);
-    ``source`` says which ("search", "live search", "single run", "").
+    ``source`` says which ("search", "live search", "single run", ""). ``off_skin``: why
+    the port has no place on the skin mesh (its ray misses it), said before any run.
     """
     if k is None:
         return (
@@ -102,7 +105,15 @@ def port_html(
     ]
     if port is None:
         msg = "simulating…" if pending else "not simulated yet"
-        body = "".join(where) + _row("status", msg)
+        head = []
+        if off_skin:  # known without a run: the port has no place on the skin
+            head.append(
+                _row(
+                    "feasible",
+                    f"<span style='color:#c92a2a'>no</span> — {html.escape(off_skin)} (not ranked)",
+                )
+            )
+        body = "".join(head) + "".join(where) + _row("status", msg)
         return _wrap(badges, body, source)
     head: list[str] = []
     r, n = rank
@@ -129,7 +140,7 @@ def port_html(
     if feasible:
         head.append(_row("feasible", "<span style='color:#2b8a3e'>yes</span>"))
     else:
-        reason = port.get("reason") or "—"
+        reason = html.escape(str(port.get("reason") or "—"))
         head.append(
             _row("feasible", f"<span style='color:#c92a2a'>no</span> — {reason} (not ranked)")
         )

@@ -1,7 +1,9 @@
 """The permitted region: range sliders and grid steps, two drag handles on the skin, a patch.
 
-The region is a rectangle in (z, α) on the torso cylinder. The surgeon moves its two
-corners by dragging handles on the skin (each drag is projected onto the cylinder) or
+The region is a rectangle in (z, α): on the skin mesh when the scene has one (each point
+where the port ray of its (z, α) leaves the skin), else on the torso cylinder. The
+surgeon moves its two corners by dragging handles on the skin (each drag is turned
+back into (z, α) by its position about the torso axis) or
 with the sliders; the highlighted patch and the candidate ports follow live. Every
 change is validated by the engine (``Scene.with_region``); a refused one shows the
 engine's message and leaves the last valid region in place.
@@ -24,6 +26,7 @@ from portopt_core.scene import Scene
 
 from .messages import plain
 from .scene_view import cylinder_patch
+from .skin_surface import body_grid, body_point, grid_mesh
 
 PATCH_RGB = (0, 200, 230)
 #: The patch while the inputs hold a refused region (the markers still show the valid one).
@@ -36,6 +39,28 @@ HANDLE_OFFSET = (0.012, 4.0)
 HANDLE_SCALE = 0.04
 #: Which of the handle's own axes (torso axis, round the skin, out of the skin) drag.
 HANDLE_AXES = (True, True, False)
+
+
+#: The patch floats this far [m] above the body so that the skin does not hide it.
+PATCH_LIFT_M = 0.0008
+
+
+def region_patch(
+    scene: Scene, z0: float, z1: float, a0: float, a1: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices [m] and faces of the region z ∈ [z0, z1] [m], α ∈ [a0, a1] [deg] on the body.
+
+    On the torso cylinder as before; on a skin mesh it is sampled with the ports' own
+    rays (every ~1 cm in z, every 2° in α), so the patch covers exactly the ports it
+    holds; cells where a ray misses the skin stay open.
+    """
+    n_z = max(2, int((z1 - z0) / 0.02) + 2)
+    if scene.skin is None:
+        return cylinder_patch(scene, z0, z1, a0, a1, radius_offset_m=PATCH_LIFT_M, n_z=n_z)
+    zs = np.linspace(z0, z1, max(2, int((z1 - z0) / 0.01) + 2))
+    alphas = np.linspace(a0, a1, max(2, int(abs(a1 - a0) / 2.0) + 2))
+    pts, nrm, hit = body_grid(scene, zs, alphas)
+    return grid_mesh(pts, nrm, hit, PATCH_LIFT_M)
 
 
 def _slider_step(step: float) -> float:
@@ -318,15 +343,7 @@ class RegionEditor:
             lo_z, hi_z = lo_z - 0.002, hi_z + 0.002
         if hi_a - lo_a < 0.5:
             lo_a, hi_a = lo_a - 1.0, hi_a + 1.0
-        V, F = cylinder_patch(
-            self.scene,
-            lo_z,
-            hi_z,
-            lo_a,
-            hi_a,
-            radius_offset_m=0.0008,
-            n_z=max(2, int((hi_z - lo_z) / 0.02) + 2),
-        )
+        V, F = region_patch(self.scene, lo_z, hi_z, lo_a, hi_a)
         if self.patch is None:
             self.patch = self.server.scene.add_mesh_simple(
                 "/region/patch",
@@ -348,8 +365,8 @@ class RegionEditor:
         half = self.scene.torso.half_length_m
         z = float(np.clip(z + sign * HANDLE_OFFSET[0], -half, half))
         a = a + sign * HANDLE_OFFSET[1]
-        t = self.scene.torso
-        return t.port(z, a) + HANDLE_LIFT_M * t.normal(a)
+        p, n = body_point(self.scene, z, a)  # on the skin mesh when there is one
+        return p + HANDLE_LIFT_M * n
 
     def _corner_wxyz(self, i: int, a: float) -> tuple[float, float, float, float]:
         """The handle's orientation at corner ``i`` of angle ``a`` [deg]: its x arrow along

@@ -1,8 +1,14 @@
-"""The case in 3D: patient on the table, torso cylinder, kidneys, tumour, and the robot.
+"""The case in 3D: patient on the table, torso cylinder, organs, tumour, and the robot.
 
 Everything is in the world frame (the KUKA base frame, z up), metres. The robot's
-meshes are posed by pinocchio forward kinematics of the engine's own model; the body
-is example-robot-data's human, posed by :func:`portopt_core.human.patient_body`.
+meshes are posed by pinocchio forward kinematics of the engine's own model. The body is
+the scene's skin mesh when it has one (a /2 case: the patient's own surface, on which
+the ports lie), else example-robot-data's human posed by
+:func:`portopt_core.human.patient_body` around the torso cylinder.
+
+Mesh organs and the skin are sent to the page once per geometry: a node shows a mesh's
+triangles as read (base frame) and its ``position`` is the organ's ``offset_m``, so
+moving an organ updates one position instead of sending its triangles again.
 """
 
 from __future__ import annotations
@@ -15,19 +21,33 @@ import trimesh
 import viser
 import viser.transforms as tf
 
-from portopt_core.human import BODY_COLOR, TABLE_COLOR, TORSO_PARTS, patient_body, table_mesh
+from portopt_core.human import (
+    BODY_COLOR,
+    TABLE_COLOR,
+    TORSO_PARTS,
+    body_pose,
+    patient_body,
+    table_mesh,
+)
 from portopt_core.robot import URDF_PATH, Robot
 from portopt_core.scene import Scene
+from portopt_core.scene_anatomy import MeshOrgan
+
+# KIDNEY_RGB is re-exported: the legend and the tests take the colours from this module.
+from .anatomy_view import KIDNEY_RGB, mesh_key, organ_colours  # noqa: F401
+from .messages import pretty_name
 
 # Display colours (RGB 0-255); the legend in the panel uses the same values.
 TORSO_RGB = (80, 150, 230)
-KIDNEY_RGB = (225, 45, 45)
 TUMOUR_RGB = (214, 40, 150)
 CONTOUR_RGB = (255, 220, 0)
 PLANE_RGB = (255, 170, 60)
 TABLE_DISPLAY_RGB = tuple(min(255, c + 45) for c in TABLE_COLOR)  # lighter under our lights
 FLOOR_Z_M = -0.85
 TRUNK_OPACITY_FACTOR = 0.45  # operating-room floor, below the table (display only)
+#: A skin mesh is drawn at this share of the skin opacity: translucent enough that the
+#: organs read through it, opaque enough that its shape (where the ports are) reads.
+SKIN_OPACITY_FACTOR = 0.6
 
 
 def wxyz_from_z(direction: np.ndarray) -> np.ndarray:
@@ -111,6 +131,24 @@ def trunk_under_cylinder(vertices: np.ndarray, scene: Scene) -> np.ndarray:
     return (t.center_m + z[:, None] * t.axis + radial * f[:, None]).astype(np.float32)
 
 
+#: A mesh organ whose centroid is this close to the torso axis [m] is labelled at its
+#: foot end, others at their outermost point (see mesh_label_point).
+AXIAL_ORGAN_M = 0.03
+
+
+def mesh_label_point(scene: Scene, organ: MeshOrgan) -> np.ndarray:
+    """Where a mesh organ's label stands [m]: at its vertex farthest out from the torso
+    axis in the direction of its centroid (organs side by side are labelled apart), or
+    for an organ along the axis (vessels, spine) at its end towards the feet."""
+    t = scene.torso
+    V = organ.vertices_m
+    d = organ.center_m - t.center_m
+    radial = d - (d @ t.axis) * t.axis
+    if np.linalg.norm(radial) < AXIAL_ORGAN_M:
+        return V[int(np.argmin((V - t.center_m) @ t.axis))]
+    return V[int(np.argmax((V - t.center_m) @ (radial / np.linalg.norm(radial))))]
+
+
 class CaseView:
     """Draws the patient, the table, the torso cylinder, the kidneys and the tumour."""
 
@@ -124,6 +162,15 @@ class CaseView:
         self.skin_opacity = 0.5
         self._torso_visible = True
         self._body_key: tuple | None = None
+        #: The skin mesh node of a /2 case (None: the human body is drawn instead).
+        self.skin_handle = None
+        self._skin_key: str | None = None
+        #: Organ nodes by index: (geometry key, node); a mesh node is reused while its key
+        #: (triangles and colour) stays the same.
+        self._organ_nodes: dict[int, tuple[tuple, object]] = {}
+        #: Names of the organs the surgeon hid (display only; the search still avoids them).
+        self.hidden: set[str] = set()
+        self._scene: Scene | None = None
 
     # -------------------------------------------------------------- drawing
     def draw(self, scene: Scene) -> None:
@@ -136,6 +183,7 @@ class CaseView:
             tuple(scene.torso.alpha_zero_direction),
             tuple(scene.robot.base_xyz_m),
             tuple(scene.robot.base_rpy_deg),
+            None if scene.skin is None else mesh_key(scene.skin.data),
         )
         if body_key != self._body_key:
             self._draw_body(scene)
@@ -143,9 +191,46 @@ class CaseView:
         self.draw_organs(scene)
 
     def _draw_body(self, scene: Scene) -> None:
-        s = self.server.scene
         for h in [*self.body_handles, *self.torso_handles, *self.static]:
             h.remove()
+        self.body_handles = []
+        if scene.skin is not None:
+            self._draw_skin(scene)
+        else:
+            if self.skin_handle is not None:
+                self.skin_handle.remove()
+                self.skin_handle, self._skin_key = None, None
+            self._draw_human(scene)
+        self._draw_room(scene)
+        self.torso_handles = self._draw_torso(scene)
+
+    def _draw_skin(self, scene: Scene) -> None:
+        """The scene's skin mesh (sent once per mesh), in place of the generic human.
+
+        The generic body's head and limbs are not drawn around a patient's own skin:
+        posed on the fitted cylinder they would not match a real patient's surface.
+        """
+        assert scene.skin is not None
+        data = scene.skin.data
+        key = mesh_key(data)
+        if self.skin_handle is None or key != self._skin_key:
+            if self.skin_handle is not None:
+                self.skin_handle.remove()
+            self.skin_handle = self.server.scene.add_mesh_simple(
+                "/case/skin",
+                np.asarray(data.vertices, dtype=np.float32),
+                np.asarray(data.faces, dtype=np.int32),
+                color=BODY_COLOR,
+                opacity=self.skin_opacity * SKIN_OPACITY_FACTOR,
+                material="standard",
+                cast_shadow=False,
+                receive_shadow=False,
+                visible=self.skin_opacity > 0.01,
+            )
+            self._skin_key = key
+
+    def _draw_human(self, scene: Scene) -> None:
+        s = self.server.scene
         parts = patient_body(scene)
         # The trunk over the ports is drawn fainter than the rest of the body so that the
         # port colours and the organs read through the skin.
@@ -165,7 +250,17 @@ class CaseView:
             )
             for name, m, f in (("trunk", trunk, TRUNK_OPACITY_FACTOR), ("rest", rest, 1.0))
         ]
+
+    def _draw_room(self, scene: Scene) -> None:
+        """The table, its column, the robot's pedestal, the floor and the world axes."""
+        s = self.server.scene
         table = table_mesh(scene)
+        if scene.skin is not None:
+            # The table is sized for the generic body; its top goes under the skin's back.
+            anterior = body_pose(scene).rotation[:, 0]
+            back = float((np.asarray(scene.skin.data.vertices) @ anterior).min())
+            top = float((np.asarray(table.vertices) @ anterior).max())
+            table.apply_translation((back - top) * anterior)
         static = [
             s.add_mesh_simple(
                 "/case/table",
@@ -217,7 +312,6 @@ class CaseView:
             s.add_frame("/case/world", axes_length=0.08, axes_radius=0.003, origin_radius=0.006)
         )
         self.static = static
-        self.torso_handles = self._draw_torso(scene)
 
     def _draw_torso(self, scene: Scene) -> list:
         s = self.server.scene
@@ -267,17 +361,35 @@ class CaseView:
         return hs
 
     def draw_organs(self, scene: Scene) -> None:
-        """(Re)draw the kidneys and the tumour (its contour, cutting plane and direction)."""
+        """(Re)draw the organs and the tumour (its contour, cutting plane and direction).
+
+        A mesh organ's node is kept while its triangles and colour stay the same (an
+        organ moved, another edited): only its position (``offset_m``) is updated.
+        """
         s = self.server.scene
+        self._scene = scene
+        kept = {id(node) for _key, node in self._organ_nodes.values()}
         for h in [*self.organ_handles, *self.tumour_handles]:
-            h.remove()
+            if id(h) not in kept:  # mesh nodes are reused or removed below
+                h.remove()
         self.organ_handles = []
-        for i, o in enumerate(scene.organs):
-            self.organ_handles.append(
-                s.add_icosphere(
+        colours = organ_colours(scene)
+        meshes = any(isinstance(o, MeshOrgan) for o in scene.organs)
+        for i, (o, rgb) in enumerate(zip(scene.organs, colours, strict=True)):
+            visible = o.name not in self.hidden
+            if isinstance(o, MeshOrgan):
+                node = self._mesh_node(i, o, rgb)
+                node.visible = visible
+                anchor = mesh_label_point(scene, o)
+                text = pretty_name(o.name)  # δ is in the Organs folder
+            else:
+                old = self._organ_nodes.pop(i, None)
+                if old is not None:
+                    old[1].remove()
+                node = s.add_icosphere(
                     f"/case/organs/{i}",
                     radius=o.radius_m,
-                    color=KIDNEY_RGB,
+                    color=rgb,
                     # Opaque on purpose: WebGL draws opaque meshes before translucent
                     # ones, so the translucent skin and torso blend over the kidneys.
                     # At opacity 0.6 they were sorted among the translucent meshes and
@@ -286,22 +398,29 @@ class CaseView:
                     subdivisions=3,
                     position=o.center_m,
                     cast_shadow=False,
+                    visible=visible,
                 )
-            )
+                anchor = o.center_m - np.array([0.0, 0.0, o.radius_m])
+                name = pretty_name(o.name) if meshes else o.name.replace("_", " ")
+                text = f"{name} (δ {o.radius_m * 100:.1f} cm)"
+            self.organ_handles.append(node)
             self.organ_handles.append(
                 s.add_label(
                     f"/case/organ_labels/{i}",
-                    f"{o.name.replace('_', ' ')} (δ {o.radius_m * 100:.1f} cm)",
-                    position=o.center_m - np.array([0.0, 0.0, o.radius_m]),
+                    text,
+                    position=anchor,
                     font_screen_scale=0.8,
                     anchor="top-center",
+                    visible=visible,
                 )
             )
+        for i in [j for j in self._organ_nodes if j >= len(scene.organs)]:
+            self._organ_nodes.pop(i)[1].remove()
         tu = scene.tumor
         u, _ = tu.plane_basis()
         n = tu.plane_normal
         contour = tu.contour(96)
-        plane_r = tu.contour_radius_m * 1.9
+        plane_r = tu.size_m * 1.9  # a circle's radius, or a polyline's reach
         disc = trimesh.creation.cylinder(radius=plane_r, height=0.0005, sections=48)
         self.tumour_handles = [
             s.add_icosphere("/case/tumour", radius=0.006, color=TUMOUR_RGB, position=tu.center_m),
@@ -341,12 +460,57 @@ class CaseView:
             ),
         ]
 
+    def _mesh_node(self, i: int, organ: MeshOrgan, rgb: tuple[int, int, int]):
+        """Organ i's mesh node: the one on the page when its triangles and colour are
+        unchanged (moved to the organ's offset), else a new one (sent once)."""
+        key = (mesh_key(organ.data), rgb)
+        old = self._organ_nodes.get(i)
+        if old is not None and old[0] == key:
+            node = old[1]
+            if not np.array_equal(np.asarray(node.position), organ.offset_m):
+                node.position = tuple(float(x) for x in organ.offset_m)
+            return node
+        if old is not None:
+            old[1].remove()
+        node = self.server.scene.add_mesh_simple(
+            f"/case/organs/{i}",
+            np.asarray(organ.data.vertices, dtype=np.float32),
+            np.asarray(organ.data.faces, dtype=np.int32),
+            color=rgb,
+            opacity=None,  # opaque: see the sphere's note in draw_organs
+            material="standard",
+            flat_shading=False,
+            position=tuple(float(x) for x in organ.offset_m),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        self._organ_nodes[i] = (key, node)
+        return node
+
+    def set_organ_visible(self, name: str, visible: bool) -> None:
+        """Show or hide one organ and its label (display only)."""
+        if visible:
+            self.hidden.discard(name)
+        else:
+            self.hidden.add(name)
+        scene = self._scene
+        if scene is None:
+            return
+        for i, o in enumerate(scene.organs):
+            if o.name == name and 2 * i + 1 < len(self.organ_handles):
+                with self.server.atomic():
+                    self.organ_handles[2 * i].visible = bool(visible)
+                    self.organ_handles[2 * i + 1].visible = bool(visible)
+
     # -------------------------------------------------------------- toggles
     def set_skin_opacity(self, opacity: float) -> None:
         self.skin_opacity = float(opacity)
         for h, f in zip(self.body_handles, (TRUNK_OPACITY_FACTOR, 1.0), strict=False):
             h.opacity = self.skin_opacity * f
             h.visible = self.skin_opacity > 0.01
+        if self.skin_handle is not None:
+            self.skin_handle.opacity = self.skin_opacity * SKIN_OPACITY_FACTOR
+            self.skin_handle.visible = self.skin_opacity > 0.01
 
     def set_torso_visible(self, visible: bool) -> None:
         self._torso_visible = bool(visible)

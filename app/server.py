@@ -45,6 +45,7 @@ from portopt_core.signals import StopRequest, exit_now, signal_name
 from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import serve_log, worker
+from .anatomy_view import has_meshes, organ_infos
 from .case_editor import CaseEditor
 from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
 from .measures import (
@@ -58,6 +59,8 @@ from .measures import (
     port_colours,
 )
 from .messages import case_changes
+from .messages import plain as plain_words
+from .organ_list import OrganList
 from .page import set_page_title
 from .plots import empty_figure, grid_map, guard_plotly, step_curves
 from .port_panel import port_html
@@ -84,6 +87,7 @@ from .search_panel import (
 )
 from .state import SearchState
 from .stored_cases import StoredCases
+from .upload import CaseUploads
 from .viewers import Viewers
 
 BRAND_RGB = (0, 122, 140)
@@ -107,6 +111,22 @@ def _reach_hash(scene: Scene) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def stored_case_error(message: str) -> str:
+    """The ``Stored cases`` line for a case that cannot be reopened (HTML, escaped).
+
+    A /2 case names its mesh files by absolute path and sha256: a file moved, deleted or
+    edited since makes it unreadable, and the line says what to do about it.
+    """
+    text = f"Cannot open this case: {html.escape(message)}"
+    if ".mesh " in message:
+        text += (
+            "<br>The case's mesh files are not as they were when it was stored (moved, "
+            "deleted or changed): put them back, or load the case again with its meshes "
+            "(<i>Case → Load scene JSON</i>); its stored results stay in the store."
+        )
+    return text
+
+
 def _url(host: str, port: int) -> str:
     """The address to open on this machine [http URL] for a server bound to ``host``."""
     try:
@@ -125,8 +145,12 @@ LEGEND_NARROW_PX = 250
 LEGEND_MIN_CANVAS_HEIGHT_PX = 560
 
 
-def legend_html(columns: int = 2) -> str:
-    """The legend of the 3D view (same colours as the drawing), in 1 or 2 columns."""
+def legend_html(columns: int = 2, scene: Scene | None = None) -> str:
+    """The legend of the 3D view (same colours as the drawing), in 1 or 2 columns.
+
+    For a case with mesh organs every organ is named with its own colour, in the page's
+    words; with a skin mesh the patient line says the ports lie on it.
+    """
 
     def sw(rgb, shape="■") -> str:
         return (
@@ -137,11 +161,28 @@ def legend_html(columns: int = 2) -> str:
     def dot(rgb) -> str:
         return sw(rgb, "●")
 
+    if scene is not None and scene.skin is not None:
+        body = [
+            f"{sw(BODY_COLOR)} patient's skin (mesh): the ports lie on it",
+            f"{sw(TORSO_RGB)} torso cylinder: its axis gives z and α",
+        ]
+    else:
+        body = [
+            f"{sw(BODY_COLOR)} patient (translucent skin) on the table",
+            f"{sw(TORSO_RGB)} torso cylinder = the search's body model",
+        ]
+    if scene is not None and has_meshes(scene):
+        organs = [
+            f"{dot(o.colour)} {html.escape(o.label)}" + ("" if o.kind == "mesh" else " (sphere δ)")
+            for o in organ_infos(scene)
+        ]
+        organ_items = ["organs to avoid: " + " ".join(organs)]
+    else:
+        organ_items = [f"{dot(KIDNEY_RGB)} kidneys: bounding spheres δ (avoid)"]
     items = [
-        f"{sw(BODY_COLOR)} patient (translucent skin) on the table",
-        f"{sw(TORSO_RGB)} torso cylinder = the search's body model",
+        *body,
         f"{sw(PATCH_RGB)} permitted region; drag its two handles",
-        f"{dot(KIDNEY_RGB)} kidneys: bounding spheres δ (avoid)",
+        *organ_items,
         f"{dot(TUMOUR_RGB)} tumour {sw(CONTOUR_RGB, '━')} contour to cut "
         f"{sw(PLANE_RGB)} cutting plane",
         f"{sw((245, 120, 0))} robot: KUKA LBR iiwa 14 + Micro-IGES",
@@ -207,9 +248,12 @@ class App:
         # initializer (init_child): it ignores Ctrl-C and leaves when this process is gone.
         self.helper = process_executor(1)
         self.helper.submit(worker.warm_up)
+        # Uploaded cases (a scene with its meshes) live next to the store, privately.
+        self.uploads = CaseUploads(self.store_path.with_name(self.store_path.stem + "-cases"))
 
         self._setup_look()
         self.case_view = CaseView(self.server)
+        self.case_view.set_torso_visible(scene.skin is None)  # see "Show torso cylinder"
         self.case_view.draw(scene)
         self.robot_view = RobotView(self.server, scene)
         self.markers = PortMarkers(self.server, self.select)
@@ -250,6 +294,8 @@ class App:
 
         self.viewers = Viewers(s)
         self.legends: dict[int, Any] = {}  # client id -> that tab's legend panel
+        # client id -> (that tab's legend HTML handle, its layout state)
+        self._legend_html: dict[int, tuple[Any, dict[str, str]]] = {}
 
         @s.on_client_connect
         def _(client: viser.ClientHandle) -> None:
@@ -261,6 +307,7 @@ class App:
         def _(client: viser.ClientHandle) -> None:
             self.viewers.disconnect(client)
             self.legends.pop(client.client_id, None)
+            self._legend_html.pop(client.client_id, None)
 
     def home_camera(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, look-at) [m] of the initial view: from the foot end, robot side."""
@@ -342,6 +389,7 @@ class App:
             self.map = gui.add_plotly(
                 empty_figure("Run a search to see the map."), aspect=0.85, config=PLOTLY_CONFIG
             )
+        self.organs = OrganList(self.server, self.scene, self.set_organ_visible)
         with gui.add_folder("Stored cases", expand_by_default=False):
             self.stored = StoredCases(self.server, self.store_path, self.open_stored_case)
         case_folder = gui.add_folder("Case", expand_by_default=False)
@@ -353,10 +401,13 @@ class App:
             default_scene,
             self.lock,
             current=lambda: self.scene,  # edits keep the region in effect
+            uploads=self.uploads,
         )
         with gui.add_folder("View", expand_by_default=False):
             self.skin = gui.add_slider("Skin opacity", 0.0, 1.0, 0.05, self.case_view.skin_opacity)
-            self.show_torso = gui.add_checkbox("Show torso cylinder", True)
+            # With a skin mesh the ports lie on the skin: the cylinder is only the frame
+            # of (z, α), hidden at first (it would cut through the skin).
+            self.show_torso = gui.add_checkbox("Show torso cylinder", self.scene.skin is None)
             self.home = gui.add_button("Reset camera", icon=viser.Icon.HOME)
             gui.add_html(
                 f"<div style='font-size:0.72em;color:#888;padding:0 4px'>"
@@ -388,10 +439,11 @@ class App:
         """
         panel = client.gui.add_panel()
         with panel.add_tab("Legend", viser.Icon.INFO_CIRCLE):
-            content = client.gui.add_html(legend_html(columns=2))
+            content = client.gui.add_html(legend_html(columns=2, scene=self.scene))
         panel.float(x=12, y=-12, width=470)
         state = {"mode": "wide"}
         self.legends[client.client_id] = panel
+        self._legend_html[client.client_id] = (content, state)
 
         def fit(_cam=None) -> None:
             w, h = client.camera.image_width, client.camera.image_height
@@ -403,13 +455,23 @@ class App:
             if mode == state["mode"]:
                 return
             state["mode"] = mode
-            content.content = legend_html(columns=2 if mode == "wide" else 1)
+            content.content = legend_html(columns=2 if mode == "wide" else 1, scene=self.scene)
             panel.set_width(470 if mode == "wide" else LEGEND_NARROW_PX)
             if mode == "short":
                 panel.minimize()
 
         client.camera.on_update(fit)
         fit()
+
+    def _refresh_legends(self) -> None:
+        """Every tab's legend for the current case (its organs, its skin)."""
+        for cid, (content, state) in list(self._legend_html.items()):
+            with contextlib.suppress(Exception):  # a tab that just left
+                content.content = legend_html(
+                    columns=2 if state["mode"] == "wide" else 1, scene=self.scene
+                )
+            if cid not in self.legends:
+                self._legend_html.pop(cid, None)
 
     def _track_changes(self) -> None:
         """Tell every tab which tab made the last change (see app/viewers.py)."""
@@ -431,6 +493,7 @@ class App:
         v.track(self.skin, "changed the skin opacity")
         v.track(self.show_torso, "toggled the torso cylinder")
         self.markers.on_pick_client = lambda c: v.changed(c, "selected a port")
+        self.organs.on_user_edit = v.changed
         self.region.on_user_edit = v.changed
         self.case.on_user_edit = v.changed
 
@@ -493,7 +556,7 @@ class App:
                     info = store.case(case_key)
                 scene, runs = open_case(self.store_path, case_key)
             except PortOptError as err:
-                self.stored.show(f"Cannot open this case: {html.escape(str(err))}", error=True)
+                self.stored.show(stored_case_error(str(err)), error=True)
                 return None
             if info is None:  # removed between the list and the click
                 self.stored.show("This case is no longer in the store.", error=True)
@@ -578,6 +641,10 @@ class App:
             self.scene = scene
             self.selected = None
             self.replay.load(None, np.zeros((0, 3)))
+            # The organ list first: it keeps the hidden organs the new case still has.
+            self.organs.set_scene(scene)
+            self.case_view.hidden = set(self.organs.hidden)
+            self.case.hidden = set(self.organs.hidden)
             self.case_view.draw(scene)
             if not np.array_equal(
                 old.robot.base_xyz_m, scene.robot.base_xyz_m
@@ -586,6 +653,9 @@ class App:
                 self.robot_view = RobotView(self.server, scene)
             self.region.set_scene(scene)
             self.case.set_scene(scene)
+            if (old.skin is None) != (scene.skin is None):
+                self.show_torso.value = scene.skin is None  # its callback redraws it
+            self._refresh_legends()
             self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
             self.markers.mark("selected", scene, None)
             self.robot_view.set_q(np.zeros(12))
@@ -606,6 +676,12 @@ class App:
         else:
             default = "Results were cleared; the robot's reach is being re-checked."
         self._notify(title, (message or default) + note)
+
+    def set_organ_visible(self, name: str, visible: bool) -> None:
+        """Show or hide one organ in the 3D view, with its drag handle (display only)."""
+        with self.lock:
+            self.case_view.set_organ_visible(name, visible)
+            self.case.set_hidden(name, not visible)
 
     def _on_select_best(self, event) -> None:
         best, plain = self.state.best()
@@ -709,9 +785,16 @@ class App:
             is_best=is_best and self.state.resilience,
             is_plain=is_plain,
         )
+        scene = self.state.scene if from_search and self.state.scene is not None else self.scene
+        if port is not None and port.get("reason"):
+            # The engine's reason in the page's words (an organ by its name, a port off
+            # the skin said plainly), the field after it.
+            port = {**port, "reason": plain_words(str(port["reason"]), scene)}
+        off = self.markers.off_skin.get(k, "") if k is not None else ""
         self.port_info.content = notes + port_html(
             k,
             port,
+            off_skin=plain_words(off, self.scene) if off else "",
             rank=self.state.rank_of(k) if k is not None else (None, 0),
             is_best=is_best and self.state.resilience and optimum_ok,
             is_best_plain=is_plain and optimum_ok,

@@ -17,7 +17,7 @@ from pathlib import Path
 import viser
 
 from portopt_core.errors import PortOptError
-from portopt_core.scene import scene_from_dict
+from portopt_core.scene import Region
 from portopt_core.store import CaseInfo, ResultStore
 
 #: The dropdown's only option when the store holds no case.
@@ -31,8 +31,10 @@ def case_label(info: CaseInfo) -> str:
     except ValueError:  # an older store's free-form time: show it as it is
         when = info.updated
     try:
-        grid = f"{scene_from_dict(info.scene_doc).region.size}-port region · "
-    except PortOptError:  # stored by a version whose scenes this one refuses: say nothing
+        # The region alone: building the whole scene would read every mesh file of a /2
+        # case at each refresh of the list.
+        grid = f"{Region(**info.scene_doc['region']).size}-port region · "
+    except (PortOptError, KeyError, TypeError):  # a region this version refuses: say nothing
         grid = ""
     return f"{info.name or 'unnamed case'} · {when} · {grid}{info.n_runs} simulations stored"
 

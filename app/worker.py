@@ -88,7 +88,8 @@ def check_reach(
     """Reach IK (the search's own reach phase) at each (z [m], α [deg]).
 
     Returns, per key, "" when the arm can bring the tool to the port with the shaft on
-    the line port → tumour (the same tolerances as the search), else the reason.
+    the line port → tumour (the same tolerances as the search), else the reason (the
+    engine's ``off_skin`` when the port's ray misses the skin mesh).
     """
     from portopt_core.reach import solve_reach
     from portopt_core.simulate import ControllerConfig
@@ -99,6 +100,9 @@ def check_reach(
     out = {}
     for z, a in keys:
         g = port_geometry(sim.scene, z, a)
+        if g.off_skin:  # no skin there: no port to reach (the search says the same)
+            out[(z, a)] = g.off_skin
+            continue
         r = solve_reach(sim.robot, g.position_m, g.direction)
         ax = float(np.rad2deg(r.axis_error_rad))
         if r.position_error_m <= cfg.reach_tol_m and ax <= cfg.reach_axis_tol_deg:

@@ -1,0 +1,508 @@
+"""A case uploaded in the page: a scene JSON with its mesh files, or one ``.zip`` of them.
+
+The files go into a private case folder next to the result store (``<store>-cases/``,
+mode 0700, never a shared name in /tmp), then the scene is read with the command line's
+own reader (:func:`portopt_core.scene.load_scene`: the same limits and the same one-line
+errors, mesh paths relative to the scene file). Nothing already loaded is touched until
+that read succeeds; a refused upload leaves no folder behind.
+
+Two ways in, because viser's upload button sends one file per upload (its file input
+takes ``files[0]``; :func:`app.page.allow_multiple_files` lets the file chooser pick
+several and sends them one after the other):
+
+* several files: ``scene.json`` and its meshes, in any order and as many uploads as
+  needed; the case waits (a *pending* case) until every mesh the scene names has come,
+  matched by file name (a browser sends names, not folders);
+* one ``.zip`` holding ``scene.json`` (at any depth: a zipped folder works) and the mesh
+  files at the paths the scene names.
+
+Safety: a name in a zip or a scene must be a relative path inside the case (no absolute
+path, drive, ``..``, backslash, control character); symbolic links, encrypted entries
+and other file types are refused; sizes are the command line's limits
+(``MAX_SCENE_BYTES`` for the JSON, ``MAX_MESH_BYTES`` per mesh) counted on the bytes
+actually decompressed (a zip's declared sizes may lie), with a cap on the whole upload
+(:data:`MAX_UPLOAD_BYTES`) and on the number of files (:data:`MAX_UPLOAD_FILES`). Files
+are created exclusively (``O_EXCL | O_NOFOLLOW``, 0600). A loaded case's folder is named
+by the hash of its content, so the same case uploaded twice is one folder, and it is
+kept: the result store names its mesh files by absolute path and sha256.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import secrets
+import shutil
+import stat
+import tempfile
+import threading
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from portopt_core.anatomy.meshes import MAX_MESH_BYTES, MESH_SUFFIXES
+from portopt_core.errors import SceneError
+from portopt_core.scene import Scene, load_scene, scene_from_json
+from portopt_core.scene_values import MAX_ORGANS_V2, MAX_SCENE_BYTES
+
+#: Files one case may hold: the scene JSON, a skin and up to 16 organ meshes.
+MAX_UPLOAD_FILES = 1 + 1 + MAX_ORGANS_V2
+#: Bytes one case may hold in all [B] (its files, decompressed), and a zip's own size.
+MAX_UPLOAD_BYTES = 200 * 2**20
+#: What a case upload may hold.
+SCENE_SUFFIX = ".json"
+ZIP_SUFFIX = ".zip"
+#: Entries a zip made on macOS or Windows carries that are not part of the case.
+_JUNK = re.compile(r"(^|/)(__MACOSX/|\.DS_Store$|Thumbs\.db$|desktop\.ini$)", re.IGNORECASE)
+#: Pending folders older than this [s] are left-overs of a stopped app: removed at start.
+STALE_PENDING_S = 3600.0
+_CHUNK = 1 << 20
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:.0f} MiB"
+
+
+def _shown(name: str, limit: int = 80) -> str:
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(name))
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def limit_for(name: str) -> int:
+    """Largest size [B] of one file of a case: the command line's limit for its kind."""
+    suffix = PurePosixPath(name).suffix.lower()
+    if suffix == SCENE_SUFFIX:
+        return MAX_SCENE_BYTES
+    if suffix in MESH_SUFFIXES:
+        return MAX_MESH_BYTES
+    if suffix == ZIP_SUFFIX:
+        return MAX_UPLOAD_BYTES
+    raise SceneError(
+        f"{_shown(name)}: not a scene (.json), a mesh ({' '.join(MESH_SUFFIXES)}) or a .zip of them"
+    )
+
+
+def relative_path(name: str, where: str) -> PurePosixPath:
+    """``name`` as a relative path that stays inside its case folder, else SceneError.
+
+    ``where`` names it in the message (``case.zip: entry``, ``organs[2].mesh``).
+    """
+    text = str(name)
+    bad = ""
+    if not text or text in (".", "./"):
+        bad = "an empty path"
+    elif any(not c.isprintable() for c in text):
+        bad = "a control character"
+    elif "\\" in text:
+        bad = "a backslash (write paths with /)"
+    elif text.startswith("/") or re.match(r"^[A-Za-z]:", text):
+        bad = "an absolute path"
+    else:
+        parts = [p for p in text.split("/") if p not in ("", ".")]
+        if ".." in parts:
+            bad = "'..'"
+        elif not parts:
+            bad = "an empty path"
+    if bad:
+        raise SceneError(
+            f"{where} {_shown(text)} is refused: it holds {bad}; a path in an uploaded case "
+            "must stay inside it (relative, no absolute path or ..)"
+        )
+    return PurePosixPath(*[p for p in text.split("/") if p not in ("", ".")])
+
+
+def scene_meshes(doc: Any) -> list[tuple[str, str]]:
+    """(field, path) of every mesh file a scene document names (skin first)."""
+    out: list[tuple[str, str]] = []
+    if not isinstance(doc, dict):
+        return out
+    skin = doc.get("skin")
+    if isinstance(skin, dict) and isinstance(skin.get("mesh"), str):
+        out.append(("skin.mesh", skin["mesh"]))
+    organs = doc.get("organs")
+    if isinstance(organs, list):
+        for i, o in enumerate(organs):
+            if isinstance(o, dict) and isinstance(o.get("mesh"), str):
+                out.append((f"organs[{i}].mesh", o["mesh"]))
+    return out
+
+
+def _private_dir(path: Path) -> Path:
+    """``path`` as a folder of this user only (made 0700), refusing a symlink or a folder
+    someone else owns (the store may live in a shared place)."""
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = os.lstat(path)
+    except OSError as err:
+        raise SceneError(f"cannot make the case folder {path}: {err.strerror or err}") from None
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
+        raise SceneError(f"the case folder {path} is not a plain folder (a link?): refused")
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        raise SceneError(f"the case folder {path} belongs to another user: refused")
+    if st.st_mode & 0o077:
+        os.chmod(path, 0o700)
+    return path
+
+
+def _write_new(path: Path, chunks, limit: int, where: str) -> int:
+    """Write ``chunks`` (bytes) to a new file (exclusive, no link followed, 0600); at most
+    ``limit`` bytes, else SceneError (the partial file removed). Returns the size [B]."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    size = 0
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            for chunk in chunks:
+                size += len(chunk)
+                if size > limit:
+                    raise SceneError(
+                        f"{where} is larger than {_mib(limit) if limit >= 2**20 else limit} "
+                        f"{'' if limit >= 2**20 else 'bytes '}(the command line's limit)"
+                    )
+                fh.write(chunk)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return size
+
+
+def content_hash(folder: Path) -> str:
+    """sha256 over the folder's files (relative paths and contents), first 16 hex digits."""
+    h = hashlib.sha256()
+    for p in sorted(q for q in folder.rglob("*") if q.is_file()):
+        h.update(p.relative_to(folder).as_posix().encode() + b"\0")
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda fh=fh: fh.read(_CHUNK), b""):
+                h.update(chunk)
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def unzip_case(data: bytes, name: str, folder: Path) -> None:
+    """Extract a case zip into ``folder`` (empty), refusing anything unsafe (see the
+    module's note). Raises SceneError with one line naming the zip and the entry."""
+    where = _shown(name)
+    if len(data) > MAX_UPLOAD_BYTES:
+        raise SceneError(f"{where} is {_mib(len(data))}, more than {_mib(MAX_UPLOAD_BYTES)}")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError) as err:
+        raise SceneError(f"{where} is not a zip file ({_shown(str(err), 120)})") from None
+    entries = []
+    for info in infos:
+        if _JUNK.search(info.filename):
+            continue
+        rel = relative_path(info.filename, f"{where}: entry")
+        if info.is_dir():
+            continue
+        mode = (info.external_attr >> 16) & 0o170000
+        if mode == stat.S_IFLNK:
+            raise SceneError(f"{where}: entry {_shown(info.filename)} is a symbolic link: refused")
+        if mode not in (0, stat.S_IFREG):
+            raise SceneError(f"{where}: entry {_shown(info.filename)} is not a plain file: refused")
+        if info.flag_bits & 0x1:
+            raise SceneError(f"{where}: entry {_shown(info.filename)} is encrypted: refused")
+        limit = limit_for(rel.name)
+        if rel.suffix.lower() == ZIP_SUFFIX:
+            raise SceneError(f"{where}: entry {_shown(info.filename)} is a zip in the zip: refused")
+        if info.file_size > limit:
+            raise SceneError(
+                f"{where}: entry {_shown(info.filename)} is {_mib(info.file_size)}, more than "
+                f"the command line's limit ({_mib(limit)})"
+            )
+        entries.append((info, rel, limit))
+    if not entries:
+        raise SceneError(f"{where} holds no files")
+    if len(entries) > MAX_UPLOAD_FILES:
+        raise SceneError(
+            f"{where} holds {len(entries)} files, more than a case has ({MAX_UPLOAD_FILES}: "
+            "scene.json, a skin and up to 16 organ meshes)"
+        )
+    seen: set[str] = set()
+    total = 0
+    for info, rel, limit in entries:
+        key = rel.as_posix().lower()  # case-insensitive file systems: no two names alike
+        if key in seen:
+            raise SceneError(f"{where}: entry {_shown(info.filename)} appears twice")
+        seen.add(key)
+        room = min(limit, MAX_UPLOAD_BYTES - total)
+        try:
+            with zf.open(info) as src:
+                total += _write_new(
+                    folder.joinpath(*rel.parts),
+                    iter(lambda src=src: src.read(_CHUNK), b""),
+                    room,
+                    f"{where}: entry {_shown(info.filename)}"
+                    + ("" if room == limit else f" (the case passes {_mib(MAX_UPLOAD_BYTES)})"),
+                )
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError) as err:
+            raise SceneError(
+                f"{where}: entry {_shown(info.filename)} cannot be read ({_shown(str(err), 120)})"
+            ) from None
+        except NotImplementedError as err:  # a compression method Python does not have
+            raise SceneError(
+                f"{where}: entry {_shown(info.filename)} uses an unsupported compression "
+                f"({_shown(str(err), 80)})"
+            ) from None
+
+
+def find_scene_file(folder: Path, where: str) -> Path:
+    """The one scene JSON of an extracted case (``scene.json`` if several), else SceneError."""
+    found = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() == ".json")
+    if not found:
+        raise SceneError(f"{where} holds no scene file (scene.json)")
+    if len(found) > 1:
+        named = [p for p in found if p.name.lower() == "scene.json"]
+        if len(named) != 1:
+            listed = ", ".join(p.relative_to(folder).as_posix() for p in found[:4])
+            raise SceneError(
+                f"{where} holds {len(found)} JSON files ({listed}): name the scene scene.json "
+                "or keep one"
+            )
+        return named[0]
+    return found[0]
+
+
+def check_mesh_paths(scene_file: Path, folder: Path) -> None:
+    """Refuse a scene of an uploaded case whose mesh paths leave the case folder."""
+    try:
+        doc = json.loads(scene_file.read_bytes()[: MAX_SCENE_BYTES + 1])
+    except (ValueError, OSError):
+        return  # not JSON: load_scene says so in its own words
+    root = folder.resolve()
+    for where, mesh in scene_meshes(doc):
+        rel = relative_path(mesh, where)
+        target = (scene_file.parent / Path(*rel.parts)).resolve()
+        if root != target and root not in target.parents:
+            raise SceneError(
+                f"{where} {_shown(mesh)} is refused: it leaves the uploaded case's folder"
+            )
+
+
+@dataclass
+class Pending:
+    """A case being uploaded file by file.
+
+    Attributes:
+        folder: its private folder; files: uploaded name → where it waits in the folder.
+        scene_name: the scene JSON's upload name (None until one came).
+        total: bytes held [B].
+    """
+
+    folder: Path
+    files: dict[str, Path] = field(default_factory=dict)
+    scene_name: str | None = None
+    total: int = 0
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one uploaded file did.
+
+    Attributes:
+        scene: the loaded case (None while waiting, or when refused).
+        error: the one-line refusal ("" when not refused).
+        waiting: mesh files the pending scene still needs (by name).
+        source: how the page names the upload (the zip's or the scene's file name).
+        warnings: the reader's repair notes (one line each).
+    """
+
+    scene: Scene | None = None
+    error: str = ""
+    waiting: tuple[str, ...] = ()
+    source: str = ""
+    warnings: tuple[str, ...] = ()
+    held: tuple[str, ...] = ()
+
+
+class CaseUploads:
+    """Receives uploaded files for the app (thread-safe) and turns them into a case.
+
+    ``root``: the folder that holds the uploaded cases (made private here).
+    """
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self._lock = threading.Lock()
+        self.pending: Pending | None = None
+        self._removed_stale = False
+
+    # ------------------------------------------------------------------ public
+    def receive(self, name: str, content: bytes) -> Outcome:
+        """Take one uploaded file; a loaded case, a wait for more files, or a refusal.
+
+        A refusal drops the pending case only when the file was its scene or a zip (a
+        bad mesh file is refused alone; the files already there keep waiting).
+        """
+        with self._lock:
+            try:
+                return self._receive(str(name), bytes(content))
+            except SceneError as err:
+                return Outcome(error=str(err), source=_shown(name))
+
+    def discard(self) -> None:
+        """Forget the pending case and remove its folder."""
+        with self._lock:
+            self._drop_pending()
+
+    # --------------------------------------------------------------- internals
+    def _root(self) -> Path:
+        root = _private_dir(self.root)
+        if not self._removed_stale:
+            self._removed_stale = True
+            now = time.time()
+            for p in root.glob(".pending-*"):
+                try:
+                    if now - os.lstat(p).st_mtime > STALE_PENDING_S:
+                        shutil.rmtree(p, ignore_errors=True)
+                except OSError:
+                    pass
+        return root
+
+    def _new_folder(self) -> Path:
+        return Path(tempfile.mkdtemp(prefix=".pending-", dir=self._root()))
+
+    def _drop_pending(self) -> None:
+        if self.pending is not None:
+            shutil.rmtree(self.pending.folder, ignore_errors=True)
+            self.pending = None
+
+    def _receive(self, name: str, content: bytes) -> Outcome:
+        if "/" in name or "\\" in name or name in ("", ".", "..") or "\0" in name:
+            raise SceneError(f"{_shown(name)}: not a file name")
+        suffix = PurePosixPath(name).suffix.lower()
+        limit = limit_for(name)
+        if len(content) > limit:
+            raise SceneError(
+                f"{_shown(name)} is {len(content):,} bytes, more than the command line's "
+                f"limit for a {suffix} file ({limit:,} bytes)"
+            )
+        if suffix == ZIP_SUFFIX:
+            self._drop_pending()  # a zip is a whole case
+            folder = self._new_folder()
+            try:
+                unzip_case(content, name, folder)
+                scene_file = find_scene_file(folder, _shown(name))
+                return self._load(folder, scene_file, _shown(name))
+            finally:
+                shutil.rmtree(folder, ignore_errors=True)
+        pend = self.pending
+        if pend is None:
+            pend = self.pending = Pending(self._new_folder())
+        if suffix == SCENE_SUFFIX:
+            return self._scene_json(pend, name, content)
+        return self._mesh_file(pend, name, content)
+
+    def _hold(self, pend: Pending, name: str, content: bytes) -> None:
+        """Keep one uploaded file in the pending folder under a neutral name."""
+        old = pend.files.pop(name, None)
+        if old is not None:  # the same name again: the newer file wins
+            pend.total -= old.stat().st_size
+            old.unlink(missing_ok=True)
+        if len(pend.files) + 1 > MAX_UPLOAD_FILES:
+            raise SceneError(
+                f"{_shown(name)}: a case holds at most {MAX_UPLOAD_FILES} files (scene.json, "
+                "a skin and up to 16 organ meshes)"
+            )
+        if pend.total + len(content) > MAX_UPLOAD_BYTES:
+            raise SceneError(f"{_shown(name)}: the case would pass {_mib(MAX_UPLOAD_BYTES)} in all")
+        spot = pend.folder / ".held" / secrets.token_hex(8)  # not the sender's name
+        _write_new(spot, [content], limit_for(name), _shown(name))
+        pend.files[name] = spot
+        pend.total += len(content)
+
+    def _scene_json(self, pend: Pending, name: str, content: bytes) -> Outcome:
+        try:
+            doc = json.loads(content.decode("utf-8-sig"))
+        except (ValueError, UnicodeDecodeError):
+            doc = None
+        if not scene_meshes(doc):
+            # No mesh files (a /1 scene, or not JSON at all): read it as it is, with the
+            # command line's reader; the case needs no folder.
+            self._drop_pending()
+            scene = scene_from_json(content, source=name)
+            return Outcome(scene=scene, source=_shown(name), warnings=tuple(scene.warnings()))
+        if pend.scene_name is not None and pend.scene_name != name:
+            old = pend.files.pop(pend.scene_name, None)
+            if old is not None:  # the newer scene replaces it; the meshes keep waiting
+                pend.total -= old.stat().st_size
+                old.unlink(missing_ok=True)
+        try:
+            self._hold(pend, name, content)
+        except SceneError:
+            self._drop_pending()
+            raise
+        pend.scene_name = name
+        return self._try_complete(pend)
+
+    def _mesh_file(self, pend: Pending, name: str, content: bytes) -> Outcome:
+        self._hold(pend, name, content)
+        if pend.scene_name is None:
+            return Outcome(held=tuple(sorted(pend.files)), source=_shown(name))
+        return self._try_complete(pend)
+
+    def _try_complete(self, pend: Pending) -> Outcome:
+        """Load the pending case if every mesh its scene names has come."""
+        assert pend.scene_name is not None
+        scene_src = pend.files[pend.scene_name]
+        try:
+            doc = json.loads(scene_src.read_bytes().decode("utf-8-sig"))
+        except (ValueError, UnicodeDecodeError):
+            doc = None  # not JSON: the reader below says so in the command line's words
+        needed = scene_meshes(doc)
+        by_name: dict[str, PurePosixPath] = {}
+        for where, mesh in needed:
+            rel = relative_path(mesh, where)
+            other = by_name.get(rel.name)
+            if other is not None and other != rel:
+                raise SceneError(
+                    f"{where} {_shown(mesh)}: another mesh of this scene has the file name "
+                    f"{_shown(rel.name)} ({_shown(other.as_posix())}); upload the case as a .zip"
+                )
+            by_name[rel.name] = rel
+        waiting = tuple(n for n in by_name if n not in pend.files)
+        if waiting:
+            return Outcome(
+                waiting=waiting, source=_shown(pend.scene_name), held=tuple(sorted(pend.files))
+            )
+        # Every file is here: lay the case out as the scene names it and read it.
+        folder = self._new_folder()
+        try:
+            scene_file = folder / "scene.json"
+            os.replace(scene_src, scene_file)
+            for n, rel in by_name.items():
+                target = folder.joinpath(*rel.parts)
+                target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+                os.replace(pend.files[n], target)
+            source = _shown(pend.scene_name)
+            self._drop_pending()  # whatever the read says, these files are used up
+            return self._load(folder, scene_file, source)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    def _load(self, folder: Path, scene_file: Path, source: str) -> Outcome:
+        """Read the laid-out case in its final, content-named folder (see the module)."""
+        check_mesh_paths(scene_file, folder)
+        final = self._root() / f"case-{content_hash(folder)}"
+        made = not final.exists()
+        if made:
+            os.replace(folder, final)
+            folder.mkdir(mode=0o700)  # the caller removes it
+        rel = scene_file.relative_to(folder)
+        try:
+            scene = load_scene(final / rel)
+        except SceneError as err:
+            if made:
+                shutil.rmtree(final, ignore_errors=True)
+            # The reader names the file by its path; the page names it as it was uploaded
+            # (the private folder's path means nothing to the surgeon).
+            raise SceneError(
+                str(err).replace(str(final / rel), f"{source}: {rel.as_posix()}")
+            ) from None
+        return Outcome(scene=scene, source=source, warnings=tuple(scene.warnings()))
