@@ -83,11 +83,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"portopt {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    sc = sub.add_parser("scene", help="print or check a scene JSON")
+    sc = sub.add_parser("scene", help="print or check a scene JSON, or write an example case")
     g = sc.add_mutually_exclusive_group(required=True)
     g.add_argument("--default", action="store_true", help="print the default scene")
     g.add_argument("--check", metavar="FILE", help="validate a scene file")
-    sc.add_argument("--out", metavar="FILE", help="write to FILE instead of stdout")
+    g.add_argument(
+        "--example",
+        metavar="NAME",
+        help=f"write the shipped case NAME ({', '.join(EXAMPLES)}) as --out DIR/scene.json "
+        "and its mesh files",
+    )
+    sc.add_argument(
+        "--out", metavar="FILE", help="write to FILE instead of stdout (with --example: a folder)"
+    )
 
     se = sub.add_parser("search", help="grid + resilience search over the permitted region")
     se.add_argument("--scene", metavar="FILE", help="scene JSON (default: the shipped case)")
@@ -243,6 +251,8 @@ def _flagged(err: SceneError) -> SceneError:
 
 # ----------------------------------------------------------------- commands
 def cmd_scene(args: argparse.Namespace) -> int:
+    if args.example is not None:
+        return _write_example(args.example, args.out)
     from .scene import default_scene, load_scene
 
     scene = default_scene() if args.default else load_scene(args.check)
@@ -256,6 +266,69 @@ def cmd_scene(args: argparse.Namespace) -> int:
         )
     else:
         print(json.dumps(doc, indent=1))
+    return 0
+
+
+#: The shipped example cases (``portopt scene --example NAME``): each is a scene file or a
+#: folder under portopt_core.assets' scenes/, written out as DIR/scene.json (+ meshes).
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "default": ("scenes", "default.json"),
+    "mesh-phantom": ("scenes", "mesh-phantom"),
+}
+
+
+def _example_files(name: str) -> dict[str, bytes]:
+    """The files of the example ``name``: file name in DIR → its bytes, as shipped."""
+    from .assets import path
+
+    if name not in EXAMPLES:
+        raise InputError(f"--example: no example {name!r} (examples: {', '.join(EXAMPLES)})")
+    src = path(*EXAMPLES[name])
+    if src.is_file():
+        return {"scene.json": src.read_bytes()}
+    # every file of the folder: the scene and the meshes it names, relative to it
+    return {f.name: f.read_bytes() for f in sorted(src.iterdir()) if f.is_file()}
+
+
+def _write_example(name: str, out: str | None) -> int:
+    """``portopt scene --example NAME --out DIR``: copy a shipped case into DIR.
+
+    DIR is created. Files already there with the same bytes are left alone (running it
+    twice is harmless); if any file of the case exists with other content nothing is
+    written and the error names it: an edited case is never overwritten.
+    """
+    from .files import _atomic
+
+    files = _example_files(name)
+    if out is None:
+        raise InputError(
+            f"--example {name} needs --out DIR (the case is a folder: scene.json"
+            + (" and its mesh files)" if len(files) > 1 else ")")
+        )
+    folder = Path(out)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"--out: {out} is a file, expected a folder for the example's files")
+    clash = [f for f in files if (folder / f).exists() and (folder / f).read_bytes() != files[f]]
+    if clash:
+        more = f" and {len(clash) - 1} more of the example's files" if len(clash) > 1 else ""
+        raise InputError(
+            f"--out: {folder / clash[0]} already exists with other content{more}; nothing "
+            "was written (remove it or choose another --out folder)"
+        )
+    new = [f for f in files if not (folder / f).exists()]
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        for f in new:
+            # bytes as shipped (binary: no newline translation), each file atomically
+            with _atomic(folder / f, "wb", None) as stream:
+                stream.write(files[f])
+    except OSError as err:
+        raise InputError(f"--out: cannot write to {out}: {err.strerror or err}") from None
+    meshes = f" and {len(files) - 1} mesh files" if len(files) > 1 else ""
+    if new:
+        print(f"wrote {folder / 'scene.json'}{meshes} (example {name!r})")
+    else:
+        print(f"{folder} already holds the example {name!r} (scene.json{meshes}); unchanged")
     return 0
 
 
