@@ -534,8 +534,37 @@ def look_at(app, target: np.ndarray, eye: np.ndarray) -> None:
     client.camera.look_at = tuple(target)
 
 
-def colour_share(img: np.ndarray, rgb, tol: float = 40.0) -> float:
-    return float(np.mean(np.linalg.norm(img - np.asarray(rgb), axis=2) < tol))
+def chroma(rgb) -> np.ndarray:
+    """Chromaticity (r, g, b) / (r + g + b): the hue of a lit surface, not its shading."""
+    c = np.asarray(rgb, dtype=float)
+    return c / np.maximum(c.sum(axis=-1, keepdims=True), 1.0)
+
+
+def organ_share(page, app, i: int, colours) -> float:
+    """Share of the pixels round organ i's projected centre whose hue is nearest its own
+    colour among every organ's (the lights shade a colour; they do not change its hue)."""
+    from app.markers import project
+
+    img = canvas_image(page)
+    cam = next(iter(app.server.get_clients().values())).camera
+    box = page.locator("canvas[data-engine]").bounding_box()
+    o = app.scene.organs[i]
+    u, v = project(o.center_m, cam)
+    x, y = u * box["width"], v * box["height"]
+    u1, v1 = project(o.center_m + np.array([KIDNEY_RADIUS_M, 0.0, 0.0]), cam)
+    r_px = 0.5 * math.hypot((u1 - u) * box["width"], (v1 - v) * box["height"])
+    yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    px = img[(xx - x) ** 2 + (yy - y) ** 2 <= r_px**2]
+    ref = chroma(np.asarray(colours))
+    nearest = np.argmin(np.linalg.norm(chroma(px)[:, None, :] - ref[None], axis=2), axis=1)
+    return float(np.mean(nearest == i))
+
+
+def open_folder(page, title: str, inside) -> None:
+    """Expand the panel folder ``title`` unless ``inside`` (a locator in it) shows."""
+    if not inside.is_visible():
+        page.get_by_text(title, exact=True).first.click()
+    inside.wait_for(timeout=10_000)
 
 
 @needs_chromium
@@ -547,21 +576,21 @@ def test_the_page_draws_each_mesh_organ_in_its_colour_and_hides_one(fresh, page,
         t = app.scene.torso
         look_at(app, t.center_m + [0.0, 0.0, 0.06], t.center_m + [0.0, 0.0, 0.6])
         time.sleep(3)
-        img = canvas_image(page)
         colours = organ_colours(app.scene)
-        for o, rgb in zip(app.scene.organs[:2], colours[:2], strict=True):
-            assert colour_share(img, rgb) > 0.003, (o.name, rgb, colour_share(img, rgb))
+        for i in (0, 1):  # the two mesh kidneys, each in its own colour
+            share = organ_share(page, app, i, colours)
+            assert share > 0.8, (app.scene.organs[i].name, share)
         legend = page.locator(".portopt-legend").first.text_content()
         assert "right kidney" in legend and "left kidney" in legend and "gallbladder" in legend
         # Untick the left kidney in the Organs folder: it leaves the view.
-        page.get_by_text("Organs", exact=True).first.click()
-        page.get_by_label("left kidney · mesh", exact=True).click()
+        box = page.get_by_label("left kidney · mesh", exact=True)
+        open_folder(page, "Organs", box)
+        box.click()
         wait_for(lambda: not app.case_view.organ_handles[2].visible, 10, "the hidden kidney")
         time.sleep(3)
-        img = canvas_image(page)
-        assert colour_share(img, colours[1]) < 0.0005, colour_share(img, colours[1])
-        assert colour_share(img, colours[0]) > 0.003
-        page.get_by_label("left kidney · mesh", exact=True).click()
+        assert organ_share(page, app, 1, colours) < 0.1
+        assert organ_share(page, app, 0, colours) > 0.8
+        box.click()
         wait_for(lambda: app.case_view.organ_handles[2].visible, 10, "the kidney back")
     finally:
         app.case_view.set_skin_opacity(app.skin.value)
@@ -577,8 +606,9 @@ def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, 
     hash0, reach0 = app.scene.hash(), app._reach_hash
     t = app.scene.torso
     look_at(app, o.center_m, o.center_m + np.array([0.0, -0.05, 0.35]))
-    page.get_by_text("Case", exact=True).first.click()
-    page.get_by_label("Drag organs and tumour", exact=True).check()
+    drag = page.get_by_label("Drag organs and tumour", exact=True)
+    open_folder(page, "Case", drag)
+    drag.check()
     wait_for(lambda: app.case.handles[1].visible, 10, "the drag handles")
     time.sleep(3)
     cam = next(iter(app.server.get_clients().values())).camera
@@ -615,8 +645,8 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     fresh, page, case_dir, tmp_path, watched
 ):
     app = fresh
-    page.get_by_text("Case", exact=True).first.click()
     upload = button(page, "Load scene JSON")
+    open_folder(page, "Case", upload)
 
     def choose(*paths):
         with page.expect_file_chooser() as chooser:
