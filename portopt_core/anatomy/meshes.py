@@ -316,6 +316,9 @@ def _load_triangles(data: bytes, suffix: str, fail: _Fail) -> tuple[np.ndarray, 
             continue
         v = np.asarray(g.vertices, dtype=np.float64)
         f = np.asarray(g.faces, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3:  # e.g. an OBJ whose 'v' lines hold 2 numbers
+            fail(f"is not a valid {kind} file: its vertices do not have 3 coordinates",
+                 _EXPORT_HINT)  # fmt: skip
         if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
             fail(f"is not a valid {kind} file: its triangles name vertices it does not have",
                  _EXPORT_HINT)  # fmt: skip
