@@ -253,9 +253,8 @@ def _flagged(err: SceneError) -> SceneError:
 def cmd_scene(args: argparse.Namespace) -> int:
     if args.example is not None:
         return _write_example(args.example, args.out)
-    from .scene import default_scene, load_scene
-
-    scene = default_scene() if args.default else load_scene(args.check)
+    # Through _scene: a mesh repaired while reading says so (one warning: line) here too.
+    scene = _scene(None if args.default else args.check)
     doc = scene.to_dict()
     if args.out:
         _write_json(_check_out(args.out), doc)

@@ -49,6 +49,7 @@ from .scene_values import (
     _fmt_vec,
     _number,
     _positive,
+    _printable,
     _set,
     _show,
     _text,
@@ -919,8 +920,9 @@ def _check_sha(entry: Mapping[str, Any], data: MeshData, where: str) -> None:
     want = entry.get("sha256")
     if want is not None and want != data.sha256:
         raise SceneError(
-            f"{where}.mesh {data.path.name} has changed since the scene was written "
-            f"(sha256 {data.sha256[:12]}…, the scene says {str(want)[:12]}…)"
+            f"{where}.mesh {_printable(data.path.name, 80)} has changed since the scene was "
+            f"written (sha256 {data.sha256[:12]}…, the scene says {str(want)[:12]}…; restore "
+            'the file, or remove its "sha256" to plan on the new one)'
         )
 
 

@@ -12,6 +12,7 @@ store: a mesh edited on disk makes a new case.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,14 @@ from .anatomy.meshes import UNITS, MeshData, read_mesh
 from .errors import SceneError
 from .scene_values import _positive, _printable, _set, _show, _text, _vector
 
-__all__ = ["DEFAULT_FIELD_EXTENT_M", "MeshOrgan", "Skin", "check_units", "resolve"]
+__all__ = [
+    "DEFAULT_FIELD_EXTENT_M",
+    "MeshOrgan",
+    "Skin",
+    "check_mesh_path",
+    "check_units",
+    "resolve",
+]
 
 #: Extent δ [m] of a mesh organ's field when the scene does not give one (the paper's δ).
 DEFAULT_FIELD_EXTENT_M = 0.05
@@ -34,6 +42,29 @@ def check_units(value: Any, where: str) -> str:
         raise SceneError(
             f"{where} must be one of {', '.join(repr(u) for u in UNITS)}, got {_show(value)}"
         )
+    return value
+
+
+def check_mesh_path(value: Any, where: str) -> str:
+    """``value`` if it can name a file on this system, else a SceneError naming ``where``.
+
+    The schema has made it a non-empty string; what it cannot see is a NUL character or a
+    lone surrogate (JSON allows ``"\\u0000"`` and ``"\\ud800"``), which no file name holds
+    and which the operating system's calls refuse with a ValueError, not an OSError.
+    """
+    if not isinstance(value, str) or not value:
+        raise SceneError(f"{where} must be a file name, got {_show(value)}")
+    if "\x00" in value:
+        raise SceneError(
+            f"{where} {_printable(value, 80)}: a file name cannot hold a NUL character"
+        )
+    try:
+        os.fsencode(value)
+    except UnicodeError:
+        raise SceneError(
+            f"{where} {_printable(value, 80)}: not a valid file name on this system "
+            "(it holds characters the file system cannot encode)"
+        ) from None
     return value
 
 
@@ -86,7 +117,7 @@ class MeshOrgan:
         if not isinstance(hosts, bool):
             raise SceneError(f"{where}.hosts_tumor must be true or false, got {_show(hosts)}")
         offset = _vector(doc.get("offset_m", [0.0, 0.0, 0.0]), f"{where}.offset_m")
-        mesh = doc["mesh"]
+        mesh = check_mesh_path(doc["mesh"], f"{where}.mesh")
         data = read_mesh(
             resolve(mesh, base_dir), units=units, to_base=to_base, where=f"{where}.mesh"
         )
@@ -180,7 +211,7 @@ class Skin:
     def load(cls, doc: dict[str, Any], base_dir: Path | None, to_base: np.ndarray | None) -> Skin:
         """Read the skin of scene entry ``doc``."""
         units = check_units(doc.get("units", "m"), "skin.units")
-        mesh = doc["mesh"]
+        mesh = check_mesh_path(doc["mesh"], "skin.mesh")
         data = read_mesh(resolve(mesh, base_dir), units=units, to_base=to_base, where="skin.mesh")
         return cls(mesh, units, data)
 

@@ -401,7 +401,32 @@ def _message(err: jsonschema.ValidationError, doc: Any) -> str:
         return f"{name} must be at most {err.validator_value} characters, got {len(value)}"
     if kind == "const":
         return f"{name} must be {err.validator_value!r}, got {_show(value)}"
+    if kind == "pattern":  # only a mesh entry's sha256 has one
+        return f"{name} must be a sha256: 64 hex digits 0-9a-f, got {_show(value)}"
     return f"{name or 'scene document'}: {err.message}"
+
+
+#: Keys that exist only in /2 documents, where they may appear.
+_V2_TOP_KEYS = ("frame", "skin")
+_V2_ORGAN_KEYS = ("mesh", "units", "field_extent_m", "offset_m", "hosts_tumor", "sha256")
+
+
+def _v2_field(doc: Mapping[str, Any]) -> str | None:
+    """The first /2-only field a document uses (``organs[1].mesh``), or None."""
+    for key in _V2_TOP_KEYS:
+        if key in doc:
+            return key
+    organs = doc.get("organs")
+    if isinstance(organs, list) and len(organs) <= _MAX_LIST_ITEMS:  # longer: refused later
+        for i, organ in enumerate(organs):
+            if isinstance(organ, Mapping):
+                for key in _V2_ORGAN_KEYS:
+                    if key in organ:
+                        return f"organs[{i}].{key}"
+    tumor = doc.get("tumor")
+    if isinstance(tumor, Mapping) and "contour_m" in tumor:
+        return "tumor.contour_m"
+    return None
 
 
 def _check_document(doc: Any) -> None:
@@ -412,6 +437,14 @@ def _check_document(doc: Any) -> None:
     version = doc["schema"]
     if not isinstance(version, str) or version not in _VALIDATORS:
         raise SceneError(f"schema must be {SCHEMA!r} or {SCHEMA_V2!r}, got {_show(doc['schema'])}")
+    # A /2 field in a /1 document: say which tag it needs, not "unknown key".
+    v2 = _v2_field(doc) if version == SCHEMA else None
+    if v2 is not None:
+        raise SceneError(
+            f"{v2} is a {SCHEMA_V2} field, but the document says \"schema\": \"{SCHEMA}\" "
+            f"(set \"schema\": \"{SCHEMA_V2}\" to use meshes, a skin, a frame, a contour "
+            "polyline or hosts_tumor)"
+        )
     _scan(doc, _SCHEMAS[version])
     errors = list(_VALIDATORS[version].iter_errors(doc))
     if errors:
