@@ -6,6 +6,10 @@ on the next one (a search that should take seconds would finish at once) and wou
 test cases into the user's stored cases. ``PORTOPT_STORE`` points every test, and every
 subprocess a test starts, at a fresh store (one per module, one per test) instead; a
 test that needs its own store passes one or sets the variable itself.
+
+Likewise ``PORTOPT_CACHE_DIR`` (mesh organs' distance grids, ~12 MiB each) points at one
+folder per test session, so tests neither fill nor read the user's cache; a test that
+measures the cache sets its own.
 """
 
 from __future__ import annotations
@@ -25,6 +29,18 @@ def _point_store_at(path: str):
             os.environ.pop("PORTOPT_STORE", None)
         else:
             os.environ["PORTOPT_STORE"] = old
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_grid_cache(tmp_path_factory: pytest.TempPathFactory):
+    """One distance-grid cache for the test session (subprocesses inherit it)."""
+    old = os.environ.get("PORTOPT_CACHE_DIR")
+    os.environ["PORTOPT_CACHE_DIR"] = str(tmp_path_factory.mktemp("grid-cache"))
+    yield
+    if old is None:
+        os.environ.pop("PORTOPT_CACHE_DIR", None)
+    else:
+        os.environ["PORTOPT_CACHE_DIR"] = old
 
 
 @pytest.fixture(scope="module", autouse=True)
