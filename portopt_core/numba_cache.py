@@ -35,10 +35,12 @@ def _give_numba_a_cache_dir() -> None:
     at import and nothing could simulate. Then: portopt's user cache directory, else a
     new private temporary one (never a fixed shared path: a cache is loaded as code).
     """
-    if _numba_config.CACHE_DIR or all(_writable(d / "__pycache__") for d in _COMPILED_DIRS):
+    # numba.core.config sets its options at import from the environment (no stubs).
+    usual = all(_writable(d / "__pycache__") for d in _COMPILED_DIRS)
+    if _numba_config.CACHE_DIR or usual:  # type: ignore[attr-defined]
         return  # NUMBA_CACHE_DIR set by the user, or the usual place works
     user = Path(platformdirs.user_cache_dir("portopt")) / "numba"
-    _numba_config.CACHE_DIR = (
+    _numba_config.CACHE_DIR = (  # type: ignore[attr-defined]
         str(user) if _writable(user) else tempfile.mkdtemp(prefix="portopt-numba-")
     )
 
