@@ -42,8 +42,8 @@ from portopt_core.scene_anatomy import MeshOrgan
 from portopt_core.scene_values import _positive, _vector
 
 from .messages import case_changes, plain, pretty_name
-from .page import allow_multiple_files, file_received
-from .upload import CaseUploads, Outcome
+from .page import allow_multiple_files, file_received, refuse_before_upload
+from .upload import CaseUploads, Outcome, upload_refusal
 
 ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
 OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
@@ -247,6 +247,7 @@ class CaseEditor:
             self.message = gui.add_html("")
             self.reach = gui.add_html("")
         allow_multiple_files(server, self.upload)
+        refuse_before_upload(server, self.upload, upload_refusal, self._refused_upload)
         self.upload.on_upload(self._uploaded)
         self.save.on_click(self._save)
         self.reset.on_click(lambda _e: self._apply(self._default(), "reset to the default case"))
@@ -377,6 +378,11 @@ class CaseEditor:
             file_received(client)  # the page may send its next file
         if out.scene is not None and client is not None and self.on_user_edit is not None:
             self.on_user_edit(client, "changed the case")
+
+    def _refused_upload(self, client: Any, why: str) -> None:
+        """A file refused from its announced size or kind, before it was sent."""
+        self.show_message(f"{why} Nothing was changed: the case on screen stays.", False)
+        file_received(client)  # the page may send its next file
 
     def _save(self, event) -> None:
         client = event.client

@@ -118,7 +118,8 @@ class OrganList:
         self._on_visible(name, visible)
         client = getattr(event, "client", None)
         if client is not None and self.on_user_edit is not None:
-            self.on_user_edit(client, ("showed " if visible else "hid ") + name)
+            label = next((o.label for o in self._infos if o.name == name), name)
+            self.on_user_edit(client, ("showed the " if visible else "hid the ") + label)
 
     def _refresh(self) -> None:
         if self.table is not None:

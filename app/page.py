@@ -9,6 +9,7 @@ the broadcast buffer and replayed, in order, to every page that connects later.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 
 import viser
 from viser import _messages
@@ -97,3 +98,46 @@ def file_received(client: viser.ClientHandle | None) -> None:
     """Tell the tab that sent an upload that the server has it (its next file may go)."""
     if client is not None:
         run_on_page(client, f"window[{json.dumps(RECEIVED_GLOBAL)}] += 1;")
+
+
+def refuse_before_upload(
+    server: viser.ViserServer,
+    upload: viser.GuiUploadButtonHandle,
+    refusal: Callable[[str, int], str],
+    on_refused: Callable[[viser.ClientHandle | None, str], None],
+) -> None:
+    """Refuse an upload to ``upload`` when it starts, from its announced name and size.
+
+    viser 1.1.1 keeps every part of an upload in memory until the last one has come, and
+    only then calls the button's callbacks: a 4 GB file chosen by mistake would be held
+    whole by the server before any check. ``refusal(name, size_bytes)`` returns why a
+    file is refused ("" to take it); a refused transfer is forgotten at its start (its
+    parts are then dropped as they arrive, viser ignores parts of unknown transfers), the
+    tab's button is told the transfer is over (so it is usable again) and
+    ``on_refused(client, why)`` is called. A client that lies about the size is still
+    bounded by the checks after the upload (:mod:`app.upload`).
+    """
+    gui = server.gui
+    uuid = upload._impl.uuid
+
+    def check(client_id: int, message: _messages.FileTransferStartUpload) -> None:
+        if message.source_component_uuid != uuid:
+            return
+        why = refusal(str(message.filename), int(message.size_bytes))
+        if not why:
+            return
+        gui._current_file_upload_states.pop(message.transfer_uuid, None)
+        client = server.get_clients().get(client_id)
+        if client is not None:
+            client._websock_connection.queue_message(
+                _messages.FileTransferPartAck(
+                    source_component_uuid=uuid,
+                    transfer_uuid=message.transfer_uuid,
+                    transferred_bytes=int(message.size_bytes),
+                    total_bytes=int(message.size_bytes),
+                )
+            )
+        on_refused(client, why)
+
+    # After viser's own handler (handlers run in the order they were registered).
+    gui._websock_interface.register_handler(_messages.FileTransferStartUpload, check)

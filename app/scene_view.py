@@ -46,8 +46,9 @@ TABLE_DISPLAY_RGB = tuple(min(255, c + 45) for c in TABLE_COLOR)  # lighter unde
 FLOOR_Z_M = -0.85
 TRUNK_OPACITY_FACTOR = 0.45  # operating-room floor, below the table (display only)
 #: A skin mesh is drawn at this share of the skin opacity: translucent enough that the
-#: organs read through it, opaque enough that its shape (where the ports are) reads.
-SKIN_OPACITY_FACTOR = 0.6
+#: organs read through it, opaque enough that it reads as skin over the grey table and
+#: its shape (where the ports are) shows.
+SKIN_OPACITY_FACTOR = 0.8
 
 
 def wxyz_from_z(direction: np.ndarray) -> np.ndarray:

@@ -87,6 +87,22 @@ def limit_for(name: str) -> int:
     )
 
 
+def upload_refusal(name: str, size_bytes: int) -> str:
+    """Why an upload announced as ``name`` of ``size_bytes`` [B] is refused before it is
+    sent ("" to take it): a kind of file a case does not hold, or over its limit."""
+    try:
+        limit = limit_for(name)
+    except SceneError as err:
+        return f"{err}: refused."
+    if size_bytes > limit:
+        return (
+            f"{_shown(name)} is {size_bytes / 2**20:.1f} MiB, more than the command line's "
+            f"limit for a {PurePosixPath(name).suffix.lower()} file ({_mib(limit)}): refused "
+            "before it was sent."
+        )
+    return ""
+
+
 def relative_path(name: str, where: str) -> PurePosixPath:
     """``name`` as a relative path that stays inside its case folder, else SceneError.
 

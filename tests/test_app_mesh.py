@@ -664,6 +664,18 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
         timeout=20_000
     )
     assert app.scene is before
+    # A mesh over the command line's 50 MiB is refused when its upload starts (viser would
+    # hold it whole in memory first), and the button stays usable.
+    big = tmp_path / "big.stl"
+    big.write_bytes(bytes(MAX_MESH_BYTES + 1))
+    choose(big)
+    page.get_by_text(
+        "big.stl is 50.0 MiB, more than the command line's limit for a .stl file (50 MiB): "
+        "refused before it was sent."
+    ).wait_for(timeout=30_000)
+    wait_for(lambda: upload.is_enabled(), 30, "the upload button usable again")
+    assert app.server.gui._current_file_upload_states == {}
+    assert app.scene is before and app.uploads.pending is None
     # A zip without a mesh: the command line's line.
     partial = tmp_path / "partial.zip"
     partial.write_bytes(zipped({n: b for n, b in files.items() if n != "skin.stl"}))
