@@ -42,18 +42,37 @@ class BodyPoints:
 
 
 def port_points(scene: Scene, keys: list[tuple[float, float]]) -> BodyPoints:
-    """The engine's port geometry (position, normal) of each (z [m], α [deg]) in ``keys``."""
-    pts, nrm, off = [], [], []
-    for z, a in keys:
-        g = port_geometry(scene, z, a)
-        pts.append(g.position_m)
-        nrm.append(g.normal)
-        off.append(g.off_skin)
-    return BodyPoints(
-        np.array(pts, dtype=float).reshape(-1, 3),
-        np.array(nrm, dtype=float).reshape(-1, 3),
-        tuple(off),
-    )
+    """The engine's port geometry (position, normal) of each (z [m], α [deg]) in ``keys``.
+
+    Without a skin: :func:`portopt_core.task_plan.port_geometry` itself. With one, the
+    same rays (origin on the torso axis at z, direction n(α)) through the same caster
+    (``scene.skin.surface().cast``), all in one batch: port_geometry casts one ray per
+    call (~1.4 ms each, 2.7 s for a 1,891-port region), the batch takes milliseconds.
+    A ray that misses gets port_geometry's own ``off_skin`` reason and display point.
+    """
+    keys = list(keys)
+    if scene.skin is None or not keys:
+        pts, nrm, off = [], [], []
+        for z, a in keys:
+            g = port_geometry(scene, z, a)
+            pts.append(g.position_m)
+            nrm.append(g.normal)
+            off.append(g.off_skin)
+        return BodyPoints(
+            np.array(pts, dtype=float).reshape(-1, 3),
+            np.array(nrm, dtype=float).reshape(-1, 3),
+            tuple(off),
+        )
+    t = scene.torso
+    origins = np.array([t.center_m + z * t.axis for z, _ in keys])
+    dirs = np.array([t.normal(a) for _, a in keys])
+    hits = scene.skin.surface().cast(origins, dirs)
+    pts, nrm = np.array(hits.points, dtype=float), np.array(hits.normals, dtype=float)
+    off = [""] * len(keys)
+    for i in np.flatnonzero(~np.asarray(hits.hit)):
+        g = port_geometry(scene, *keys[i])
+        pts[i], nrm[i], off[i] = g.position_m, g.normal, g.off_skin
+    return BodyPoints(pts, nrm, tuple(off))
 
 
 def body_grid(
