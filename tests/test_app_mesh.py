@@ -427,6 +427,26 @@ def test_several_files_make_one_case_in_any_order(fresh, case_dir):
     assert app.scene == load_scene(case_dir / "scene.json")
 
 
+def test_a_saved_mesh_case_is_a_zip_the_upload_takes_back(fresh):
+    from app.case_editor import case_zip
+
+    app = fresh
+    assert app.case._try(("organs", 1, "offset_m"), [0.0, 0.004, 0.0], "test")
+    scene = app.scene
+    data = case_zip(scene)
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        names = sorted(zf.namelist())
+        doc = json.loads(zf.read("scene.json"))
+    assert names == ["kidney_left.stl", "kidney_right.stl", "scene.json", "skin.stl"]
+    left = doc["organs"][1]
+    assert left["mesh"] == "kidney_left.stl" and left["offset_m"] == [0.0, 0.004, 0.0]
+    assert left["sha256"] == scene.organs[1].data.sha256
+    out = app.case.receive("saved.zip", data)
+    # The same case (the moved organ too), now read from the uploaded copy.
+    assert out.error == "" and out.scene.hash() == scene.hash()
+    assert out.scene.skin.data.path.parent.parent == app.uploads.root
+
+
 def test_a_scene_without_meshes_loads_as_before(fresh):
     app = fresh
     doc = default_scene().to_dict()
