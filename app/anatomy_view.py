@@ -111,15 +111,14 @@ def organ_infos(scene: Scene) -> list[OrganInfo]:
     """One :class:`OrganInfo` per organ of ``scene``, in its order."""
     out = []
     for o, rgb in zip(scene.organs, organ_colours(scene), strict=True):
-        mesh = isinstance(o, MeshOrgan)
         out.append(
             OrganInfo(
                 o.name,
                 pretty_name(o.name),
-                "mesh" if mesh else "sphere",
+                "mesh" if isinstance(o, MeshOrgan) else "sphere",
                 rgb,
                 float(o.field_extent_m),
-                int(len(o.faces)) if mesh else 0,
+                int(len(o.faces)) if isinstance(o, MeshOrgan) else 0,
             )
         )
     return out

@@ -104,6 +104,10 @@ def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
         for p in path[:-1]:
             node = node[p]
         node[path[-1]] = value
+        if tuple(path) == ("tumor", "center_m") and scene.tumor.contour_m is not None:
+            # A polyline margin moves with its tumour (as in _edited_parts).
+            shift = _vector(value, "tumor.center_m") - scene.tumor.center_m
+            doc["tumor"]["contour_m"] = (scene.tumor.contour_m + shift).tolist()
         return scene_from_dict(doc, scene.base_dir)
     return _edited_parts(scene, path, value)
 
@@ -473,7 +477,7 @@ class CaseEditor:
             self.fields.append(c)
             self._tell(c)
             if t.contour_m is None:  # a polyline's plane is fitted to it: nothing to type
-                r = gui.add_number("contour radius [m]", float(t.contour_radius_m), step=0.001)
+                r = gui.add_number("contour radius [m]", t.size_m, step=0.001)
                 n = gui.add_vector3("cutting plane normal", tuple(t.plane_normal), step=0.01)
                 r.on_update(
                     lambda _e, r=r: self._field(("tumor", "contour_radius_m"), float(r.value))
@@ -508,7 +512,7 @@ class CaseEditor:
             vals += [tuple(o.center_m), float(o.field_extent_m)]
         vals.append(tuple(s.tumor.center_m))
         if s.tumor.contour_m is None:
-            vals += [float(s.tumor.contour_radius_m), tuple(s.tumor.plane_normal)]
+            vals += [s.tumor.size_m, tuple(s.tumor.plane_normal)]
         self._syncing = True
         try:
             for h, v in zip(self.fields, vals, strict=True):
@@ -532,6 +536,8 @@ class CaseEditor:
             return
         with self._lock:
             o = self._current().organs[i]
+            if not isinstance(o, MeshOrgan):  # the case changed under the box
+                return
             try:
                 typed = np.array([float(x) for x in value], dtype=float)
             except (TypeError, ValueError):
@@ -547,8 +553,8 @@ class CaseEditor:
             raw = np.asarray(self.handles[j].position, dtype=float)
             p = np.array([round(float(x), 4) for x in raw])
             n_org = len(self.scene.organs)
-            if j < n_org and isinstance(self.scene.organs[j], MeshOrgan):
-                o = self._current().organs[j]
+            o = self._current().organs[j] if j < n_org else None
+            if isinstance(o, MeshOrgan):
                 # A mesh's centre is no round number: the move is rounded to 0.1 mm, and
                 # an axis the drag did not move (the handle's float32 echo) stays put.
                 delta = np.round(raw - o.center_m, 4)

@@ -15,7 +15,7 @@ import re
 
 import numpy as np
 
-from portopt_core.scene import Scene
+from portopt_core.scene import Organ, Scene
 from portopt_core.scene_anatomy import MeshOrgan
 
 #: Region fields: (what the page calls it, unit on screen, factor from the document's unit).
@@ -330,7 +330,7 @@ def case_changes(old: Scene, new: Scene) -> list[str]:
                 continue
             if not (a.center_m == b.center_m).all():
                 out.append(f"{name} centre {_vec(a.center_m)} → {_vec(b.center_m)} m")
-            if a.radius_m != b.radius_m:
+            if isinstance(a, Organ) and isinstance(b, Organ) and a.radius_m != b.radius_m:
                 out.append(f"{name} δ {a.radius_m:.4g} → {b.radius_m:.4g} m")
     ta, tb = old.tumor, new.tumor
     if not (ta.center_m == tb.center_m).all():

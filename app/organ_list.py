@@ -64,7 +64,7 @@ class OrganList:
         self._folder = server.gui.add_folder("Organs", expand_by_default=False)
         self.hidden: set[str] = set()
         self.boxes: dict[str, Any] = {}
-        self.table = None
+        self.table: Any = None
         self._names: tuple[tuple[str, str], ...] = ()
         self._infos: list[OrganInfo] = []
         #: Called with (the tab's client, what it did) when a tab toggles an organ.

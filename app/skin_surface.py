@@ -67,12 +67,13 @@ def port_points(scene: Scene, keys: list[tuple[float, float]]) -> BodyPoints:
     origins = np.array([t.center_m + z * t.axis for z, _ in keys])
     dirs = np.array([t.normal(a) for _, a in keys])
     hits = scene.skin.surface().cast(origins, dirs)
-    pts, nrm = np.array(hits.points, dtype=float), np.array(hits.normals, dtype=float)
-    off = [""] * len(keys)
+    points = np.array(hits.points, dtype=float)
+    normals = np.array(hits.normals, dtype=float)
+    reasons = [""] * len(keys)
     for i in np.flatnonzero(~np.asarray(hits.hit)):
         g = port_geometry(scene, *keys[i])
-        pts[i], nrm[i], off[i] = g.position_m, g.normal, g.off_skin
-    return BodyPoints(pts, nrm, tuple(off))
+        points[i], normals[i], reasons[i] = g.position_m, g.normal, g.off_skin
+    return BodyPoints(points, normals, tuple(reasons))
 
 
 def body_grid(

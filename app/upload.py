@@ -29,6 +29,7 @@ kept: the result store names its mesh files by absolute path and sha256.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -193,7 +194,7 @@ def content_hash(folder: Path) -> str:
     for p in sorted(q for q in folder.rglob("*") if q.is_file()):
         h.update(p.relative_to(folder).as_posix().encode() + b"\0")
         with open(p, "rb") as fh:
-            for chunk in iter(lambda fh=fh: fh.read(_CHUNK), b""):
+            for chunk in iter(functools.partial(fh.read, _CHUNK), b""):
                 h.update(chunk)
         h.update(b"\0")
     return h.hexdigest()[:16]
@@ -252,7 +253,7 @@ def unzip_case(data: bytes, name: str, folder: Path) -> None:
             with zf.open(info) as src:
                 total += _write_new(
                     folder.joinpath(*rel.parts),
-                    iter(lambda src=src: src.read(_CHUNK), b""),
+                    iter(functools.partial(src.read, _CHUNK), b""),
                     room,
                     f"{where}: entry {_shown(info.filename)}"
                     + ("" if room == limit else f" (the case passes {_mib(MAX_UPLOAD_BYTES)})"),
