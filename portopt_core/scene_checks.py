@@ -16,7 +16,9 @@ the tumour centre: outside its bounds a point is outside the organ.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import dataclasses
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import trimesh
@@ -168,8 +170,52 @@ def organ_sdf(organ: Organ | MeshOrgan, points: np.ndarray) -> np.ndarray:
 # The checks.
 
 
+#: Scenes whose anatomy passed (keys of :func:`_anatomy_key`): the app rebuilds the scene
+#: at every region or task edit, and the checks (winding numbers on the skin) took
+#: 0.1–0.5 s each time on a 152k-face skin.
+_PASSED: OrderedDict[tuple[Any, ...], None] = OrderedDict()
+_PASSED_MAX = 64
+
+
+def _values(part: Any) -> tuple[Any, ...]:
+    """A dataclass part's field values as a hashable tuple (arrays by their bytes)."""
+    out: list[Any] = []
+    for f in dataclasses.fields(part):
+        v = getattr(part, f.name)
+        out.append((v.shape, v.tobytes()) if isinstance(v, np.ndarray) else v)
+    return tuple(out)
+
+
+def _anatomy_key(scene: Scene) -> tuple[Any, ...]:
+    """Everything check_anatomy reads: meshes by content, organs, tumour, torso, z range."""
+    return (
+        scene.skin.identity() if scene.skin is not None else None,
+        None if scene.frame_to_base is None else scene.frame_to_base.tobytes(),
+        tuple(o.identity() if isinstance(o, MeshOrgan) else _values(o) for o in scene.organs),
+        _values(scene.tumor),
+        _values(scene.torso),
+        scene.region.z_min_m,
+        scene.region.z_max_m,
+    )
+
+
 def check_anatomy(scene: Scene) -> None:
-    """Refuse a /2 scene whose organs, tumour or skin are not where a body has them."""
+    """Refuse a /2 scene whose organs, tumour or skin are not where a body has them.
+
+    A scene that passed once is not checked again when only what the checks do not read
+    changes (the region's α range and steps, the task, the robot, names).
+    """
+    key = _anatomy_key(scene)
+    if key in _PASSED:
+        _PASSED.move_to_end(key)
+        return
+    _check_anatomy(scene)
+    _PASSED[key] = None
+    while len(_PASSED) > _PASSED_MAX:
+        _PASSED.popitem(last=False)
+
+
+def _check_anatomy(scene: Scene) -> None:
     torso, tumor = scene.torso, scene.tumor
     c = tumor.center_m
     meshes = [(i, o) for i, o in enumerate(scene.organs) if isinstance(o, MeshOrgan)]
