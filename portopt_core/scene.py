@@ -32,8 +32,6 @@ from .scene_values import (
     _COUNT_TOL,
     _GRID_DECIMALS,
     ALPHA_LIMIT_DEG,
-    DEFAULT_CLEARANCE_M,
-    MAX_CLEARANCE_M,
     MAX_CONTOUR_POINTS,
     MAX_JSON_DEPTH,
     MAX_NAME_CHARS,
@@ -65,7 +63,6 @@ __all__ = [
     "SCHEMA_JSON_V2",
     "SCHEMA_V2",
     "MeshOrgan",
-    "Safety",
     "Skin",
     "identity_doc",
     "MAX_JSON_DEPTH",
@@ -550,28 +547,6 @@ class RobotPlacement(_ValueEq):
 
 
 @dataclass(frozen=True, eq=False)
-class Safety(_ValueEq):
-    """How close the whole robot may come to the table and the patient's body.
-
-    Attributes:
-        clearance_m: the safety margin [m]: a port whose robot (arm links, IGES, the
-            shaft outside the port) comes closer than this to the operating table or the
-            body, in any phase, is infeasible. 0 allowed (touching is then the limit).
-    """
-
-    clearance_m: float = DEFAULT_CLEARANCE_M
-
-    def __post_init__(self) -> None:
-        x = _number(self.clearance_m, "safety.clearance_m")
-        if not 0.0 <= x <= MAX_CLEARANCE_M:
-            raise SceneError(
-                f"safety.clearance_m must be within 0..{MAX_CLEARANCE_M:g} m, got "
-                f"{_show(self.clearance_m)}"
-            )
-        _set(self, "clearance_m", x)
-
-
-@dataclass(frozen=True, eq=False)
 class TaskTiming(_ValueEq):
     """Timing of the surgical task; every duration is a whole number of control periods.
 
@@ -647,7 +622,6 @@ class Scene(_ValueEq):
     description: str = ""
     skin: Skin | None = None
     frame_to_base: np.ndarray | None = None
-    safety: Safety = field(default_factory=Safety)
     base_dir: Path | None = None
 
     def __post_init__(self) -> None:
@@ -659,7 +633,6 @@ class Scene(_ValueEq):
             ("region", Region),
             ("robot", RobotPlacement),
             ("task", TaskTiming),
-            ("safety", Safety),
         ):
             if not isinstance(getattr(self, attr), cls):
                 raise SceneError(
@@ -821,10 +794,6 @@ class Scene(_ValueEq):
             "base_rpy_deg": rb.base_rpy_deg.tolist(),
         }
         doc["task"] = {f.name: getattr(tk, f.name) for f in fields(tk)}
-        if self.safety != Safety():
-            # Written only when not the default, so a default scene's document (and hash)
-            # is what it was before the margin existed.
-            doc["safety"] = {"clearance_m": self.safety.clearance_m}
         return doc
 
     def _mesh_entry(self, entry: dict[str, Any], data: MeshData, mesh_paths: str) -> dict[str, Any]:
@@ -911,7 +880,6 @@ def scene_from_dict(doc: Mapping[str, Any], base_dir: str | Path | None = None) 
         region=Region(**rg),
         robot=RobotPlacement(**robot),
         task=TaskTiming(**task),
-        safety=Safety(**doc.get("safety", {})),
         skin=skin,
         frame_to_base=to_base,
         base_dir=folder,

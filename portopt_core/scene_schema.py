@@ -20,7 +20,6 @@ from .scene_values import (
     _MAX_LIST_ITEMS,
     _NON_FINITE_WORDS,
     ALPHA_LIMIT_DEG,
-    MAX_CLEARANCE_M,
     MAX_CONTOUR_POINTS,
     MAX_DESCRIPTION_CHARS,
     MAX_NAME_CHARS,
@@ -179,17 +178,6 @@ SCHEMA_JSON: dict[str, Any] = {
                 },
                 [],
                 "timing of the surgical task",
-            ),
-            "safety": _obj(
-                {
-                    "clearance_m": _num(
-                        "least distance [m] of the whole robot to the table and the body",
-                        minimum=0,
-                        maximum=MAX_CLEARANCE_M,
-                    )
-                },
-                [],
-                "how close the robot may come to the table and the patient",
             ),
         },
         ["schema", "name", "torso", "organs", "tumor", "region"],
@@ -453,8 +441,8 @@ def _check_document(doc: Any) -> None:
     v2 = _v2_field(doc) if version == SCHEMA else None
     if v2 is not None:
         raise SceneError(
-            f'{v2} is a {SCHEMA_V2} field, but the document says "schema": "{SCHEMA}" '
-            f'(set "schema": "{SCHEMA_V2}" to use meshes, a skin, a frame, a contour '
+            f"{v2} is a {SCHEMA_V2} field, but the document says \"schema\": \"{SCHEMA}\" "
+            f"(set \"schema\": \"{SCHEMA_V2}\" to use meshes, a skin, a frame, a contour "
             "polyline or hosts_tumor)"
         )
     _scan(doc, _SCHEMAS[version])

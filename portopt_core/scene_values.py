@@ -28,11 +28,6 @@ MAX_ORGANS_V2 = 16
 #: Fewest and most points of a tumour contour polyline (``tumor.contour_m``).
 MIN_CONTOUR_POINTS = 8
 MAX_CONTOUR_POINTS = 512
-#: Default safety margin [m] between the whole robot and the table / the body.
-DEFAULT_CLEARANCE_M = 0.02
-#: Largest safety margin [m] accepted (more is a unit mistake: 20 cm of air round a 7 cm
-#: link leaves no port).
-MAX_CLEARANCE_M = 0.2
 #: Longest mesh path [characters].
 MAX_PATH_CHARS = 1000
 #: Largest number of candidate ports a region may hold.
