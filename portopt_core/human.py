@@ -36,6 +36,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 import trimesh
 
+from .anatomy.skin import inside_triangles
 from .errors import PortOptError
 from .scene import Scene
 
@@ -230,35 +231,8 @@ def points_inside(
     pts = np.atleast_2d(np.asarray(points, dtype=float))
     inside = np.zeros(len(pts), dtype=bool)
     for mesh in meshes:
-        inside |= _winding_number(np.asarray(mesh.triangles), pts) > 0.5
+        inside |= inside_triangles(np.asarray(mesh.triangles), pts)
     return inside
-
-
-def _winding_number(triangles: np.ndarray, points: np.ndarray, chunk: int = 8) -> np.ndarray:
-    """Winding number of a closed triangle soup (m, 3, 3) about points (n, 3).
-
-    Van Oosterom–Strackee solid angles, written per component (4x faster than einsum).
-    """
-    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = (triangles[:, k, :].T for k in range(3))
-    out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        p = points[s : s + chunk]
-        px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-        a0, a1, a2 = ax - px, ay - py, az - pz
-        b0, b1, b2 = bx - px, by - py, bz - pz
-        c0, c1, c2 = cx - px, cy - py, cz - pz
-        la = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        lb = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
-        lc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        det = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
-        den = (
-            la * lb * lc
-            + (a0 * b0 + a1 * b1 + a2 * b2) * lc
-            + (b0 * c0 + b1 * c1 + b2 * c2) * la
-            + (c0 * a0 + c1 * a1 + c2 * a2) * lb
-        )
-        out[s : s + chunk] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
-    return out
 
 
 def _perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .anatomy.meshes import MeshData
-from .anatomy.skin import _winding
+from .anatomy.skin import inside_triangles
 from .errors import SceneError
 from .scene_anatomy import MeshOrgan
 from .scene_values import _fmt_vec, _printable
@@ -123,21 +123,7 @@ def inside_mesh(mesh: MeshData, points: np.ndarray) -> np.ndarray:
     i, j = np.nonzero(gap < clear[:, None] + clear[None, :] - _OVERLAP_TOL_M)
     _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)))
     first = np.unique(label, return_index=True)[1]
-    return _winding_inside(mesh.vertices[mesh.faces], p[first])[label]
-
-
-def _winding_inside(tri: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(n,) bool: generalised winding number > 1/2 of triangles (m, 3, 3) about points [m]."""
-    # Centred on the bounds, as SkinSurface does: base-frame coordinates may lie metres
-    # from the origin, which would cost the solid angles digits.
-    ref = 0.5 * (tri.min(axis=(0, 1)) + tri.max(axis=(0, 1)))
-    corners = tri - ref
-    columns = tuple(np.ascontiguousarray(corners[:, k, c]) for k in range(3) for c in range(3))
-    inside = np.zeros(len(points), dtype=bool)
-    chunk = max(1, 250_000 // len(tri))  # keeps the (points x triangles) temporaries small
-    for s in range(0, len(points), chunk):
-        inside[s : s + chunk] = _winding(columns, points[s : s + chunk] - ref) > 0.5
-    return inside
+    return inside_triangles(mesh.vertices[mesh.faces], p[first])[label]
 
 
 def organ_sdf(organ: Organ | MeshOrgan, points: np.ndarray) -> np.ndarray:
@@ -163,7 +149,7 @@ def organ_sdf(organ: Organ | MeshOrgan, points: np.ndarray) -> np.ndarray:
             if np.any(np.isfinite(d)):
                 best = min(best, float(np.nanmin(d)))
         dist[k] = best
-    return np.where(_winding_inside(tri, pts), -dist, dist)
+    return np.where(inside_triangles(tri, pts), -dist, dist)
 
 
 # --------------------------------------------------------------------------------------

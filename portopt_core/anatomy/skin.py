@@ -238,6 +238,28 @@ class SkinSurface:
         return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
+def inside_triangles(tri: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n,) bool: generalised winding number > 1/2 of a closed triangle soup (m, 3, 3)
+    about points (n, 3) [m] (exact for watertight meshes; no spatial index needed).
+
+    Centred on the triangles' bounds, as :class:`SkinSurface` does: base-frame coordinates
+    may lie metres from the origin, which would cost the solid angles digits; chunked so
+    that the (points × triangles) temporaries stay small.
+    """
+    tri = np.asarray(tri, dtype=float)
+    points = np.atleast_2d(np.asarray(points, dtype=float))
+    inside = np.zeros(len(points), dtype=bool)
+    if len(tri) == 0 or len(points) == 0:
+        return inside
+    ref = 0.5 * (tri.min(axis=(0, 1)) + tri.max(axis=(0, 1)))
+    corners = tri - ref
+    columns = tuple(np.ascontiguousarray(corners[:, k, c]) for k in range(3) for c in range(3))
+    chunk = max(1, 250_000 // len(tri))
+    for s in range(0, len(points), chunk):
+        inside[s : s + chunk] = _winding(columns, points[s : s + chunk] - ref) > 0.5
+    return inside
+
+
 def _winding(tri: tuple[np.ndarray, ...], points: np.ndarray) -> np.ndarray:
     """Winding numbers of a closed triangle soup about points (k, 3).
 
