@@ -213,6 +213,11 @@ def test_an_organ_on_the_insertion_line_raises_its_score_and_moves_the_optimum(
     k = (round(best["z_m"], 6), round(best["alpha_deg"], 6))
     s_before = A[k]["metrics"]["s_mean"]
     s_after = B[k]["metrics"]["s_mean"] if B[k]["metrics"] else float("inf")
+    new = got["best_plain"]
+    print(
+        f"best port {k}: s_mean {s_before:.3g} -> {s_after:.3g} m/s; best plain now "
+        f"{None if new is None else (new['z_m'], new['alpha_deg'])}"
+    )
     assert s_after > 10 * s_before, (s_before, s_after)
     moved = got["best_plain"] is None or (
         got["best_plain"]["z_m"],
