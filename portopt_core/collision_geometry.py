@@ -1,0 +1,521 @@
+"""Collision geometry: capsules fitted to the robot's links, convex pieces of the obstacles.
+
+Robot. Every link that can touch the patient or the table gets one capsule (a segment
+a–b and a radius) that encloses its mesh (``assets/robot/meshes``): the iiwa base and
+links 1–7, the media flange, the IGES motor pack (with the shaft's clamp hub) and the
+rigid tool shaft. The articulated tip (roll … jaws, the last 5 cm) is left out: it is
+inside the body whenever the tool is at work, and at the end of the reach it touches
+the port by design. A capsule is fitted to a link's vertices in the link's own URDF
+frame (:func:`fit_capsule`): for each of the vertices' three principal axes, the line
+along it through the centre of the smallest circle enclosing the vertices projected
+across it; the radius is that circle's radius (the largest distance of a vertex to the
+line) and the segment the shortest one whose capsule of that radius holds every vertex
+(so the radius is also the largest distance of any vertex to the segment). Of the three,
+the capsule of least volume is kept: for a flat disc (the base, link 7, the flange) the
+largest-variance axis lies in the disc's plane, which gives the fatter capsule. Since a
+capsule is convex and holds the vertices, it holds the mesh; how much it adds is
+:func:`capsule_overshoot_m` (the largest distance from the capsule's surface to the mesh,
+measured with libigl's exact point–triangle distance: it bounds how much a capsule's
+clearance can fall short of the mesh's).
+
+Obstacles (world frame = the scene's base frame, metres; the robot's pinocchio model
+carries the scene's base transform, so its world is the same frame):
+
+* the operating table: the box of :func:`portopt_core.human.table_mesh` (its top, the
+  patient's length plus margins, its width) extended downwards to
+  :data:`TABLE_DEPTH_M` below the top: with its rails, column and the drapes that hang
+  from it, nothing under the top is room for the arm (the display's top is 6 cm thick,
+  an arm link 20 cm below it would not be inside it);
+* the patient's body without a skin mesh (``portopt.scene/1``): the scene's torso
+  cylinder (the body the ports lie on), the convex hulls of the posed body's other parts
+  (pelvis, arms, legs, head: :func:`portopt_core.human.patient_body`), and the hulls of
+  the torso and abdomen meshes' slabs beyond the cylinder's ends. The torso and abdomen
+  themselves are the cylinder: their meshes stand outside it by at most ~13 mm, and
+  their hulls would put every port's shaft against them;
+* the skin (``portopt.scene/2``): convex hulls of slabs of the skin mesh across the
+  torso axis (:func:`skin_slabs`), each split until its hull stands at most
+  :data:`SKIN_GAP_TOL_M` outside the skin or it is :data:`SKIN_MIN_SLAB_M` thin. A hull
+  holds its slab, so the union holds the skin; the gap each adds is measured with the
+  skin's distance grid and returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import cast
+
+import igl
+import numpy as np
+import trimesh
+
+from .robot import ROBOT_DIR
+
+__all__ = [
+    "ROBOT_LINKS",
+    "SHAFT_HUB_RADIUS_M",
+    "SKIN_GAP_TOL_M",
+    "SKIN_MIN_SLAB_M",
+    "TABLE_DEPTH_M",
+    "Capsule",
+    "ConvexPiece",
+    "LinkSpec",
+    "body_pieces",
+    "capsule_mesh",
+    "capsule_overshoot_m",
+    "capsule_surface_points",
+    "fit_capsule",
+    "hull_overshoot_m",
+    "link_capsules",
+    "link_mesh",
+    "minimal_circle",
+    "skin_slabs",
+    "slab_hulls",
+    "table_box",
+]
+
+#: Depth [m] of the collision table below its top (an operating table's top is 0.7–1 m
+#: above the floor; the robot's base stands at about the top's height).
+TABLE_DEPTH_M = 0.8
+#: A skin slab is split while its hull stands more than this outside the skin [m] …
+SKIN_GAP_TOL_M = 0.005
+#: … and is at least twice this thick [m] (a cross-section's own concavity, e.g. between
+#: the shoulders, is not removed by thinner slabs).
+SKIN_MIN_SLAB_M = 0.02
+#: Vertices of ``iges_base.stl`` farther than this from the tool axis [m] belong to the
+#: shaft's clamp hub (radius 12 mm; the shaft's is 4 mm): the hub goes with the motor pack.
+SHAFT_HUB_RADIUS_M = 0.008
+
+
+# --------------------------------------------------------------------------- capsules
+@dataclass(frozen=True)
+class Capsule:
+    """A capsule: the points within ``radius_m`` of the segment a–b.
+
+    Attributes:
+        a_m, b_m: (3,) segment ends [m] in the frame the capsule was fitted in.
+        radius_m: radius [m].
+    """
+
+    a_m: np.ndarray
+    b_m: np.ndarray
+    radius_m: float
+
+    @property
+    def length_m(self) -> float:
+        """Length of the segment [m] (0 for a sphere)."""
+        return float(np.linalg.norm(self.b_m - self.a_m))
+
+    @property
+    def center_m(self) -> np.ndarray:
+        """(3,) midpoint of the segment [m]."""
+        return 0.5 * (self.a_m + self.b_m)
+
+    @property
+    def axis(self) -> np.ndarray:
+        """(3,) unit direction a → b (z when the segment is a point)."""
+        d = self.b_m - self.a_m
+        n = float(np.linalg.norm(d))
+        return d / n if n > 0.0 else np.array([0.0, 0.0, 1.0])
+
+    @property
+    def volume_m3(self) -> float:
+        """Volume [m³]."""
+        r = self.radius_m
+        return float(np.pi * r * r * self.length_m + 4.0 / 3.0 * np.pi * r**3)
+
+    def distance_to_points(self, points: np.ndarray) -> np.ndarray:
+        """(n,) distance [m] of points (n, 3) to the segment (same frame)."""
+        p = np.atleast_2d(points)
+        d = self.b_m - self.a_m
+        L2 = float(d @ d)
+        t = np.zeros(len(p)) if L2 == 0.0 else np.clip((p - self.a_m) @ d / L2, 0.0, 1.0)
+        return np.linalg.norm(p - (self.a_m + t[:, None] * d), axis=1)
+
+
+def _circle_2(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
+    c = 0.5 * (p + q)
+    return c, float(np.linalg.norm(p - c))
+
+
+def _circle_3(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, float]:
+    """Circumcircle of three points (the widest two-point circle if they are collinear)."""
+    b, c = q - p, r - p
+    den = 2.0 * (b[0] * c[1] - b[1] * c[0])
+    if abs(den) < 1e-18:
+        pairs = [_circle_2(p, q), _circle_2(p, r), _circle_2(q, r)]
+        return max(pairs, key=lambda cr: cr[1])
+    bb, cc = b @ b, c @ c
+    u = np.array([c[1] * bb - b[1] * cc, b[0] * cc - c[0] * bb]) / den
+    return p + u, float(np.linalg.norm(u))
+
+
+def minimal_circle(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (2,) and radius of the smallest circle holding 2-D points (n, 2) [m].
+
+    Welzl's incremental algorithm over a fixed shuffle (seed 0: the fit is deterministic);
+    the radius is then widened to the largest distance actually found, so that rounding
+    never leaves a point outside.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    order = np.random.default_rng(0).permutation(len(pts))
+    P = pts[order]
+    tol = 1e-12
+    c, r = P[0].copy(), 0.0
+    for i in range(1, len(P)):
+        if np.linalg.norm(P[i] - c) <= r + tol:
+            continue
+        c, r = P[i].copy(), 0.0
+        for j in range(i):
+            if np.linalg.norm(P[j] - c) <= r + tol:
+                continue
+            c, r = _circle_2(P[i], P[j])
+            for k in range(j):
+                if np.linalg.norm(P[k] - c) > r + tol:
+                    c, r = _circle_3(P[i], P[j], P[k])
+    r = float(np.max(np.linalg.norm(pts - c, axis=1)))
+    return c, r
+
+
+def _capsule_along(V: np.ndarray, u: np.ndarray) -> Capsule:
+    """The tightest capsule holding vertices V (n, 3) whose axis is parallel to unit u."""
+    e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    c2, r = minimal_circle(np.column_stack([V @ e1, V @ e2]))
+    t = V @ u
+    rho = np.linalg.norm(np.column_stack([V @ e1, V @ e2]) - c2, axis=1)
+    # A vertex at axial t and distance rho from the line lies in the capsule iff the
+    # segment reaches within s = √(r² − rho²) of t: the segment [t0, t1] must satisfy
+    # t0 ≤ t + s and t1 ≥ t − s for every vertex.
+    s = np.sqrt(np.maximum(r * r - rho * rho, 0.0))
+    t0, t1 = float(np.min(t + s)), float(np.max(t - s))
+    if t0 > t1:  # any point of [t1, t0] holds every vertex: a sphere
+        t0 = t1 = 0.5 * (t0 + t1)
+    base = c2[0] * e1 + c2[1] * e2
+    cap = Capsule(base + t0 * u, base + t1 * u, r)
+    # The radius as the largest distance of any vertex to the segment (≥ r only by rounding).
+    return Capsule(cap.a_m, cap.b_m, max(r, float(cap.distance_to_points(V).max())))
+
+
+def fit_capsule(vertices: np.ndarray) -> Capsule:
+    """The capsule of least volume holding ``vertices`` (n, 3) [m], along a principal axis.
+
+    Each of the three principal axes of the vertices (eigenvectors of their covariance)
+    is tried (:func:`_capsule_along`); the radius is the largest distance of any vertex to
+    the segment, so the capsule holds the vertices' convex hull.
+    """
+    V = np.asarray(vertices, dtype=float).reshape(-1, 3)
+    if len(V) < 2:
+        raise ValueError(f"fit_capsule needs at least 2 vertices, got {len(V)}")
+    _, U = np.linalg.eigh(np.cov((V - V.mean(axis=0)).T))
+    fits = [_capsule_along(V, U[:, k] / np.linalg.norm(U[:, k])) for k in (2, 1, 0)]
+    return min(fits, key=lambda c: c.volume_m3)
+
+
+def capsule_surface_points(capsule: Capsule, spacing_m: float = 0.002) -> np.ndarray:
+    """(n, 3) points [m] covering the capsule's surface, about ``spacing_m`` apart."""
+    r, L = capsule.radius_m, capsule.length_m
+    u = capsule.axis
+    e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    n_th = max(8, int(np.ceil(2 * np.pi * r / spacing_m)))
+    th = 2 * np.pi * np.arange(n_th) / n_th
+    ring = np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2
+    n_z = max(2, int(np.ceil(L / spacing_m)) + 1)
+    side = (
+        capsule.a_m + np.linspace(0.0, L, n_z)[:, None, None] * u + r * ring[None, :, :]
+    ).reshape(-1, 3)
+    # Each hemisphere: a Fibonacci lattice over the half sphere (area 2πr²).
+    n_h = max(16, int(np.ceil(2 * np.pi * r * r / spacing_m**2)))
+    k = np.arange(n_h) + 0.5
+    cz = k / n_h  # cos of the polar angle from the pole, uniform in area
+    phi = np.pi * (1 + 5**0.5) * k
+    sz = np.sqrt(1.0 - cz * cz)
+    dirs = (np.cos(phi) * sz)[:, None] * e1 + (np.sin(phi) * sz)[:, None] * e2
+    cap_b = capsule.b_m + r * (dirs + cz[:, None] * u)
+    cap_a = capsule.a_m + r * (dirs - cz[:, None] * u)
+    return np.vstack([side, cap_a, cap_b])
+
+
+def capsule_overshoot_m(capsule: Capsule, mesh: trimesh.Trimesh, spacing_m: float = 0.002) -> float:
+    """How far the capsule's surface stands from the mesh it encloses, at most [m].
+
+    The largest distance of a surface point of the capsule (sampled every ``spacing_m``)
+    to the mesh, by libigl's exact point–triangle distance. For any obstacle O,
+    d(mesh, O) − d(capsule, O) lies in [0, this] (the capsule's closest point to O lies
+    within this of the mesh), up to the sampling (the distance is 1-Lipschitz: the true
+    maximum exceeds the sampled one by less than ``spacing_m``).
+    """
+    pts = capsule_surface_points(capsule, spacing_m)
+    sq, _, _ = igl.point_mesh_squared_distance(pts, *_vf(mesh))
+    return float(np.sqrt(np.max(sq)))
+
+
+def _vf(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh's vertices (float64) and faces (int64), contiguous, for libigl."""
+    V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    return V, np.ascontiguousarray(mesh.faces, dtype=np.int64)
+
+
+def capsule_mesh(capsule: Capsule, sections: int = 32) -> trimesh.Trimesh:
+    """A triangle mesh of the capsule (for drawing and tests), same frame."""
+    m = trimesh.creation.capsule(
+        height=capsule.length_m, radius=capsule.radius_m, count=[sections, sections]
+    )
+    # trimesh's capsule runs along z from 0 to height: rotate z onto the axis, move to a.
+    T = np.eye(4)
+    T[:3, :3] = _rotation_z_to(capsule.axis)
+    T[:3, 3] = capsule.a_m
+    m.apply_transform(T)
+    return m
+
+
+def _rotation_z_to(u: np.ndarray) -> np.ndarray:
+    """A rotation (3×3) taking +z to the unit vector u."""
+    z = np.array([0.0, 0.0, 1.0])
+    u = np.asarray(u, dtype=float) / np.linalg.norm(u)
+    v = np.cross(z, u)
+    s, c = float(np.linalg.norm(v)), float(z @ u)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+# ----------------------------------------------------------------------- robot links
+@dataclass(frozen=True)
+class LinkSpec:
+    """A robot part that gets a capsule.
+
+    Attributes:
+        name: the part's id (a URDF link name, or ``iges_motor_pack`` / ``iges_shaft``).
+        label: how a surgeon calls it ("arm link 4", "tool shaft").
+        frame: the URDF link (pinocchio frame) its mesh is expressed in.
+        meshes: the mesh files (in ``assets/robot/meshes``) whose vertices it encloses.
+        part: which vertices of ``iges_base.stl`` it takes: "hub", "shaft" or "" (all).
+    """
+
+    name: str
+    label: str
+    frame: str
+    meshes: tuple[str, ...]
+    part: str = ""
+
+
+ROBOT_LINKS: tuple[LinkSpec, ...] = (
+    LinkSpec("iiwa_link_0", "arm base", "iiwa_link_0", ("iiwa_link_0",)),
+    *(
+        LinkSpec(f"iiwa_link_{i}", f"arm link {i}", f"iiwa_link_{i}", (f"iiwa_link_{i}",))
+        for i in range(1, 8)
+    ),
+    LinkSpec("iiwa_flange", "arm flange", "iiwa_flange", ("iiwa_flange",)),
+    LinkSpec("iges_motor_pack", "IGES motor pack", "iges_base", ("iges_motor_pack",)),
+    LinkSpec("iges_shaft", "tool shaft", "iges_base", ("iges_base",), "shaft"),
+)
+
+
+@lru_cache(maxsize=32)
+def _mesh_file(name: str) -> trimesh.Trimesh:
+    return cast(trimesh.Trimesh, trimesh.load(ROBOT_DIR / "meshes" / f"{name}.stl", force="mesh"))
+
+
+def _part_vertices(mesh_name: str, part: str) -> np.ndarray:
+    V = np.asarray(_mesh_file(mesh_name).vertices, dtype=float)
+    if mesh_name != "iges_base" or not part:
+        return V
+    radial = np.linalg.norm(V[:, :2], axis=1)  # the tool axis is the frame's z
+    return V[radial > SHAFT_HUB_RADIUS_M] if part == "hub" else V[radial <= SHAFT_HUB_RADIUS_M]
+
+
+def link_mesh(spec: LinkSpec) -> trimesh.Trimesh:
+    """The part's mesh in its link frame (the shaft, the hub: the faces of their vertices)."""
+    parts = []
+    for name in spec.meshes:
+        m = _mesh_file(name)
+        if name == "iges_base" and spec.part:
+            V = np.asarray(m.vertices)
+            keep = np.linalg.norm(V[:, :2], axis=1) > SHAFT_HUB_RADIUS_M
+            if spec.part == "shaft":
+                keep = ~keep
+            faces = m.faces[np.all(keep[m.faces], axis=1)]
+            m = trimesh.Trimesh(V, faces, process=False)
+            m.remove_unreferenced_vertices()
+        parts.append(m)
+    return cast(trimesh.Trimesh, trimesh.util.concatenate(parts))
+
+
+@lru_cache(maxsize=1)
+def link_capsules() -> tuple[Capsule, ...]:
+    """The capsule of every :data:`ROBOT_LINKS` entry, in its link frame (same order)."""
+    out = []
+    for spec in ROBOT_LINKS:
+        V = np.vstack([_part_vertices(m, spec.part) for m in spec.meshes])
+        out.append(fit_capsule(V))
+    return tuple(out)
+
+
+# ------------------------------------------------------------------------- obstacles
+@dataclass(frozen=True, eq=False)
+class ConvexPiece:
+    """A convex obstacle piece.
+
+    Attributes:
+        name: what it is made from ("right_upperarm_1", "middle_thorax_0 beyond the
+            cylinder", "skin slab 3").
+        vertices: (n, 3) hull vertices [m], world frame; faces: (m, 3) outward triangles.
+        gap_m: how far the hull stands outside what it stands for, at most [m] (measured;
+            NaN when not measured).
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    gap_m: float = float("nan")
+
+
+def table_box(scene) -> tuple[np.ndarray, np.ndarray]:
+    """The collision table: (extents (3,) [m], pose (4, 4) world ← box centre).
+
+    :func:`portopt_core.human.table_mesh`'s box, its top kept and its bottom moved down
+    to :data:`TABLE_DEPTH_M` below the top (along the body's anterior direction).
+    """
+    from .human import body_pose, table_mesh
+
+    mesh = table_mesh(scene)
+    R = body_pose(scene).rotation  # columns: anterior, superior, right (the box's axes)
+    local = np.asarray(mesh.vertices) @ R
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    lo[0] = hi[0] - TABLE_DEPTH_M
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = R @ (0.5 * (lo + hi))
+    return hi - lo, T
+
+
+def _hull(points: np.ndarray) -> trimesh.Trimesh:
+    return trimesh.convex.convex_hull(np.asarray(points, dtype=float))
+
+
+def slab_hulls(
+    vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray, edges: np.ndarray
+) -> list[trimesh.Trimesh | None]:
+    """Convex hulls of a closed mesh's slabs between consecutive planes ``axis · p = edges[k]``.
+
+    A slab's hull is that of the mesh vertices inside it and the points where mesh edges
+    cross its two planes (the cross-sections' corners): the hull of the slab of the
+    solid. None for a slab the mesh does not reach.
+    """
+    V = np.asarray(vertices, dtype=float)
+    mesh = trimesh.Trimesh(V, np.asarray(faces), process=False)
+    E = mesh.edges_unique
+    s = V @ axis
+    sa, sb = s[E[:, 0]], s[E[:, 1]]
+
+    def cut(e: float) -> np.ndarray:
+        m = (sa - e) * (sb - e) < 0.0
+        t = (e - sa[m]) / (sb[m] - sa[m])
+        return V[E[m, 0]] + t[:, None] * (V[E[m, 1]] - V[E[m, 0]])
+
+    cuts = [cut(float(e)) for e in edges]
+    out: list[trimesh.Trimesh | None] = []
+    for k in range(len(edges) - 1):
+        inside = V[(s >= edges[k]) & (s <= edges[k + 1])]
+        P = np.vstack([inside, cuts[k], cuts[k + 1]])
+        out.append(_hull(P) if len(P) >= 4 else None)
+    return out
+
+
+def hull_overshoot_m(hull: trimesh.Trimesh, mesh: trimesh.Trimesh, n: int = 3000) -> float:
+    """How far a hull's surface stands outside the closed mesh it holds, at most [m].
+
+    ``n`` samples of the hull's surface (seed 0) and its vertices; libigl's exact
+    point–triangle distance, signed by the winding number, for the samples outside the
+    mesh (a slab's cut faces run inside the body: they add nothing outside it).
+    """
+    pts, _ = trimesh.sample.sample_surface(hull, n, seed=0)
+    pts = np.ascontiguousarray(np.vstack([pts, hull.vertices]), dtype=np.float64)
+    sd, _, _, _ = igl.signed_distance(
+        pts, *_vf(mesh), sign_type=igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_WINDING_NUMBER
+    )
+    return float(max(0.0, np.max(sd)))
+
+
+def body_pieces(scene) -> list[ConvexPiece]:
+    """The patient's body for a scene without a skin, beside the torso cylinder.
+
+    The convex hull of every part of the posed body (:func:`portopt_core.human.patient_body`)
+    but the torso and abdomen, and the hulls of those two's slabs beyond the cylinder's
+    ends (what of them the cylinder does not cover). ``gap_m`` is not measured here
+    (costly: :func:`hull_overshoot_m`; docs/method.md gives it per part).
+    """
+    from .human import TORSO_PARTS, patient_body
+
+    torso = scene.torso
+    a = torso.axis
+    c = float(torso.center_m @ a)
+    lo, hi = c - torso.half_length_m, c + torso.half_length_m
+    pieces = []
+    for part in patient_body(scene):
+        mesh = part.mesh
+        if part.name not in TORSO_PARTS:
+            h = mesh.convex_hull
+            pieces.append(ConvexPiece(part.name, np.asarray(h.vertices), np.asarray(h.faces)))
+            continue
+        s = np.asarray(mesh.vertices) @ a
+        for name, e0, e1 in (("below", s.min() - 1e-6, lo), ("above", hi, s.max() + 1e-6)):
+            if e1 - e0 <= 1e-6:
+                continue
+            (h,) = slab_hulls(mesh.vertices, mesh.faces, a, np.array([e0, e1]))
+            if h is not None:
+                pieces.append(
+                    ConvexPiece(
+                        f"{part.name} {name} the cylinder",
+                        np.asarray(h.vertices),
+                        np.asarray(h.faces),
+                    )
+                )
+    return pieces
+
+
+def skin_slabs(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    axis: np.ndarray,
+    sdf,
+    tol_m: float = SKIN_GAP_TOL_M,
+    min_slab_m: float = SKIN_MIN_SLAB_M,
+    samples: int = 1500,
+) -> list[ConvexPiece]:
+    """Convex pieces of a closed skin mesh: hulls of slabs across ``axis``, split in two
+    while a hull stands more than ``tol_m`` outside the skin and the slab is thicker than
+    ``2 · min_slab_m``.
+
+    ``sdf(points) -> (n,)`` is the skin's signed distance [m] (its grid): a hull's gap is
+    the largest value at ``samples`` points of its surface (seed 0) and its vertices.
+    """
+    V = np.asarray(vertices, dtype=float)
+    s = V @ axis
+    todo = [(float(s.min()) - 1e-6, float(s.max()) + 1e-6)]
+    done: list[tuple[float, float, trimesh.Trimesh, float]] = []
+    while todo:
+        e0, e1 = todo.pop()
+        (h,) = slab_hulls(V, faces, axis, np.array([e0, e1]))
+        if h is None:
+            continue
+        pts, _ = trimesh.sample.sample_surface(h, samples, seed=0)
+        gap = float(np.max(sdf(np.vstack([pts, h.vertices]))))
+        if gap > tol_m and e1 - e0 > 2 * min_slab_m:
+            mid = 0.5 * (e0 + e1)
+            todo += [(e0, mid), (mid, e1)]
+        else:
+            done.append((e0, e1, h, max(gap, 0.0)))
+    done.sort(key=lambda d: d[0])
+    return [
+        ConvexPiece(
+            f"skin slab {k} ({e0:.3f}..{e1:.3f} m)", np.asarray(h.vertices), np.asarray(h.faces), g
+        )
+        for k, (e0, e1, h, g) in enumerate(done)
+    ]
