@@ -3,11 +3,11 @@
 :class:`CollisionModel` holds a pinocchio ``GeometryModel`` (coal geometry) of one capsule
 per robot link (:mod:`.collision_geometry`: fitted to the link meshes, attached to the
 links' joints) and of the obstacles of a scene (world frame = the scene's base frame, in
-which the robot's pinocchio model also works): the operating table (a box), and the
-patient's body — the skin's convex slabs when the scene has a skin, else the torso
-cylinder and the convex hulls of the posed body's other parts. Every capsule is paired
-with every obstacle; coal gives each pair's signed distance (GJK, and EPA's penetration
-depth when they overlap).
+which the robot's pinocchio model also works: its joint 1 carries the base transform):
+the operating table (a box), and the patient's body — the skin's convex slabs when the
+scene has a skin, else the torso cylinder and convex hulls of the posed body's other
+parts. Every capsule is paired with every obstacle; coal gives each pair's signed
+distance (GJK, and EPA's penetration depth when they overlap).
 
 * **The shaft passes through the port by design.** Its capsule runs from the IGES base
   end of the shaft (the flange) to :data:`PORT_EXCLUSION_M` before the port along the
@@ -22,15 +22,23 @@ depth when they overlap).
   instead (:func:`portopt_core.anatomy.sdf.build_sdf_grid`): the smallest grid value
   along the capsule's axis (sampled every :data:`SKIN_AXIS_STEP_M`) minus the radius and
   minus half the sampling step (the distance is 1-Lipschitz: a sampled minimum exceeds
-  the true one by at most half a step), i.e. how far the capsule reaches inside the skin.
-* **Speed bound** for the swept check (:meth:`CollisionModel.speed_bound`): the speed of
-  any point of any capsule is at most |v(c)| + |ω|·(half-length + radius) for its
-  centre c and its link's angular velocity ω, plus, for the shaft, the speed at which its
-  end slides along the axis as the tool goes in or out (at most the speed of the tool's
-  point at the port). :meth:`CollisionModel.link_speed_bounds_any_q` is a bound valid at
-  every configuration (Σ_j |q̇_j|·ρ_j, ρ_j the farthest the capsule can be from joint j's
-  axis through the chain's fixed offsets), so it also bounds the speed between two
-  checked steps.
+  the true one by at most half a step), i.e. how far the capsule reaches inside the
+  skin; 0 while that is positive (the capsule is in a slab's gap outside the skin: 0 is
+  what the slab's own distance tends to as the capsule reaches it, so the value stays
+  continuous, and it is below the true clearance).
+* **Broad phase.** For each moving capsule only the obstacles that can be its closest
+  are computed (:meth:`CollisionModel._candidates`, compiled): coal's distance of a far
+  pair costs ~0.4 µs, and there are ~200 pairs.
+* **Between checked steps.** A distance to fixed obstacles changes by at most the
+  Hausdorff distance between the capsule's two positions, and that is at most the larger
+  displacement of its two segment ends (pair the segments' points linearly; the radius
+  is the same). :meth:`CollisionModel.capsule_path` gives every capsule's ends at every
+  step of a trajectory (forward kinematics compiled, ~1 µs a step), so
+  :meth:`CollisionModel.sweep` bounds each link's distance between checks exactly by
+  the sum of its ends' displacements. :meth:`CollisionModel.speed_bound` (at a
+  configuration) and :meth:`CollisionModel.link_speed_bounds_any_q` (valid at every
+  configuration) bound the speed of any capsule point for a joint velocity, for checks
+  without the trajectory's poses.
 
 One :class:`CollisionModel` holds its own pinocchio ``Data`` (the Robot's is left
 untouched): not thread-safe; make one per worker.
@@ -51,7 +59,9 @@ from .collision_geometry import (
     ROBOT_LINKS,
     ConvexPiece,
     body_pieces,
+    fit_capsule,
     link_capsules,
+    rotation_z_to,
     skin_slabs,
     table_box,
 )
@@ -77,7 +87,8 @@ __all__ = [
 ]
 
 #: Length of shaft [m] left out just outside the port (with everything inside the body):
-#: the shaft touches the skin at the port by design, and the skin there is cut and held.
+#: the shaft meets the skin at the port by design (the skin there is cut, the trocar
+#: holds it). The shaft's capsule ends this far before the port along the shaft.
 PORT_EXCLUSION_M = 0.03
 #: The port is taken to be on the tool (and the shaft shortened) only when it lies within
 #: this of the tool's axis line [m] (the RCM holds it within 5 mm during the task).
@@ -85,10 +96,9 @@ PORT_AXIS_TOL_M = 0.01
 #: Sampling step [m] along a capsule's axis when its depth inside the skin is read from
 #: the skin's distance grid.
 SKIN_AXIS_STEP_M = 0.002
-#: Margin [m] of the skin's distance grid beyond the skin's bounds (only depths inside,
-#: and the slabs' gaps just outside, are read from it).
-SKIN_GRID_MARGIN_M = 0.05
-
+#: Margin [m] of the skin's distance grid beyond the skin's bounds (only depths inside the
+#: skin are read from it).
+SKIN_GRID_MARGIN_M = 0.03
 #: coal's GJK convergence tolerance for every pair (coal's default is 1e-6). At 1e-6 two
 #: evaluations of the same configuration differed by up to 0.65 µm (the solver keeps state
 #: between calls); at 1e-8 by < 1e-8 m, for no measurable cost. EPA (penetration) keeps
@@ -101,6 +111,9 @@ DISTANCE_TOL_M = 1e-6
 OBSTACLE_TABLE = "operating table"
 OBSTACLE_BODY = "patient's body"
 OBSTACLE_SKIN = "skin"
+
+# Bounding volumes of the broad phase.
+_BOX, _CAPSULE = 0, 1
 
 
 @dataclass(frozen=True)
@@ -115,8 +128,8 @@ class Contact:
         obstacle: "operating table", "patient's body" or "skin".
         robot_point_m: (3,) closest (or deepest) point on the robot's capsule [m], world.
         obstacle_point_m: (3,) closest point on the obstacle [m], world.
-        part: which piece of the obstacle ("torso cylinder", "right_upperarm_1",
-            "skin slab 3 (...)", "table").
+        part: which piece of the obstacle ("table", "torso cylinder",
+            "right_upperarm_1", "skin slab 3", "skin (distance grid)").
     """
 
     distance_m: float
@@ -134,12 +147,12 @@ class SweepResult:
 
     Attributes:
         min_m: (n_links,) smallest signed distance of each link over the evaluated steps
-            [m]; at no other step is a link's distance below ``max(refine_below_m,
-            min_m − tol)`` (tol of :meth:`CollisionModel.sweep`).
+            [m]; at no other step is a link's distance below ``max(margin, min_m − tol)``
+            (margin and tol of :meth:`CollisionModel.sweep`).
         step: (n_links,) the step at which each minimum was found.
-        evaluated: (n_steps,) bool, the steps whose clearance was computed.
+        evaluated: (n_steps,) bool, the steps at which some link's clearance was computed.
         lower_bound_m: (n_steps,) a lower bound [m] of the robot's clearance at every step
-            (the exact value at evaluated steps, the swept bound in between).
+            (the evaluated value where every link was evaluated, the swept bound elsewhere).
     """
 
     min_m: np.ndarray
@@ -149,34 +162,40 @@ class SweepResult:
 
     @property
     def n_evaluated(self) -> int:
-        """Number of steps whose clearance was computed."""
+        """Number of steps at which some link's clearance was computed."""
         return int(np.count_nonzero(self.evaluated))
 
 
 @dataclass
 class _Obstacle:
-    """An obstacle piece: its coal geometry and pose (world), and for the broad phase a
-    bounding sphere (centre, radius [m]) and a point inside it (world)."""
+    """An obstacle piece: its coal geometry and pose (world); for the broad phase a bounding
+    volume (a box: centre, axes, half extents; or a capsule: segment, radius) and a segment
+    inside it (world)."""
 
     name: str  # for a surgeon
     part: str
     geometry: coal.CollisionGeometry
     pose: pin.SE3
-    centre: np.ndarray
-    radius: float
-    inner: np.ndarray
+    kind: int
+    bound_seg: np.ndarray  # (2, 3): capsule segment, or the box's centre twice
+    bound_radius: float
+    box_axes: np.ndarray  # (3, 3) columns, box only
+    box_half: np.ndarray  # (3,), box only
+    inner: np.ndarray  # (2, 3) a segment inside the obstacle
     index: int = -1  # in the GeometryModel
-    pairs: list[int] = field(default_factory=list)  # pair index per link
+    pairs: list[int] = field(default_factory=list)  # pair index per capsule
 
 
 def _convex_obstacle(name: str, piece: ConvexPiece) -> _Obstacle:
+    """A convex piece; bounded by the capsule fitted to its vertices, its vertices' mean
+    (inside their hull) as the inner segment."""
     V = np.asarray(piece.vertices, dtype=float)
-    centre = 0.5 * (V.min(axis=0) + V.max(axis=0))
-    radius = float(np.max(np.linalg.norm(V - centre, axis=1)))
-    # The vertices' mean lies inside their hull.
+    cap = fit_capsule(V)
+    m = V.mean(axis=0)
     return _Obstacle(
-        name, piece.name, _convex(piece), pin.SE3.Identity(), centre, radius, V.mean(axis=0)
-    )
+        name, piece.name, _convex(piece), pin.SE3.Identity(), _CAPSULE,
+        np.array([cap.a_m, cap.b_m]), cap.radius_m, np.eye(3), np.zeros(3), np.array([m, m]),
+    )  # fmt: skip
 
 
 def _swept_bound(D: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -199,48 +218,195 @@ def _swept_bound(D: np.ndarray, C: np.ndarray) -> np.ndarray:
     return np.where(known, D, lb)
 
 
+# ------------------------------------------------------------------ compiled kernels
 @njit(cache=True)
-def _segment_point(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    """Distance [m] of point p to the segment a–b (3-vectors)."""
-    d0, d1, d2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    q0, q1, q2 = p[0] - a[0], p[1] - a[1], p[2] - a[2]
-    L2 = d0 * d0 + d1 * d1 + d2 * d2
-    t = 0.0 if L2 <= 0.0 else (q0 * d0 + q1 * d1 + q2 * d2) / L2
-    t = min(1.0, max(0.0, t))
-    e0, e1, e2 = q0 - t * d0, q1 - t * d1, q2 - t * d2
-    return np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+def _segment_segment(p1, q1, p2, q2) -> float:  # pragma: no cover - compiled
+    """Distance [m] between the segments p1–q1 and p2–q2 (Ericson, Real-Time Collision
+    Detection, 5.1.9: the closest parameters clamped in turn); scalars only (no arrays
+    allocated: this runs ~500 times an evaluation)."""
+    d1x, d1y, d1z = q1[0] - p1[0], q1[1] - p1[1], q1[2] - p1[2]
+    d2x, d2y, d2z = q2[0] - p2[0], q2[1] - p2[1], q2[2] - p2[2]
+    rx, ry, rz = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    eps = 1e-18
+    if a <= eps and e <= eps:
+        s, t = 0.0, 0.0
+    elif a <= eps:
+        s, t = 0.0, min(1.0, max(0.0, f / e))
+    else:
+        c = d1x * rx + d1y * ry + d1z * rz
+        if e <= eps:
+            t, s = 0.0, min(1.0, max(0.0, -c / a))
+        else:
+            b = d1x * d2x + d1y * d2y + d1z * d2z
+            den = a * e - b * b
+            s = min(1.0, max(0.0, (b * f - c * e) / den)) if den > eps else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t, s = 0.0, min(1.0, max(0.0, -c / a))
+            elif t > 1.0:
+                t, s = 1.0, min(1.0, max(0.0, (b - c) / a))
+    wx = rx + s * d1x - t * d2x
+    wy = ry + s * d1y - t * d2y
+    wz = rz + s * d1z - t * d2z
+    return np.sqrt(wx * wx + wy * wy + wz * wz)
 
 
 @njit(cache=True)
-def _broad_phase(H, joint, ends, centre, radius, inner, keep):  # pragma: no cover - compiled
-    """keep[n, o] = obstacle o can be capsule n's closest (see CollisionModel._candidates).
+def _shaft_length(M, shaft_a, shaft_u, shaft_len, port, exclusion, axis_tol) -> float:
+    """Length [m] of the shaft's capsule: it ends ``exclusion`` before the port along the
+    tool's axis, if the port is within ``axis_tol`` of that axis (M: world ← the shaft's
+    joint; shaft_a, shaft_u: its flange end and axis in that joint's frame)."""
+    ax = M[0, 3] + M[0, 0] * shaft_a[0] + M[0, 1] * shaft_a[1] + M[0, 2] * shaft_a[2]
+    ay = M[1, 3] + M[1, 0] * shaft_a[0] + M[1, 1] * shaft_a[1] + M[1, 2] * shaft_a[2]
+    az = M[2, 3] + M[2, 0] * shaft_a[0] + M[2, 1] * shaft_a[1] + M[2, 2] * shaft_a[2]
+    ux = M[0, 0] * shaft_u[0] + M[0, 1] * shaft_u[1] + M[0, 2] * shaft_u[2]
+    uy = M[1, 0] * shaft_u[0] + M[1, 1] * shaft_u[1] + M[1, 2] * shaft_u[2]
+    uz = M[2, 0] * shaft_u[0] + M[2, 1] * shaft_u[1] + M[2, 2] * shaft_u[2]
+    dx, dy, dz = port[0] - ax, port[1] - ay, port[2] - az
+    s_port = dx * ux + dy * uy + dz * uz
+    ox, oy, oz = dx - s_port * ux, dy - s_port * uy, dz - s_port * uz
+    if ox * ox + oy * oy + oz * oz > axis_tol * axis_tol:
+        return shaft_len
+    return min(shaft_len, max(0.0, s_port - exclusion))
 
-    H (n_joints, 4, 4) world poses of the joints; joint (n,) each capsule's joint; ends
-    (n, 2, 3) segment ends in the joint's frame; centre, radius (m, 3), (m,) obstacles'
-    bounding spheres; inner (m, 3) a point inside each obstacle [m].
+
+@njit(cache=True)
+def _forward(q, placements, H) -> None:  # pragma: no cover - compiled
+    """World poses H[j] (4×4) of joints 1..7 for arm angles q [rad] (H[0] = identity):
+    H_j = H_{j−1} · placement_j · Rz(q_j), as pinocchio (every arm joint turns about z)."""
+    for k in range(4):
+        for m in range(4):
+            H[0, k, m] = 1.0 if k == m else 0.0
+    for j in range(1, 8):
+        c, s = np.cos(q[j - 1]), np.sin(q[j - 1])
+        for k in range(4):
+            for m in range(4):
+                acc = 0.0
+                for l in range(4):
+                    acc += H[j - 1, k, l] * placements[j, l, m]
+                H[j, k, m] = acc
+        # Right-multiply by the rotation about z: only the first two columns change.
+        for k in range(4):
+            x, y = H[j, k, 0], H[j, k, 1]
+            H[j, k, 0] = c * x + s * y
+            H[j, k, 1] = -s * x + c * y
+
+
+@njit(cache=True)
+def _segment_point(ax, ay, az, bx, by, bz, p) -> float:  # pragma: no cover - compiled
+    """Distance [m] of point p to the segment a–b."""
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    qx, qy, qz = p[0] - ax, p[1] - ay, p[2] - az
+    L2 = dx * dx + dy * dy + dz * dz
+    t = 0.0 if L2 <= 0.0 else min(1.0, max(0.0, (qx * dx + qy * dy + qz * dz) / L2))
+    ex, ey, ez = qx - t * dx, qy - t * dy, qz - t * dz
+    return np.sqrt(ex * ex + ey * ey + ez * ez)
+
+
+@njit(cache=True)
+def _broad_phase(
+    q, placements, H, rows, joint, ends, radius, kind, sphere_c, sphere_r, bseg, brad,
+    baxes, bhalf, inner, keep, changed, shaft_row, shaft_a, shaft_u, shaft_len, port,
+    has_port, exclusion, axis_tol,
+):  # pragma: no cover - compiled  # fmt: skip
+    """For the moving capsules ``rows``: keep[n, o] = obstacle o can be capsule n's closest
+    (CollisionModel._candidates), changed[n] = row n differs from before; returns the
+    shaft's capsule length [m] (its end is set in ``ends``: see _shaft_length).
+
+    q (7,) arm angles [rad] → H (8, 4, 4) joint poses (_forward); joint (n,), ends
+    (n, 2, 3) in the joint's frame, radius (n,): the capsules; per obstacle a bounding
+    sphere (sphere_c, sphere_r), a tighter bounding volume (kind, bseg, brad, baxes,
+    bhalf) and a point inside it (inner).
     """
-    a = np.empty(3)
-    b = np.empty(3)
-    for n in range(len(joint)):
+    _forward(q, placements, H)
+    s_end = shaft_len
+    if has_port:
+        s_end = _shaft_length(
+            H[joint[shaft_row]], shaft_a, shaft_u, shaft_len, port, exclusion, axis_tol
+        )
+    for k in range(3):
+        ends[shaft_row, 1, k] = shaft_a[k] + s_end * shaft_u[k]
+    m_ob = len(kind)
+    for n in rows:
         M = H[joint[n]]
-        for k in range(3):
-            a[k] = (
-                M[k, 3]
-                + M[k, 0] * ends[n, 0, 0]
-                + M[k, 1] * ends[n, 0, 1]
-                + M[k, 2] * ends[n, 0, 2]
-            )
-            b[k] = (
-                M[k, 3]
-                + M[k, 0] * ends[n, 1, 0]
-                + M[k, 1] * ends[n, 1, 1]
-                + M[k, 2] * ends[n, 1, 2]
-            )
+        e = ends[n]
+        ax = M[0, 3] + M[0, 0] * e[0, 0] + M[0, 1] * e[0, 1] + M[0, 2] * e[0, 2]
+        ay = M[1, 3] + M[1, 0] * e[0, 0] + M[1, 1] * e[0, 1] + M[1, 2] * e[0, 2]
+        az = M[2, 3] + M[2, 0] * e[0, 0] + M[2, 1] * e[0, 1] + M[2, 2] * e[0, 2]
+        bx = M[0, 3] + M[0, 0] * e[1, 0] + M[0, 1] * e[1, 1] + M[0, 2] * e[1, 2]
+        by = M[1, 3] + M[1, 0] * e[1, 0] + M[1, 1] * e[1, 1] + M[1, 2] * e[1, 2]
+        bz = M[2, 3] + M[2, 0] * e[1, 0] + M[2, 1] * e[1, 1] + M[2, 2] * e[1, 2]
+        r = radius[n]
         ub = np.inf
-        for o in range(len(radius)):
-            ub = min(ub, _segment_point(a, b, inner[o]))
-        for o in range(len(radius)):
-            keep[n, o] = _segment_point(a, b, centre[o]) - radius[o] <= ub
+        for o in range(m_ob):
+            ub = min(ub, _segment_point(ax, ay, az, bx, by, bz, inner[o]) - r)
+        diff = False
+        for o in range(m_ob):
+            # The bounding sphere first (cheap); if it cannot rule the obstacle out, the
+            # tighter volume. Overlapping volumes bound nothing (a deep penetration can
+            # exceed r + R): the obstacle is kept.
+            lb = _segment_point(ax, ay, az, bx, by, bz, sphere_c[o]) - sphere_r[o] - r
+            if lb <= ub:
+                if kind[o] == _BOX:
+                    # Outside a face's plane by δ at both ends: the capsule is ≥ δ − r away.
+                    best = -np.inf
+                    for k in range(3):
+                        c0, c1, c2 = baxes[o, 0, k], baxes[o, 1, k], baxes[o, 2, k]
+                        sa = (ax - bseg[o, 0, 0]) * c0 + (ay - bseg[o, 0, 1]) * c1
+                        sa += (az - bseg[o, 0, 2]) * c2
+                        sb = (bx - bseg[o, 0, 0]) * c0 + (by - bseg[o, 0, 1]) * c1
+                        sb += (bz - bseg[o, 0, 2]) * c2
+                        best = max(best, min(sa, sb) - bhalf[o, k], -max(sa, sb) - bhalf[o, k])
+                    lb = best - r
+                else:
+                    seg_a = np.array([ax, ay, az])
+                    seg_b = np.array([bx, by, bz])
+                    lb = _segment_segment(seg_a, seg_b, bseg[o, 0], bseg[o, 1]) - brad[o] - r
+                if lb <= 0.0:
+                    lb = -np.inf
+            k_new = lb <= ub
+            if k_new != keep[n, o]:
+                diff = True
+                keep[n, o] = k_new
+        changed[n] = diff
+    return s_end
+
+
+@njit(cache=True)
+def _capsule_path(
+    qs, placements, joint, ends, shaft, shaft_a, shaft_u, shaft_len, port, with_port,
+    exclusion, axis_tol, out,
+):  # pragma: no cover - compiled  # fmt: skip
+    """Every capsule's segment ends (world) at every step: out (n, n_caps, 2, 3).
+
+    qs (n, ≥7) arm joint angles [rad]; placements (8, 4, 4) joints 1..7's fixed
+    placements (index 0 unused); every arm joint turns about its z. Capsule i is on joint
+    joint[i] (0: fixed), its ends ends[i] in that joint's frame; the shaft's end is set as
+    by _shaft_length where with_port[t].
+    """
+    H = np.empty((8, 4, 4))
+    for t in range(qs.shape[0]):
+        _forward(qs[t], placements, H)
+        for i in range(len(joint)):
+            M = H[joint[i]]
+            for e in range(2):
+                for k in range(3):
+                    out[t, i, e, k] = (
+                        M[k, 3] + M[k, 0] * ends[i, e, 0] + M[k, 1] * ends[i, e, 1]
+                        + M[k, 2] * ends[i, e, 2]
+                    )  # fmt: skip
+        if with_port[t]:
+            M = H[joint[shaft]]
+            s_end = _shaft_length(M, shaft_a, shaft_u, shaft_len, port, exclusion, axis_tol)
+            for k in range(3):
+                out[t, shaft, 1, k] = M[k, 3] + (
+                    M[k, 0] * (shaft_a[0] + s_end * shaft_u[0])
+                    + M[k, 1] * (shaft_a[1] + s_end * shaft_u[1])
+                    + M[k, 2] * (shaft_a[2] + s_end * shaft_u[2])
+                )
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -263,13 +429,6 @@ def _convex(piece: ConvexPiece) -> coal.Convex:
     return coal.Convex(_vec3s(piece.vertices), tris)
 
 
-def _z_to(u: np.ndarray) -> np.ndarray:
-    """A rotation taking +z to the unit vector u (coal's capsules and cylinders run along z)."""
-    from .collision_geometry import _rotation_z_to
-
-    return _rotation_z_to(u)
-
-
 class CollisionModel:
     """Signed clearance between the robot's link capsules and a scene's obstacles.
 
@@ -282,30 +441,33 @@ class CollisionModel:
     """
 
     def __init__(self, robot: Robot, scene: Scene, table_raise_m: float = 0.0) -> None:
+        if not np.isfinite(table_raise_m):
+            raise ValueError(f"table_raise_m must be finite, got {table_raise_m}")
         self.robot = robot
         model = robot.model
         self.model = model
         self.data = model.createData()
         if any(model.joints[j].shortname() != "JointModelRZ" for j in range(1, N_ARM + 1)):
-            raise RuntimeError("CollisionModel's speed bounds assume arm joints turning about z")
+            raise RuntimeError("CollisionModel's kinematics assume arm joints turning about z")
         specs = ROBOT_LINKS
         caps = link_capsules()
         self.links: tuple[str, ...] = tuple(s.name for s in specs)
         self.labels: tuple[str, ...] = tuple(s.label for s in specs)
         self._caps_local = caps
         self.geom_model = gm = pin.GeometryModel()
-        # The URDF model's root link frame is not moved by Robot's base transform (that is
-        # put on joint 1's placement): the base link's capsule gets the same transform.
+        # The URDF's root link frame is not moved by Robot's base transform (that is put on
+        # joint 1's placement): the base link's capsule gets the same transform.
         urdf_j1 = _load_model(str(URDF_PATH)).jointPlacements[1]
         base = model.jointPlacements[1] * urdf_j1.inverse()
         self._joint: list[int] = []
-        self._local: list[pin.SE3] = []  # capsule centre frame in its joint's frame
+        self._local: list[pin.SE3] = []  # capsule centre frame (z = axis) in its joint's frame
         self._geoms: list[coal.Capsule] = []
         for spec, cap in zip(specs, caps, strict=True):
             fid = model.getFrameId(spec.frame)
             frame = model.frames[fid]
-            in_link = pin.SE3(_z_to(cap.axis), cap.center_m)
-            placement = frame.placement * in_link
+            if frame.parentJoint > N_ARM:
+                raise RuntimeError(f"{spec.name}'s frame is not on the arm")
+            placement = frame.placement * pin.SE3(rotation_z_to(cap.axis), cap.center_m)
             if frame.parentJoint == 0:
                 placement = base * placement
             geom = coal.Capsule(cap.radius_m, cap.length_m)
@@ -315,26 +477,26 @@ class CollisionModel:
             self._joint.append(frame.parentJoint)
             self._local.append(placement)
             self._geoms.append(geom)
+        # Each capsule's segment ends in its joint's frame (the shaft's: the whole shaft).
+        self._ends = np.array(
+            [[M.act(np.array([0.0, 0.0, s * 0.5 * c.length_m])) for s in (-1.0, 1.0)]
+             for M, c in zip(self._local, caps, strict=True)]
+        )  # fmt: skip
         self._shaft = self.links.index("iges_shaft")
-        shaft_cap = caps[self._shaft]
-        self._shaft_len = shaft_cap.length_m
-        self._shaft_r = shaft_cap.radius_m
-        # Shaft start (the flange end) and axis in its joint's frame.
-        sp = model.frames[model.getFrameId(specs[self._shaft].frame)].placement
-        self._shaft_a = sp.act(shaft_cap.a_m)
-        self._shaft_u = sp.rotation @ shaft_cap.axis
+        self._shaft_len = caps[self._shaft].length_m
+        self._shaft_r = caps[self._shaft].radius_m
+        self._shaft_a = self._ends[self._shaft, 0].copy()  # the flange end
+        self._shaft_u = self._local[self._shaft].rotation[:, 2].copy()
         self._shaft_rot = self._local[self._shaft].rotation.copy()
+        self._shaft_half = 0.5 * self._shaft_len
 
         # ---- obstacles
         self.scene = scene
         self._skin_grid: SdfGrid | None = None
-        if not np.isfinite(table_raise_m):
-            raise ValueError(f"table_raise_m must be finite, got {table_raise_m}")
+        self.skin_pieces: list[ConvexPiece] = []
+        self.body_pieces: list[ConvexPiece] = []
         obstacles = [self._table(scene, float(table_raise_m))]
-        if scene.skin is not None:
-            obstacles += self._skin(scene)
-        else:
-            obstacles += self._body(scene)
+        obstacles += self._skin(scene) if scene.skin is not None else self._body(scene)
         self.obstacles = obstacles
         for ob in obstacles:
             ob.index = gm.addGeometryObject(pin.GeometryObject(ob.name, 0, 0, ob.pose, ob.geometry))
@@ -344,16 +506,11 @@ class CollisionModel:
                 ob.pairs.append(len(gm.collisionPairs))
                 gm.addCollisionPair(pin.CollisionPair(i, ob.index))
         self._table_pairs = [obstacles[0].pairs[i] for i in range(n_caps)]
-        self._skin_pairs = (
-            {p for ob in obstacles if ob.name == OBSTACLE_SKIN for p in ob.pairs}
-            if scene.skin is not None
-            else set()
-        )
+        self._skin_pairs = {p for ob in obstacles if ob.name == OBSTACLE_SKIN for p in ob.pairs}
         self._pair_obstacle = {p: ob for ob in obstacles for p in ob.pairs}
         # One GeometryData per capsule, only that capsule's pairs active: coal's distances
-        # and the per-capsule minimum are then computed in C++ (computeDistances returns
-        # the closest active pair), which matters — reading a result costs more than coal's
-        # distance of a far pair.
+        # and the capsule's minimum are computed in C++ (computeDistances returns the
+        # closest active pair); reading a result from Python costs more than a far pair.
         self._gdata: list[pin.GeometryData] = []
         for i in range(n_caps):
             gd = pin.GeometryData(gm)
@@ -364,54 +521,84 @@ class CollisionModel:
                 req.gjk_tolerance = GJK_TOLERANCE
             self._gdata.append(gd)
         self._draw = pin.GeometryData(gm)
-        # Capsules fixed in the world whatever q: the base, and a capsule of joint 1 whose
+        # Capsules fixed in the world whatever q: the base, and one on joint 1 whose
         # segment lies on joint 1's axis (it turns about itself). Computed once.
-        self._static = [i for i in range(n_caps) if self._joint[i] == 0 or self._on_own_axis(i, 1)]
+        self._static = [
+            i
+            for i in range(n_caps)
+            if self._joint[i] == 0
+            or (self._joint[i] == 1 and np.all(np.abs(self._ends[i, :, :2]) < 1e-12))
+        ]
         self._dynamic = [i for i in range(n_caps) if i not in self._static]
         self._dyn_set = set(self._dynamic)
         self._static_result: dict[int, tuple[float, int]] = {}
-        q0 = pin.neutral(model)
-        pin.forwardKinematics(model, self.data, q0)
+        pin.forwardKinematics(model, self.data, pin.neutral(model))
         for i in self._static:
             self._static_result[i] = self._eval_link(i)
         self._rho = self._chain_radii()
-        # Broad phase (see _candidates): each obstacle's bounding sphere and a point inside it.
-        self._ob_centre = np.array([ob.centre for ob in obstacles])
-        self._ob_radius = np.array([ob.radius for ob in obstacles])
-        self._ob_inner = np.array([ob.inner for ob in obstacles])
-        self._ob_index = np.array([ob.index for ob in obstacles])
-        self._bp_joint = np.array([self._joint[i] for i in self._dynamic], dtype=np.int64)
-        self._bp_joints = sorted(set(self._bp_joint.tolist()))
+        # Broad phase arrays (per moving capsule; per obstacle).
+        dyn = self._dynamic
+        self._bp_joint = np.array([self._joint[i] for i in dyn], dtype=np.int64)
         self._bp_H = np.zeros((model.njoints, 4, 4))
-        self._bp_ends = np.array(
-            [[self._local[i].act(np.array([0.0, 0.0, s * 0.5 * caps[i].length_m])) for s in (-1, 1)]
-             for i in self._dynamic]
-        )  # fmt: skip
-        self._bp_shaft = self._dynamic.index(self._shaft)
-        self._bp_keep = np.zeros((len(self._dynamic), len(obstacles)), dtype=np.bool_)
-        self._bp_last = np.ones_like(self._bp_keep)  # every pair active (as constructed)
+        self._bp_ends = self._ends[dyn].copy()
+        self._bp_radius = np.array([caps[i].radius_m for i in dyn])
+        self._bp_shaft = dyn.index(self._shaft)
+        self._ob_kind = np.array([ob.kind for ob in obstacles], dtype=np.int64)
+        self._ob_seg = np.array([ob.bound_seg for ob in obstacles])
+        self._ob_rad = np.array([ob.bound_radius for ob in obstacles])
+        self._ob_axes = np.array([ob.box_axes for ob in obstacles])
+        self._ob_half = np.array([ob.box_half for ob in obstacles])
+        self._ob_inner = np.array([0.5 * (ob.inner[0] + ob.inner[1]) for ob in obstacles])
+        self._ob_sphere_c, self._ob_sphere_r = self._bounding_spheres(obstacles)
+        self._ob_index = np.array([ob.index for ob in obstacles])
+        self._bp_all = np.arange(len(dyn), dtype=np.int64)
+        self._no_port = np.zeros(3)
+        # keep: the pairs each GeometryData has active (all, as constructed).
+        self._bp_keep = np.ones((len(dyn), len(obstacles)), dtype=np.bool_)
+        self._bp_changed = np.zeros(len(dyn), dtype=np.bool_)
+        self._q7 = np.zeros(N_ARM)
         self._map = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
+        # Joints 1..7's fixed placements for the compiled forward kinematics.
+        self._placements = np.array(
+            [np.eye(4)] + [model.jointPlacements[j].homogeneous for j in range(1, N_ARM + 1)]
+        )
 
     # ------------------------------------------------------------------ obstacles
+    @staticmethod
+    def _bounding_spheres(obstacles: list[_Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+        """Each obstacle's bounding sphere (centres (m, 3), radii (m,)) [m]: the box's
+        circumscribed sphere; the bounding capsule's segment midpoint, half-length + R."""
+        centres, radii = [], []
+        for ob in obstacles:
+            c = 0.5 * (ob.bound_seg[0] + ob.bound_seg[1])
+            if ob.kind == _BOX:
+                radii.append(float(np.linalg.norm(ob.box_half)))
+            else:
+                half = 0.5 * float(np.linalg.norm(ob.bound_seg[1] - ob.bound_seg[0]))
+                radii.append(half + ob.bound_radius)
+            centres.append(c)
+        return np.array(centres), np.array(radii)
+
     def _table(self, scene: Scene, raise_m: float) -> _Obstacle:
         extents, T = table_box(scene)
         T[:3, 3] += raise_m * T[:3, 0]  # the box's x is the body's anterior (up)
-        c = T[:3, 3].copy()
-        half_diag = 0.5 * float(np.linalg.norm(extents))
-        return _Obstacle(OBSTACLE_TABLE, "table", coal.Box(*extents), pin.SE3(T), c, half_diag, c)
+        c, R = T[:3, 3].copy(), T[:3, :3].copy()
+        k = int(np.argmax(extents))  # the inner segment: the box's long axis
+        half = 0.5 * extents[k] * R[:, k]
+        return _Obstacle(
+            OBSTACLE_TABLE, "table", coal.Box(*extents), pin.SE3(T), _BOX, np.array([c, c]),
+            0.0, R, 0.5 * np.asarray(extents), np.array([c - half, c + half]),
+        )  # fmt: skip
 
     def _body(self, scene: Scene) -> list[_Obstacle]:
         t = scene.torso
         c = np.asarray(t.center_m, dtype=float)
+        axis = np.array([c - t.half_length_m * t.axis, c + t.half_length_m * t.axis])
         cyl = _Obstacle(
-            OBSTACLE_BODY,
-            "torso cylinder",
-            coal.Cylinder(t.radius_m, t.length_m),
-            pin.SE3(_z_to(t.axis), c),
-            c,
-            float(np.hypot(t.radius_m, t.half_length_m)),
-            c,
-        )
+            OBSTACLE_BODY, "torso cylinder", coal.Cylinder(t.radius_m, t.length_m),
+            pin.SE3(rotation_z_to(t.axis), c), _CAPSULE, axis, t.radius_m, np.eye(3),
+            np.zeros(3), axis,
+        )  # fmt: skip
         self.body_pieces = body_pieces(scene)
         return [cyl, *(_convex_obstacle(OBSTACLE_BODY, p) for p in self.body_pieces)]
 
@@ -419,67 +606,41 @@ class CollisionModel:
         from .anatomy.sdf import build_sdf_grid
 
         skin = scene.skin
-        assert skin is not None  # for the type checker: called only with a skin
+        if skin is None:
+            raise ValueError("the scene has no skin")
         V, F = skin.data.vertices, skin.data.faces
-        grid = build_sdf_grid(V, F, margin_m=SKIN_GRID_MARGIN_M)
-        self._skin_grid = grid
-        self.skin_pieces = skin_slabs(V, F, scene.torso.axis, lambda p: grid.sample(p)[0])
+        self._skin_grid = build_sdf_grid(V, F, margin_m=SKIN_GRID_MARGIN_M)
+        self.skin_pieces = skin_slabs(V, F, scene.torso.axis)
         return [_convex_obstacle(OBSTACLE_SKIN, p) for p in self.skin_pieces]
 
     # ------------------------------------------------------------------- helpers
-    def _on_own_axis(self, i: int, joint: int) -> bool:
-        """Whether capsule i is on joint ``joint`` and its segment lies on that joint's axis."""
-        if self._joint[i] != joint:
-            return False
-        jm = self.model.joints[joint]
-        axis = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}.get(jm.shortname())
-        if axis is None:
-            return False
-        M = self._local[i]
-        cap = self._caps_local[i]
-        ends = [M.act(np.array([0.0, 0.0, s * 0.5 * cap.length_m])) for s in (-1, 1)]
-        off = [np.delete(e, axis) for e in ends]
-        return all(float(np.linalg.norm(o)) < 1e-12 for o in off)
-
-    def _set_shaft(self, port_m: np.ndarray | None) -> None:
-        """Shorten the shaft's capsule to end PORT_EXCLUSION_M before the port (FK done)."""
-        L = self._shaft_len
-        s_end = L
-        j = self._joint[self._shaft]
-        if port_m is not None:
-            M = self.data.oMi[j]
-            a = M.act(self._shaft_a)
-            u = M.rotation @ self._shaft_u
-            d = np.asarray(port_m, dtype=float) - a
-            s_port = float(d @ u)
-            off_axis = float(np.linalg.norm(d - s_port * u))
-            if off_axis <= PORT_AXIS_TOL_M:
-                s_end = min(L, max(0.0, s_port - PORT_EXCLUSION_M))
-        geom = self._geoms[self._shaft]
-        if geom.halfLength != 0.5 * s_end:
+    def _set_shaft_length(self, s_end: float) -> None:
+        """Set the shaft's capsule to run s_end [m] from its flange end."""
+        if 0.5 * s_end != self._shaft_half:
+            self._shaft_half = 0.5 * s_end
+            geom = self._geoms[self._shaft]
             geom.halfLength = 0.5 * s_end
             geom.computeLocalAABB()
             centre = self._shaft_a + 0.5 * s_end * self._shaft_u
             self.geom_model.geometryObjects[self._shaft].placement = pin.SE3(
                 self._shaft_rot, centre
             )
-            if hasattr(self, "_bp_ends"):
-                self._bp_ends[self._bp_shaft, 1] = self._shaft_a + s_end * self._shaft_u
 
     def _eval_link(self, i: int) -> tuple[float, int]:
-        """(signed distance [m], pair index) of capsule i to the closest obstacle (FK done)."""
+        """(signed distance [m], pair) of capsule i to its closest obstacle (FK done; the
+        pair is −1 − i when the distance is the skin grid's)."""
         gd = self._gdata[i]
         pin.updateGeometryPlacements(self.model, self.data, self.geom_model, gd)
         k = pin.computeDistances(self.geom_model, gd)
         d = gd.distanceResults[k].min_distance
         if d < 0.0 and k in self._skin_pairs:
-            d = self._skin_depth(i, gd)
+            d = min(0.0, self._skin_depth(i, gd))
             t = self._table_pairs[i]
             # The table's pair may have been left out by the broad phase: compute it.
             dt = pin.computeDistance(self.geom_model, gd, t).min_distance
             if dt < d:
                 return dt, t
-            return d, -1 - i  # negative: the skin's grid (see _contact)
+            return d, -1 - i
         return d, k
 
     def _axis_samples(self, i: int, gd: pin.GeometryData) -> np.ndarray:
@@ -491,53 +652,58 @@ class CollisionModel:
 
     def _skin_depth(self, i: int, gd: pin.GeometryData) -> float:
         """Signed distance [m] of capsule i to the skin from the grid (conservative by ½ step)."""
-        assert self._skin_grid is not None
+        if self._skin_grid is None:
+            raise RuntimeError("no skin grid")
         sd, _ = self._skin_grid.sample(self._axis_samples(i, gd))
         return float(sd.min()) - self._geoms[i].radius - 0.5 * SKIN_AXIS_STEP_M
 
     def _evaluate(
         self, q: np.ndarray, port_m: np.ndarray | None, which: list[int] | None = None
     ) -> list[tuple[float, int]]:
-        """(distance [m], pair) of every capsule (or only those in ``which``: the others'
-        entries are then (nan, 0))."""
+        """(distance [m], pair) of every capsule (or of those in ``which``: the others'
+        entries are (nan, 0); the fixed capsules' are always given)."""
         pin.forwardKinematics(self.model, self.data, q)
-        self._set_shaft(port_m)
-        self._candidates()
+        self._q7[:] = q[:N_ARM]
+        todo = self._dynamic if which is None else [i for i in which if i in self._dyn_set]
+        self._candidates(port_m, todo)
         out: list[tuple[float, int]] = [(float("nan"), 0)] * len(self.links)
         for i in self._static:
             out[i] = self._static_result[i]
-        for i in self._dynamic if which is None else [i for i in which if i in self._dyn_set]:
+        for i in todo:
             out[i] = self._eval_link(i)
         return out
 
-    def _candidates(self) -> None:
-        """Broad phase: activate, for each moving capsule, only the obstacles that can be
-        its closest (FK and the shaft's length done).
+    def _candidates(self, port_m: np.ndarray | None, todo: list[int]) -> None:
+        """Broad phase: set the shaft's length from the port, and activate, for each moving
+        capsule in ``todo``, only the obstacles that can be its closest (FK done).
 
-        With s the capsule's segment, r its radius, and for an obstacle its bounding
-        sphere (C, R) and an inner point x: d ≥ dist(s, C) − r − R (lower bound) and
-        d ≤ dist(s, x) − r (x is in the obstacle, the ball of radius r round the closest
-        point of s to x is in the capsule; for overlapping pieces −depth ≤ this too). An
-        obstacle whose lower bound exceeds the capsule's smallest upper bound cannot be
-        its closest. coal's distance of a far pair costs little, but there are ~200.
+        With s the capsule's segment and r its radius: an obstacle holding the point x is
+        at most dist(s, x) − r away (also as −depth when they overlap), and one inside a
+        sphere (c, R) or a capsule (segment c, R) at least dist(s, c) − r − R, inside a
+        box at least the largest over its faces of the ends' distance outside the face's
+        plane, minus r (when these are positive). An obstacle whose lower bound exceeds
+        the capsule's smallest upper bound cannot be its closest. The kernel does its own
+        forward kinematics (reading pinocchio's joint poses from Python cost more).
         """
-        oMi = self.data.oMi
-        for j in self._bp_joints:
-            self._bp_H[j] = oMi[j].homogeneous
-        keep = self._bp_keep
-        _broad_phase(
-            self._bp_H, self._bp_joint, self._bp_ends, self._ob_centre, self._ob_radius,
-            self._ob_inner, keep,
+        rows = self._bp_all if len(todo) == len(self._dynamic) else self._bp_rows(todo)
+        keep, changed = self._bp_keep, self._bp_changed
+        s_end = _broad_phase(
+            self._q7, self._placements, self._bp_H, rows, self._bp_joint, self._bp_ends,
+            self._bp_radius, self._ob_kind, self._ob_sphere_c, self._ob_sphere_r, self._ob_seg,
+            self._ob_rad, self._ob_axes, self._ob_half, self._ob_inner, keep, changed,
+            self._bp_shaft, self._shaft_a, self._shaft_u, self._shaft_len,
+            self._no_port if port_m is None else np.asarray(port_m, dtype=float),
+            port_m is not None, PORT_EXCLUSION_M, PORT_AXIS_TOL_M,
         )  # fmt: skip
-        if np.array_equal(keep, self._bp_last):
-            return
-        for n, i in enumerate(self._dynamic):
-            row = keep[n]
-            if not np.array_equal(row, self._bp_last[n]):
-                self._map[:] = False
-                self._map[i, self._ob_index[row]] = True
-                self._gdata[i].setActiveCollisionPairs(self.geom_model, self._map, True)
-        self._bp_last[:] = keep
+        self._set_shaft_length(s_end)
+        for n in rows[changed[rows]]:
+            i = self._dynamic[n]
+            self._map[:] = False
+            self._map[i, self._ob_index[keep[n]]] = True
+            self._gdata[i].setActiveCollisionPairs(self.geom_model, self._map, True)
+
+    def _bp_rows(self, todo: list[int]) -> np.ndarray:
+        return np.array([self._dynamic.index(i) for i in todo], dtype=np.int64)
 
     # ----------------------------------------------------------------------- API
     def per_link(self, q: np.ndarray, port_m: np.ndarray | None) -> np.ndarray:
@@ -554,9 +720,8 @@ class CollisionModel:
         """The closest (or deepest) robot–obstacle pair at configuration q [rad]."""
         res = self._evaluate(q, port_m)
         i = int(np.argmin([d for d, _ in res]))
-        d, k = res[i]
-        # A static capsule's GeometryData still holds its evaluation at construction.
-        return self._contact(i, d, k)
+        # A fixed capsule's GeometryData still holds its evaluation at construction.
+        return self._contact(i, *res[i])
 
     def contacts(self, q: np.ndarray, port_m: np.ndarray | None) -> list[Contact]:
         """The closest pair of every capsule (in :attr:`links` order) at q [rad]."""
@@ -565,49 +730,66 @@ class CollisionModel:
 
     def _contact(self, i: int, d: float, k: int) -> Contact:
         gd = self._gdata[i]
-        if k < 0:  # depth from the skin's grid: deepest axis point, pushed out by the radius
-            assert self._skin_grid is not None
+        if k < 0:  # from the skin's grid: the deepest axis point, pushed out by the radius
+            if self._skin_grid is None:
+                raise RuntimeError("no skin grid")
             P = self._axis_samples(i, gd)
             sd, g = self._skin_grid.sample(P)
             j = int(np.argmin(sd))
             robot_pt = P[j] - self._geoms[i].radius * g[j]
             obstacle_pt = P[j] - sd[j] * g[j]
-            piece = "skin (distance grid)"
             return Contact(
-                float(d), self.links[i], self.labels[i], OBSTACLE_SKIN, robot_pt, obstacle_pt, piece
-            )
+                float(d), self.links[i], self.labels[i], OBSTACLE_SKIN, robot_pt, obstacle_pt,
+                "skin (distance grid)",
+            )  # fmt: skip
         r = gd.distanceResults[k]
         ob = self._pair_obstacle[k]
         return Contact(
-            float(d),
-            self.links[i],
-            self.labels[i],
-            ob.name,
-            np.array(r.getNearestPoint1()),
-            np.array(r.getNearestPoint2()),
-            ob.part,
-        )
+            float(d), self.links[i], self.labels[i], ob.name, np.array(r.getNearestPoint1()),
+            np.array(r.getNearestPoint2()), ob.part,
+        )  # fmt: skip
 
     def capsules_world(
         self, q: np.ndarray, port_m: np.ndarray | None
     ) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
-        """(label, a (3,), b (3,), radius) [m] of every capsule in the world, for drawing."""
+        """(label, a (3,), b (3,), radius) [m] of every capsule in the world, for drawing
+        (the shaft's a is its flange end, b its end before the port)."""
         pin.forwardKinematics(self.model, self.data, q)
-        self._set_shaft(port_m)
+        self._q7[:] = q[:N_ARM]
+        self._candidates(port_m, [self._shaft])
         pin.updateGeometryPlacements(self.model, self.data, self.geom_model, self._draw)
         out = []
         for i in range(len(self.links)):
             M = self._draw.oMg[i]
             h = self._geoms[i].halfLength
             z = M.rotation[:, 2]
-            out.append(
-                (
-                    self.labels[i],
-                    M.translation - h * z,
-                    M.translation + h * z,
-                    float(self._geoms[i].radius),
-                )
-            )
+            a, b = M.translation - h * z, M.translation + h * z
+            out.append((self.labels[i], a, b, float(self._geoms[i].radius)))
+        return out
+
+    def capsule_path(
+        self, qs: np.ndarray, port_m: np.ndarray | None, n_free: int = 0
+    ) -> np.ndarray:
+        """(n, n_links, 2, 3) every capsule's segment ends [m], world, at every step.
+
+        Args:
+            qs: (n, ≥7) joint configurations [rad] (the arm's first 7 are used).
+            port_m: the port [m]; used from step ``n_free`` on (None: never).
+            n_free: number of leading steps without the port (the reach).
+        """
+        qs = np.ascontiguousarray(np.asarray(qs, dtype=float)[:, :N_ARM])
+        n = len(qs)
+        out = np.empty((n, len(self.links), 2, 3))
+        with_port = np.zeros(n, dtype=np.bool_)
+        port = np.zeros(3)
+        if port_m is not None:
+            with_port[n_free:] = True
+            port = np.asarray(port_m, dtype=float)
+        _capsule_path(
+            qs, self._placements, np.array(self._joint, dtype=np.int64), self._ends,
+            self._shaft, self._shaft_a, self._shaft_u, self._shaft_len, port, with_port,
+            PORT_EXCLUSION_M, PORT_AXIS_TOL_M, out,
+        )  # fmt: skip
         return out
 
     # ------------------------------------------------------------------ speed
@@ -638,12 +820,8 @@ class CollisionModel:
                 twist[j] = (v[:3], v[3:], data.oMi[j].homogeneous)
             vo, w, H = twist[j]
             nw = float(np.sqrt(w @ w))
-            if i == self._shaft:
-                c_loc = self._shaft_a + 0.5 * self._shaft_len * self._shaft_u
-                ext = 0.5 * self._shaft_len + self._shaft_r
-            else:
-                c_loc = self._local[i].translation
-                ext = 0.5 * self._caps_local[i].length_m + self._caps_local[i].radius_m
+            c_loc = 0.5 * (self._ends[i, 0] + self._ends[i, 1])  # the whole shaft's centre
+            ext = 0.5 * self._caps_local[i].length_m + self._caps_local[i].radius_m
             vc = vo + _cross(w, H[:3, :3] @ c_loc)  # v(c) = v(o) + ω × (c − o)
             nvc = float(np.sqrt(vc @ vc))
             out[i] = nvc + nw * ext
@@ -672,10 +850,8 @@ class CollisionModel:
             J = self._joint[i]
             if J == 0:
                 continue
-            M = self._local[i]
-            h, r = self._caps_local[i].length_m * 0.5, self._caps_local[i].radius_m
-            ends = [M.act(np.array([0.0, 0.0, s * h])) for s in (-1.0, 1.0)]
-            rho[:, i] = self._chain_radius(J, ends, r)
+            r = self._caps_local[i].radius_m
+            rho[:, i] = self._chain_radius(J, list(self._ends[i]), r)
             if i == self._shaft:
                 # The sliding end moves at most as fast as the tool's point at the port: on
                 # the axis up to PORT_EXCLUSION_M beyond the shaft, ≤ PORT_AXIS_TOL_M off it.
@@ -726,34 +902,37 @@ class CollisionModel:
         qs: np.ndarray,
         port_m: np.ndarray | None,
         n_free: int,
-        dt_s: float,
         every: int = 10,
-        refine_below_m: float = 0.0,
+        refine_below_m: float | np.ndarray = 0.0,
         tolerance_m: float = 0.005,
         rel_tolerance: float = 0.1,
     ) -> SweepResult:
         """Clearance of every link along a trajectory, checked every ``every`` steps.
 
-        The clearance is evaluated at every ``every``-th step (and the last, and either side
-        of the reach's end); between two evaluated steps t_c < t the swept bound
-        d_i(t) ≥ d_i(t_c) − Σ_{s=t_c}^{t−1} V_i(s)·dt (V_i = :meth:`link_speed_bounds_any_q`
-        of the step's joint velocity, valid at every configuration; likewise backwards from
-        the next evaluated step) bounds each link's distance. Each link is then evaluated at
-        every step where that bound is below ``max(refine_below_m, min_i − tol_i)`` (min_i
-        its smallest evaluated distance, tol_i = ``tolerance_m + rel_tolerance·max(min_i,
-        0)``: a far link's minimum matters less), until there is none: so no step's
-        distance is below ``refine_below_m`` (the safety margin) unseen, and each link's
-        minimum is that of evaluating every step, to tol_i.
+        The clearance is evaluated at every ``every``-th step and the last; between two
+        evaluated steps t_c < t, d_i(t) ≥ d_i(t_c) − Σ_{s=t_c}^{t−1} V_i(s) with V_i(s) the
+        larger displacement of capsule i's two ends from step s to s+1
+        (:meth:`capsule_path`: the Hausdorff distance between its two positions is at
+        most that, and a distance to fixed obstacles changes by at most it; this holds
+        across the port's coming in too, where the shaft's end jumps); likewise backwards
+        from the next evaluated step. Each link is then evaluated at every step where
+        that bound is below ``max(m_i, min_i − tol_i)`` (m_i its ``refine_below_m``, min_i
+        its smallest evaluated distance, tol_i = ``tolerance_m + rel_tolerance·max(min_i −
+        m_i, 0)``: the minimum of a link far from its margin matters less), until there is
+        none: so no step's distance is below m_i (the safety margin) unseen, and each
+        link's minimum is that of evaluating every step, to tol_i.
 
         Args:
-            qs: (n, 12) joint configurations [rad], one per step, dt_s apart.
+            qs: (n, 12) joint configurations [rad], one per step.
             port_m: the port (3,) [m]; used from step ``n_free`` on (before it, the reach:
                 the whole shaft counts).
             n_free: number of leading steps without the port (the reach).
+            refine_below_m: the margin [m], one for all links or (n_links,).
         """
         qs = np.asarray(qs, dtype=float)
         n = len(qs)
         n_l = len(self.links)
+        margin = np.broadcast_to(np.asarray(refine_below_m, dtype=float), (n_l,))
         D = np.full((n, n_l), np.nan)
 
         def ev(t: int, which: list[int] | None = None) -> None:
@@ -762,23 +941,18 @@ class CollisionModel:
                 if not np.isnan(d):
                     D[t, i] = d
 
-        # A window never spans the step the port comes in (the shaft's capsule changes there).
-        edge = {n_free - 1, n_free} if 0 < n_free < n else set()
-        checks = sorted(set(range(0, n, max(1, every))) | {n - 1} | edge)
-        for t in checks:
+        for t in sorted(set(range(0, n, max(1, every))) | {n - 1}):
             ev(t)
-        # Each step's (t → t+1) bound on how much each link's distance can fall: V·dt;
-        # C[t] = Σ_{s<t} V_s.
-        qd = np.diff(qs[:, :N_ARM], axis=0) / dt_s
-        V = self.link_speed_bounds_any_q(qd) * dt_s
-        C = np.vstack([np.zeros((1, n_l)), np.cumsum(V, axis=0)])
+        ends = self.capsule_path(qs, port_m, n_free)
+        step = np.linalg.norm(np.diff(ends, axis=0), axis=3).max(axis=2)  # (n−1, n_l)
+        C = np.vstack([np.zeros((1, n_l)), np.cumsum(step, axis=0)])
         # Evaluate, per link, every step whose swept bound is below the threshold; the
         # bound only rises as steps are added, the threshold only falls: repeat until none.
         while True:
             lb = _swept_bound(D, C)
             mins = np.nanmin(D, axis=0)
-            tol = tolerance_m + rel_tolerance * np.maximum(mins, 0.0)
-            thr = np.maximum(refine_below_m, mins - tol)
+            tol = tolerance_m + rel_tolerance * np.maximum(mins - margin, 0.0)
+            thr = np.maximum(margin, mins - tol)
             low = np.isnan(D) & (lb < thr)
             rows = np.flatnonzero(np.any(low, axis=1))
             if not len(rows):
@@ -787,5 +961,4 @@ class CollisionModel:
                 ev(int(row), np.flatnonzero(low[row]).tolist())
         lower = np.min(_swept_bound(D, C), axis=1)
         evaluated = ~np.all(np.isnan(D), axis=1)
-        step = np.nanargmin(D, axis=0)
-        return SweepResult(np.nanmin(D, axis=0), step, evaluated, lower)
+        return SweepResult(np.nanmin(D, axis=0), np.nanargmin(D, axis=0), evaluated, lower)

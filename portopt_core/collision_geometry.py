@@ -27,16 +27,17 @@ carries the scene's base transform, so its world is the same frame):
   from it, nothing under the top is room for the arm (the display's top is 6 cm thick,
   an arm link 20 cm below it would not be inside it);
 * the patient's body without a skin mesh (``portopt.scene/1``): the scene's torso
-  cylinder (the body the ports lie on), the convex hulls of the posed body's other parts
-  (pelvis, arms, legs, head: :func:`portopt_core.human.patient_body`), and the hulls of
-  the torso and abdomen meshes' slabs beyond the cylinder's ends. The torso and abdomen
-  themselves are the cylinder: their meshes stand outside it by at most ~13 mm, and
-  their hulls would put every port's shaft against them;
-* the skin (``portopt.scene/2``): convex hulls of slabs of the skin mesh across the
-  torso axis (:func:`skin_slabs`), each split until its hull stands at most
-  :data:`SKIN_GAP_TOL_M` outside the skin or it is :data:`SKIN_MIN_SLAB_M` thin. A hull
-  holds its slab, so the union holds the skin; the gap each adds is measured with the
-  skin's distance grid and returned.
+  cylinder (the body the ports lie on), the posed body's other parts (pelvis, arms,
+  legs, head: :func:`portopt_core.human.patient_body`) and the torso and abdomen meshes'
+  parts beyond the cylinder's ends, as convex pieces (:func:`body_pieces`). The torso and
+  abdomen themselves are the cylinder: their meshes stand outside it by at most ~13 mm,
+  and their hulls would put every port's shaft against them;
+* the skin (``portopt.scene/2``): convex pieces of the skin mesh (:func:`skin_slabs`).
+
+A convex piece is the hull of a slab of a closed mesh (:func:`convex_slabs`): the slab is
+split across an axis until its hull stands at most a tolerance outside the mesh (or it
+is thin); a hull holds its slab, so the pieces' union holds the mesh, and the gap each
+adds is measured (libigl's exact signed distance) and kept with it.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ import trimesh
 from .robot import ROBOT_DIR
 
 __all__ = [
+    "BODY_GAP_TOL_M",
+    "BODY_MIN_SLAB_M",
     "ROBOT_LINKS",
     "SHAFT_HUB_RADIUS_M",
     "SKIN_GAP_TOL_M",
@@ -64,11 +67,13 @@ __all__ = [
     "capsule_mesh",
     "capsule_overshoot_m",
     "capsule_surface_points",
+    "convex_slabs",
     "fit_capsule",
     "hull_overshoot_m",
     "link_capsules",
     "link_mesh",
     "minimal_circle",
+    "rotation_z_to",
     "skin_slabs",
     "slab_hulls",
     "table_box",
@@ -82,6 +87,10 @@ SKIN_GAP_TOL_M = 0.005
 #: … and is at least twice this thick [m] (a cross-section's own concavity, e.g. between
 #: the shoulders, is not removed by thinner slabs).
 SKIN_MIN_SLAB_M = 0.02
+#: A slab of the torso or abdomen beyond the cylinder is split while its hull stands more
+#: than this outside the mesh [m] and it is thicker than twice BODY_MIN_SLAB_M [m].
+BODY_GAP_TOL_M = 0.01
+BODY_MIN_SLAB_M = 0.02
 #: Vertices of ``iges_base.stl`` farther than this from the tool axis [m] belong to the
 #: shaft's clamp hub (radius 12 mm; the shaft's is 4 mm): the hub goes with the motor pack.
 SHAFT_HUB_RADIUS_M = 0.008
@@ -266,13 +275,13 @@ def capsule_mesh(capsule: Capsule, sections: int = 32) -> trimesh.Trimesh:
     )
     # trimesh's capsule runs along z from 0 to height: rotate z onto the axis, move to a.
     T = np.eye(4)
-    T[:3, :3] = _rotation_z_to(capsule.axis)
+    T[:3, :3] = rotation_z_to(capsule.axis)
     T[:3, 3] = capsule.a_m
     m.apply_transform(T)
     return m
 
 
-def _rotation_z_to(u: np.ndarray) -> np.ndarray:
+def rotation_z_to(u: np.ndarray) -> np.ndarray:
     """A rotation (3×3) taking +z to the unit vector u."""
     z = np.array([0.0, 0.0, 1.0])
     u = np.asarray(u, dtype=float) / np.linalg.norm(u)
@@ -437,19 +446,74 @@ def hull_overshoot_m(hull: trimesh.Trimesh, mesh: trimesh.Trimesh, n: int = 3000
     """
     pts, _ = trimesh.sample.sample_surface(hull, n, seed=0)
     pts = np.ascontiguousarray(np.vstack([pts, hull.vertices]), dtype=np.float64)
-    sd, _, _, _ = igl.signed_distance(
-        pts, *_vf(mesh), sign_type=igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_WINDING_NUMBER
-    )
+    sd, _, _, _ = igl.signed_distance(pts, *_vf(mesh), sign_type=_WINDING)
     return float(max(0.0, np.max(sd)))
+
+
+def convex_slabs(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    axis: np.ndarray,
+    name: str,
+    tol_m: float,
+    min_slab_m: float,
+    span: tuple[float, float] | None = None,
+    samples: int = 1500,
+) -> list[ConvexPiece]:
+    """Convex pieces of a closed mesh: hulls of its slabs across ``axis`` (unit), each
+    split in two while its hull stands more than ``tol_m`` [m] outside the mesh and the
+    slab is thicker than ``2 · min_slab_m`` [m].
+
+    A hull's gap is the largest signed distance (libigl's exact point–triangle distance,
+    winding-number sign) to the mesh of ``samples`` points of the hull's surface (seed 0)
+    and its vertices; the cut faces run inside the mesh and add nothing outside it.
+    ``span`` limits the pieces to ``axis · p`` within it (default: the whole mesh).
+    Pieces are named ``"<name> slab k"`` (one piece: ``name``).
+    """
+    V = np.asarray(vertices, dtype=float)
+    F = np.asarray(faces, dtype=np.int64)
+    Vc, Fc = np.ascontiguousarray(V), np.ascontiguousarray(F)
+    s = V @ axis
+    lo, hi = (float(s.min()) - 1e-6, float(s.max()) + 1e-6) if span is None else span
+    todo = [(lo, hi)]
+    done: list[tuple[float, float, trimesh.Trimesh, float]] = []
+    while todo:
+        e0, e1 = todo.pop()
+        (h,) = slab_hulls(V, F, axis, np.array([e0, e1]))
+        if h is None:
+            continue
+        pts, _ = trimesh.sample.sample_surface(h, samples, seed=0)
+        pts = np.ascontiguousarray(np.vstack([pts, h.vertices]), dtype=np.float64)
+        sd, _, _, _ = igl.signed_distance(pts, Vc, Fc, sign_type=_WINDING)
+        gap = max(0.0, float(np.max(sd)))
+        if gap > tol_m and e1 - e0 > 2 * min_slab_m:
+            mid = 0.5 * (e0 + e1)
+            todo += [(e0, mid), (mid, e1)]
+        else:
+            done.append((e0, e1, h, gap))
+    done.sort(key=lambda d: d[0])
+    return [
+        ConvexPiece(
+            name if len(done) == 1 else f"{name} slab {k}",
+            np.asarray(h.vertices),
+            np.asarray(h.faces),
+            g,
+        )
+        for k, (_, _, h, g) in enumerate(done)
+    ]
+
+
+_WINDING = igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_WINDING_NUMBER
 
 
 def body_pieces(scene) -> list[ConvexPiece]:
     """The patient's body for a scene without a skin, beside the torso cylinder.
 
     The convex hull of every part of the posed body (:func:`portopt_core.human.patient_body`)
-    but the torso and abdomen, and the hulls of those two's slabs beyond the cylinder's
-    ends (what of them the cylinder does not cover). ``gap_m`` is not measured here
-    (costly: :func:`hull_overshoot_m`; docs/method.md gives it per part).
+    but the torso and abdomen (``gap_m`` not measured here: :func:`hull_overshoot_m`,
+    docs/method.md), and :func:`convex_slabs` of those two beyond the cylinder's ends
+    (what of them the cylinder does not cover) across the torso axis, gap ≤
+    :data:`BODY_GAP_TOL_M` where slabs of :data:`BODY_MIN_SLAB_M` reach it.
     """
     from .human import TORSO_PARTS, patient_body
 
@@ -457,65 +521,27 @@ def body_pieces(scene) -> list[ConvexPiece]:
     a = torso.axis
     c = float(torso.center_m @ a)
     lo, hi = c - torso.half_length_m, c + torso.half_length_m
-    pieces = []
+    pieces: list[ConvexPiece] = []
     for part in patient_body(scene):
-        mesh = part.mesh
+        V, F = np.asarray(part.mesh.vertices), np.asarray(part.mesh.faces)
         if part.name not in TORSO_PARTS:
-            h = mesh.convex_hull
+            # One hull a part: slabs across its principal axis left 20–30 mm at the end
+            # slabs and across the pelvis (the concavity is in the cross-sections) for 4×
+            # the pieces and 8 s more to build (measured); its gap is measured once.
+            h = part.mesh.convex_hull
             pieces.append(ConvexPiece(part.name, np.asarray(h.vertices), np.asarray(h.faces)))
             continue
-        s = np.asarray(mesh.vertices) @ a
-        for name, e0, e1 in (("below", s.min() - 1e-6, lo), ("above", hi, s.max() + 1e-6)):
-            if e1 - e0 <= 1e-6:
-                continue
-            (h,) = slab_hulls(mesh.vertices, mesh.faces, a, np.array([e0, e1]))
-            if h is not None:
-                pieces.append(
-                    ConvexPiece(
-                        f"{part.name} {name} the cylinder",
-                        np.asarray(h.vertices),
-                        np.asarray(h.faces),
-                    )
-                )
+        s = V @ a
+        for side, e0, e1 in (("below", s.min() - 1e-6, lo), ("above", hi, s.max() + 1e-6)):
+            if e1 - e0 > 1e-6:
+                pieces += convex_slabs(
+                    V, F, a, f"{part.name} {side} the cylinder", BODY_GAP_TOL_M,
+                    BODY_MIN_SLAB_M, span=(float(e0), float(e1)),
+                )  # fmt: skip
     return pieces
 
 
-def skin_slabs(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    axis: np.ndarray,
-    sdf,
-    tol_m: float = SKIN_GAP_TOL_M,
-    min_slab_m: float = SKIN_MIN_SLAB_M,
-    samples: int = 1500,
-) -> list[ConvexPiece]:
-    """Convex pieces of a closed skin mesh: hulls of slabs across ``axis``, split in two
-    while a hull stands more than ``tol_m`` outside the skin and the slab is thicker than
-    ``2 · min_slab_m``.
-
-    ``sdf(points) -> (n,)`` is the skin's signed distance [m] (its grid): a hull's gap is
-    the largest value at ``samples`` points of its surface (seed 0) and its vertices.
-    """
-    V = np.asarray(vertices, dtype=float)
-    s = V @ axis
-    todo = [(float(s.min()) - 1e-6, float(s.max()) + 1e-6)]
-    done: list[tuple[float, float, trimesh.Trimesh, float]] = []
-    while todo:
-        e0, e1 = todo.pop()
-        (h,) = slab_hulls(V, faces, axis, np.array([e0, e1]))
-        if h is None:
-            continue
-        pts, _ = trimesh.sample.sample_surface(h, samples, seed=0)
-        gap = float(np.max(sdf(np.vstack([pts, h.vertices]))))
-        if gap > tol_m and e1 - e0 > 2 * min_slab_m:
-            mid = 0.5 * (e0 + e1)
-            todo += [(e0, mid), (mid, e1)]
-        else:
-            done.append((e0, e1, h, max(gap, 0.0)))
-    done.sort(key=lambda d: d[0])
-    return [
-        ConvexPiece(
-            f"skin slab {k} ({e0:.3f}..{e1:.3f} m)", np.asarray(h.vertices), np.asarray(h.faces), g
-        )
-        for k, (e0, e1, h, g) in enumerate(done)
-    ]
+def skin_slabs(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -> list[ConvexPiece]:
+    """Convex pieces of a closed skin mesh: :func:`convex_slabs` across ``axis`` (the torso
+    axis), gap ≤ :data:`SKIN_GAP_TOL_M` where slabs of :data:`SKIN_MIN_SLAB_M` reach it."""
+    return convex_slabs(vertices, faces, axis, "skin", SKIN_GAP_TOL_M, SKIN_MIN_SLAB_M)

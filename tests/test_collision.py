@@ -494,30 +494,122 @@ def test_the_shaft_bound_covers_its_sliding_end(cm: CollisionModel, run_top) -> 
         assert speed <= cm.link_speed_bounds_any_q(qd)[ishaft] + 1e-9
 
 
-def test_the_swept_bound_holds_on_a_real_trajectory(cm: CollisionModel, run_top) -> None:
+@pytest.fixture(scope="module")
+def dense_top(cm: CollisionModel, run_top) -> np.ndarray:
+    """(0, 120)'s clearance per link evaluated at every step (reach replay: no port)."""
+    tr = run_top.trajectory
+    port = run_top.geometry.position_m
+    n_free = tr.phases[0][2]
+    return np.array([cm.per_link(q, None if t < n_free else port) for t, q in enumerate(tr.q)])
+
+
+def test_capsule_path_is_capsules_world_at_every_step(cm: CollisionModel, run_top) -> None:
+    """The compiled forward kinematics of the sweep against pinocchio's, shaft length
+    included (reach without the port, then with it)."""
+    tr = run_top.trajectory
+    port = run_top.geometry.position_m
+    n_free = tr.phases[0][2]
+    ends = cm.capsule_path(tr.q, port, n_free)
+    for t in range(0, len(tr.q), 17):
+        for i, (_, a, b, _) in enumerate(cm.capsules_world(tr.q[t], None if t < n_free else port)):
+            assert np.allclose(ends[t, i], [a, b], atol=1e-12), (t, cm.links[i])
+
+
+def test_the_swept_bound_holds_on_a_real_trajectory(
+    cm: CollisionModel, run_top, dense_top: np.ndarray
+) -> None:
     """Reach replay and the whole task at (0, 120): the clearance evaluated at every step
     never falls below the sweep's bound (checks every 20 steps, swept in between), and the
     sweep's per-link minima are the dense ones to its tolerance."""
     tr = run_top.trajectory
     port = run_top.geometry.position_m
     n_free = tr.phases[0][2]
-    dense = np.array([cm.per_link(q, None if t < n_free else port) for t, q in enumerate(tr.q)])
-    sw = cm.sweep(tr.q, port, n_free, tr.dt_s, every=20, refine_below_m=0.02)
+    dense = dense_top
+    sw = cm.sweep(tr.q, port, n_free, every=20, refine_below_m=0.02)
     assert np.all(dense.min(axis=1) >= sw.lower_bound_m - 2 * DISTANCE_TOL_M)
-    tol = 0.005 + 0.1 * np.maximum(dense.min(axis=0), 0)
+    tol = 0.005 + 0.1 * np.maximum(dense.min(axis=0) - 0.02, 0)
     assert np.all(sw.min_m >= dense.min(axis=0) - 2 * DISTANCE_TOL_M)
     assert np.all(sw.min_m <= dense.min(axis=0) + tol)
-    assert sw.n_evaluated < len(tr.q)
+    assert sw.n_evaluated < 0.5 * len(tr.q)
     # Every step below the margin was evaluated (a violation is never missed).
     below = np.any(dense < 0.02, axis=1)
     assert np.all(sw.evaluated[below])
-    # The same without refinement: the bound alone (checks every 20) still holds.
+
+
+def test_each_steps_distance_changes_by_at_most_its_ends_displacement(
+    cm: CollisionModel, run_top, dense_top: np.ndarray
+) -> None:
+    """The bound alone, without refinement, from every step to the next 20 (across the
+    port's coming in too): |d(t+m) − d(t)| ≤ Σ of the capsule ends' larger displacement,
+    and the configuration-free speed bound × dt is never below that displacement."""
+    tr = run_top.trajectory
+    port = run_top.geometry.position_m
+    n_free = tr.phases[0][2]
+    ends = cm.capsule_path(tr.q, port, n_free)
+    step = np.linalg.norm(np.diff(ends, axis=0), axis=3).max(axis=2)
+    C = np.vstack([np.zeros((1, len(cm.links))), np.cumsum(step, axis=0)])
+    for t0 in range(0, len(tr.q) - 20, 3):
+        drop = C[t0 + 1 : t0 + 21] - C[t0]
+        change = np.abs(dense_top[t0 + 1 : t0 + 21] - dense_top[t0])
+        assert np.all(change <= drop + 2 * DISTANCE_TOL_M), t0
     V = cm.link_speed_bounds_any_q(np.diff(tr.q, axis=0) / tr.dt_s) * tr.dt_s
-    for t0 in range(0, len(tr.q) - 20, 20):
-        if t0 < n_free <= t0 + 20:
-            continue  # the shaft's capsule changes where the port comes in
-        drop = np.cumsum(V[t0 : t0 + 20], axis=0)
-        assert np.all(dense[t0 + 1 : t0 + 21] >= dense[t0] - drop - 2 * DISTANCE_TOL_M)
+    moving = np.arange(len(tr.q) - 1) != n_free - 1  # the shaft's end jumps there
+    shaft = cm.links.index("iges_shaft")
+    ok = step <= V * (1 + 1e-9) + 1e-12
+    ok[~moving, shaft] = True
+    assert np.all(ok)
+
+
+def test_the_broad_phase_leaves_every_distance_as_all_pairs_give_it(
+    cm: CollisionModel, robot, scene, run_top
+) -> None:
+    """per_link (only the obstacles that can be nearest computed) against every pair
+    computed, on a fresh GeometryData, at 40 random configurations (seed 11) and along
+    (0, 120)'s trajectory."""
+    rng = np.random.default_rng(11)
+    print("seed 11")
+    model = cm.model
+    qs = [rng.uniform(model.lowerPositionLimit, model.upperPositionLimit) for _ in range(40)]
+    tr = run_top.trajectory
+    n_free = tr.phases[0][2]
+    port = run_top.geometry.position_m
+    cases = [(q, None) for q in qs] + [
+        (tr.q[t], None if t < n_free else port) for t in range(0, len(tr.q), 23)
+    ]
+    gd = pin.GeometryData(cm.geom_model)
+    data = model.createData()
+    for q, p in cases:
+        d = cm.per_link(q, p)  # also sets the shaft's length for p
+        pin.forwardKinematics(model, data, q)
+        pin.updateGeometryPlacements(model, data, cm.geom_model, gd)
+        for i in range(len(cm.links)):
+            if d[i] < 0 and cm.scene.skin is not None:
+                continue  # the skin's depth comes from its grid
+            full = min(
+                pin.computeDistance(cm.geom_model, gd, ob.pairs[i]).min_distance
+                for ob in cm.obstacles
+            )
+            assert d[i] == pytest.approx(full, abs=1e-5), (cm.links[i], d[i], full)
+
+
+def test_segment_distance_kernel_matches_dense_sampling() -> None:
+    """The compiled segment–segment distance (broad phase) against the two segments
+    sampled 2001 × 2001 (seed 5), parallel and degenerate segments included."""
+    from portopt_core.collision import _segment_segment
+
+    rng = np.random.default_rng(5)
+    print("seed 5")
+    t = np.linspace(0.0, 1.0, 2001)
+    for k in range(60):
+        p1, q1, p2, q2 = rng.normal(size=(4, 3))
+        if k % 5 == 1:
+            q1 = p1.copy()  # a point
+        if k % 5 == 2:
+            q2 = p2 + 0.7 * (q1 - p1)  # parallel
+        A = p1 + t[:, None] * (q1 - p1)
+        ref = cg.Capsule(p2, q2, 0.0).distance_to_points(A).min()  # exact on the second
+        d = _segment_segment(p1, q1, p2, q2)
+        assert ref - 1e-3 * np.linalg.norm(q1 - p1) - 1e-12 <= d <= ref + 1e-12
 
 
 def test_repeated_evaluations_agree_within_the_distance_tolerance(cm, robot, scene) -> None:
