@@ -59,7 +59,7 @@ from .collision_geometry import (
     ROBOT_LINKS,
     ConvexPiece,
     body_pieces,
-    fit_capsule,
+    bounding_capsule,
     link_capsules,
     rotation_z_to,
     skin_slabs,
@@ -147,8 +147,9 @@ class SweepResult:
 
     Attributes:
         min_m: (n_links,) smallest signed distance of each link over the evaluated steps
-            [m]; at no other step is a link's distance below ``max(margin, min_m − tol)``
-            (margin and tol of :meth:`CollisionModel.sweep`).
+            [m]; at no other step is a link's distance below ``min_m − tol``, nor, if
+            ``min_m`` is at least the link's margin, below the margin (margin and tol of
+            :meth:`CollisionModel.sweep`).
         step: (n_links,) the step at which each minimum was found.
         evaluated: (n_steps,) bool, the steps at which some link's clearance was computed.
         lower_bound_m: (n_steps,) a lower bound [m] of the robot's clearance at every step
@@ -190,7 +191,7 @@ def _convex_obstacle(name: str, piece: ConvexPiece) -> _Obstacle:
     """A convex piece; bounded by the capsule fitted to its vertices, its vertices' mean
     (inside their hull) as the inner segment."""
     V = np.asarray(piece.vertices, dtype=float)
-    cap = fit_capsule(V)
+    cap = bounding_capsule(V)
     m = V.mean(axis=0)
     return _Obstacle(
         name, piece.name, _convex(piece), pin.SE3.Identity(), _CAPSULE,
@@ -198,7 +199,8 @@ def _convex_obstacle(name: str, piece: ConvexPiece) -> _Obstacle:
     )  # fmt: skip
 
 
-def _swept_bound(D: np.ndarray, C: np.ndarray) -> np.ndarray:
+@njit(cache=True)
+def _swept_bound(D: np.ndarray, C: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     """(n, n_links) lower bound [m] of each link's distance at every step.
 
     D (n, n_links): the distances evaluated (NaN where not; the first and last rows are
@@ -207,15 +209,24 @@ def _swept_bound(D: np.ndarray, C: np.ndarray) -> np.ndarray:
     d(t) ≥ max(d(a) − (C[t] − C[a]), d(b) − (C[b] − C[t])) − 2·DISTANCE_TOL_M (both
     evaluations' tolerance); equal to D where evaluated.
     """
-    n = len(D)
-    known = ~np.isnan(D)
-    steps = np.arange(n)[:, None]
-    a = np.maximum.accumulate(np.where(known, steps, 0), axis=0)
-    b = np.minimum.accumulate(np.where(known, steps, n - 1)[::-1], axis=0)[::-1]
-    Da, Db = np.take_along_axis(D, a, axis=0), np.take_along_axis(D, b, axis=0)
-    Ca, Cb = np.take_along_axis(C, a, axis=0), np.take_along_axis(C, b, axis=0)
-    lb = np.maximum(Da - (C - Ca), Db - (Cb - C)) - 2.0 * DISTANCE_TOL_M
-    return np.where(known, D, lb)
+    n, m = D.shape
+    out = np.empty((n, m))
+    tol = 2.0 * DISTANCE_TOL_M
+    for i in range(m):
+        a = 0
+        for t in range(n):  # forwards: from the last evaluated step
+            if not np.isnan(D[t, i]):
+                a = t
+                out[t, i] = D[t, i]
+            else:
+                out[t, i] = D[a, i] - (C[t, i] - C[a, i]) - tol
+        b = n - 1
+        for t in range(n - 1, -1, -1):  # backwards: from the next one
+            if not np.isnan(D[t, i]):
+                b = t
+            else:
+                out[t, i] = max(out[t, i], D[b, i] - (C[b, i] - C[t, i]) - tol)
+    return out
 
 
 # ------------------------------------------------------------------ compiled kernels
@@ -409,6 +420,23 @@ def _capsule_path(
                 )
 
 
+@njit(cache=True)
+def _cumulative_displacement(ends: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """C (n, n_caps): C[t] = Σ_{s<t} max over the two ends of |end(s+1) − end(s)| [m]."""
+    n, m = ends.shape[0], ends.shape[1]
+    C = np.zeros((n, m))
+    for t in range(1, n):
+        for i in range(m):
+            best = 0.0
+            for e in range(2):
+                dx = ends[t, i, e, 0] - ends[t - 1, i, e, 0]
+                dy = ends[t, i, e, 1] - ends[t - 1, i, e, 1]
+                dz = ends[t, i, e, 2] - ends[t - 1, i, e, 2]
+                best = max(best, np.sqrt(dx * dx + dy * dy + dz * dz))
+            C[t, i] = C[t - 1, i] + best
+    return C
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """3-vector cross product (np.cross costs ~10 µs on single vectors)."""
     return np.array(
@@ -535,6 +563,10 @@ class CollisionModel:
         pin.forwardKinematics(model, self.data, pin.neutral(model))
         for i in self._static:
             self._static_result[i] = self._eval_link(i)
+        self._d_static = np.full(n_caps, np.nan)
+        self._k_static = [0] * n_caps
+        for i, (d, k) in self._static_result.items():
+            self._d_static[i], self._k_static[i] = d, k
         self._rho = self._chain_radii()
         # Broad phase arrays (per moving capsule; per obstacle).
         dyn = self._dynamic
@@ -659,19 +691,18 @@ class CollisionModel:
 
     def _evaluate(
         self, q: np.ndarray, port_m: np.ndarray | None, which: list[int] | None = None
-    ) -> list[tuple[float, int]]:
-        """(distance [m], pair) of every capsule (or of those in ``which``: the others'
-        entries are (nan, 0); the fixed capsules' are always given)."""
+    ) -> tuple[np.ndarray, list[int]]:
+        """Distances [m] (n_links,) and pairs of every capsule (or of those in ``which``:
+        the others' are NaN and 0; the fixed capsules' are always given)."""
         pin.forwardKinematics(self.model, self.data, q)
         self._q7[:] = q[:N_ARM]
         todo = self._dynamic if which is None else [i for i in which if i in self._dyn_set]
         self._candidates(port_m, todo)
-        out: list[tuple[float, int]] = [(float("nan"), 0)] * len(self.links)
-        for i in self._static:
-            out[i] = self._static_result[i]
+        d = self._d_static.copy()
+        k = list(self._k_static)
         for i in todo:
-            out[i] = self._eval_link(i)
-        return out
+            d[i], k[i] = self._eval_link(i)
+        return d, k
 
     def _candidates(self, port_m: np.ndarray | None, todo: list[int]) -> None:
         """Broad phase: set the shaft's length from the port, and activate, for each moving
@@ -714,19 +745,19 @@ class CollisionModel:
             port_m: the port (3,) [m], world; None before the tool has entered (the reach):
                 then the whole shaft counts.
         """
-        return np.array([d for d, _ in self._evaluate(q, port_m)])
+        return self._evaluate(q, port_m)[0]
 
     def closest(self, q: np.ndarray, port_m: np.ndarray | None) -> Contact:
         """The closest (or deepest) robot–obstacle pair at configuration q [rad]."""
-        res = self._evaluate(q, port_m)
-        i = int(np.argmin([d for d, _ in res]))
+        d, k = self._evaluate(q, port_m)
+        i = int(np.argmin(d))
         # A fixed capsule's GeometryData still holds its evaluation at construction.
-        return self._contact(i, *res[i])
+        return self._contact(i, float(d[i]), k[i])
 
     def contacts(self, q: np.ndarray, port_m: np.ndarray | None) -> list[Contact]:
         """The closest pair of every capsule (in :attr:`links` order) at q [rad]."""
-        res = self._evaluate(q, port_m)
-        return [self._contact(i, d, k) for i, (d, k) in enumerate(res)]
+        d, k = self._evaluate(q, port_m)
+        return [self._contact(i, float(d[i]), k[i]) for i in range(len(self.links))]
 
     def _contact(self, i: int, d: float, k: int) -> Contact:
         gd = self._gdata[i]
@@ -909,8 +940,10 @@ class CollisionModel:
     ) -> SweepResult:
         """Clearance of every link along a trajectory, checked every ``every`` steps.
 
-        The clearance is evaluated at every ``every``-th step and the last; between two
-        evaluated steps t_c < t, d_i(t) ≥ d_i(t_c) − Σ_{s=t_c}^{t−1} V_i(s) with V_i(s) the
+        The clearance is evaluated at the first and last steps, and at every ``every``-th
+        step for each link whose bound (below) from its last evaluation has fallen below
+        the threshold (below); between two evaluated steps t_c < t,
+        d_i(t) ≥ d_i(t_c) − Σ_{s=t_c}^{t−1} V_i(s) with V_i(s) the
         larger displacement of capsule i's two ends from step s to s+1
         (:meth:`capsule_path`: the Hausdorff distance between its two positions is at
         most that, and a distance to fixed obstacles changes by at most it; this holds
@@ -918,9 +951,10 @@ class CollisionModel:
         from the next evaluated step. Each link is then evaluated at every step where
         that bound is below ``max(m_i, min_i − tol_i)`` (m_i its ``refine_below_m``, min_i
         its smallest evaluated distance, tol_i = ``tolerance_m + rel_tolerance·max(min_i −
-        m_i, 0)``: the minimum of a link far from its margin matters less), until there is
-        none: so no step's distance is below m_i (the safety margin) unseen, and each
-        link's minimum is that of evaluating every step, to tol_i.
+        m_i, 0)``: the minimum of a link far from its margin matters less), or, once
+        min_i < m_i (the link is too close somewhere), below ``min_i − tol_i``, until there
+        is none. So a link closer than its margin anywhere is found so, and each link's
+        minimum is that of evaluating every step, to tol_i.
 
         Args:
             qs: (n, 12) joint configurations [rad], one per step.
@@ -934,25 +968,38 @@ class CollisionModel:
         n_l = len(self.links)
         margin = np.broadcast_to(np.asarray(refine_below_m, dtype=float), (n_l,))
         D = np.full((n, n_l), np.nan)
+        mins = np.full(n_l, np.inf)
 
         def ev(t: int, which: list[int] | None = None) -> None:
-            res = self._evaluate(qs[t], None if t < n_free else port_m, which)
-            for i, (d, _) in enumerate(res):
-                if not np.isnan(d):
-                    D[t, i] = d
+            d, _ = self._evaluate(qs[t], None if t < n_free else port_m, which)
+            got = ~np.isnan(d)
+            D[t, got] = d[got]
+            np.fmin(mins, d, out=mins)
 
-        for t in sorted(set(range(0, n, max(1, every))) | {n - 1}):
-            ev(t)
-        ends = self.capsule_path(qs, port_m, n_free)
-        step = np.linalg.norm(np.diff(ends, axis=0), axis=3).max(axis=2)  # (n−1, n_l)
-        C = np.vstack([np.zeros((1, n_l)), np.cumsum(step, axis=0)])
+        def threshold() -> np.ndarray:
+            tol = tolerance_m + rel_tolerance * np.maximum(mins - margin, 0.0)
+            # A link found below its margin needs only its minimum: not every step below.
+            return np.where(mins < margin, mins - tol, np.maximum(margin, mins - tol))
+
+        C = _cumulative_displacement(self.capsule_path(qs, port_m, n_free))
+        # Checks, in time order: a link is evaluated at a check only if its bound from its
+        # last evaluation has fallen below the threshold (a far link is seldom evaluated);
+        # the first and last steps are evaluated whole.
+        ev(0)
+        last = np.zeros(n_l, dtype=np.int64)
+        cols = np.arange(n_l)
+        for t in range(max(1, every), n - 1, max(1, every)):
+            bound = D[last, cols] - (C[t] - C[last, cols])
+            need = np.flatnonzero(bound < threshold())
+            if len(need):
+                ev(t, need.tolist())
+                last[need] = t
+        ev(n - 1)
         # Evaluate, per link, every step whose swept bound is below the threshold; the
         # bound only rises as steps are added, the threshold only falls: repeat until none.
         while True:
             lb = _swept_bound(D, C)
-            mins = np.nanmin(D, axis=0)
-            tol = tolerance_m + rel_tolerance * np.maximum(mins - margin, 0.0)
-            thr = np.maximum(margin, mins - tol)
+            thr = threshold()
             low = np.isnan(D) & (lb < thr)
             rows = np.flatnonzero(np.any(low, axis=1))
             if not len(rows):

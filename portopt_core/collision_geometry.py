@@ -64,6 +64,7 @@ __all__ = [
     "ConvexPiece",
     "LinkSpec",
     "body_pieces",
+    "bounding_capsule",
     "capsule_mesh",
     "capsule_overshoot_m",
     "capsule_surface_points",
@@ -204,6 +205,25 @@ def _capsule_along(V: np.ndarray, u: np.ndarray) -> Capsule:
     base = c2[0] * e1 + c2[1] * e2
     cap = Capsule(base + t0 * u, base + t1 * u, r)
     # The radius as the largest distance of any vertex to the segment (≥ r only by rounding).
+    return Capsule(cap.a_m, cap.b_m, max(r, float(cap.distance_to_points(V).max())))
+
+
+def bounding_capsule(vertices: np.ndarray) -> Capsule:
+    """A capsule holding ``vertices`` (n, 3) [m], quickly: along their principal axis
+    through their mean, radius the largest distance to that line, the shortest segment
+    (the broad phase's bound of an obstacle; :func:`fit_capsule` is tighter and slower)."""
+    V = np.asarray(vertices, dtype=float).reshape(-1, 3)
+    m = V.mean(axis=0)
+    _, U = np.linalg.eigh(np.cov((V - m).T))
+    u = U[:, -1] / np.linalg.norm(U[:, -1])
+    t = (V - m) @ u
+    rho = np.linalg.norm((V - m) - t[:, None] * u, axis=1)
+    r = float(rho.max())
+    s = np.sqrt(np.maximum(r * r - rho * rho, 0.0))
+    t0, t1 = float(np.min(t + s)), float(np.max(t - s))
+    if t0 > t1:
+        t0 = t1 = 0.5 * (t0 + t1)
+    cap = Capsule(m + t0 * u, m + t1 * u, r)
     return Capsule(cap.a_m, cap.b_m, max(r, float(cap.distance_to_points(V).max())))
 
 
@@ -441,7 +461,7 @@ def hull_overshoot_m(hull: trimesh.Trimesh, mesh: trimesh.Trimesh, n: int = 3000
     """How far a hull's surface stands outside the closed mesh it holds, at most [m].
 
     ``n`` samples of the hull's surface (seed 0) and its vertices; libigl's exact
-    point–triangle distance, signed by the winding number, for the samples outside the
+    point–triangle distance, signed by the fast winding number, for the samples outside the
     mesh (a slab's cut faces run inside the body: they add nothing outside it).
     """
     pts, _ = trimesh.sample.sample_surface(hull, n, seed=0)
@@ -465,7 +485,7 @@ def convex_slabs(
     slab is thicker than ``2 · min_slab_m`` [m].
 
     A hull's gap is the largest signed distance (libigl's exact point–triangle distance,
-    winding-number sign) to the mesh of ``samples`` points of the hull's surface (seed 0)
+    fast winding-number sign) to the mesh of ``samples`` points of the hull's surface (seed 0)
     and its vertices; the cut faces run inside the mesh and add nothing outside it.
     ``span`` limits the pieces to ``axis · p`` within it (default: the whole mesh).
     Pieces are named ``"<name> slab k"`` (one piece: ``name``).
@@ -503,7 +523,7 @@ def convex_slabs(
     ]
 
 
-_WINDING = igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_WINDING_NUMBER
+_WINDING = igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
 
 
 def body_pieces(scene) -> list[ConvexPiece]:

@@ -531,9 +531,10 @@ def test_the_swept_bound_holds_on_a_real_trajectory(
     assert np.all(sw.min_m >= dense.min(axis=0) - 2 * DISTANCE_TOL_M)
     assert np.all(sw.min_m <= dense.min(axis=0) + tol)
     assert sw.n_evaluated < 0.5 * len(tr.q)
-    # Every step below the margin was evaluated (a violation is never missed).
-    below = np.any(dense < 0.02, axis=1)
-    assert np.all(sw.evaluated[below])
+    # A link closer than the margin somewhere is found so (its steps below the margin need
+    # not all be evaluated: its minimum is what is reported).
+    assert np.array_equal(sw.min_m < 0.02, dense.min(axis=0) < 0.02)
+    assert np.any(dense.min(axis=0) < 0.02)  # the reach replay puts the shaft in the body
 
 
 def test_each_steps_distance_changes_by_at_most_its_ends_displacement(
