@@ -55,6 +55,7 @@ import pinocchio as pin
 from numba import njit
 
 from . import numba_cache  # noqa: F401  (first: a writable cache before any @njit(cache=True))
+from .anatomy.sdf import sample_packed
 from .collision_geometry import (
     ROBOT_LINKS,
     ConvexPiece,
@@ -421,6 +422,20 @@ def _capsule_path(
 
 
 @njit(cache=True)
+def _axis_min_sdf(meta, data, c, z, h, step) -> float:  # pragma: no cover - compiled
+    """Smallest signed distance [m] of the packed grid 0 at points ``step`` [m] apart on
+    the segment c ± h·z (sdf.sample_packed: the same values as SdfGrid.sample)."""
+    n = max(2, int(np.ceil(2.0 * h / step)) + 1)
+    out = np.empty(4)
+    best = np.inf
+    for k in range(n):
+        s = -h + 2.0 * h * k / (n - 1)
+        sample_packed(meta, data, 0, c[0] + s * z[0], c[1] + s * z[1], c[2] + s * z[2], out)
+        best = min(best, out[0])
+    return best
+
+
+@njit(cache=True)
 def _cumulative_displacement(ends: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     """C (n, n_caps): C[t] = Σ_{s<t} max over the two ends of |end(s+1) − end(s)| [m]."""
     n, m = ends.shape[0], ends.shape[1]
@@ -521,6 +536,7 @@ class CollisionModel:
         # ---- obstacles
         self.scene = scene
         self._skin_grid: SdfGrid | None = None
+        self._skin_packed: tuple[np.ndarray, np.ndarray] | None = None
         self.skin_pieces: list[ConvexPiece] = []
         self.body_pieces: list[ConvexPiece] = []
         obstacles = [self._table(scene, float(table_raise_m))]
@@ -635,13 +651,14 @@ class CollisionModel:
         return [cyl, *(_convex_obstacle(OBSTACLE_BODY, p) for p in self.body_pieces)]
 
     def _skin(self, scene: Scene) -> list[_Obstacle]:
-        from .anatomy.sdf import build_sdf_grid
+        from .anatomy.sdf import build_sdf_grid, pack_grids
 
         skin = scene.skin
         if skin is None:
             raise ValueError("the scene has no skin")
         V, F = skin.data.vertices, skin.data.faces
         self._skin_grid = build_sdf_grid(V, F, margin_m=SKIN_GRID_MARGIN_M)
+        self._skin_packed = pack_grids([self._skin_grid])
         self.skin_pieces = skin_slabs(V, F, scene.torso.axis)
         return [_convex_obstacle(OBSTACLE_SKIN, p) for p in self.skin_pieces]
 
@@ -684,10 +701,14 @@ class CollisionModel:
 
     def _skin_depth(self, i: int, gd: pin.GeometryData) -> float:
         """Signed distance [m] of capsule i to the skin from the grid (conservative by ½ step)."""
-        if self._skin_grid is None:
+        if self._skin_packed is None:
             raise RuntimeError("no skin grid")
-        sd, _ = self._skin_grid.sample(self._axis_samples(i, gd))
-        return float(sd.min()) - self._geoms[i].radius - 0.5 * SKIN_AXIS_STEP_M
+        M = gd.oMg[i]
+        h = self._geoms[i].halfLength
+        z = np.ascontiguousarray(M.rotation[:, 2])
+        c = np.ascontiguousarray(M.translation)
+        sd = _axis_min_sdf(*self._skin_packed, c, z, h, SKIN_AXIS_STEP_M)
+        return float(sd) - self._geoms[i].radius - 0.5 * SKIN_AXIS_STEP_M
 
     def _evaluate(
         self, q: np.ndarray, port_m: np.ndarray | None, which: list[int] | None = None
