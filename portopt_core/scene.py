@@ -330,7 +330,9 @@ class Tumor(_ValueEq):
         """
         th = np.asarray(theta_rad, dtype=float)
         if self.contour_m is not None:
-            return _along_polyline(self.contour_m, th / (2 * np.pi))
+            frac = np.mod(th / (2 * np.pi), 1.0)  # θ = 2π is the first point again
+            pts, _ = along_polyline(self.contour_m, frac.reshape(-1))
+            return pts.reshape(*th.shape, 3)
         u, v = self.plane_basis()
         th = th[..., None]
         return self.center_m + self.contour_radius_m * (np.cos(th) * u + np.sin(th) * v)
@@ -400,13 +402,27 @@ def _fitted_normal(pts: np.ndarray, side: np.ndarray) -> np.ndarray:
     return n
 
 
-def _along_polyline(pts: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """Point(s) [m] of the closed polyline ``pts`` at fractions ``frac`` of its length."""
+def along_polyline(
+    pts: np.ndarray, frac: np.ndarray, dfrac: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points [m] along the closed polyline ``pts`` (n, 3) at fractions ``frac`` (k,) of its
+    length from its first point (clipped to [0, 1]), and, given the fractions' rates
+    ``dfrac`` (k,) [1/s], the velocities [m/s] (along the side each point is on).
+
+    The one arc-length parametrisation of a contour polyline: the tumour's contour points
+    and the cut's reference (:mod:`.task_plan`) both use it."""
     ring = np.vstack([pts, pts[:1]])
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ring, axis=0), axis=1))])
-    s = np.mod(np.asarray(frac, dtype=float), 1.0) * cum[-1]
-    out = np.stack([np.interp(s, cum, ring[:, k]) for k in range(3)], axis=-1)
-    return out
+    sides = np.diff(ring, axis=0)
+    lengths = np.linalg.norm(sides, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    arc = np.clip(frac, 0.0, 1.0) * cum[-1]
+    k = np.clip(np.searchsorted(cum, arc, side="right") - 1, 0, len(sides) - 1)
+    t = (arc - cum[k]) / lengths[k]
+    p = ring[k] + t[:, None] * sides[k]
+    if dfrac is None:
+        return p, None
+    v = (sides[k] / lengths[k][:, None]) * (cum[-1] * dfrac)[:, None]
+    return p, v
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 
+from .scene import along_polyline
+
 if TYPE_CHECKING:
     from .scene import Scene
 
@@ -164,23 +166,6 @@ class TaskPlan:
         return out
 
 
-def _along_contour(
-    pts: np.ndarray, frac: np.ndarray, dfrac: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Points [m] and velocities [m/s] along the closed polyline ``pts`` (n, 3) at arc-length
-    fractions ``frac`` moving at ``dfrac`` [1/s]; the side a point is on gives its direction."""
-    ring = np.vstack([pts, pts[:1]])
-    sides = np.diff(ring, axis=0)
-    lengths = np.linalg.norm(sides, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(lengths)])
-    arc = np.clip(frac, 0.0, 1.0) * cum[-1]
-    k = np.clip(np.searchsorted(cum, arc, side="right") - 1, 0, len(sides) - 1)
-    t = (arc - cum[k]) / lengths[k]
-    p = ring[k] + t[:, None] * sides[k]
-    v = (sides[k] / lengths[k][:, None]) * (cum[-1] * dfrac)[:, None]
-    return p, v
-
-
 def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPlan:
     """Reference for insert → orient → cut, starting with the tip at the port at R_start."""
     task = scene.task
@@ -232,7 +217,7 @@ def build_plan(scene: Scene, geom: PortGeometry, R_start: np.ndarray) -> TaskPla
     else:
         # Along the polyline at constant speed in its arc length, min-jerk in time:
         # p = contour(s), v = (side direction) · length · ds/dt.
-        p_ref[sl], v_ref[sl] = _along_contour(scene.tumor.contour_m, s, ds / task.cut_s)
+        p_ref[sl], v_ref[sl] = along_polyline(scene.tumor.contour_m, s, ds / task.cut_s)
     R_ref[sl] = R_cut
     phase[sl] = 3
 
