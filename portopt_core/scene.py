@@ -949,11 +949,6 @@ def _tumor(tu: Mapping[str, Any], torso: Torso) -> Tumor:
             if k not in tu:
                 raise SceneError(f"missing key {k!r} in tumor")
         return Tumor(tu["center_m"], tu["contour_radius_m"], tu["plane_normal"])
-    if "contour_radius_m" in tu:
-        raise SceneError(
-            "tumor gives both contour_radius_m and contour_m: give one (a circle's radius "
-            "or the polyline)"
-        )
     side = tu.get("plane_normal")
     if side is None:
         # No side given: the fitted plane's normal points away from the torso axis, out of
@@ -961,7 +956,8 @@ def _tumor(tu: Mapping[str, Any], torso: Torso) -> Tumor:
         c = np.asarray(_vector(tu["center_m"], "tumor.center_m")) - torso.center_m
         radial = c - (c @ torso.axis) * torso.axis
         side = radial if np.linalg.norm(radial) > 1e-9 else torso.frame()[:, 2]
-    return Tumor(tu["center_m"], None, side, tu["contour_m"])
+    # Tumor itself refuses a radius given with the polyline (one message for both ways in).
+    return Tumor(tu["center_m"], tu.get("contour_radius_m"), side, tu["contour_m"])
 
 
 def default_scene_path() -> Path:
