@@ -32,6 +32,8 @@ from .scene_values import (
     _COUNT_TOL,
     _GRID_DECIMALS,
     ALPHA_LIMIT_DEG,
+    CLEARANCE_DEFAULT_M,
+    CLEARANCE_MAX_M,
     MAX_CONTOUR_POINTS,
     MAX_JSON_DEPTH,
     MAX_NAME_CHARS,
@@ -60,6 +62,8 @@ from .scene_values import (
 )
 
 __all__ = [
+    "CLEARANCE_DEFAULT_M",
+    "CLEARANCE_MAX_M",
     "SCHEMA_JSON_V2",
     "SCHEMA_V2",
     "MeshOrgan",
@@ -78,6 +82,7 @@ __all__ = [
     "Organ",
     "Region",
     "RobotPlacement",
+    "Safety",
     "Scene",
     "TaskTiming",
     "Torso",
@@ -563,6 +568,38 @@ class RobotPlacement(_ValueEq):
 
 
 @dataclass(frozen=True, eq=False)
+class Safety(_ValueEq):
+    """How close the robot may come to the operating table and the patient's body.
+
+    Attributes:
+        clearance_m: the whole-robot clearance margin [m], 0 to ``CLEARANCE_MAX_M``
+            (0.2): the arm links and the IGES motor pack must stay at least this far from
+            the table and the body in every phase, else the port is infeasible. 0 allows
+            touching. The tool shaft is judged by contact (margin 0): it must pass
+            through the port, so it is meant to come close to the skin.
+    """
+
+    clearance_m: float = CLEARANCE_DEFAULT_M
+
+    def __post_init__(self) -> None:
+        raw = self.clearance_m
+        x = _number(raw, "safety.clearance_m")
+        # The same messages as the schema's (minimum 0, maximum CLEARANCE_MAX_M).
+        if not x >= 0.0:
+            raise SceneError(f"safety.clearance_m must be >= 0, got {_show(raw)} (units: metres)")
+        if not x <= CLEARANCE_MAX_M:
+            raise SceneError(
+                f"safety.clearance_m must be <= {CLEARANCE_MAX_M:g}, got {_show(raw)} "
+                "(units: metres)"
+            )
+        _set(self, "clearance_m", x)
+
+    def to_dict(self) -> dict[str, float]:
+        """The ``safety`` object of the scene document."""
+        return {"clearance_m": self.clearance_m}
+
+
+@dataclass(frozen=True, eq=False)
 class TaskTiming(_ValueEq):
     """Timing of the surgical task; every duration is a whole number of control periods.
 
@@ -626,6 +663,9 @@ class Scene(_ValueEq):
         skin: the body surface; ports lie on it (else on the torso cylinder).
         frame_to_base: rigid 4×4 taking mesh-file coordinates (after units) to the base.
         base_dir: the scene file's folder (relative mesh paths); not part of equality.
+
+    ``safety`` (optional, /1 and /2: the whole-robot clearance margin) is written only when
+    it is not the default, so a scene without it keeps its document and hash.
     """
 
     name: str
@@ -639,6 +679,7 @@ class Scene(_ValueEq):
     skin: Skin | None = None
     frame_to_base: np.ndarray | None = None
     base_dir: Path | None = None
+    safety: Safety = field(default_factory=Safety)
 
     def __post_init__(self) -> None:
         _text(self.name, "name")
@@ -649,6 +690,7 @@ class Scene(_ValueEq):
             ("region", Region),
             ("robot", RobotPlacement),
             ("task", TaskTiming),
+            ("safety", Safety),
         ):
             if not isinstance(getattr(self, attr), cls):
                 raise SceneError(
@@ -810,6 +852,10 @@ class Scene(_ValueEq):
             "base_rpy_deg": rb.base_rpy_deg.tolist(),
         }
         doc["task"] = {f.name: getattr(tk, f.name) for f in fields(tk)}
+        if self.safety != Safety():
+            # Only when not the default: a scene without a margin of its own keeps the
+            # document, the hash and the store's case key it had before the field existed.
+            doc["safety"] = self.safety.to_dict()
         return doc
 
     def _mesh_entry(self, entry: dict[str, Any], data: MeshData, mesh_paths: str) -> dict[str, Any]:
@@ -875,6 +921,7 @@ def scene_from_dict(doc: Mapping[str, Any], base_dir: str | Path | None = None) 
     t, tu, rg = doc["torso"], doc["tumor"], doc["region"]
     robot = doc.get("robot", {})
     task = doc.get("task", {})
+    safety = doc.get("safety", {})
     folder = Path(base_dir) if base_dir is not None else None
     torso = Torso(t["center_m"], t["axis"], t["alpha_zero_direction"], t["radius_m"], t["length_m"])
     to_base = None
@@ -896,6 +943,7 @@ def scene_from_dict(doc: Mapping[str, Any], base_dir: str | Path | None = None) 
         region=Region(**rg),
         robot=RobotPlacement(**robot),
         task=TaskTiming(**task),
+        safety=Safety(**safety),
         skin=skin,
         frame_to_base=to_base,
         base_dir=folder,

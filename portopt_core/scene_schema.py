@@ -20,6 +20,7 @@ from .scene_values import (
     _MAX_LIST_ITEMS,
     _NON_FINITE_WORDS,
     ALPHA_LIMIT_DEG,
+    CLEARANCE_MAX_M,
     MAX_CONTOUR_POINTS,
     MAX_DESCRIPTION_CHARS,
     MAX_NAME_CHARS,
@@ -178,6 +179,19 @@ SCHEMA_JSON: dict[str, Any] = {
                 },
                 [],
                 "timing of the surgical task",
+            ),
+            # In /1 too (not a /2 field): the margin applies to every scene.
+            "safety": _obj(
+                {
+                    "clearance_m": _num(
+                        "least distance [m] of the arm links and the IGES motor pack to the "
+                        "table and the body (default 0.02; the tool shaft: by contact)",
+                        minimum=0,
+                        maximum=CLEARANCE_MAX_M,
+                    )
+                },
+                [],
+                "how close the robot may come to the table and the patient",
             ),
         },
         ["schema", "name", "torso", "organs", "tumor", "region"],
@@ -441,8 +455,8 @@ def _check_document(doc: Any) -> None:
     v2 = _v2_field(doc) if version == SCHEMA else None
     if v2 is not None:
         raise SceneError(
-            f"{v2} is a {SCHEMA_V2} field, but the document says \"schema\": \"{SCHEMA}\" "
-            f"(set \"schema\": \"{SCHEMA_V2}\" to use meshes, a skin, a frame, a contour "
+            f'{v2} is a {SCHEMA_V2} field, but the document says "schema": "{SCHEMA}" '
+            f'(set "schema": "{SCHEMA_V2}" to use meshes, a skin, a frame, a contour '
             "polyline or hosts_tumor)"
         )
     _scan(doc, _SCHEMAS[version])

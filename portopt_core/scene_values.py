@@ -28,6 +28,13 @@ MAX_ORGANS_V2 = 16
 #: Fewest and most points of a tumour contour polyline (``tumor.contour_m``).
 MIN_CONTOUR_POINTS = 8
 MAX_CONTOUR_POINTS = 512
+#: Default whole-robot clearance margin [m] (``safety.clearance_m``): how far the arm
+#: links and the IGES motor pack must stay from the table and the body (the tool shaft is
+#: judged by contact, margin 0).
+CLEARANCE_DEFAULT_M = 0.02
+#: Largest clearance margin accepted [m]: more is a unit mistake (centimetres typed as
+#: metres); 20 cm of air round every link leaves no port.
+CLEARANCE_MAX_M = 0.2
 #: Longest mesh path [characters].
 MAX_PATH_CHARS = 1000
 #: Largest number of candidate ports a region may hold.
