@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .clearance_check import collides
 from .errors import InputError
 from .scene import Scene
 from .search import key
@@ -55,6 +56,11 @@ def find_port(
     k = key(z_m, alpha_deg)
     for p in ports:
         if key(p["z_m"], p["alpha_deg"]) == k:
+            if collides(p):
+                raise InputError(
+                    f"--z/--alpha: the robot collides at z={z_m} m, alpha={alpha_deg} deg "
+                    f"({p['reason']}); such a port is not exported"
+                )
             best = search_doc.get("best")
             is_best = best is not None and key(best["z_m"], best["alpha_deg"]) == k
             return p, is_best

@@ -31,6 +31,15 @@ READY_POSTURES = (
     np.deg2rad([-30.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
 )
 
+#: Further seeds [rad], tried only when the posture of the first converging seed brings an
+#: arm link too close to the table or the body (:meth:`.Simulator.run`): the shoulder
+#: turned either way, and the elbow swung to either side.
+CLEARANCE_SEEDS = (
+    np.deg2rad([60.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
+    np.deg2rad([-60.0, 50.0, 0.0, -60.0, 0.0, 70.0, 0.0]),
+    np.deg2rad([0.0, 80.0, 90.0, -60.0, 0.0, 30.0, 0.0]),
+    np.deg2rad([0.0, 80.0, -90.0, -60.0, 0.0, 30.0, 0.0]),
+)
 
 _NO_ROWS = np.zeros((0, N_ARM))
 _SENSE = np.zeros(N_ARM, dtype=np.int32)

@@ -79,6 +79,15 @@ def summarise(run: PortRun) -> dict[str, Any]:
         "steps": run.steps,
         "qp_fallbacks": run.qp_fallbacks,
     }
+    if run.clearance is not None:
+        # The whole robot's clearance to the table and the body (issue 11): the binding
+        # link's smallest signed distance, which link, and the per-link detail.
+        if out["metrics"] is not None:
+            out["metrics"]["clearance_m"] = _finite(run.clearance.min_m)
+        out["errors"]["clearance_link"] = run.clearance.binding.label
+        out["clearance"] = run.clearance.to_dict()
+    if run.postures_tried > 1:
+        out["postures_tried"] = run.postures_tried
     if g.on_skin:
         # A skin port: its outward normal (a /1 or cylinder port's is n(α), not written, so
         # old documents stay byte-identical).
@@ -196,6 +205,7 @@ def fault_summary(scene: Scene, z_m: float, alpha_deg: float, reason: str, kind:
             "tip_max_m": None,
             "tip_cut_max_m": None,
             "rcm_reach_m": None,
+            "clearance_link": None,
         },
         "steps": 0,
         "qp_fallbacks": 0,

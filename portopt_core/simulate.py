@@ -32,19 +32,32 @@ import pinocchio as pin
 
 from . import step_kernel as sk
 from .anatomy.fields import nearest_and_field, organ_fields
+from .clearance_check import Clearance, check_clearance, link_margins, reach_replay
+from .collision import CollisionModel
 from .errors import SolverError
 from .hqp import HQPSolver, Level
 from .metrics import Aggregates, aggregate, multitask_dexterity, step_cost
 from .motor_map import TendonCouplingMap
-from .reach import ReachResult, _perp_basis, solve_reach
+from .reach import (
+    CLEARANCE_SEEDS,
+    READY_POSTURES,
+    ReachResult,
+    _perp_basis,
+    solve_reach,
+    solve_reach_from,
+)
 from .robot import LIMIT_MARGIN_RAD, N_ARM, N_DOF, Robot
-from .task_plan import PortGeometry, TaskPlan, build_plan, min_jerk, port_geometry
+from .task_plan import PortGeometry, TaskPlan, build_plan, port_geometry
 
 if TYPE_CHECKING:
     from .scene import Scene
 
 #: Rotation axis (0 x, 1 y, 2 z) of pinocchio's single-axis revolute joints.
 _AXIS = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
+
+#: Other arm postures simulated, at most, for a port whose arm comes too close
+#: (:meth:`Simulator.run`): each is a whole simulation.
+MAX_POSTURE_RETRIES = 3
 
 #: IGES state indices pulled to straight during insertion: elbow 1, elbow 2, wrist.
 POSTURE_INDICES = np.array([N_ARM + 1, N_ARM + 2, N_ARM + 3])
@@ -68,6 +81,15 @@ class ControllerConfig:
         implementation: "fast" (compiled step arithmetic in :mod:`.step_kernel`, daqp called
             directly) or "reference" (readable numpy, solver chosen by ``qp_backend``).
             Both compute the same controller; tests compare them.
+        clearance: check the whole robot against the table and the body over the replayed
+            reach and every tracked phase (:mod:`.clearance_check`); a robot closer than
+            the scene's ``safety.clearance_m`` makes the port infeasible.
+        clearance_every: the sweep checks every this-many steps, with the swept-capsule
+            bound in between (:meth:`.CollisionModel.sweep`).
+        approach_standoff_m [m], approach_step_deg [deg]: the replayed reach's approach
+            round the torso (:func:`.clearance_check.reach_replay`).
+        table_raise_m: moves the operating table along the body's anterior direction [m]
+            (what-if and test cases: a table raised into the arm's path); 0 in use.
     """
 
     damping_arm: float = 0.02
@@ -86,6 +108,11 @@ class ControllerConfig:
     ready_s: float = 1.5
     qp_backend: str = "daqp"
     implementation: str = "fast"
+    clearance: bool = True
+    clearance_every: int = 20
+    approach_standoff_m: float = 0.15
+    approach_step_deg: float = 15.0
+    table_raise_m: float = 0.0
 
     def damping(self) -> np.ndarray:
         return np.concatenate(
@@ -102,7 +129,10 @@ class Trajectory:
 
     Arrays have one row per step: x (state [rad]), q (joint angles [rad]), tip, tip_ref,
     rcm_point [m], rcm_error [m], c, dex, s, nearest (n_org, 3) tool points [m] and
-    v_rep (n_org, 3) [m/s].
+    v_rep (n_org, 3) [m/s]. With the clearance check: clearance (n,) the robot's signed
+    distance to the table and body at every step [m] (exact, every link), closest
+    (n, 2, 3) its closest pair [robot point, obstacle point] [m] and closest_link (n,)
+    the link's label.
     """
 
     dt_s: float
@@ -118,6 +148,9 @@ class Trajectory:
     s: np.ndarray
     nearest: np.ndarray
     v_rep: np.ndarray
+    clearance: np.ndarray | None = None
+    closest: np.ndarray | None = None
+    closest_link: list[str] | None = None
 
 
 @dataclass
@@ -130,6 +163,9 @@ class PortRun:
         rcm_max_m, tip_max_m, tip_cut_max_m: worst RCM / tip errors over the tracked phases [m].
         rcm_reach_m: RCM error right after the reach phase [m] (tip-to-port distance).
         steps: control steps simulated; qp_fallbacks / qp_failures: levels that fell back / failed.
+        clearance: the robot's clearance over the run (None: not checked or not tracked).
+        postures_tried: arm postures (IK seeds' solutions) simulated for this port: more
+            than 1 when the first one's arm came too close and another was tried.
     """
 
     geometry: PortGeometry
@@ -145,6 +181,8 @@ class PortRun:
     qp_failures: int = 0
     reach: ReachResult | None = None
     trajectory: Trajectory | None = field(default=None, repr=False)
+    clearance: Clearance | None = None
+    postures_tried: int = 1
 
 
 @dataclass
@@ -221,6 +259,7 @@ class Simulator:
         self._organ_c = self.fields.center
         self._organ_r = self.fields.delta
         self._kconst: dict[str, np.ndarray] | None = None
+        self._cm: CollisionModel | None = None
         if self.config.implementation not in ("fast", "reference"):
             raise ValueError(
                 f"implementation must be 'fast' or 'reference', got {self.config.implementation!r}"
@@ -247,7 +286,7 @@ class Simulator:
                 f"{np.rad2deg(reach.axis_error_rad):.1f} deg off; limits "
                 f"{cfg.reach_tol_m * 1e3:g} mm, {cfg.reach_axis_tol_deg:g} deg)"
             )
-            traj = self._reach_only_trajectory(reach) if record else None
+            traj = self._reach_only_trajectory(reach, geom) if record else None
             return PortRun(
                 geom,
                 False,
@@ -262,27 +301,83 @@ class Simulator:
                 trajectory=traj,
             )
 
-        robot.update(reach.x)
-        plan = build_plan(self.scene, geom, robot.tip_pose().rotation.copy())
+        first = self._tracked(geom, reach, record)
+        clr = first.clearance
+        if clr is None or not clr.violated or not clr.arm_bound:
+            return first
+        # The arm (not the tool, whose pose the port fixes) comes too close: the other IK
+        # seeds' distinct postures (the clearance seeds first) that clear the table and
+        # body at the port itself (one evaluation each) are simulated, at most
+        # MAX_POSTURE_RETRIES of them; the first clear run is the port's.
+        cm = self.collision
+        margins = link_margins(cm, self.scene.safety.clearance_m)
+        tried, ranked = [reach.x], []
+        for seed in self._retry_seeds(reach.seed):
+            alt = solve_reach_from(robot, geom.position_m, geom.direction, seed)
+            if not alt.converged or any(np.allclose(alt.x, x, atol=1e-3) for x, _ in ranked):
+                continue
+            if np.allclose(alt.x, reach.x, atol=1e-3):
+                continue
+            room = float(np.min(cm.per_link(alt.x, geom.position_m) - margins))
+            if room >= 0.0:
+                ranked.append((alt.x, (room, alt)))
+        for _, (_, alt) in ranked[:MAX_POSTURE_RETRIES]:
+            tried.append(alt.x)
+            run = self._tracked(geom, alt, record)
+            if run.feasible:
+                run.postures_tried = len(tried)
+                return run
+        first.postures_tried = len(tried)
+        if len(tried) > 1:
+            first.reason += f"; {len(tried) - 1} other arm postures tried, none clears"
+        return first
+
+    def _tracked(self, geom: PortGeometry, reach: ReachResult, record: bool) -> PortRun:
+        self.robot.update(reach.x)
+        plan = build_plan(self.scene, geom, self.robot.tip_pose().rotation.copy())
         return self._track(geom, plan, reach, record)
 
-    # ------------------------------------------------------------- helpers
-    def _reach_path(self, reach: ReachResult) -> np.ndarray:
-        """Replay of the (unscored) reach: home → ready → port in joint space, min-jerk."""
-        dt = self.scene.task.dt_s
-        n1 = max(1, int(round(self.config.home_s / dt)))
-        n2 = max(1, int(round(self.config.ready_s / dt)))
-        ready = np.zeros(N_DOF)
-        ready[:N_ARM] = reach.seed
-        s1, _ = min_jerk(np.arange(n1) / n1)
-        s2, _ = min_jerk(np.arange(n2) / n2)
-        seg1 = np.outer(s1, ready)
-        seg2 = ready + np.outer(s2, reach.x - ready)
-        return np.vstack([seg1, seg2])
+    @staticmethod
+    def _retry_seeds(used: np.ndarray) -> list[np.ndarray]:
+        return [s for s in (*CLEARANCE_SEEDS, *READY_POSTURES) if not np.array_equal(s, used)]
 
-    def _reach_only_trajectory(self, reach: ReachResult) -> Trajectory:
-        xs = np.vstack([self._reach_path(reach), reach.x])
-        return self._kinematic_trajectory(xs, [("reach", 0, len(xs))])
+    @property
+    def collision(self) -> CollisionModel:
+        """The robot's and the scene's collision model (built on first use, ~0.5–3 s)."""
+        if self._cm is None:
+            self._cm = CollisionModel(self.robot, self.scene, self.config.table_raise_m)
+        return self._cm
+
+    # ------------------------------------------------------------- helpers
+    def _reach_path(self, reach: ReachResult, geom: PortGeometry) -> np.ndarray:
+        """Replay of the (unscored) reach, reach.x excluded: home → the safe ready posture
+        → round the torso → in along the axis (:func:`.clearance_check.reach_replay`)."""
+        cfg, dt = self.config, self.scene.task.dt_s
+        return reach_replay(
+            self.robot, self.scene, geom, reach.x,
+            max(1, int(round(cfg.home_s / dt))), max(1, int(round(cfg.ready_s / dt))),
+            cfg.approach_standoff_m, cfg.approach_step_deg, dt,
+        )  # fmt: skip
+
+    def _reach_only_trajectory(self, reach: ReachResult, geom: PortGeometry) -> Trajectory:
+        xs = np.vstack([self._reach_path(reach, geom), reach.x])
+        traj = self._kinematic_trajectory(xs, [("reach", 0, len(xs))])
+        if self.config.clearance:
+            self._record_clearance(traj, None, len(xs))
+        return traj
+
+    def _record_clearance(self, traj: Trajectory, port: np.ndarray | None, n_free: int) -> None:
+        """Exact clearance and closest pair at every step of a recorded trajectory."""
+        cm = self.collision
+        n = len(traj.x)
+        traj.clearance = np.empty(n)
+        traj.closest = np.empty((n, 2, 3))
+        traj.closest_link = []
+        for i, x in enumerate(traj.x):
+            c = cm.closest(x, None if i < n_free else port)
+            traj.clearance[i] = c.distance_m
+            traj.closest[i, 0], traj.closest[i, 1] = c.robot_point_m, c.obstacle_point_m
+            traj.closest_link.append(c.label)
 
     def _kinematic_trajectory(self, xs: np.ndarray, phases) -> Trajectory:
         robot = self.robot
@@ -617,6 +712,20 @@ class Simulator:
                     f"{cfg.rcm_tol_m * 1e3:g} mm), first at step {t_bad} ({name})"
                 ),
             )
+        clearance = None
+        pre: np.ndarray | None = None
+        if cfg.clearance:
+            pre = self._reach_path(reach, geom)
+            n_pre = len(pre)
+            cm = self.collision
+            margin = self.scene.safety.clearance_m
+            clearance = check_clearance(
+                cm, np.vstack([pre, xs]), port, n_pre,
+                [("reach", 0, n_pre)] + plan.phase_ranges(offset=n_pre), dt,
+                link_margins(cm, margin), cfg.clearance_every,
+            )  # fmt: skip
+            if feasible and clearance.violated:
+                feasible, reason = False, clearance.reason()
         run = PortRun(
             geom,
             feasible,
@@ -630,9 +739,11 @@ class Simulator:
             fallbacks,
             failures,
             reach,
+            clearance=clearance,
         )
         if record:
-            pre = self._reach_path(reach)
+            if pre is None:
+                pre = self._reach_path(reach, geom)
             n_pre = len(pre)
             pre_tr = self._kinematic_trajectory(pre, [])
             nan = np.full(n_pre, np.nan)
@@ -652,4 +763,6 @@ class Simulator:
                 np.vstack([np.full((n_pre, n_org, 3), np.nan), nearest]),
                 np.vstack([np.full((n_pre, n_org, 3), np.nan), vreps]),
             )
+            if cfg.clearance:
+                self._record_clearance(run.trajectory, port, n_pre)
         return run

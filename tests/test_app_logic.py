@@ -338,8 +338,10 @@ def test_two_tabs_starting_searches_at_once_leave_one_consistent_run(app):
     """Run search pressed in two tabs at the same moment while a third search runs: the
     session ends with exactly the last-started run, complete, with nothing of the others."""
     app.set_case(default_scene(), "reset")
-    # Each test searches its own region: a stored one would be reused, not run.
-    assert app.region.set_region(-0.05, -0.05, 0.05, 185.0, 190.0, 5.0)
+    # Each test searches its own region: a stored one would be reused, not run. The
+    # regions are of ports whose robot clears the table and body (issue 11): the tests
+    # need a best port.
+    assert app.region.set_region(0.05, 0.05, 0.05, 100.0, 105.0, 5.0)
     grid = {key(z, a) for z, a in app.scene.region.ports()}
     with_neighbours = grid | {key(*n) for g in grid for n in neighbours(*g)}
     assert len(grid) == 2 and len(with_neighbours) == 26
@@ -387,7 +389,7 @@ def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanl
     """Tab B starts a quick look (no resilience) while tab A's resilient search runs:
     none of tab A's neighbour results may land in tab B's search."""
     # 6 ports, ~70 simulations with resilience: still running after the first three.
-    assert app.region.set_region(-0.10, -0.05, 0.05, 170.0, 180.0, 5.0)
+    assert app.region.set_region(-0.05, 0.0, 0.05, 95.0, 105.0, 5.0)
     grid = {key(z, a) for z, a in app.scene.region.ports()}
     assert len(grid) == 6
     a_id = app.run_search(resilience=True)
@@ -425,7 +427,7 @@ def test_a_stored_case_reopens_with_its_region_and_results_and_no_simulation(app
     from portopt_core.store import ResultStore
 
     app.set_case(default_scene(), "reset")
-    assert app.region.set_region(-0.10, -0.10, 0.05, 185.0, 190.0, 5.0)
+    assert app.region.set_region(0.10, 0.10, 0.05, 115.0, 120.0, 5.0)
     searched = app.scene
     app.run_search(resilience=True)
     assert app.wait_until(lambda: _finished(app), 120), app.state.snapshot()
@@ -544,7 +546,7 @@ def test_surgeon_messages_name_the_organ_the_problem_and_units_then_the_field():
 
 def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app):
     app.set_case(default_scene(), "reset")
-    assert app.region.set_region(-0.10, -0.10, 0.05, 200.0, 205.0, 5.0)
+    assert app.region.set_region(0.05, 0.05, 0.05, 120.0, 125.0, 5.0)
     region = app.scene.region
     app.run_search(resilience=False)
     assert app.wait_until(lambda: _finished(app), 90), app.state.snapshot()
@@ -575,7 +577,7 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app):
     assert "Stale" not in app.search_panel.status.content
     # A region change marks the results of the old region stale (they were left as if
     # current before): the status says what changed.
-    assert app.region.set_region(-0.10, -0.05, 0.05, 200.0, 205.0, 5.0)
+    assert app.region.set_region(0.0, 0.05, 0.05, 120.0, 125.0, 5.0)
     assert "the permitted region" in _wait_status(app, "Stale results")
     app.set_case(default_scene(), "reset")
 

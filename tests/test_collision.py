@@ -525,16 +525,20 @@ def test_the_swept_bound_holds_on_a_real_trajectory(
     port = run_top.geometry.position_m
     n_free = tr.phases[0][2]
     dense = dense_top
-    sw = cm.sweep(tr.q, port, n_free, every=20, refine_below_m=0.02)
+    # A 3 cm margin: the replayed reach and the task keep every link 2 cm clear here, so
+    # this margin puts the shaft (2.0 cm at its closest) below it and the others above:
+    # both of the sweep's branches are exercised.
+    margin = 0.03
+    sw = cm.sweep(tr.q, port, n_free, every=20, refine_below_m=margin)
     assert np.all(dense.min(axis=1) >= sw.lower_bound_m - 2 * DISTANCE_TOL_M)
-    tol = 0.005 + 0.1 * np.maximum(dense.min(axis=0) - 0.02, 0)
+    tol = 0.005 + 0.1 * np.maximum(dense.min(axis=0) - margin, 0)
     assert np.all(sw.min_m >= dense.min(axis=0) - 2 * DISTANCE_TOL_M)
     assert np.all(sw.min_m <= dense.min(axis=0) + tol)
     assert sw.n_evaluated < 0.5 * len(tr.q)
     # A link closer than the margin somewhere is found so (its steps below the margin need
     # not all be evaluated: its minimum is what is reported).
-    assert np.array_equal(sw.min_m < 0.02, dense.min(axis=0) < 0.02)
-    assert np.any(dense.min(axis=0) < 0.02)  # the reach replay puts the shaft in the body
+    assert np.array_equal(sw.min_m < margin, dense.min(axis=0) < margin)
+    assert np.any(dense.min(axis=0) < margin) and np.any(dense.min(axis=0) > margin)
 
 
 def test_each_steps_distance_changes_by_at_most_its_ends_displacement(

@@ -61,8 +61,14 @@ def _cylinder_skin(scene: Scene, folder: Path) -> Path:
     return path
 
 
+NO_CLEARANCE = ControllerConfig(clearance=False)
+
+
 def _search(scene: Scene) -> dict:
-    return run_search(scene, resilience=False, workers=2).to_dict()
+    # These searches compare ways of describing organs and skin; the whole-robot clearance
+    # (a cylinder's posed body vs a skin's slabs are different obstacles) is tested on its
+    # own (tests/test_clearance_runs.py), so it is left out here.
+    return run_search(scene, resilience=False, workers=2, config=NO_CLEARANCE).to_dict()
 
 
 def _by_key(doc: dict) -> dict[tuple[float, float], dict]:
