@@ -61,7 +61,7 @@ WAYPOINT_TOL = 1e-5
 #: is known to the mm, one far from it roughly); whether a link comes closer than its
 #: margin is decided exactly (:meth:`.CollisionModel.sweep`).
 SWEEP_TOL_M = 0.005
-SWEEP_REL_TOL = 0.25
+SWEEP_REL_TOL = 0.5
 
 
 #: Peak over mean speed of a min-jerk blend (15/8).
@@ -290,5 +290,5 @@ def check_clearance(
     b = int(np.argmin(sw.min_m - margins))
     step = links[b].step
     q = np.asarray(xs[step], dtype=float)
-    contact = cm.contacts(q, None if step < n_free else port_m)[b]
+    contact = cm.link_contact(q, None if step < n_free else port_m, b)
     return Clearance(links, links[b], contact, dt_s, sw.n_evaluated, len(xs))

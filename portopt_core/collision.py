@@ -775,6 +775,12 @@ class CollisionModel:
         # A fixed capsule's GeometryData still holds its evaluation at construction.
         return self._contact(i, float(d[i]), k[i])
 
+    def link_contact(self, q: np.ndarray, port_m: np.ndarray | None, i: int) -> Contact:
+        """The closest pair of capsule i (in :attr:`links` order) at q [rad], only it
+        evaluated."""
+        d, k = self._evaluate(q, port_m, [i])
+        return self._contact(i, float(d[i]), k[i])
+
     def contacts(self, q: np.ndarray, port_m: np.ndarray | None) -> list[Contact]:
         """The closest pair of every capsule (in :attr:`links` order) at q [rad]."""
         d, k = self._evaluate(q, port_m)

@@ -111,7 +111,7 @@ class ControllerConfig:
     clearance: bool = True
     clearance_every: int = 20
     approach_standoff_m: float = 0.15
-    approach_step_deg: float = 15.0
+    approach_step_deg: float = 30.0
     table_raise_m: float = 0.0
 
     def damping(self) -> np.ndarray:
