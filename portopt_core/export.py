@@ -179,4 +179,16 @@ def trajectory_document(run, lower: np.ndarray, upper: np.ndarray) -> dict[str, 
         "metrics": summ["metrics"],
         "errors": summ["errors"],
         "joint_limits": {"lower": _list(lower), "upper": _list(upper)},
+        # The robot's clearance to the table and the body at every step [m] and its
+        # closest pair (robot point, obstacle point) [m], world frame (issue 11).
+        **(
+            {
+                "clearance_m": _list(tr.clearance),
+                "closest_pair_m": _list(tr.closest),
+                "closest_link": list(tr.closest_link or []),
+                "clearance": summ.get("clearance"),
+            }
+            if tr.clearance is not None
+            else {}
+        ),
     }

@@ -243,6 +243,12 @@ def test_simulate_writes_the_trajectory_contract(tmp_path: Path) -> None:
         assert len(doc[k]) == n
     assert len(doc["q"][0]) == 12
     assert {"lower", "upper"} <= doc["joint_limits"].keys()
+    # The robot's clearance at every step (issue 11): exact at every step, so never above
+    # the smallest link minimum the sweep found (it checks some steps, from above).
+    assert len(doc["clearance_m"]) == n and len(doc["closest_pair_m"]) == n
+    assert len(doc["closest_link"]) == n
+    sweep_min = min(lc["min_m"] for lc in doc["clearance"]["links"])
+    assert min(doc["clearance_m"]) <= sweep_min + 1e-9
 
 
 # ---- hostile files and failed writes ---------------------------------------------------
