@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from .clearance import collision_infeasible
+
 
 @dataclass(frozen=True)
 class Measure:
@@ -58,6 +60,10 @@ INFEASIBLE_RGB = (70, 70, 78)  # the task fails from this port
 # Feasible, but no value for this measure (no F*: a neighbour is infeasible).
 NO_VALUE_RGB = (232, 120, 160)
 UNREACHABLE_RGB = INFEASIBLE_RGB
+#: Infeasible because the robot comes closer than its margin to (or into) the operating
+#: table or the patient's body (app.clearance.collision_infeasible): crimson, unlike the
+#: dark grey of the other infeasible ports and every colour of the scale.
+COLLISION_RGB = (214, 22, 48)
 
 # Matplotlib's viridis at 11 stops: perceptually uniform, readable in grey, colour-blind safe.
 _VIRIDIS = np.array(
@@ -172,9 +178,10 @@ def port_colours(
 ) -> tuple[np.ndarray, Scale | None]:
     """(n, 3) uint8 marker colours of ``ports`` (None = not simulated) and the scale used.
 
-    Infeasible ports are dark grey; feasible ports with no value (F* of a port with an
-    infeasible neighbour) lilac; pending ports white, or dark grey when the reach
-    pre-check says the arm cannot get there.
+    Infeasible ports are dark grey, crimson when the robot's clearance to the table or
+    the body made them infeasible (:func:`app.clearance.collision_infeasible`); feasible
+    ports with no value (F* of a port with an infeasible neighbour) lilac; pending ports
+    white, or dark grey when the reach pre-check says the arm cannot get there.
     """
     values = [raw_value(p, measure) for p in ports]
     scale = make_scale(measure, [v for v in values if v is not None])
@@ -184,7 +191,7 @@ def port_colours(
             bad = unreachable is not None and unreachable[i]
             out[i] = UNREACHABLE_RGB if bad else PENDING_RGB
         elif not p.get("feasible"):
-            out[i] = INFEASIBLE_RGB
+            out[i] = COLLISION_RGB if collision_infeasible(p) else INFEASIBLE_RGB
         elif v is None or scale is None:
             out[i] = NO_VALUE_RGB
         else:
@@ -302,6 +309,7 @@ def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
         f"{ticks}</div>{robust}"
         f"<div style='color:#555'>{scale.count} ports with a value · "
         f"<span style='color:{_hex(INFEASIBLE_RGB)}'>■</span> infeasible · "
+        f"<span style='color:{_hex(COLLISION_RGB)}'>■</span> robot collides · "
         f"<span style='color:{_hex(NO_VALUE_RGB)}'>■</span> no value"
         f"{' (a neighbour is infeasible)' if measure.key == 'F_star' else ''} · "
         f"<span style='color:#999'>□</span> pending</div></div>"

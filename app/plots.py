@@ -7,6 +7,7 @@ bright = better).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,7 +17,16 @@ from plotly.subplots import make_subplots
 
 from portopt_core.search import Key, key
 
-from .measures import INFEASIBLE_RGB, NO_VALUE_RGB, Measure, Scale, hex_rgb, raw_value
+from .clearance import collision_infeasible
+from .measures import (
+    COLLISION_RGB,
+    INFEASIBLE_RGB,
+    NO_VALUE_RGB,
+    Measure,
+    Scale,
+    hex_rgb,
+    raw_value,
+)
 from .replay import PHASE_RGB
 
 #: Run on every page once plotly.js is there (see :func:`guard_plotly`).
@@ -123,7 +133,8 @@ def grid_map(
     """The chosen measure over the (z, α) grid, as the paper's Fig. 6.
 
     Cells: the measure's colour (log10|·| when the scale is logarithmic), dark grey when
-    the port is infeasible, lilac when feasible without a value, blank when not run.
+    the port is infeasible (crimson when the robot collides there), lilac when feasible
+    without a value, blank when not run.
     """
     zs = [float(z) for z in z_values]
     al = [float(a) for a in alpha_values]
@@ -136,7 +147,7 @@ def grid_map(
                 continue
             v = raw_value(p, measure)
             if not p.get("feasible"):
-                bad[i, j] = 0.0
+                bad[i, j] = 2.0 if collision_infeasible(p) else 0.0
             elif v is None or scale is None:
                 bad[i, j] = 1.0
             else:
@@ -170,17 +181,26 @@ def grid_map(
         )
     g = hex_rgb(INFEASIBLE_RGB)
     lil = hex_rgb(NO_VALUE_RGB)
+    col = hex_rgb(COLLISION_RGB)
     fig.add_trace(
         go.Heatmap(
             x=al,
             y=y,
             z=bad,
             zmin=0,
-            zmax=1,
-            colorscale=[[0, g], [0.5, g], [0.5, lil], [1, lil]],
+            zmax=2,
+            colorscale=[
+                [0, g],
+                [1 / 3, g],
+                [1 / 3, lil],
+                [2 / 3, lil],
+                [2 / 3, col],
+                [1, col],
+            ],
             showscale=False,
             hoverongaps=False,
-            hovertemplate="α %{x}°<br>z %{y} cm<br>%{z}<extra>0 infeasible, 1 no value</extra>",
+            hovertemplate="α %{x}°<br>z %{y} cm<br>%{z}"
+            "<extra>0 infeasible, 1 no value, 2 robot collides</extra>",
         )
     )
     marks = (
@@ -216,11 +236,25 @@ def grid_map(
     return fig
 
 
-def step_curves(traj: dict[str, Any], title: str) -> go.Figure:
-    """c_t, δ_t and s_t of one run against time [s], phases shaded."""
+#: The clearance curve's y-axis title and its trace's name (tests look for it), and the
+#: name of the curve of the parts held to the margin (every part but the tool shaft).
+CLEARANCE_LABEL = "clearance [cm]"
+HELD_LABEL = "arm and motor pack"
+
+
+def step_curves(traj: dict[str, Any], title: str, margin_m: float | None = None) -> go.Figure:
+    """c_t, δ_t and s_t of one run against time [s], phases shaded; with the robot's
+    clearance recorded (``traj["clearance"]`` [m]) a fourth row: the robot's clearance [cm]
+    to the table and the body at every step (reach included; its nearest part, often the
+    tool shaft, which is judged by contact: read it against the dotted 0), the parts held
+    to the margin (``link_clearance`` with ``link_margin`` > 0: the arm and the motor
+    pack; read against the margin ``margin_m`` [m], dashed)."""
     dt = traj["dt_s"]
     t = np.arange(len(traj["c"])) * dt
-    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.04)
+    clear = traj.get("clearance")
+    has_clear = clear is not None and len(clear) == len(t)
+    n_rows = 4 if has_clear else 3
+    fig = make_subplots(rows=n_rows, cols=1, shared_xaxes=True, vertical_spacing=0.04)
     rows = (
         ("c", "cost c", "#1c7ed6", False),
         ("dex", "dexterity δ", "#2b8a3e", False),
@@ -252,6 +286,8 @@ def step_curves(traj: dict[str, Any], title: str) -> go.Figure:
             col=1,
             exponentformat="power",
         )
+    if has_clear:
+        _clearance_row(fig, t, traj, 4, margin_m)
     for name, start, end in traj["phases"]:
         red, green, blue = PHASE_RGB.get(name, (128, 128, 128))
         col = f"rgba({red},{green},{blue},0.13)"
@@ -265,7 +301,81 @@ def step_curves(traj: dict[str, Any], title: str) -> go.Figure:
             yanchor="bottom",
             font={"size": 9},
         )
-    fig.update_xaxes(title={"text": "time [s]", "standoff": 2}, row=3, col=1)
-    _layout(fig, title, 360)
+    fig.update_xaxes(title={"text": "time [s]", "standoff": 2}, row=n_rows, col=1)
+    _layout(fig, title, 450 if has_clear else 360)
     fig.update_layout(margin={"t": 40})
     return fig
+
+
+def _clearance_row(fig: go.Figure, t: np.ndarray, traj: dict[str, Any], row: int, margin_m):
+    """The clearance curve [cm] (hover: the closest robot part), the margin dashed and
+    contact dotted. Lines are traces, not shapes: the figure's shapes are the phases."""
+    y = np.asarray(traj["clearance"], dtype=float) * 100.0
+    links = traj.get("closest_link")
+    custom = list(links) if links is not None and len(links) == len(t) else None
+    fig.add_trace(
+        go.Scatter(
+            x=t,
+            y=np.where(np.isfinite(y), y, np.nan),
+            mode="lines",
+            line={"color": "#c92a2a", "width": 1.4},
+            name=CLEARANCE_LABEL,
+            customdata=custom,
+            connectgaps=False,
+            hovertemplate="t %{x:.2f} s<br>clearance %{y:.2f} cm"
+            + ("<br>%{customdata}" if custom is not None else "")
+            + "<extra></extra>",
+        ),
+        row=row,
+        col=1,
+    )
+    parts = traj.get("link_clearance")
+    margins = traj.get("link_margin")
+    if parts is not None and margins is not None and len(parts) == len(t):
+        # The parts held to the margin (the arm, the motor pack; not the shaft): the
+        # curve to read against the dashed line.
+        held = np.asarray(margins, dtype=float) > 0
+        if np.any(held):
+            y2 = np.min(np.asarray(parts, dtype=float)[:, held], axis=1) * 100.0
+            fig.add_trace(
+                go.Scatter(
+                    x=t,
+                    y=y2,
+                    mode="lines",
+                    line={"color": "#5c3c92", "width": 1.0},
+                    name=HELD_LABEL,
+                    hovertemplate="t %{x:.2f} s<br>arm and motor pack %{y:.2f} cm<extra></extra>",
+                ),
+                row=row,
+                col=1,
+            )
+    t0, t1 = (float(t[0]), float(t[-1])) if len(t) else (0.0, 1.0)
+    if margin_m is not None and math.isfinite(margin_m) and margin_m > 0:
+        fig.add_trace(
+            go.Scatter(
+                x=[t0, t1],
+                y=[margin_m * 100.0] * 2,
+                mode="lines",
+                line={"color": "#e8590c", "width": 1.0, "dash": "dash"},
+                name=f"margin {margin_m * 100:g} cm",
+                hovertemplate=f"margin {margin_m * 100:g} cm (arm, motor pack; "
+                "tool shaft: contact)<extra></extra>",
+            ),
+            row=row,
+            col=1,
+        )
+    fig.add_trace(
+        go.Scatter(
+            x=[t0, t1],
+            y=[0.0, 0.0],
+            mode="lines",
+            line={"color": "#555", "width": 0.8, "dash": "dot"},
+            name="contact",
+            hoverinfo="skip",
+        ),
+        row=row,
+        col=1,
+    )
+    fig.update_yaxes(
+        title={"text": CLEARANCE_LABEL, "font": {"size": 9}, "standoff": 2}, row=row, col=1
+    )

@@ -8,6 +8,7 @@ from typing import Any
 
 from portopt_core.search import Key
 
+from .clearance import clearance_info, clearance_text, cm
 from .measures import fmt
 
 _DELTA_NAMES = ("c̄", "c<sub>M</sub>", "δ̄", "δ<sub>m</sub>", "s̄", "s<sub>M</sub>")
@@ -144,6 +145,9 @@ def port_html(
         head.append(
             _row("feasible", f"<span style='color:#c92a2a'>no</span> — {reason} (not ranked)")
         )
+    clear = clearance_row(port)
+    if clear:
+        head.append(clear)
     err = port.get("errors") or {}
     if err.get("rcm_max_m") is not None:
         tip = err.get("tip_max_m")
@@ -177,6 +181,9 @@ def port_html(
             "mm/s organ field",
         ),
     ]
+    per_link = clearance_links_row(port)
+    if per_link:
+        raw.append(per_link)
     d = res.get("deltas") if res else None
     if d:
         raw.append(
@@ -187,6 +194,48 @@ def port_html(
         )
     body = "".join(head) + _section("Where") + "".join(where) + "".join(raw)
     return _wrap(badges, body, source)
+
+
+def clearance_row(port: dict[str, Any] | None) -> str:
+    """The panel's "Robot clearance" row: the robot's closest approach to the operating
+    table or the patient's body over the whole run ("1.4 cm (tool shaft to the patient's
+    body)"), with the part's margin and when; red when it is under the margin. "" when
+    the port has no clearance numbers."""
+    info = clearance_info(port)
+    if info is None:
+        return ""
+    text = html.escape(clearance_text(info))
+    colour = "#c92a2a" if info["min_m"] < 0 or info["violated"] else "#2b8a3e"
+    extra = []
+    margin = info.get("margin_m")
+    if margin is not None:
+        extra.append("margin: contact" if margin == 0 else f"margin {cm(margin, 0)} cm")
+    if info.get("t_s") is not None:
+        ph = f", {html.escape(str(info['phase']))}" if info.get("phase") else ""
+        extra.append(f"at t = {float(info['t_s']):.2f} s{ph}")
+    tail = f" <span style='color:#555'>· {' · '.join(extra)}</span>" if extra else ""
+    return _row(
+        "clearance",
+        f"<span class='portopt-clearance' style='color:{colour}'>Robot clearance: "
+        f"<b>{text}</b></span>{tail}",
+    )
+
+
+def clearance_links_row(port: dict[str, Any] | None) -> str:
+    """Each robot part's smallest clearance [cm] over the run (Raw values), "" without."""
+    links = ((port or {}).get("clearance") or {}).get("links") or []
+    cells = []
+    for lc in links:
+        d, m = lc.get("min_m"), lc.get("margin_m")
+        if d is None:
+            continue
+        bad = m is not None and float(d) < float(m)
+        v = f"{cm(float(d))}"
+        v = f"<b style='color:#c92a2a'>{v}</b>" if bad else v
+        cells.append(f"{html.escape(str(lc.get('label', lc.get('link', '?'))))} {v}")
+    if not cells:
+        return ""
+    return _row("clearance per part", " · ".join(cells), "cm")
 
 
 def _wrap(badges: list[str], body: str, source: str) -> str:

@@ -3,11 +3,15 @@
 Overlays per time step: the tip path (coloured by phase), the RCM point (the tool
 point at the port), and per organ the nearest tool point with its repulsive
 velocity v_rep (arrow; length proportional to |v_rep|, normalised by the run's
-largest value). A playback thread advances time; the callbacks only set flags.
+largest value). With the engine's whole-robot clearance recorded: the closest pair
+between the robot and the table or the body, coloured by the clearance, and, with
+*Show collision capsules*, the robot's collision capsules (app/clearance_view.py). A
+playback thread advances time; the callbacks only set flags.
 """
 
 from __future__ import annotations
 
+import html
 import threading
 import time
 from collections.abc import Callable
@@ -16,6 +20,16 @@ from typing import Any
 import numpy as np
 import viser
 
+from .clearance import (
+    CLEAR_RGB,
+    DEFAULT_MARGIN_M,
+    INSIDE_RGB,
+    NEAR_RGB,
+    clearance_rgb,
+    cm,
+    step_margins,
+)
+from .clearance_view import CAPSULE_RGB, ClearanceOverlay
 from .measures import hex_rgb
 from .port_panel import fmt_mm_s
 
@@ -59,10 +73,22 @@ class Replay:
         )
         self.speed = gui.add_slider("Speed ×", min=0.1, max=4.0, step=0.1, initial_value=1.0)
         self.field = gui.add_checkbox("Show repulsive field", True)
+        self.capsules = gui.add_checkbox(
+            "Show collision capsules",
+            False,
+            hint="Draw the robot's collision capsules (what the clearance check uses) at "
+            "the current step; a part closer than its margin in orange, inside in red.",
+        )
         self.info = gui.add_html(NO_REPLAY_HTML)
         self.play.on_click(lambda _e: self.toggle())
         self.time.on_update(lambda _e: self._seek())
         self.field.on_update(lambda _e: self._show_field())
+        self.capsules.on_update(lambda _e: self._show_field())
+        self.clearance = ClearanceOverlay(server)
+        #: Margin [m] of the scene, and of each robot part by label (the port's block).
+        self.margin_m = DEFAULT_MARGIN_M
+        self.link_margins: dict[str, float] = {}
+        self._margins = np.zeros(0)
         self.traj: dict[str, Any] | None = None
         self.organ_centres = np.zeros((0, 3))
         self.playing = False
@@ -75,14 +101,32 @@ class Replay:
         self._thread.start()
 
     # ------------------------------------------------------------- public
-    def load(self, traj: dict[str, Any] | None, organ_centres: np.ndarray) -> None:
-        """Show trajectory ``traj`` (from :func:`app.worker.simulate_port`), or clear."""
+    def load(
+        self,
+        traj: dict[str, Any] | None,
+        organ_centres: np.ndarray,
+        margin_m: float = DEFAULT_MARGIN_M,
+        link_margins: dict[str, float] | None = None,
+    ) -> None:
+        """Show trajectory ``traj`` (from :func:`app.worker.simulate_port`), or clear.
+
+        ``margin_m`` [m]: the scene's clearance margin; ``link_margins``: each robot
+        part's own margin by label (the port's clearance block; the tool shaft's is 0).
+        """
         with self._lock:
             self.playing = False
             self.traj = traj
             self.organ_centres = np.asarray(organ_centres, dtype=float).reshape(-1, 3)
+            self.margin_m = float(margin_m)
+            self.link_margins = dict(link_margins or {})
             self._clear_nodes()
             self._frame = -1
+            self.clearance.hide()
+            self._margins = (
+                step_margins(traj.get("closest_link"), self.link_margins, self.margin_m)
+                if traj is not None and traj.get("clearance") is not None
+                else np.zeros(0)
+            )
             if traj is None:
                 # Nothing to replay: the slider goes back to 0 on a blank 0–1 range (it
                 # kept the last run's time and length, e.g. "9 s", with no port selected).
@@ -270,7 +314,96 @@ class Replay:
                 oc = self.organ_centres[: len(near)]
                 if len(oc) == len(near):
                     nodes["links"].points = np.stack([near, oc], axis=1).astype(np.float32)
+            self._show_clearance(i)
         self._update_info(i)
+
+    def has_clearance(self) -> bool:
+        """Whether the loaded run carries the robot's clearance at every step."""
+        tr = self.traj
+        return (
+            tr is not None
+            and tr.get("clearance") is not None
+            and tr.get("closest") is not None
+            and len(tr["clearance"]) == len(tr["q"])
+        )
+
+    def step_margin(self, i: int) -> float:
+        """The margin [m] of the robot part closest at step i (the scene's if unknown)."""
+        return float(self._margins[i]) if i < len(self._margins) else self.margin_m
+
+    def _has_parts(self) -> bool:
+        tr = self.traj
+        return (
+            tr is not None
+            and tr.get("binding_pair") is not None
+            and tr.get("link_clearance") is not None
+            and len(tr["binding_pair"]) == len(tr["q"])
+        )
+
+    def step_pair(self, i: int) -> tuple[np.ndarray, float, float, str, str | None]:
+        """The robot–obstacle pair drawn at step i: (pair (2, 3) [m], clearance [m], its
+        margin [m], the robot part, the obstacle or None).
+
+        The part nearest its own margin (the one that decides the port, app.worker's
+        ``binding_track``) when the run has every part's clearance, else the engine's
+        nearest part (``closest``) with its margin.
+        """
+        tr = self.traj
+        if self._has_parts():
+            b = int(tr["binding_link"][i])
+            labels = tr.get("link_labels") or tr.get("capsule_labels") or []
+            obstacles = tr.get("binding_obstacle") or []
+            return (
+                np.asarray(tr["binding_pair"][i], dtype=float),
+                float(tr["link_clearance"][i][b]),
+                float(tr["link_margin"][b]),
+                str(labels[b]) if b < len(labels) else "robot",
+                str(obstacles[i]) if i < len(obstacles) else None,
+            )
+        links = tr.get("closest_link") or []
+        return (
+            np.asarray(tr["closest"][i], dtype=float),
+            float(tr["clearance"][i]),
+            self.step_margin(i),
+            str(links[i]) if i < len(links) else "robot",
+            None,
+        )
+
+    def capsule_colours(self, i: int) -> np.ndarray:
+        """(n_capsules, 3) colours at step i: each part under its margin in the clearance
+        colour (orange, red inside), the others plain; without every part's clearance,
+        the nearest part in its colour."""
+        tr = self.traj
+        n = len(tr["capsules"][i])
+        rgb = np.tile(np.array(CAPSULE_RGB, np.uint8), (n, 1))
+        if self._has_parts() and len(tr["link_clearance"][i]) == n:
+            for k, (d, m) in enumerate(
+                zip(tr["link_clearance"][i], tr["link_margin"], strict=True)
+            ):
+                if d < m:
+                    rgb[k] = clearance_rgb(float(d), float(m))
+            return rgb
+        labels = list(tr.get("capsule_labels") or [])
+        links = tr.get("closest_link") or []
+        if i < len(links) and links[i] in labels:
+            rgb[labels.index(links[i])] = clearance_rgb(
+                float(tr["clearance"][i]), self.step_margin(i)
+            )
+        return rgb
+
+    def _show_clearance(self, i: int) -> None:
+        """The deciding robot–obstacle pair at step i, and the capsules when asked for."""
+        tr = self.traj
+        if not self.has_clearance():
+            self.clearance.hide()
+            return
+        pair, d, margin, _part, _obstacle = self.step_pair(i)
+        self.clearance.show_pair(pair, d, margin)
+        caps = tr.get("capsules")
+        if not bool(self.capsules.value) or caps is None or len(caps) != len(tr["q"]):
+            self.clearance.hide_capsules()
+            return
+        self.clearance.show_capsules(caps[i], tr.get("capsule_radius"), self.capsule_colours(i))
 
     def _update_info(self, i: int) -> None:
         tr = self.traj
@@ -287,15 +420,43 @@ class Replay:
             parts.append(f"RCM error {err * 1e3:.2f} mm")
         if len(vrep) and np.all(np.isfinite(vrep)):
             parts.append("|v_rep| " + ", ".join(fmt_mm_s(float(v)) for v in vrep) + " mm/s")
+        clear = ""
+        if self.has_clearance():
+            d = float(tr["clearance"][i])
+            links = tr.get("closest_link") or []
+            near = str(links[i]) if i < len(links) else "robot"
+            _pair, bd, bm, part, obstacle = self.step_pair(i)
+            text = (
+                f"robot clearance <b style='color:{hex_rgb(clearance_rgb(bd, bm))}'>"
+                f"{cm(bd)} cm</b> ({html.escape(part)}"
+                + (f" to the {html.escape(obstacle)}" if obstacle else "")
+                + (", margin: contact" if bm == 0 else f", margin {cm(bm, 0)} cm")
+                + ")"
+            )
+            if part != near:  # the nearest part is another (the shaft, judged by contact)
+                text += f"; nearest: {html.escape(near)} {cm(d)} cm"
+            parts.append(f"<span class='portopt-step-clearance'>{text}</span>")
+            clear = (
+                " · robot–obstacle pair (the part nearest its margin): "
+                f"<span style='color:{hex_rgb(CLEAR_RGB)}'>━</span> clear "
+                f"<span style='color:{hex_rgb(NEAR_RGB)}'>━</span> under the margin "
+                f"({cm(self.margin_m, 0)} cm; tool shaft: contact) "
+                f"<span style='color:{hex_rgb(INSIDE_RGB)}'>━</span> inside"
+            )
+            if bool(self.capsules.value):
+                clear += (
+                    f" · <span style='color:{hex_rgb(CAPSULE_RGB)}'>▮</span> collision capsules"
+                )
         legend = " ".join(
             f"<span style='color:{hex_rgb(c)}'>━</span> {n}" for n, c in PHASE_RGB.items()
         )
         self.info.content = (
-            "<div style='font-size:0.8em;line-height:1.35;padding:0 4px'>"
+            "<div class='portopt-replay-info' style='font-size:0.8em;line-height:1.35;"
+            "padding:0 4px'>"
             + " · ".join(parts)
             + f"<br>tip path: {legend} · <span style='color:#e61e1e'>●</span> RCM point · "
             "<span style='color:#ff7800'>●→</span> nearest tool point and v_rep "
-            f"(length ∝ |v_rep|, 5 cm = {fmt_mm_s(self._vmax)} mm/s)</div>"
+            f"(length ∝ |v_rep|, 5 cm = {fmt_mm_s(self._vmax)} mm/s){clear}</div>"
         )
 
     def _loop(self) -> None:

@@ -47,9 +47,19 @@ from portopt_core.store import ResultStore, default_store_path, open_case
 from . import serve_log, worker
 from .anatomy_view import has_meshes, organ_infos
 from .case_editor import CaseEditor
+from .clearance import (
+    CLEAR_RGB,
+    INSIDE_RGB,
+    NEAR_RGB,
+    collision_infeasible,
+    link_margins,
+    scene_margin,
+)
+from .clearance_view import CAPSULE_RGB
 from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
 from .measures import (
     BY_LABEL,
+    COLLISION_RGB,
     INFEASIBLE_RGB,
     MEASURES,
     NO_VALUE_RGB,
@@ -187,12 +197,15 @@ def legend_html(columns: int = 2, scene: Scene | None = None) -> str:
         f"{sw(PLANE_RGB)} cutting plane",
         f"{sw((245, 120, 0))} robot: KUKA LBR iiwa 14 + Micro-IGES",
         f"ports: {dot(PENDING_RGB)} to simulate {dot(INFEASIBLE_RGB)} infeasible "
-        f"{dot(NO_VALUE_RGB)} no F*",
+        f"{dot(COLLISION_RGB)} robot collides {dot(NO_VALUE_RGB)} no F*",
         f"rings: {sw(BEST_RGB, '◯')} best F* {sw(BEST_PLAIN_RGB, '◯')} best F "
         f"{sw(SELECTED_RGB, '◯')} selected",
         "tip path: "
         + " ".join(f"{sw(PHASE_RGB[n], '━')} {n}" for n in ("insert", "orient", "cut")),
         f"{dot(RCM_RGB)} RCM point {sw(NEAREST_RGB, '→')} nearest tool point, v_rep",
+        f"robot ↔ table/body closest points: {sw(CLEAR_RGB, '━')} clear "
+        f"{sw(NEAR_RGB, '━')} < margin {sw(INSIDE_RGB, '━')} inside · "
+        f"{sw(CAPSULE_RGB, '▮')} collision capsules",
     ]
     cells = "".join(f"<div>{t}</div>" for t in items)
     cols = "1fr 1fr" if columns == 2 else "1fr"
@@ -751,10 +764,11 @@ class App:
         scene = self._replay_scene(k)
         centres = np.array([o.center_m for o in scene.organs])
         traj = data.get("trajectory")
-        self.replay.load(traj, centres)
+        margin = scene_margin(scene)
+        self.replay.load(traj, centres, margin, link_margins(data.get("summary")))
         if traj is not None:
             title = f"Per step at z {k[0] * 100:+.1f} cm, α {k[1]:g}°"
-            self.curves.figure = step_curves(traj, title)
+            self.curves.figure = step_curves(traj, title, margin)
         self._refresh_port_panel()
 
     def _pose_robot(self, q: np.ndarray) -> None:
@@ -950,7 +964,8 @@ class App:
             scales = np.ones(len(keys), dtype=np.float32)
             for i, (p, u) in enumerate(zip(ports, unreach, strict=True)):
                 if (p is not None and not p.get("feasible")) or (p is None and u):
-                    scales[i] = 0.7
+                    # A collision is worth seeing: its crimson disc is less reduced.
+                    scales[i] = 0.85 if collision_infeasible(p) else 0.7
             self.markers.set_colours(colours, scales)
             resilient = self.state.resilience
             # A best of an unfinished search, or of a case/region since changed, is not

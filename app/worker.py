@@ -51,7 +51,11 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
     Returns ``{"summary": <search summary>, "trajectory": {...arrays...}}``; the
     trajectory holds ``dt_s``, ``phases`` and per-step ``q`` (joint angles [rad]),
     ``tip``, ``tip_ref``, ``rcm_point`` [m], ``rcm_error`` [m], ``c``, ``dex``, ``s``,
-    ``nearest`` [m] and ``v_rep`` [m/s] (NaN where not defined).
+    ``nearest`` [m] and ``v_rep`` [m/s] (NaN where not defined). With the engine's
+    whole-robot clearance check (issue 11) also ``clearance`` (n,) [m], ``closest``
+    (n, 2, 3) [m] and ``closest_link`` (n labels) as the engine records them, and the
+    collision capsules for drawing (:func:`capsule_track`) and every part's clearance
+    with the part nearest its margin at each step (:func:`binding_track`).
     """
     from portopt_core.search import summarise
 
@@ -79,7 +83,100 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
                 )
             },
         }
+        if getattr(tr, "clearance", None) is not None and getattr(tr, "closest", None) is not None:
+            traj["clearance"] = np.asarray(tr.clearance, dtype=float)
+            traj["closest"] = np.asarray(tr.closest, dtype=float)
+            traj["closest_link"] = [str(v) for v in (tr.closest_link or [])]
+            traj.update(capsule_track(sim, tr, run.geometry.position_m))
+            traj.update(binding_track(sim, tr, run.geometry.position_m))
     return {"summary": summarise(run), "trajectory": traj}
+
+
+def _n_free(tr) -> int:
+    """Steps of the run before the tool enters (the reach, when the first phase is it)."""
+    phases = list(tr.phases)
+    return min(int(phases[0][2]), len(tr.q)) if phases and phases[0][0] == "reach" else 0
+
+
+def binding_track(sim, tr, port_m) -> dict[str, Any]:
+    """Every robot part's clearance at every step, and the part nearest its own margin.
+
+    The engine records the robot's nearest part at each step (``closest``); with the tool
+    shaft judged by contact (margin 0) that is often the shaft a centimetre off the skin
+    while an arm link is inside its 2 cm margin, the very step a port fails on. The
+    replay shows the part that decides instead, with the engine's own margins
+    (:func:`portopt_core.clearance_check.link_margins` at the scene's
+    ``safety.clearance_m``). Returns ``link_clearance`` (n, n_links) [m], ``link_margin``
+    (n_links,) [m], ``binding_link`` (n,) the index of the part with the smallest
+    clearance − margin, ``binding_pair`` (n, 2, 3) its [robot point, obstacle point] [m]
+    ``binding_obstacle`` (n names) and ``link_labels``; {} without the engine's collision model.
+    """
+    cm = getattr(sim, "collision", None)
+    try:
+        from portopt_core.clearance_check import link_margins
+    except ImportError:  # an engine without the clearance check
+        return {}
+    if cm is None or not hasattr(cm, "contacts"):
+        return {}
+    from .clearance import scene_margin
+
+    margins = np.asarray(link_margins(cm, scene_margin(sim.scene)), dtype=float)
+    q = np.asarray(tr.q, dtype=float)
+    n_free = _n_free(tr)
+    port = np.asarray(port_m, dtype=float)
+    n, L = len(q), len(margins)
+    dist = np.empty((n, L))
+    pair = np.empty((n, 2, 3))
+    link = np.empty(n, dtype=np.int16)
+    obstacle = []
+    for i, qi in enumerate(q):
+        cs = cm.contacts(qi, None if i < n_free else port)
+        d = np.array([c.distance_m for c in cs])
+        b = int(np.argmin(d - margins))
+        dist[i], link[i] = d, b
+        pair[i, 0], pair[i, 1] = cs[b].robot_point_m, cs[b].obstacle_point_m
+        obstacle.append(str(cs[b].obstacle))
+    return {
+        "link_clearance": dist.astype(np.float32),
+        "link_margin": margins,
+        "binding_link": link,
+        "binding_pair": pair,
+        "binding_obstacle": obstacle,
+        "link_labels": [str(v) for v in cm.labels],
+    }
+
+
+def capsule_track(sim, tr, port_m) -> dict[str, Any]:
+    """The robot's collision capsules at every step of a recorded run, for the replay.
+
+    Returns ``capsules`` (n, n_links, 2, 3) float32, each capsule's axis ends [m] in the
+    world frame (the engine's :meth:`CollisionModel.capsule_path`, compiled, the same
+    segments as ``capsules_world`` at each step: the shaft's end stops short of the port
+    once the tool is in), ``capsule_radius`` (n_links,) [m] and ``capsule_labels``. The
+    reach (the first phase when it is named so) is without the port, as the engine checks
+    it. {} when the engine has no collision model.
+    """
+    cm = getattr(sim, "collision", None)
+    if cm is None or not hasattr(cm, "capsules_world"):
+        return {}
+    q = np.asarray(tr.q, dtype=float)
+    n_free = _n_free(tr)
+    port = np.asarray(port_m, dtype=float)
+    first = cm.capsules_world(q[0], None if n_free > 0 else port)
+    if hasattr(cm, "capsule_path"):
+        ends = cm.capsule_path(q, port, n_free)
+    else:  # one step at a time (slower, the same segments)
+        ends = np.array(
+            [
+                [[a, b] for _l, a, b, _r in cm.capsules_world(qi, None if i < n_free else port)]
+                for i, qi in enumerate(q)
+            ]
+        )
+    return {
+        "capsules": np.asarray(ends, dtype=np.float32),
+        "capsule_radius": np.array([c[3] for c in first], dtype=float),
+        "capsule_labels": [str(c[0]) for c in first],
+    }
 
 
 def check_reach(
