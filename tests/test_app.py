@@ -20,13 +20,14 @@ import pytest
 
 pytestmark = pytest.mark.browser
 
-#: A 2-port region with a full feasible neighbourhood on the default case (26 simulations).
+#: A 2-port region with a full feasible neighbourhood on the default case (26 simulations;
+#: on top of the torso, where the whole robot clears the table and body: issue 11).
 SMALL = dict(
-    z_min_m=-0.10,
-    z_max_m=-0.10,
+    z_min_m=0.0,
+    z_max_m=0.0,
     z_step_m=0.05,
-    alpha_min_deg=185.0,
-    alpha_max_deg=190.0,
+    alpha_min_deg=100.0,
+    alpha_max_deg=105.0,
     alpha_step_deg=5.0,
 )
 #: A 15-port region for the cancel test (~160 simulations with resilience: it does not

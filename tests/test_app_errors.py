@@ -40,12 +40,12 @@ from app.server import App  # noqa: E402
 
 #: 20 ports (~215 simulations with resilience): a search of ~15 s here, long enough for
 #: the map (redrawn at most every 1.5 s) to be replaced several times while it runs.
-REGION = dict(
-    z_min_m=-0.10,
-    z_max_m=0.05,
+REGION = dict(  # on top of the torso: ports whose robot clears the table and body
+    z_min_m=-0.05,
+    z_max_m=0.10,
     z_step_m=0.05,
-    alpha_min_deg=150.0,
-    alpha_max_deg=190.0,
+    alpha_min_deg=95.0,
+    alpha_max_deg=135.0,
     alpha_step_deg=10.0,
 )
 

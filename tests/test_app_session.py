@@ -87,14 +87,15 @@ def test_range_ends_are_typed_exactly_and_a_search_runs_what_is_shown(app: App, 
     z_box = vector_inputs(page, app.region.z_ends)
     a_box = vector_inputs(page, app.region.a_ends)
     assert z_box.count() == 2 and a_box.count() == 2
-    # z -10 … -10 cm, α 185 … 190°: 2 ports. Typed: no slider imprecision (9.6.8).
-    type_into(z_box.nth(0), "-10")
-    type_into(z_box.nth(1), "-10")
-    type_into(a_box.nth(0), "185")
-    type_into(a_box.nth(1), "190")
+    # z 0 … 0 cm, α 100 … 105°: 2 ports whose robot clears the table and body (issue 11).
+    # Typed: no slider imprecision (9.6.8).
+    type_into(z_box.nth(0), "0")
+    type_into(z_box.nth(1), "0")
+    type_into(a_box.nth(0), "100")
+    type_into(a_box.nth(1), "105")
     wait_for(lambda: app.scene.region.size == 2, 10, "the typed region")
     r = app.scene.region
-    assert (r.z_min_m, r.z_max_m, r.alpha_min_deg, r.alpha_max_deg) == (-0.1, -0.1, 185, 190)
+    assert (r.z_min_m, r.z_max_m, r.alpha_min_deg, r.alpha_max_deg) == (0.0, 0.0, 100, 105)
     shows(page, "2 candidate ports = 1 z × 2 α")
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
     if box.is_checked():
@@ -156,10 +157,10 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     # 15 ports with resilience (~170 simulations): still running when Cancel is pressed.
     z_box = vector_inputs(page, app.region.z_ends)
     a_box = vector_inputs(page, app.region.a_ends)
-    type_into(z_box.nth(0), "-15")
-    type_into(z_box.nth(1), "-5")
-    type_into(a_box.nth(0), "110")
-    type_into(a_box.nth(1), "150")
+    type_into(z_box.nth(0), "-5")
+    type_into(z_box.nth(1), "5")
+    type_into(a_box.nth(0), "95")
+    type_into(a_box.nth(1), "135")
     type_into(page.get_by_label("α step [°]", exact=True), "10")
     wait_for(lambda: app.scene.region.size == 15, 10, "the 15-port region")
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
@@ -204,7 +205,7 @@ def test_the_cancelled_case_reopens_from_stored_cases(app: App, page):
     shows(page, "stored simulations shown, 0 new")
     shows(page, "15 candidate ports = 3 z × 5 α")  # its region came back
     z_box = vector_inputs(page, app.region.z_ends)
-    assert [float(z_box.nth(i).input_value()) for i in (0, 1)] == [-15.0, -5.0]
+    assert [float(z_box.nth(i).input_value()) for i in (0, 1)] == [-5.0, 5.0]
     doc = app.state.document
     scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
     assert scored < 15

@@ -275,13 +275,14 @@ needs_chromium = pytest.mark.skipif(
 )
 ERRORS = PageErrors()
 
-#: 12 ports, searched without resilience (12 simulations: seconds).
+#: 12 ports, searched without resilience (12 simulations: seconds), on top of the torso
+#: where the whole robot clears the table and body (issue 11).
 QUICK = dict(
-    z_min_m=-0.10,
-    z_max_m=-0.05,
+    z_min_m=0.0,
+    z_max_m=0.05,
     z_step_m=0.05,
-    alpha_min_deg=175.0,
-    alpha_max_deg=200.0,
+    alpha_min_deg=95.0,
+    alpha_max_deg=120.0,
     alpha_step_deg=5.0,
 )
 
