@@ -26,9 +26,6 @@ def main() -> None:
     ap.add_argument("--scene", default=None, help="scene JSON (default: the shipped case)")
     args = ap.parse_args()
 
-    import numpy as np
-
-    from portopt_core.clearance_check import check_clearance, link_margins
     from portopt_core.scene import default_scene
     from portopt_core.scene_io import load_scene
     from portopt_core.simulate import ControllerConfig, Simulator
@@ -41,25 +38,42 @@ def main() -> None:
     t_model = time.perf_counter() - t0
     on.run(0.0, 120.0)
     off.run(0.0, 120.0)
-    ports, retried = [], 0
+    clear, colliding, retried = [], [], 0
     for z, a in scene.region.ports():
         r = on.run(z, a)
         if r.clearance is None:
             continue
         if r.postures_tried > 1:
             retried += 1
-        elif len(ports) < args.ports and r.clearance is not None:
-            ports.append((z, a))
-    print(f"collision model built in {t_model:.2f} s; timed ports: {len(ports)}")
-    print(f"ports of the region retried with other arm postures: {retried}")
+        elif r.feasible:
+            clear.append((z, a))
+        elif r.clearance.violated:
+            colliding.append((z, a))
 
-    def timed(sim: Simulator, z: float, a: float) -> float:
+    # Spread over the region (every k-th), not its first rows.
+    def spread(ps: list) -> list:
+        return ps[:: max(1, len(ps) // args.ports)][: args.ports]
+
+    print(f"collision model built in {t_model:.2f} s")
+    print(f"ports of the region: {len(clear)} clear, {len(colliding)} colliding with the first")
+    print(f"arm posture, {retried} retried with other postures (extra simulations)")
+    for name, ports in (("clear ports", spread(clear)), ("colliding ports", spread(colliding))):
+        measure(name, ports, on, off, scene, args.repeats)
+
+
+def measure(name, ports, on, off, scene, repeats: int) -> None:
+    """Median ms with and without the check over ports, alternated; the pieces alone."""
+    import numpy as np
+
+    from portopt_core.clearance_check import check_clearance, link_margins
+
+    def timed(sim, z: float, a: float) -> float:
         t = time.perf_counter()
         sim.run(z, a)
         return time.perf_counter() - t
 
     t_on, t_off, t_replay, t_sweep = [], [], [], []
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         for z, a in ports:
             t_off.append(timed(off, z, a))
             t_on.append(timed(on, z, a))
@@ -80,6 +94,7 @@ def main() -> None:
             )  # fmt: skip
             t_sweep.append(time.perf_counter() - t)
     m_on, m_off = statistics.median(t_on), statistics.median(t_off)
+    print(f"{name} ({len(ports)}):")
     print(f"simulation without the check: {m_off * 1e3:.1f} ms (median of {len(t_off)})")
     print(f"simulation with the check:    {m_on * 1e3:.1f} ms")
     print(f"ratio: {m_on / m_off:.3f}  (goal <= 1.20)")
