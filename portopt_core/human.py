@@ -313,9 +313,54 @@ def fit_torso_cylinder(
     return CylinderFit(center, a, float(r), hi - lo, rms)
 
 
+#: Version of the cached torso fit (bump when fit_torso_cylinder changes).
+_FIT_CACHE_VERSION = 1
+
+
 @lru_cache(maxsize=1)
 def _model_fit() -> CylinderFit:
-    return fit_torso_cylinder()
+    """The model's torso fit, from the disk cache when another process made it already
+    (the fit's winding numbers cost ~2 s in every worker; the result is a pure function
+    of the model's torso and abdomen meshes, which key the cache; JSON floats round-trip
+    exactly, so a cached fit is bit-identical)."""
+    import hashlib
+    import json
+    import os
+    import tempfile
+
+    from .anatomy.sdf import cache_dir
+
+    h = hashlib.sha256(f"portopt-torso-fit/{_FIT_CACHE_VERSION};".encode())
+    for name, mesh in _model_meshes(TORSO_PARTS):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(mesh.vertices, dtype=float).tobytes())
+        h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    path = cache_dir().parent / "human" / f"torso-fit-{h.hexdigest()[:32]}.json"
+    try:
+        d = json.loads(path.read_text())
+        return CylinderFit(
+            np.array(d["center_m"], dtype=float), np.array(d["axis"], dtype=float),
+            float(d["radius_m"]), float(d["length_m"]), float(d["rms_m"]),
+        )  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    fit = fit_torso_cylinder()
+    doc = {
+        "center_m": [float(v) for v in fit.center_m],
+        "axis": [float(v) for v in fit.axis],
+        "radius_m": float(fit.radius_m),
+        "length_m": float(fit.length_m),
+        "rms_m": float(fit.rms_m),
+    }
+    try:  # atomic; a cache that cannot be written is skipped
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(doc))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return fit
 
 
 # --------------------------------------------------------------------------------------

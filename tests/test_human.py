@@ -212,3 +212,26 @@ def test_points_inside_uses_the_winding_number() -> None:
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     pts = np.array([[0.0, 0.0, 0.0], [0.09, 0.0, 0.0], [0.11, 0.0, 0.0], [1.0, 1.0, 1.0]])
     assert points_inside(sphere, pts).tolist() == [True, True, False, False]
+
+
+def test_the_torso_fit_from_the_disk_cache_is_the_computed_one_bit_for_bit(tmp_path, monkeypatch):
+    """The fit is cached across processes (it costs ~2 s a worker); a corrupt cache file
+    is recomputed, not trusted."""
+    from portopt_core import human
+
+    monkeypatch.setenv("PORTOPT_CACHE_DIR", str(tmp_path))
+    human._model_fit.cache_clear()
+    try:
+        first = human._model_fit()  # computed and written
+        files = list((tmp_path / "human").glob("torso-fit-*.json"))
+        assert len(files) == 1
+        human._model_fit.cache_clear()
+        again = human._model_fit()  # read back
+        fresh = human.fit_torso_cylinder()
+        for a, b, c in zip(first, again, fresh, strict=True):
+            assert np.array_equal(a, b) and np.array_equal(b, c)
+        files[0].write_text("{not json")
+        human._model_fit.cache_clear()
+        assert np.array_equal(human._model_fit().center_m, fresh.center_m)
+    finally:
+        human._model_fit.cache_clear()
