@@ -127,10 +127,19 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--scene", metavar="FILE")
     si.add_argument("--out", metavar="FILE.json", required=True)
 
-    ex = sub.add_parser("export", help="write one port of a search as portopt.port/1 JSON")
+    ex = sub.add_parser(
+        "export", help="write one port of a search (portopt.port/1 JSON, or 3D Slicer markups)"
+    )
     ex.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
     ex.add_argument("--z", type=_finite, metavar="M")
     ex.add_argument("--alpha", type=_finite, metavar="DEG")
+    ex.add_argument(
+        "--format",
+        choices=("portopt", "slicer"),
+        default="portopt",
+        help="portopt.port/1 JSON (default) or 3D Slicer markups (.mrk.json: the port, the "
+        "tumour and the RCM, the insertion line, the planned tip path; LPS mm)",
+    )
     ex.add_argument("--out", metavar="PORT.json", required=True)
 
     tb = sub.add_parser("table", help="print the paper's Table I of a search (Markdown)")
@@ -456,7 +465,12 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise InputError("--run: the search document has no 'scene'") from None
     try:
         port, is_best = find_port(doc, args.z, args.alpha)
-        port_doc = port_document(port, scene, is_best, search=search_summary(doc, scene))
+        if args.format == "slicer":
+            from .slicer_export import slicer_markups
+
+            port_doc = slicer_markups(port, scene, is_best)
+        else:
+            port_doc = port_document(port, scene, is_best, search=search_summary(doc, scene))
     except (KeyError, TypeError, AttributeError) as err:
         raise InputError(
             f"--run: malformed search document ({type(err).__name__}: {err})"
