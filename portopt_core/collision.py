@@ -46,6 +46,7 @@ untouched): not thread-safe; make one per worker.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -563,6 +564,13 @@ class CollisionModel:
                     gd.deactivateCollisionPair(k)
             for req in gd.distanceRequests:
                 req.gjk_tolerance = GJK_TOLERANCE
+                # No warm start from the pair's previous result (pinocchio enables it):
+                # a distance must depend on the configuration only, not on which ones
+                # this process evaluated before (else two back-ends differ at 1e-11 m).
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    req.enable_cached_gjk_guess = False
+                req.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
             self._gdata.append(gd)
         self._draw = pin.GeometryData(gm)
         # Capsules fixed in the world whatever q: the base, and one on joint 1 whose

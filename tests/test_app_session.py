@@ -157,10 +157,13 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     # 15 ports with resilience (~170 simulations): still running when Cancel is pressed.
     z_box = vector_inputs(page, app.region.z_ends)
     a_box = vector_inputs(page, app.region.a_ends)
-    type_into(z_box.nth(0), "-5")
-    type_into(z_box.nth(1), "5")
-    type_into(a_box.nth(0), "95")
-    type_into(a_box.nth(1), "135")
+    # On top of the torso (the robot clears the table and body there: issue 11), away
+    # from the first test's ports and their neighbours (stored ones would be reused and
+    # the search would end before Cancel).
+    type_into(z_box.nth(0), "5")
+    type_into(z_box.nth(1), "15")
+    type_into(a_box.nth(0), "115")
+    type_into(a_box.nth(1), "155")
     type_into(page.get_by_label("α step [°]", exact=True), "10")
     wait_for(lambda: app.scene.region.size == 15, 10, "the 15-port region")
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
@@ -205,7 +208,7 @@ def test_the_cancelled_case_reopens_from_stored_cases(app: App, page):
     shows(page, "stored simulations shown, 0 new")
     shows(page, "15 candidate ports = 3 z × 5 α")  # its region came back
     z_box = vector_inputs(page, app.region.z_ends)
-    assert [float(z_box.nth(i).input_value()) for i in (0, 1)] == [-5.0, 5.0]
+    assert [float(z_box.nth(i).input_value()) for i in (0, 1)] == [5.0, 15.0]
     doc = app.state.document
     scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
     assert scored < 15

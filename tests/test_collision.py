@@ -629,3 +629,16 @@ def test_repeated_evaluations_agree_within_the_distance_tolerance(cm, robot, sce
 def test_a_table_raise_must_be_finite(robot, scene) -> None:
     with pytest.raises(ValueError, match="table_raise_m must be finite"):
         CollisionModel(robot, scene, table_raise_m=float("nan"))
+
+
+def test_a_distance_depends_on_the_configuration_only(cm: CollisionModel, run_top) -> None:
+    """The same configuration after another history of evaluations gives the same
+    distances bit for bit (coal's warm start from previous results is off)."""
+    tr = run_top.trajectory
+    port = run_top.geometry.position_m
+    n_free = tr.phases[0][2]
+    q = tr.q[n_free // 2]
+    first = cm.per_link(q, None)
+    for t in range(0, len(tr.q), 7):
+        cm.per_link(tr.q[t], None if t < n_free else port)
+    assert np.array_equal(cm.per_link(q, None), first)

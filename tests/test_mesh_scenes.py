@@ -245,8 +245,15 @@ def test_a_v1_document_is_the_same_scene_and_results_as_before():
     assert doc["schema"] == "portopt.scene/1"
     assert "sha256" not in json.dumps(doc)
     assert s.hash() == "164ed628fdaf9510"
+    # e5f2989's numbers, to 1e-12 relative: bit for bit within one set of installed
+    # libraries, but the dependencies are not pinned, and on 2026-12-22 (numpy 2.4.6,
+    # numba 0.68.1, daqp 0.11.0) e5f2989's own code gives F = -2031555.7554701047 here,
+    # 9e-14 relative from its value of last week. Within one environment, a /1 search
+    # before and after /2 is compared value for value in docs/reproduction.md.
     run = Simulator(s, ControllerConfig()).run(0.0, 120.0)
-    assert run.metrics.F == -2031555.755469931
-    assert run.metrics.s_mean == 0.002429719586738923
-    assert run.tip_cut_max_m == 0.010776031788225946
-    assert Simulator(s).run(-0.1, 150.0).metrics.F == -0.007471928652772693
+    assert pytest.approx(-2031555.755469931, rel=1e-12) == run.metrics.F
+    assert run.metrics.s_mean == pytest.approx(0.002429719586738923, rel=1e-12)
+    assert run.tip_cut_max_m == pytest.approx(0.010776031788225946, rel=1e-12)
+    assert (
+        pytest.approx(-0.007471928652772693, rel=1e-12) == Simulator(s).run(-0.1, 150.0).metrics.F
+    )
