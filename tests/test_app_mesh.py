@@ -650,8 +650,13 @@ def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, 
     moved = app.scene.organs[1]
     shift = moved.center_m - o.center_m
     assert 0.01 < shift[0] < 0.07 and abs(shift[1]) < 0.005 and abs(shift[2]) < 0.005, shift
-    assert moved.data is o.data and np.allclose(
-        app.case_view.organ_handles[2].position, moved.offset_m
+    assert moved.data is o.data
+    # The scene changes first, the 3D handle follows on the same update (not atomically
+    # with it): wait for it rather than read it in between.
+    wait_for(
+        lambda: np.allclose(app.case_view.organ_handles[2].position, moved.offset_m),
+        10,
+        "the kidney's mesh at its new place",
     )
     wait_for(lambda: app._reach_hash != reach0, 10, "a new reach check")
     wait_for(lambda: "reachable" in app.case.reach.content, 120, "the reach result")
