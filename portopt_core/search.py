@@ -257,12 +257,22 @@ _SIMS: OrderedDict[str, Simulator] = OrderedDict()
 _ANNOUNCE_DIR: str | None = None
 
 
+def _new_simulator(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
+    """A Simulator with its collision model built now (1.5-4 s once per worker), before
+    any port's watchdog timer starts (it times the simulation, not the worker's set-up,
+    as for the organs' distance grids, built in the Simulator's constructor)."""
+    sim = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+    if sim.config.clearance:
+        sim.collision  # noqa: B018 - built here on purpose
+    return sim
+
+
 def _simulator_for(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
     """This process's Simulator for the case (built once, kept for the next searches)."""
     k = case_key(scene_doc, config_doc)
     sim = _SIMS.get(k)
     if sim is None:
-        sim = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+        sim = _new_simulator(scene_doc, config_doc)
         _SIMS[k] = sim
         while len(_SIMS) > SIMULATORS_PER_WORKER:
             _SIMS.popitem(last=False)
@@ -456,7 +466,7 @@ def _dask_batch(
     k = case_key(scene_doc, config_doc)
     sim = _DASK_SIMS.get(k)
     if sim is None:
-        sim = _DASK_SIMS[k] = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
+        sim = _DASK_SIMS[k] = _new_simulator(scene_doc, config_doc)
     faults = parse_faults(os.environ.get(FAULT_ENV))
     return [_run_port(sim, z, a, faults) for z, a in batch]
 

@@ -78,17 +78,18 @@ def test_a_hung_batch_left_by_a_cancelled_search_is_stopped_by_the_pool_watchdog
                 alpha_step_deg=5,
             ),
             resilience=False, pool=pool, port_timeout_s=None,
-            should_stop=lambda: time.monotonic() - t0 > 1.0,
+            # Cancelled once the hung batch runs (a worker builds its Simulator, with
+            # the collision model, before it announces the batch: 1.5-4 s).
+            should_stop=lambda: (time.monotonic() - t0 > 1.0 and bool(pool.running_since()))
+            or time.monotonic() - t0 > 60,
         )  # fmt: skip
         assert first.cancelled
         stale = pool.running_since()
         assert len(stale) == 1, "the hung batch still holds a worker after the cancel"
-        (tid, (pid, _, _)), = stale.items()
+        ((tid, (pid, _, _)),) = stale.items()
         res = run_search(rest, resilience=False, pool=pool, port_timeout_s=TIMEOUT_S)
         ports = {key(p["z_m"], p["alpha_deg"]): p for p in res.ports}
-        assert {k: _strip(p) for k, p in ports.items()} == {
-            k: _strip(p) for k, p in clean.items()
-        }
+        assert {k: _strip(p) for k, p in ports.items()} == {k: _strip(p) for k, p in clean.items()}
         # Between searches, the pool's watchdog stops the stale batch once overdue.
         deadline = time.monotonic() + 30
         while _alive(pid) and time.monotonic() < deadline:
