@@ -311,17 +311,19 @@ class Simulator:
         # MAX_POSTURE_RETRIES of them; the first clear run is the port's.
         cm = self.collision
         margins = link_margins(cm, self.scene.safety.clearance_m)
-        tried, ranked = [reach.x], []
+        picked: list[ReachResult] = []
         for seed in self._retry_seeds(reach.seed):
+            if len(picked) == MAX_POSTURE_RETRIES:
+                break  # the later seeds would not be simulated: not solved either
             alt = solve_reach_from(robot, geom.position_m, geom.direction, seed)
-            if not alt.converged or any(np.allclose(alt.x, x, atol=1e-3) for x, _ in ranked):
+            if not alt.converged or any(
+                np.allclose(alt.x, x, atol=1e-3) for x in (reach.x, *(p.x for p in picked))
+            ):
                 continue
-            if np.allclose(alt.x, reach.x, atol=1e-3):
-                continue
-            room = float(np.min(cm.per_link(alt.x, geom.position_m) - margins))
-            if room >= 0.0:
-                ranked.append((alt.x, (room, alt)))
-        for _, (_, alt) in ranked[:MAX_POSTURE_RETRIES]:
+            if np.min(cm.per_link(alt.x, geom.position_m) - margins) >= 0.0:
+                picked.append(alt)
+        tried = [reach.x]
+        for alt in picked:
             tried.append(alt.x)
             run = self._tracked(geom, alt, record)
             if run.feasible:
