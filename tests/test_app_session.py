@@ -3,7 +3,7 @@ search, edit the case and keep the region, refuse a bad step, cancel, and reopen
 
 Each step is done in the page (typing, clicking) and asserted on what the page shows;
 the server's state is only read to know when to look. One server, one tab, tiny
-regions (2 and 15 ports): the module takes about two minutes here. Every step fails on
+regions (2 and 93 ports): the module takes about two minutes here. Every step fails on
 an uncaught page error or a console error (``tests/browser_util.py``).
 """
 
@@ -154,7 +154,9 @@ def test_a_bad_step_is_refused_shown_and_run_search_is_off(app: App, page):
 
 
 def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
-    # 15 ports with resilience (~170 simulations): still running when Cancel is pressed.
+    # 93 ports with resilience (~850 simulations, a minute or more here): still running
+    # when Cancel is pressed. (15 ports, ~170 simulations, took about 10 s: under CI load
+    # the search ended before the click.)
     z_box = vector_inputs(page, app.region.z_ends)
     a_box = vector_inputs(page, app.region.a_ends)
     # On top of the torso (the robot clears the table and body there: issue 11), away
@@ -163,9 +165,9 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     type_into(z_box.nth(0), "5")
     type_into(z_box.nth(1), "15")
     type_into(a_box.nth(0), "115")
-    type_into(a_box.nth(1), "155")
-    type_into(page.get_by_label("α step [°]", exact=True), "10")
-    wait_for(lambda: app.scene.region.size == 15, 10, "the 15-port region")
+    type_into(a_box.nth(1), "175")
+    type_into(page.get_by_label("α step [°]", exact=True), "2")
+    wait_for(lambda: app.scene.region.size == 93, 10, "the 93-port region")
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
     if not box.is_checked():
         box.click()
@@ -182,9 +184,9 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     assert scored <= len(doc["ports"]) <= done < total
     # The page's counts are the search's own: no more ports scored than simulations.
     shows(page, f"{done} / {total}")
-    shows(page, f"search cancelled · {scored} of 15 ports scored")
+    shows(page, f"search cancelled · {scored} of 93 ports scored")
     button(page, "Select best").click()
-    shows(page, f"so far (search cancelled: {scored} of 15 ports)")
+    shows(page, f"so far (search cancelled: {scored} of 93 ports)")
     assert page.get_by_text("resilient optimum (min F*)").count() == 0
     page.screenshot(path=str(SHOTS / "session_4_cancelled.png"))
 
@@ -201,18 +203,18 @@ def test_the_cancelled_case_reopens_from_stored_cases(app: App, page):
     dropdown = page.get_by_label("Stored case", exact=True)
     wait_for(lambda: len(app.stored._labels) == 2, 15, "both searched cases listed")
     dropdown.click()
-    page.get_by_role("option", name=re.compile("15-port region")).click()
-    wait_for(lambda: "15-port region" in dropdown.input_value(), 10, "the case chosen")
+    page.get_by_role("option", name=re.compile("93-port region")).click()
+    wait_for(lambda: "93-port region" in dropdown.input_value(), 10, "the case chosen")
     button(page, "Open case").click()
     wait_for(lambda: app.scene == searched, 30, "the reopened case")
     shows(page, "stored simulations shown, 0 new")
-    shows(page, "15 candidate ports = 3 z × 5 α")  # its region came back
+    shows(page, "93 candidate ports = 3 z × 31 α")  # its region came back
     z_box = vector_inputs(page, app.region.z_ends)
     assert [float(z_box.nth(i).input_value()) for i in (0, 1)] == [5.0, 15.0]
     doc = app.state.document
     scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
-    assert scored < 15
+    assert scored < 93
     button(page, "Select best").click()
-    shows(page, f"so far ({scored} of 15 ports scored)")
+    shows(page, f"so far ({scored} of 93 ports scored)")
     page.screenshot(path=str(SHOTS / "session_5_reopened.png"))
-    assert np.isclose(app.scene.region.alpha_step_deg, 10.0)
+    assert np.isclose(app.scene.region.alpha_step_deg, 2.0)
