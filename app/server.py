@@ -42,6 +42,7 @@ from portopt_core.resilience import neighbours
 from portopt_core.scene import Scene, default_scene, scene_from_dict
 from portopt_core.search import Key, key, process_executor, run_search, stop_executor
 from portopt_core.signals import StopRequest, exit_now, signal_name
+from portopt_core.slicer_export import slicer_markups
 from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import serve_log, worker
@@ -103,6 +104,9 @@ from .viewers import Viewers
 BRAND_RGB = (0, 122, 140)
 UI_PERIOD_S = 0.25
 PLOTLY_CONFIG = {"displayModeBar": False, "responsive": True}
+#: The choices of the "Export format" dropdown: what `portopt export` writes without
+#: and with `--format slicer`.
+EXPORT_FORMATS = ("portopt port JSON", "3D Slicer markups (.mrk.json)")
 MAP_PERIOD_S = 1.5
 #: How long the helper's running job (a replay, a reach check, its warm-up) may take to
 #: finish when the app stops [s]; then the helper is terminated (the result would not
@@ -374,6 +378,14 @@ class App:
             self.download_search = gui.add_button(
                 "Download search JSON", icon=viser.Icon.FILE_DOWNLOAD, disabled=True
             )
+            self.download_report = gui.add_button(
+                "Download report",
+                icon=viser.Icon.REPORT,
+                disabled=True,
+                hint="A printable case report (HTML, opens offline): the case, the region, "
+                "the Fig. 6 maps, Table I and the selected port (the best one if none is "
+                "selected), with its per-step curves and a 3D view.",
+            )
         with gui.add_folder("Selected port"):
             self.port_info = gui.add_html(
                 port_html(
@@ -386,11 +398,19 @@ class App:
                     source="",
                 )
             )
+            self.export_format = gui.add_dropdown(
+                "Export format",
+                EXPORT_FORMATS,
+                initial_value=EXPORT_FORMATS[0],
+                hint="portopt.port/1 JSON for navigation, or 3D Slicer markups (.mrk.json: "
+                "the port, the tumour centre, the RCM, the insertion line and the tip path, "
+                "in LPS mm; the image frame when the case came from an image).",
+            )
             self.export = gui.add_button(
                 "Export port",
                 icon=viser.Icon.DOWNLOAD,
                 disabled=True,
-                hint="Download this port as portopt.port/1 JSON.",
+                hint="Download this port in the export format above.",
             )
             self.replay = Replay(self.server, self._pose_robot, autoplay=not self.test_mode)
             self.curves = gui.add_plotly(
@@ -437,6 +457,7 @@ class App:
         self.select_best.on_click(self._on_select_best)
         self.export.on_click(self._on_export)
         self.download_search.on_click(self._on_download_search)
+        self.download_report.on_click(self._on_download_report)
         main = gui.main_panel
         main.dock_right()
         main.set_width(410)
@@ -836,10 +857,21 @@ class App:
         scene = scene_from_dict(doc["scene"])
         return port_document(port, scene, is_best, search=search_summary(doc, scene))
 
+    def slicer_document(self, k: Key | None = None) -> dict[str, Any] | None:
+        """The 3D Slicer markups of port k (default: the selected one), or None: exactly
+        what ``portopt export --format slicer`` writes from the same search."""
+        k = k or self.selected
+        doc = self.state.document
+        if k is None or doc is None:
+            return None
+        port, is_best = find_port(doc, *k)
+        return slicer_markups(port, scene_from_dict(doc["scene"]), is_best)
+
     def _on_export(self, event) -> None:
         k = self.selected
+        slicer = self.export_format.value == EXPORT_FORMATS[1]
         try:
-            pd = self.export_document(k)
+            pd = self.slicer_document(k) if slicer else self.export_document(k)
         except Exception as err:
             pd = None
             msg = str(err)
@@ -849,7 +881,9 @@ class App:
             if event.client is not None:
                 event.client.add_notification("Nothing to export", msg, auto_close_seconds=5)
             return
-        name = safe_filename(f"portopt_{pd['scene']['name']}_port_z{k[0]:+.3f}m_a{k[1]:g}deg.json")
+        doc = self.state.document
+        stem = f"portopt_{doc['scene']['name']}_port_z{k[0]:+.3f}m_a{k[1]:g}deg"
+        name = safe_filename(stem + (".mrk.json" if slicer else ".json"))
         data = (json.dumps(pd, indent=2, allow_nan=False) + "\n").encode("utf-8")
         if event.client is not None:
             event.client.send_file_download(name, data, save_immediately=True)
@@ -861,6 +895,50 @@ class App:
         data = (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8")
         name = safe_filename(f"portopt_{doc['scene']['name']}_search.json")
         event.client.send_file_download(name, data, save_immediately=True)
+
+    def report_port(self) -> Key | None:
+        """The port a report is made for: the selected one if the search has it, else
+        the search's best (resilient, else plain), else None."""
+        doc = self.state.document
+        if doc is None:
+            return None
+        if self.selected is not None and self.state.port(self.selected) is not None:
+            return self.selected
+        best = doc.get("best") or doc.get("best_plain")
+        return key(best["z_m"], best["alpha_deg"]) if best else None
+
+    def _on_download_report(self, event) -> None:
+        doc = self.state.document
+        client = event.client
+        if doc is None or client is None:
+            return
+        k = self.report_port()
+        note = client.add_notification(
+            "Preparing the report…",
+            "Simulating the chosen port and drawing the maps (a few seconds).",
+            loading=True,
+            with_close_button=False,
+            auto_close_seconds=None,
+        )
+        # In the helper process: the report simulates the port and builds figures, which
+        # would hold this process's GIL away from the page for seconds.
+        fut = self.helper.submit(worker.render_report, doc, k)
+
+        def done(f: Future) -> None:
+            if self._closing:
+                return
+            try:
+                text = f.result()
+            except Exception as err:  # keep serving; say it in the page
+                note.title, note.body = "Report failed", str(err)
+                note.loading, note.color = False, "red"
+                note.with_close_button = True
+                return
+            name = safe_filename(f"portopt_{doc['scene']['name']}_report.html")
+            client.send_file_download(name, text.encode("utf-8"), save_immediately=True)
+            note.remove()
+
+        fut.add_done_callback(done)
 
     # ================================================================ reach
     def _request_reach(self) -> None:
@@ -985,6 +1063,7 @@ class App:
             self.colour_bar.content = colour_bar_html(scale, measure)
             self.select_best.disabled = bk is None and pk is None
             self.download_search.disabled = self.state.document is None
+            self.download_report.disabled = self.state.document is None
             self._refresh_port_panel()
             self._map_dirty = True
             self._maybe_map()

@@ -92,6 +92,16 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
     return {"summary": summarise(run), "trajectory": traj}
 
 
+def render_report(search_doc: dict[str, Any], port: tuple[float, float] | None) -> str:
+    """The case report (HTML) of a search for ``port`` (z [m], α [deg]; None: the
+    search's best), exactly what ``portopt report`` writes from the same search."""
+    from portopt_core import case_report
+    from portopt_core.scene import scene_from_dict
+
+    scene = scene_from_dict(search_doc["scene"])
+    return case_report.render_report(search_doc, scene, port=port)
+
+
 def _n_free(tr) -> int:
     """Steps of the run before the tool enters (the reach, when the first phase is it)."""
     phases = list(tr.phases)

@@ -30,15 +30,16 @@ SMALL = dict(
     alpha_max_deg=105.0,
     alpha_step_deg=5.0,
 )
-#: A 15-port region for the cancel test (~160 simulations with resilience: it does not
-#: finish before the cancel).
+#: A 63-port region for the cancel test (~600 simulations with resilience: it does not
+#: finish before the cancel, even under CI load; a 15-port region took about 10 s, and
+#: the same race in test_app_session failed a CI run).
 MEDIUM = dict(
     z_min_m=-0.10,
     z_max_m=0.0,
     z_step_m=0.05,
-    alpha_min_deg=150.0,
+    alpha_min_deg=110.0,
     alpha_max_deg=190.0,
-    alpha_step_deg=10.0,
+    alpha_step_deg=4.0,
 )
 
 #: A 21-port region for the two-tab test (~250 simulations with resilience: tab A's search
@@ -287,6 +288,45 @@ def test_export_port_downloads_what_portopt_export_writes(
     cli = json.loads(out.read_text())
     cli.pop("created")
     assert got == cli
+
+
+def test_export_to_slicer_downloads_what_portopt_export_format_slicer_writes(
+    app: App, page, small_search, tmp_path: Path
+):
+    """The export format dropdown: 3D Slicer markups, the command line's own document."""
+    from app.server import EXPORT_FORMATS
+
+    doc = small_search["doc"]
+    target = doc["best"] or doc["best_plain"]
+    if app.selected != key(target["z_m"], target["alpha_deg"]):
+        button(page, "Select best").click()
+    fmt = page.get_by_label("Export format", exact=True)
+    fmt.click()
+    page.get_by_role("option", name=EXPORT_FORMATS[1]).click()
+    wait_for(lambda: app.export_format.value == EXPORT_FORMATS[1], 10, "the Slicer format")
+    exp = button(page, "Export port")
+    wait_for(exp.is_enabled, 10, "Export port enabled")
+    try:
+        with page.expect_download(timeout=20_000) as dl:
+            exp.click()
+        assert dl.value.suggested_filename.endswith(".mrk.json")
+        got_path = tmp_path / "page_port.mrk.json"
+        dl.value.save_as(got_path)
+    finally:  # the later tests export portopt.port/1
+        fmt.click()
+        page.get_by_role("option", name=EXPORT_FORMATS[0]).click()
+        wait_for(lambda: app.export_format.value == EXPORT_FORMATS[0], 10, "the JSON format")
+    got = got_path.read_bytes()
+    assert json.loads(got)["markups"][0]["coordinateSystem"] == "LPS"
+    run = tmp_path / "search.json"
+    run.write_text(json.dumps(doc))
+    out = tmp_path / "cli_port.mrk.json"
+    from portopt_core.cli import main as cli_main
+
+    z, a = repr(target["z_m"]), repr(target["alpha_deg"])
+    args = ["export", "--run", str(run), "--z", z, "--alpha", a, "--format", "slicer"]
+    assert cli_main([*args, "--out", str(out)]) == 0
+    assert json.loads(got) == json.loads(out.read_text())
 
 
 def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
