@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import viser
 
+from portopt_core.figures import PHASE_RGB
+
 from .clearance import (
     CLEAR_RGB,
     DEFAULT_MARGIN_M,
@@ -33,12 +35,6 @@ from .clearance_view import CAPSULE_RGB, ClearanceOverlay
 from .measures import hex_rgb
 from .port_panel import fmt_mm_s
 
-PHASE_RGB = {
-    "reach": (150, 150, 160),
-    "insert": (40, 120, 255),
-    "orient": (255, 140, 0),
-    "cut": (30, 200, 90),
-}
 RCM_RGB = (230, 30, 30)
 NEAREST_RGB = (255, 120, 0)
 ARROW_MAX_M = 0.05

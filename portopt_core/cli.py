@@ -1,4 +1,4 @@
-"""The ``portopt`` command line: scene, search, simulate, export, serve.
+"""The ``portopt`` command line: scene, search, simulate, export, table, report, serve.
 
 Exit status: 0 done; 2 bad input (one ``error:`` line on stderr naming the field or
 flag, no traceback); 1 an internal failure; 130 interrupted (partial results kept).
@@ -141,6 +141,14 @@ def build_parser() -> argparse.ArgumentParser:
         "tumour and the RCM, the insertion line, the planned tip path; LPS mm)",
     )
     ex.add_argument("--out", metavar="PORT.json", required=True)
+
+    rp = sub.add_parser(
+        "report", help="write the case report of a search (one self-contained HTML page)"
+    )
+    rp.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
+    rp.add_argument("--z", type=_finite, metavar="M", help="the port's z [m] (default: best)")
+    rp.add_argument("--alpha", type=_finite, metavar="DEG", help="the port's alpha [deg]")
+    rp.add_argument("--out", metavar="REPORT.html", required=True)
 
     tb = sub.add_parser("table", help="print the paper's Table I of a search (Markdown)")
     tb.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
@@ -480,6 +488,41 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """``portopt report``: the case report of a search's port (its best by default)."""
+    from .case_report import check_search_document, render_report
+    from .files import write_text_atomic
+    from .scene import check_alpha_deg, scene_from_dict
+
+    out = _check_out(args.out)
+    if (args.z is None) != (args.alpha is None):
+        raise InputError("--z and --alpha must be given together")
+    if args.alpha is not None:
+        check_alpha_deg(args.alpha, "--alpha")
+    doc = check_search_document(_read_json(args.run, "--run"), "--run")
+    try:
+        scene = scene_from_dict(doc["scene"])
+    except SceneError as err:
+        raise InputError(f"--run: the search's scene is not valid: {err}") from None
+    port = None if args.z is None else (args.z, args.alpha)
+    t0 = time.perf_counter()
+    try:
+        text = render_report(doc, scene, port=port)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise InputError(
+            f"--run: malformed search document ({type(err).__name__}: {err})"
+        ) from None
+    try:
+        write_text_atomic(out, text)
+    except OSError as err:
+        raise InputError(f"--out: cannot write {out}: {err.strerror or err}") from None
+    sys.stderr.write(
+        f"wrote {out} ({len(text.encode('utf-8')) / 1e6:.1f} MB, "
+        f"{time.perf_counter() - t0:.1f} s)\n"
+    )
+    return 0
+
+
 def cmd_table(args: argparse.Namespace) -> int:
     from .report import table_one_markdown
 
@@ -539,6 +582,7 @@ COMMANDS = {
     "simulate": cmd_simulate,
     "export": cmd_export,
     "table": cmd_table,
+    "report": cmd_report,
     "serve": cmd_serve,
 }
 
