@@ -1,0 +1,308 @@
+"""``run_search``: the grid search over the permitted region with resilience
+(Algorithm 1), and its result."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..resilience import neighbours
+from ..scene import Scene
+from ..simulate import ControllerConfig, Simulator
+from ..store import ResultStore, case_key
+from .backends import _batches, _run_dask, _run_local
+from .pool import PORT_TIMEOUT_S, WorkerPool, default_workers
+from .ranking import assemble_port, rank_key_plain, rank_key_resilient, table_one
+from .summary import SCHEMA, Key, key, summarise
+
+#: When a search that made its own pool ends, how long a batch still running may take
+#: to finish [s] before its worker is terminated (its result is not used).
+OWN_POOL_GRACE_S = 2.0
+
+
+@dataclass
+class SearchResult:
+    """Everything a search reports (see :meth:`to_dict` for the JSON contract)."""
+
+    scene: Scene
+    config: ControllerConfig
+    ports: list[dict[str, Any]]
+    best: dict[str, Any] | None
+    best_plain: dict[str, Any] | None
+    table: list[dict[str, Any]]
+    stats: dict[str, Any]
+    resilience: bool
+    cancelled: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "schema": SCHEMA,
+            "software": __version__,
+            "scene": self.scene.to_dict(),
+            "scene_hash": self.scene.hash(),
+            "controller": self.config.to_dict(),
+            "resilience_enabled": self.resilience,
+            "cancelled": self.cancelled,
+            "ports": self.ports,
+            "best": self.best,
+            "best_plain": self.best_plain,
+            "table": self.table,
+            "stats": self.stats,
+        }
+
+
+def run_search(
+    scene: Scene,
+    *,
+    resilience: bool = True,
+    workers: int | None = None,
+    config: ControllerConfig | None = None,
+    store_path: str | os.PathLike[str] | None = None,
+    on_result: Callable[[dict[str, Any], int, int], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    progress: bool = False,
+    batch_size: int = 2,
+    dask_address: str | None = None,
+    pool: WorkerPool | None = None,
+    compute: bool = True,
+    port_timeout_s: float | None = PORT_TIMEOUT_S,
+) -> SearchResult:
+    """Simulate every grid port (and its 12 neighbours) and rank them.
+
+    Work goes best-first: grid ports (plain scores) before neighbours, and the first
+    batches hold one port each so that the first result arrives after one simulation.
+    A port whose simulation raises, or whose worker process dies twice, is marked
+    infeasible with the reason (``fault`` in its summary) and the search goes on.
+
+    Args:
+        store_path: SQLite store (:class:`~portopt_core.store.ResultStore`): the case is
+            recorded at the start, every finished simulation is committed as it arrives,
+            and stored runs of the same case and software version are reused
+            (``stats.reused``). Fault-marked ports are not stored (a rerun retries them).
+        on_result: called in this process as each simulation arrives with
+            (summary, done, total); summaries of grid ports have ``"grid": True``.
+        should_stop: polled between results; when it returns True the search is
+            cancelled (pending work dropped) and what finished is returned.
+        progress: show a tqdm bar on stderr.
+        dask_address: run the simulations on this dask.distributed scheduler
+            (its workers need portopt installed) instead of local processes.
+        pool: a warm :class:`WorkerPool` to use (kept alive afterwards); by default a
+            pool is created for this search and shut down at its end.
+        compute: False to simulate nothing: only stored runs are used (reopen a case).
+        port_timeout_s: local workers only: a simulation not finished after this long
+            [s] is stopped and its port marked (``None``: wait for ever).
+    """
+    t0 = time.perf_counter()
+    config = config or ControllerConfig()
+    workers = pool.workers if pool is not None else (workers or default_workers())
+    grid = [key(z, a) for z, a in scene.region.ports()]
+    grid_set = set(grid)
+    neigh_of: dict[Key, list[Key]] = {}
+    todo: list[Key] = list(dict.fromkeys(grid))
+    if resilience:
+        seen = set(todo)
+        for g in grid:
+            ns = [key(z, a) for z, a in neighbours(*g)]
+            neigh_of[g] = ns
+            for n in ns:
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+    requested = len(grid) + sum(len(v) for v in neigh_of.values())
+
+    scene_doc = scene.to_dict()
+    config_doc = config.to_dict()
+    results: dict[Key, dict[str, Any]] = {}
+    store = ResultStore(store_path) if store_path else None
+    case = case_key(scene_doc, config_doc)
+    reused = 0
+    if store is not None:
+        store.put_case(case, scene_doc, config_doc, resilience=resilience)
+        stored = store.runs(case, software_version=__version__)
+        for k in todo:
+            hit = stored.get(k)
+            if hit is not None:
+                results[k] = hit
+                reused += 1
+    pending = [k for k in todo if k not in results] if compute else []
+    total = len(todo)
+    done = len(results)
+
+    client = None
+    if dask_address is not None and pending:
+        from distributed import Client
+
+        # Connect before any progress output, so a bad address is one clean error.
+        client = Client(dask_address, timeout="10s")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=total,
+            initial=done,
+            unit="sim",
+            desc="simulations",
+            leave=True,
+            dynamic_ncols=True,
+        )
+
+    steps = 0
+    faults = 0
+    store_broken = False
+
+    def deliver(summary: dict[str, Any]) -> None:
+        nonlocal done, steps, faults, store_broken
+        k = key(summary["z_m"], summary["alpha_deg"])
+        if k in results:  # a lost batch's partner already arrived (never twice)
+            return
+        summary = dict(summary, grid=k in grid_set)
+        results[k] = summary
+        steps += summary.get("steps") or 0
+        if summary.get("fault"):
+            faults += 1
+        elif store is not None and not store_broken:
+            try:
+                store.put(case, *k, {kk: vv for kk, vv in summary.items() if kk != "grid"})
+            except sqlite3.Error as err:
+                # Disk full, file locked for longer than the busy timeout...: the search
+                # is worth more than its cache. Say so once and go on without storing.
+                store_broken = True
+                sys.stderr.write(
+                    f"warning: result store {store_path}: cannot write ({err}); the search "
+                    "goes on without storing its results\n"
+                )
+        done += 1
+        if bar is not None:
+            bar.update(1)
+        if on_result is not None:
+            on_result(summary, done, total)
+
+    for k in list(results):
+        if on_result is not None:
+            on_result(dict(results[k], grid=k in grid_set), done, total)
+
+    cancelled = False
+    counts = {"worker_deaths": 0, "pool_restarts": 0, "timeouts": 0}
+    try:
+        if pending and client is not None:
+            cancelled, workers = _run_dask(
+                client, scene, scene_doc, config_doc, pending, batch_size, deliver, should_stop
+            )
+        elif pending:
+            batches = _batches(pending, batch_size, first=workers)
+            own = pool is None
+            use = pool or WorkerPool(min(workers, len(batches)), warm=None)
+            try:
+                use.port_timeout_s = port_timeout_s
+                cancelled, counts = _run_local(
+                    use, scene, scene_doc, config_doc, batches, deliver, should_stop
+                )
+            finally:
+                if own:
+                    # Our own pool: no worker outlives the search. A search that ran to
+                    # its end has no batch left running; after a cancel, an error or a
+                    # second Ctrl-C the running batches' results are dropped anyway, so
+                    # they get a short grace, not a wait that could outlast the 10 s a
+                    # service manager gives a stopping process.
+                    use.shutdown(grace_s=OWN_POOL_GRACE_S)
+    finally:
+        if bar is not None:
+            bar.close()
+        if store is not None:
+            store.close()
+
+    ports = []
+    for g in grid:
+        if g not in results:
+            continue
+        ns = neigh_of.get(g) if resilience else None
+        if ns is not None and not all(n in results for n in ns):
+            ns_res = None
+        else:
+            ns_res = [results[n] for n in ns] if ns is not None else None
+        c = {kk: vv for kk, vv in results[g].items() if kk != "grid"}
+        ports.append(assemble_port(c, ns_res) if resilience else dict(c, resilience=None))
+    rank_key = rank_key_resilient if resilience else rank_key_plain
+    order = sorted(range(len(ports)), key=lambda i: rank_key(ports[i]))
+    for r, i in enumerate(order, start=1):
+        ports[i]["rank"] = r
+    plain_ok = [p for p in ports if rank_key_plain(p)[0] == 0]
+    best_plain = min(plain_ok, key=rank_key_plain) if plain_ok else None
+    best = None
+    if resilience:
+        cand = [p for p in ports if rank_key_resilient(p)[0] == 0]
+        best = min(cand, key=rank_key_resilient) if cand else None
+    else:
+        best = best_plain
+    wall = time.perf_counter() - t0
+    stats = {
+        "simulations": done - reused,
+        "requested_simulations": requested,
+        "unique_locations": total,
+        "shared_with_grid_or_other_neighbours": requested - total,
+        "steps": steps,
+        "wall_s": wall,
+        "workers": workers,
+        "backend": "dask" if dask_address is not None else "local",
+        "reused": reused,
+        "faults": faults,
+        "worker_deaths": counts["worker_deaths"],
+        "pool_restarts": counts["pool_restarts"],
+        "timeouts": counts["timeouts"],
+        "grid_ports": len(grid),
+        "feasible_ports": sum(1 for p in ports if p["feasible"]),
+        "dt_s": scene.task.dt_s,
+        "damping": [config.damping_arm, config.damping_iges],
+    }
+
+    def slim(p: dict[str, Any] | None) -> dict[str, Any] | None:
+        if p is None:
+            return None
+        out = {k: v for k, v in p.items() if k != "resilience"}
+        r = p.get("resilience")
+        out["resilience"] = (
+            None
+            if r is None
+            else {
+                "deltas": r["deltas"],
+                "F_star": r["F_star"],
+                "infeasible_neighbours": r["infeasible_neighbours"],
+            }
+        )
+        return out
+
+    return SearchResult(
+        scene,
+        config,
+        ports,
+        slim(best),
+        slim(best_plain),
+        table_one(ports, resilience),
+        stats,
+        resilience,
+        cancelled,
+    )
+
+
+def simulate_many(
+    scene: Scene, keys: list[Key], config: ControllerConfig | None = None
+) -> list[dict[str, Any]]:
+    """Simulate locations in this process (for tests and small jobs)."""
+    sim = Simulator(scene, config)
+    return [summarise(sim.run(z, a)) for z, a in keys]
+
+
+def as_array(values: list[float | None]) -> np.ndarray:
+    """Nones to NaN (for plotting)."""
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
