@@ -150,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--alpha", type=_finite, metavar="DEG", help="the port's alpha [deg]")
     rp.add_argument("--out", metavar="REPORT.html", required=True)
 
+    _add_import(sub)
+
     tb = sub.add_parser("table", help="print the paper's Table I of a search (Markdown)")
     tb.add_argument("--run", metavar="FILE.json", required=True, help="a portopt search result")
 
@@ -170,6 +172,64 @@ def build_parser() -> argparse.ArgumentParser:
         "directory)",
     )
     return p
+
+
+def _add_import(sub: Any) -> None:
+    """``portopt import segmentation PATH --out DIR ...`` (docs/imaging.md)."""
+    im = sub.add_parser("import", help="import a case from hospital data (docs/imaging.md)")
+    kinds = im.add_subparsers(dest="import_kind", required=True, parser_class=_Parser)
+    seg = kinds.add_parser(
+        "segmentation",
+        help="a TotalSegmentator folder, a multi-label NIfTI, a 3D Slicer .seg.nrrd or a "
+        "folder of Slicer models -> DIR/scene.json (portopt.scene/2) and its meshes",
+    )
+    seg.add_argument("path", metavar="PATH", help="the segmentation (file or folder)")
+    seg.add_argument("--out", metavar="DIR", required=True, help="new (or empty) case folder")
+    seg.add_argument(
+        "--organs",
+        metavar="A,B,...",
+        help="structures to avoid (default: a renal approach's, see docs/imaging.md)",
+    )
+    seg.add_argument("--tumor", metavar="LABEL", help="the structure that is the tumour")
+    seg.add_argument(
+        "--tumor-center",
+        type=_finite,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="tumour centre, RAS mm",
+    )
+    seg.add_argument("--tumor-radius", type=_finite, metavar="R", help="contour radius, mm")
+    seg.add_argument(
+        "--tumor-normal",
+        type=_finite,
+        nargs=3,
+        metavar=("NX", "NY", "NZ"),
+        help="cutting plane normal, RAS",
+    )
+    seg.add_argument(
+        "--tumor-margin",
+        type=_finite,
+        metavar="MM",
+        default=5.0,
+        help="resection margin round a --tumor structure, mm (default 5)",
+    )
+    seg.add_argument(
+        "--to-base",
+        metavar="FILE.json",
+        help='{"to_base": 4x4}: RAS metres -> '
+        "robot base (default: supine on the table as in the default case)",
+    )
+    seg.add_argument(
+        "--label-table",
+        metavar="FILE.json",
+        help='{"1": "kidney_left", ...} '
+        "for a multi-label NIfTI (default: TotalSegmentator's 'total' classes)",
+    )
+    seg.add_argument(
+        "--mesh-space",
+        metavar="RAS|LPS",
+        help="coordinate system of model files without a SPACE= tag (default LPS, as 3D Slicer)",
+    )
 
 
 # ------------------------------------------------------------------ helpers
@@ -523,6 +583,36 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    """``portopt import segmentation``: the work is portopt_core.imaging's."""
+    from .imaging import ImportOptions, check_dependencies, import_segmentation
+    from .imaging.labels import read_label_table
+    from .imaging.models import check_mesh_space
+    from .imaging.registration import read_to_base
+
+    check_dependencies()
+    options = ImportOptions(
+        organs=None if args.organs is None else args.organs.split(","),
+        tumor_label=args.tumor,
+        tumor_center_ras_mm=args.tumor_center,
+        tumor_radius_mm=args.tumor_radius,
+        tumor_normal_ras=args.tumor_normal,
+        tumor_margin_m=args.tumor_margin / 1000.0,
+        to_base=None if args.to_base is None else read_to_base(Path(args.to_base)),
+        to_base_file=args.to_base,
+        label_table=None if args.label_table is None else read_label_table(Path(args.label_table)),
+        mesh_space=check_mesh_space(args.mesh_space),
+    )
+    res = import_segmentation(Path(args.path), Path(args.out), options)
+    for line in res.warnings:
+        print(f"warning: {line}", file=sys.stderr)
+    for s in res.structures:
+        print(f"{s.role} {s.name}: {s.faces} faces ({s.faces_before} before decimation)")
+    host = f", host organ {res.tumor_host}" if res.tumor_host else ""
+    print(f"wrote {res.scene_path} ({res.kind}{host}; {res.wall_s:.1f} s)")
+    return 0
+
+
 def cmd_table(args: argparse.Namespace) -> int:
     from .report import table_one_markdown
 
@@ -581,6 +671,7 @@ COMMANDS = {
     "search": cmd_search,
     "simulate": cmd_simulate,
     "export": cmd_export,
+    "import": cmd_import,
     "table": cmd_table,
     "report": cmd_report,
     "serve": cmd_serve,
