@@ -15,8 +15,9 @@
    sign of the enclosed volume.
 5. Light smoothing: trimesh's Taubin filter (λ = 0.5, ν = 0.53, :data:`SMOOTH_ITERATIONS`
    iterations), which removes the voxel staircase without the shrinking of a plain
-   Laplacian (measured on a 10 mm ball at 2 mm voxels: volume −1.1 %, centroid moved
-   < 0.01 mm; see tests/test_imaging.py).
+   Laplacian (measured on a 10 mm ball at 2 mm voxels on a flipped, oblique grid: volume
+   −1.5 % against its voxels, +0.65 % from the smoothing, centre 0.12 mm off; see
+   tests/test_imaging.py).
 6. Decimation to at most :data:`MAX_FACES` triangles (trimesh's
    ``simplify_quadric_decimation``, backed by fast-simplification), only when there are
    more.
