@@ -26,10 +26,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
-import daqp
 import numpy as np
 import pinocchio as pin
 
+from . import daqp_c
 from . import step_kernel as sk
 from .anatomy.fields import nearest_and_field, organ_fields
 from .clearance_check import Clearance, check_clearance, link_margins, reach_replay
@@ -500,106 +500,59 @@ class Simulator:
         )  # fmt: skip
 
     def _track_fast(self, plan: TaskPlan, reach: ReachResult) -> _Series:
-        """The compiled path: pinocchio kinematics, :mod:`.step_kernel` arithmetic, daqp."""
+        """The compiled path: pinocchio kinematics, then one compiled call per step
+        (:func:`.step_kernel.step`: the arithmetic and daqp's C solver)."""
         k = self._kernel_constants()
         robot = self.robot
         model, data = robot.model, robot.data
-        oMi = data.oMi
         mm = robot.motor_map
         dt = plan.dt_s
         N = plan.n_steps
         n_org = len(self._organ_c)
         lay = sk.record_layout(n_org)
         rec = np.zeros((N, int(lay["width"])))
-        xs = np.empty((N + 1, N_DOF))
+        fld = self.fields
+        tendon = type(mm) is TendonCouplingMap
         gains = k["gains"].copy()
         gains[7] = dt
-        lim, damp2 = k["lim"], k["damp2"]
-        shaft_off, tip_off, tip_rot = k["shaft_off"], k["tip_off"], k["tip_rot"]
-        organ_c, organ_r = self._organ_c, self._organ_r
-        fld = self.fields
-        p_ref, R_ref, v_ref, w_ref = plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref
-        rcm_vel, port = plan.rcm_velocity, np.ascontiguousarray(plan.rcm_m, dtype=float)
-        posture = (plan.phase == 1).tolist()
-        no_rows = np.zeros((0, N_DOF))
-        sense = np.zeros(N_DOF, dtype=np.int32)
-        solve = daqp.solve
+        K = sk.pack_constants(
+            k["shaft_off"], k["tip_off"], k["tip_rot"], k["lim"], gains, k["damp2"],
+            k["placements"], plan.rcm_m, [mm.epsilon, mm.kappa] if tendon else [],
+            fld.fade_params, self._organ_c, self._organ_r, fld.fade,
+        )  # fmt: skip
+        KI = sk.pack_ints(n_org, tendon, k["axes"], fld.kind)
+        steps = sk.pack_plan(
+            plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref, plan.rcm_velocity, plan.phase == 1
+        )
+        F, v = sk.step_workspace(n_org)
+        x, q, Lu = v["x"], v["q"], v["Lu"]
+        x[:] = reach.x
+        if tendon:
+            sk.tendon_map(x, mm.epsilon, mm.kappa, q, Lu)
+        # pinocchio's own arrays, read in place by the kernel: computeJointJacobians writes
+        # into them (fetching data.J and the placement each step cost ~2.5 µs).
+        J, R7, p7 = data.J, data.oMi[7].rotation, data.oMi[7].translation
+        grid_meta, grid_data = fld.grid_meta, fld.grid_data
+        jacobians, kernel = pin.computeJointJacobians, sk.step
         fallbacks = failures = 0
         first_fail = ""
-        F, v = sk.workspace()
-        H1, g1, l1, u1 = v["H1"], v["g1"], v["l1"], v["u1"]
-        cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-        no_w = np.zeros(0)  # "no solution": an array, so the stages keep one compiled type
-
-        def solve_reduced(level: int, m: int) -> tuple[np.ndarray, bool]:
-            """Level 2's or 3's reduced QP (null space of dimension m) by daqp: (w, ok).
-
-            Its arrays are contiguous views of the workspace regions (Z 12×m, Hr m×m,
-            gr m), cut once per size; m = 0 leaves nothing to solve (not a failure).
-            """
-            if m == 0:
-                return no_w, False
-            got = cache.get((level, m))
-            if got is None:
-                Zr, Hrr, grr = (v["Z1"], v["Hr2"], v["gr2"]) if level == 2 else (
-                    v["Z2"], v["Hr3"], v["gr3"]
-                )  # fmt: skip
-                got = cache[(level, m)] = (
-                    Zr[: N_DOF * m].reshape(N_DOF, m),
-                    Hrr[: m * m].reshape(m, m),
-                    grr[:m],
-                )
-            w, _, flag, _ = solve(got[1], got[2], got[0], hi, lo, sense)
-            if flag > 0:
-                return w, True
-            failed(level)
-            return no_w, False
-
-        def failed(level: int) -> None:
-            """A level every solver failed: counted; levels 1–2 make the port infeasible."""
-            nonlocal fallbacks, failures, first_fail
-            fallbacks += 1
-            failures += 1
-            if level <= 2 and not first_fail:
-                first_fail = f"QP level {level} failed at step {t}"
-
-        lo, hi, x, q, Lu = v["lo"], v["hi"], v["x"], v["q"], v["Lu"]
-        placements, axes = k["placements"], k["axes"]
-        chain = np.empty((5, 4, 4))
-        J_obs = np.zeros((3 * n_org, N_DOF))
-        v_full = np.zeros((n_org, 3))
-        x[:] = reach.x
-        map_params = np.array(
-            [mm.epsilon, mm.kappa] if type(mm) is TendonCouplingMap else [], dtype=float
-        )
-        if map_params.size:
-            sk.tendon_map(x, map_params[0], map_params[1], q, Lu)
         for t in range(N):
-            if not map_params.size:
+            if not tendon:
                 q[:] = robot.joint_config(x)
                 Lu[:] = mm.jacobian(x[N_ARM:])
-            pin.computeJointJacobians(model, data, q)
-            m1, m2 = sk.stage_tasks(
-                F, J_obs, v_full, data.J, oMi[7].homogeneous, chain, placements, axes, t,
-                p_ref, R_ref, v_ref, w_ref, rcm_vel, port, organ_c, organ_r,
-                shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture[t],
-                fld.kind, fld.grid_meta, fld.grid_data, fld.fade, fld.fade_params,
-            )  # fmt: skip
-            # Level 1 (RCM): box bounds only.
-            w, _, flag, _ = solve(H1, g1, no_rows, u1, l1, sense)
-            ok = flag > 0
-            if not ok:
-                failed(1)
-            # Level 2 (tip), in the null space of level 1.
-            sk.stage_level2(F, w, ok, m1)
-            w, ok = solve_reduced(2, m1)
-            # Level 3 (obstacles, posture during insertion), in the null space of 1–2.
-            sk.stage_level3(F, J_obs, v_full, w, ok, posture[t], gains, m1, m2)
-            w, ok = solve_reduced(3, m2)
-            finite = sk.stage_finish(F, w, ok, dt, t, rec, map_params, m2)
-            if not finite:
-                raise SolverError("HQP produced a non-finite velocity")
+            jacobians(model, data, q)
+            status = kernel(F, K, KI, steps, rec, J, R7, p7, grid_meta, grid_data)
+            if status:
+                if status & sk.NOT_FINITE:
+                    raise SolverError("HQP produced a non-finite velocity")
+                # A level every solver failed: counted; levels 1–2 make the port infeasible.
+                for level, bit in ((1, sk.FAIL_L1), (2, sk.FAIL_L2), (3, sk.FAIL_L3)):
+                    if status & bit:
+                        fallbacks += 1
+                        failures += 1
+                        if level <= 2 and not first_fail:
+                            first_fail = f"QP level {level} failed at step {t}"
+        xs = np.empty((N + 1, N_DOF))
         xs[:N] = rec[:, lay["x"]]
         xs[N] = x
         return _Series(
@@ -628,6 +581,7 @@ class Simulator:
                 tp.joint_id != j for tp, j in zip(robot.points, sk.POINT_JOINT, strict=True)
             ):
                 raise RuntimeError("robot layout differs from the one step_kernel assumes")
+            daqp_c.self_check()  # the direct C call equals daqp.solve (its struct layout)
             self._kconst = {
                 "shaft_off": np.array([tp.offset for tp in robot.points[: sk.N_SHAFT]]),
                 "tip_off": robot.points[-1].offset.copy(),

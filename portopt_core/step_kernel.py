@@ -3,18 +3,22 @@
 Same mathematics as the readable reference path (``Simulator(...,
 ControllerConfig(implementation="reference"))``), which tests compare it with. Pinocchio
 still evaluates the kinematics each step (joint placements and the WORLD-frame joint
-Jacobian ``data.J``); daqp solves the three QPs. What is compiled here is everything
-in between, which in plain numpy cost ~600 small-array calls per step:
+Jacobian ``data.J``); daqp solves the three QPs. Everything else of a step is one
+compiled call, :func:`step`, which runs in order:
 
 * :func:`stage_tasks` — tool points, tip pose error, RCM rows, the nearest tool
   point to each organ and its repulsive velocity, the QP box, the scores δ and s,
-  and the level-1 QP;
-* :func:`stage_reduce` — add a level's QP solution, take the null space of the
-  levels so far, and build the next level's reduced QP;
-* :func:`stage_obstacle` — the obstacle level's targets (perpendicular to the
-  motion under the level-2 solution) and its objective, posture term included;
+  level 1's QP, the null spaces of levels 1 and 1–2 and the reduced Hessians;
+* level 1's QP, by daqp's C entry (:func:`.daqp_c.quadprog`);
+* :func:`stage_level2` — add level 1's solution, build level 2's reduced QP; its QP;
+* :func:`stage_level3` — the obstacle level's targets (perpendicular to the motion
+  under the level-2 solution) and its objective, posture term included; its QP;
 * :func:`stage_finish` — the last level's solution, the step cost c, and the
   next state.
+
+One call a step, not four plus three ``daqp.solve``: the stages' Python glue (numba
+checking ~30 arguments, daqp's wrapper building its result) cost more than their
+arithmetic (docs/performance.md, "A faster control step").
 
 Units as in the reference: m, rad, s; Jacobians with respect to the state
 x = [q_arm, θ_motors].
@@ -26,10 +30,15 @@ Pinocchio joint ids used below (serial chain, id j drives velocity column j − 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numba import njit
 
-from . import numba_cache  # noqa: F401  (first: a writable cache before any @njit(cache=True))
+from . import (
+    daqp_c,
+    numba_cache,  # noqa: F401  (a writable cache before any @njit(cache=True))
+)
 from .anatomy.sdf import sample_packed
 
 #: Null-space rank tolerance on singular values (as in :mod:`.hqp`).
@@ -161,14 +170,24 @@ def _point_jacobian(J, Lu, joint, p):
     Joints after ``joint`` do not move it; the motor columns are then mixed by L.
     """
     Jq = np.zeros((3, N))
+    _point_jacobian_into(J, Lu, joint, p, Jq)
+    return Jq
+
+
+@njit(cache=True)
+def _point_jacobian_into(J, Lu, joint, p, out):
+    """:func:`_point_jacobian` written into out (3×12): the same numbers, no allocation."""
     for c in range(joint):
         wx, wy, wz = J[3, c], J[4, c], J[5, c]
-        Jq[0, c] = J[0, c] + wy * p[2] - wz * p[1]
-        Jq[1, c] = J[1, c] + wz * p[0] - wx * p[2]
-        Jq[2, c] = J[2, c] + wx * p[1] - wy * p[0]
+        out[0, c] = J[0, c] + wy * p[2] - wz * p[1]
+        out[1, c] = J[1, c] + wz * p[0] - wx * p[2]
+        out[2, c] = J[2, c] + wx * p[1] - wy * p[0]
+    for c in range(joint, N):
+        out[0, c] = 0.0
+        out[1, c] = 0.0
+        out[2, c] = 0.0
     if joint > N_ARM:
-        _mix_motor_columns(Jq, Lu)
-    return Jq
+        _mix_motor_columns(out, Lu)
 
 
 @njit(cache=True)
@@ -422,22 +441,24 @@ def fade_weight(p, fade_params):
 
 @njit(cache=True)
 def stage_tasks(
-    F, J_obs, v_full, J, M7, chain, placements, axes, t, p_ref, R_ref, v_ref, w_ref,
-    rcm_vel, port, organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec,
+    V, J_obs, v_full, J, M7, chain, placements, axes, t, p_ref_t, R_ref_t, v_ref_t, w_ref_t,
+    rcm_vel_t, port, organ_c, organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec,
     posture, organ_kind, grid_meta, grid_data, fade, fade_params,
 ):  # fmt: skip
     """Everything of step t that does not need a QP solution; returns (m1, m2), the
     dimensions of the null spaces of level 1 and of levels 1–2.
 
     Args:
-        F: workspace (see WS_LAYOUT) holding x, q, Lu on entry; J_rcm … Hr3, lb, ub,
-            qdot (= clip(0, lb, ub)) are written.
+        V: the workspace's views (:func:`_views`; the stages of one step share one set)
+            holding x, q, Lu on entry; J_rcm … Hr3, lb, ub, qdot (= clip(0, lb, ub)) are
+            written.
         J_obs (3k×12), v_full (k, 3): written: per organ the nearest point's Jacobian and
             v_rep [m/s].
         J: pinocchio's WORLD-frame joint Jacobian (6×12); M7: placement (4×4) of joint 7;
             chain (5, 4, 4): scratch for joints 8–12's placements; placements, axes: their
-            joint placements and axes (see :func:`iges_chain`); t: step; p_ref … rcm_vel:
-            the plan's arrays; port [m].
+            joint placements and axes (see :func:`iges_chain`); t: step; p_ref_t (3,) [m],
+            R_ref_t (3×3), v_ref_t (3,) [m/s], w_ref_t (3,) [rad/s], rcm_vel_t (3,) [m/s]:
+            the plan's rows of step t; port [m].
         organ_c (k, 3), organ_r (k,) [m]: a sphere organ's centre and radius δ; a mesh
             organ's δ (its centre row unused); shaft_off (28, 3), tip_off (3,) [m] in their
             joints' frames, tip_rot (3×3); lim (5, 12): lower and upper limits with the
@@ -452,7 +473,7 @@ def stage_tasks(
             r_out [m].
     """
     (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
-     J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = _views(F)  # fmt: skip
+     J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = V  # fmt: skip
     iges_chain(M7, q, placements, axes, chain)
     M11 = chain[3]
     k_rcm, k_pos, k_ori = gains[0], gains[1], gains[2]
@@ -474,37 +495,55 @@ def stage_tasks(
     P[N_SHAFT + 5] = p
     R = R11 @ tip_rot
     # --- level 2: tip twist target and Jacobian
-    J_tip[:] = 0.0
-    J_tip[:3] = _point_jacobian(J, Lu, 11, p)
+    # (Below, temporaries live in one scratch array and products are written in place
+    # with np.dot(a, b, out), the very BLAS call `a @ b` makes: ~90 fewer allocations a
+    # step, the same numbers.)
+    S = np.zeros(96)
+    ab, pa, cpt, dc = S[0:3], S[3:6], S[6:9], S[9:12]
+    c_best, u_best, e, e_perp = S[12:15], S[15:18], S[18:21], S[21:24]
+    t3, t12a, t12b = S[24:27], S[27:39], S[39:51]
+    pj = S[51:87].reshape((3, N))
+    J_tip[3:] = 0.0
+    _point_jacobian_into(J, Lu, 11, p, J_tip[:3])
     J_tip[3:, :11] = J[3:, :11]
     _mix_motor_columns(J_tip[3:], Lu)
-    v_p[:3] = v_ref[t] + k_pos * (p_ref[t] - p)
-    v_p[3:] = w_ref[t] + k_ori * log3(R_ref[t] @ R.T)
+    v_p[:3] = v_ref_t + k_pos * (p_ref_t - p)
+    v_p[3:] = w_ref_t + k_ori * log3(R_ref_t @ R.T)
     # --- level 1: the tool point nearest the port, rows perpendicular to the local axis
     seg_best, d_best = 0, np.inf
-    c_best = np.zeros(3)
-    u_best = np.zeros(3)
     verts = np.empty((6, 3))
     verts[0] = P[0]
     verts[1:5] = P[N_SHAFT : N_SHAFT + 4]
     verts[5] = p
     for s_i in range(5):
         a = verts[s_i]
-        ab = verts[s_i + 1] - a
+        b = verts[s_i + 1]
+        for r in range(3):
+            ab[r] = b[r] - a[r]
+            pa[r] = port[r] - a[r]
         L2 = _dot3(ab, ab)
-        tt = min(1.0, max(0.0, _dot3(port - a, ab) / max(L2, 1e-18)))
-        cpt = a + ab * tt
-        dc = cpt - port
+        tt = min(1.0, max(0.0, _dot3(pa, ab) / max(L2, 1e-18)))
+        for r in range(3):
+            cpt[r] = a[r] + ab[r] * tt
+            dc[r] = cpt[r] - port[r]
         d = _dot3(dc, dc)
         if d < d_best:
             d_best, seg_best = d, s_i
-            c_best = cpt
-            u_best = ab / np.sqrt(max(L2, 1e-18))
-    e = c_best - port
-    e_perp = e - (e @ u_best) * u_best
+            nrm = np.sqrt(max(L2, 1e-18))
+            for r in range(3):
+                c_best[r] = cpt[r]
+                u_best[r] = ab[r] / nrm
+    for r in range(3):
+        e[r] = c_best[r] - port[r]
+    eu = e @ u_best
+    for r in range(3):
+        e_perp[r] = e[r] - eu * u_best[r]
     Nb = _perp_basis(u_best)
-    J_rcm[:] = Nb.T @ _point_jacobian(J, Lu, 7 + seg_best, c_best)  # SEGMENT_JOINT
-    v_rcm[:] = Nb.T @ (rcm_vel[t] - k_rcm * e_perp)
+    _point_jacobian_into(J, Lu, 7 + seg_best, c_best, pj)  # SEGMENT_JOINT
+    np.dot(Nb.T, pj, J_rcm)
+    for r in range(3):
+        t3[r] = rcm_vel_t[r] - k_rcm * e_perp[r]
+    np.dot(Nb.T, t3, v_rcm)
     # --- level 3 ingredients: per organ the nearest tool point and its field
     s_sum = 0.0
     sd = np.empty(4)
@@ -537,22 +576,24 @@ def stage_tasks(
         if fade[k] > 0.0:
             v_full[k] = v_full[k] * fade_weight(P[i_best], fade_params)
         s_sum += np.sqrt(_dot3(v_full[k], v_full[k]))
-        J_obs[3 * k : 3 * k + 3] = _point_jacobian(J, Lu, _point_joint(i_best), P[i_best])
+        _point_jacobian_into(J, Lu, _point_joint(i_best), P[i_best], J_obs[3 * k : 3 * k + 3])
         rec[t, 18 + 3 * k : 21 + 3 * k] = P[i_best]
         rec[t, 18 + 3 * n_org + 3 * k : 21 + 3 * n_org + 3 * k] = v_full[k]
     # --- QP box and joint-limit penalty (K = 10)
     lo_lim, hi_lim, vlim = lim[0], lim[1], lim[2]
-    lb[:] = np.maximum((lo_lim - x) / dt, -vlim)
-    ub[:] = np.minimum((hi_lim - x) / dt, vlim)
-    lb[:] = np.minimum(lb, ub)
+    for i in range(N):
+        lb[i] = np.maximum((lo_lim[i] - x[i]) / dt, -vlim[i])
+        ub[i] = np.minimum((hi_lim[i] - x[i]) / dt, vlim[i])
+        lb[i] = np.minimum(lb[i], ub[i])
     lo0, hi0 = lim[3], lim[4]
     r = (hi0 - x) * (x - lo0) / (hi0 - lo0) ** 2
     pen = (1.0 - np.exp(-40.0 * r)) / (1.0 - np.exp(-10.0))
     # --- level 1's QP (Z = I, from q̇ = clip(0))
-    qdot[:] = np.minimum(np.maximum(np.zeros(N), lb), ub)
-    H1[:] = J_rcm.T @ J_rcm
-    H2[:] = J_tip.T @ J_tip
-    H3[:] = J_obs.T @ J_obs
+    for i in range(N):
+        qdot[i] = np.minimum(np.maximum(0.0, lb[i]), ub[i])
+    np.dot(J_rcm.T, J_rcm, H1)
+    np.dot(J_tip.T, J_tip, H2)
+    np.dot(J_obs.T, J_obs, H3)
     for i in range(N):
         H1[i, i] += damp2[i]
         H2[i, i] += damp2[i]
@@ -560,10 +601,14 @@ def stage_tasks(
     if posture:
         for i in POSTURE:
             H3[i, i] += gains[4]
-    g1[:] = -(J_rcm.T @ v_rcm) + H1 @ qdot
-    l1[:] = lb - qdot
-    u1[:] = ub - qdot
-    g2[:] = -(J_tip.T @ v_p)
+    np.dot(J_rcm.T, v_rcm, t12a)
+    np.dot(H1, qdot, t12b)
+    np.dot(J_tip.T, v_p, g2)
+    for i in range(N):
+        g1[i] = -t12a[i] + t12b[i]
+        l1[i] = lb[i] - qdot[i]
+        u1[i] = ub[i] - qdot[i]
+        g2[i] = -g2[i]
     # --- record
     rec[t, 0:12] = x
     rec[t, 12:15] = p
@@ -573,7 +618,9 @@ def stage_tasks(
     rec[t, base + 2] = s_sum
     rec[t, base + 3] = np.sqrt(e @ e)
     rec[t, base + 4] = 1.0 if seg_best == 0 else 0.0
-    rec[t, base + 5] = np.sqrt((p_ref[t] - p) @ (p_ref[t] - p))
+    for r in range(3):
+        t3[r] = p_ref_t[r] - p[r]
+    rec[t, base + 5] = np.sqrt(t3 @ t3)
     # --- null spaces of levels 1 and 1–2, and the reduced Hessians (they do not depend
     # on the higher levels' solutions; only the linear terms and bounds do)
     z1 = _null_space(J_rcm)
@@ -584,29 +631,33 @@ def stage_tasks(
     m1, m2 = z1.shape[1], z2.shape[1]
     Z1[: N * m1] = z1.ravel()
     Z2[: N * m2] = z2.ravel()
-    Hr2[: m1 * m1] = (z1.T @ H2 @ z1).ravel()
-    Hr3[: m2 * m2] = (z2.T @ H3 @ z2).ravel()
+    np.dot(z1.T @ H2, z1, Hr2[: m1 * m1].reshape((m1, m1)))
+    np.dot(z2.T @ H3, z2, Hr3[: m2 * m2].reshape((m2, m2)))
     return m1, m2
 
 
 @njit(cache=True)
-def stage_level2(F, w, ok, m1):
-    """Level 1's solution w in (added when ``ok``); level 2's gr2, lo, hi written.
+def stage_level2(V, w, ok, m1):
+    """Level 1's solution w in (added when ``ok``); level 2's gr2, lo, hi written (V: the
+    workspace's views, as in :func:`stage_tasks`).
 
     Level n+1 is min ½wᵀ(ZᵀHZ)w + (Zᵀ(H q̇ₙ + g))ᵀw s.t. lb − q̇ₙ ≤ Z w ≤ ub − q̇ₙ.
     """
     (_H1, _g1, _l1, _u1, qdot, H2, g2, _H3, Z1, _Hr2, gr2, lo, hi, _Z2, _Hr3, _gr3, lb, ub,
-     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu) = _views(F)  # fmt: skip
+     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu) = V  # fmt: skip
     if ok:
         qdot += w
     z1 = Z1[: N * m1].reshape((N, m1))
-    gr2[:m1] = z1.T @ (H2 @ qdot + g2)
-    lo[:] = lb - qdot
-    hi[:] = ub - qdot
+    t12 = H2 @ qdot
+    for i in range(N):
+        t12[i] = t12[i] + g2[i]
+        lo[i] = lb[i] - qdot[i]
+        hi[i] = ub[i] - qdot[i]
+    np.dot(z1.T, t12, gr2[:m1])
 
 
 @njit(cache=True)
-def stage_level3(F, J_obs, v_full, w, ok, posture, gains, m1, m2):
+def stage_level3(V, J_obs, v_full, w, ok, posture, gains, m1, m2):
     """Level 2's solution in; level 3's gr3, lo, hi written.
 
     Each organ's v_rep keeps only its part perpendicular to the nearest point's
@@ -614,43 +665,220 @@ def stage_level3(F, J_obs, v_full, w, ok, posture, gains, m1, m2):
     during insertion the posture term pulls the IGES elbows and wrist to straight.
     """
     (_H1, _g1, _l1, _u1, qdot, _H2, _g2, H3, Z1, _Hr2, _gr2, lo, hi, Z2, _Hr3, gr3, lb, ub,
-     _J_rcm, _v_rcm, _J_tip, _v_p, x, _q, _Lu) = _views(F)  # fmt: skip
+     _J_rcm, _v_rcm, _J_tip, _v_p, x, _q, _Lu) = V  # fmt: skip
     if ok:
         qdot += Z1[: N * m1].reshape((N, m1)) @ w
     n_org = v_full.shape[0]
-    v3 = np.empty(3 * n_org)
+    S = np.empty(3 * n_org + 2 * N + 6)  # v3, g3, H3 q̇ + g3, vel, d: one allocation
+    v3, g3, t12 = S[: 3 * n_org], S[3 * n_org : 3 * n_org + N], S[3 * n_org + N : -6]
+    vel, d = S[-6:-3], S[-3:]
     for k in range(n_org):
-        vel = J_obs[3 * k : 3 * k + 3] @ qdot
+        np.dot(J_obs[3 * k : 3 * k + 3], qdot, vel)
         nv = np.sqrt(vel @ vel)
-        vk = v_full[k].copy()
+        vk = v3[3 * k : 3 * k + 3]
+        vk[:] = v_full[k]
         if nv > 1e-9:
-            d = vel / nv
-            vk = vk - (vk @ d) * d
-        v3[3 * k : 3 * k + 3] = vk
-    g3 = -(J_obs.T @ v3)
+            for r in range(3):
+                d[r] = vel[r] / nv
+            vd = vk @ d
+            for r in range(3):
+                vk[r] = vk[r] - vd * d[r]
+    np.dot(J_obs.T, v3, g3)
+    for i in range(N):
+        g3[i] = -g3[i]
     if posture:
         w_post, k_post = gains[4], gains[3]
         for i in POSTURE:
             g3[i] += w_post * k_post * x[i]
     z2 = Z2[: N * m2].reshape((N, m2))
-    gr3[:m2] = z2.T @ (H3 @ qdot + g3)
-    lo[:] = lb - qdot
-    hi[:] = ub - qdot
+    np.dot(H3, qdot, t12)
+    for i in range(N):
+        t12[i] = t12[i] + g3[i]
+        lo[i] = lb[i] - qdot[i]
+        hi[i] = ub[i] - qdot[i]
+    np.dot(z2.T, t12, gr3[:m2])
 
 
 @njit(cache=True)
-def stage_finish(F, w, ok, dt, t, rec, map_params, m2):
-    """Last level's solution in; records c, steps x (in F) forward; False if q̇* is not finite.
+def stage_finish(V, w, ok, dt, t, rec, map_params, m2):
+    """Last level's solution in; records c, steps x (in V) forward; False if q̇* is not finite.
 
     With ``map_params`` = (ε, κ) of the default tendon map (see :mod:`.motor_map`) it
-    also writes the next joint angles q and L into F (empty params: the caller
+    also writes the next joint angles q and L into V (empty params: the caller
     evaluates its own map).
     """
     (_H1, _g1, _l1, _u1, qdot, _H2, _g2, _H3, _Z1, _Hr2, _gr2, _lo, _hi, Z2, _Hr3, _gr3,
-     _lb, _ub, J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = _views(F)  # fmt: skip
+     _lb, _ub, J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = V  # fmt: skip
     if ok:
         qdot += Z2[: N * m2].reshape((N, m2)) @ w
     return finish_step(qdot, J_rcm, v_rcm, J_tip, v_p, x, dt, t, rec, map_params, q, Lu)
+
+
+#: Beyond WS_LAYOUT, the whole step (:func:`step`) keeps in F: joint 7's placement M7
+#: (4×4), the IGES chain (5, 4, 4), the QPs' solution (12,), daqp's work buffer
+#: (:func:`.daqp_c.buffer`), then per organ J_obs (3k×12) and v_full (k×3).
+STEP_M7 = WS_SIZE
+STEP_CHAIN = STEP_M7 + 16
+STEP_W = STEP_CHAIN + 80
+STEP_QP = STEP_W + N
+STEP_ORGANS = STEP_QP + daqp_c.BUFFER_SIZE
+#: Columns of a step's plan row (:func:`pack_plan`): p_ref, R_ref, v_ref, w_ref, rcm_vel, posture.
+PLAN_WIDTH = 22
+#: Layout of the constants K (:func:`pack_constants`), then 3k organ centres, k radii, k fades.
+K_SHAFT, K_TIP_OFF, K_TIP_ROT, K_LIM, K_GAINS, K_DAMP2 = 0, 84, 87, 96, 156, 164
+K_PLACEMENTS, K_PORT, K_MAP, K_FADE_PARAMS, K_ORGANS = 176, 256, 259, 261, 266
+#: Integer state KI: step t, organs k, tendon map (1) or the caller's (0), 5 axes, k kinds.
+KI_T, KI_NORG, KI_TENDON, KI_AXES, KI_KINDS = 0, 1, 2, 3, 8
+#: Bits of :func:`step`'s status: a level's QP failed (levels 1, 2, 3), q̇* not finite.
+FAIL_L1, FAIL_L2, FAIL_L3, NOT_FINITE = 1, 2, 4, 8
+
+
+def step_workspace(n_org: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A workspace for :func:`step` (n_org organs): WS_LAYOUT's views plus the step's own
+    regions, daqp's settings written in."""
+    F = np.zeros(STEP_ORGANS + 39 * n_org)
+    views = {}
+    for name, off, shape in WS_LAYOUT:
+        views[name] = F[off : off + int(np.prod(shape))].reshape(shape)
+    F[STEP_QP : STEP_QP + daqp_c.BUFFER_SIZE] = daqp_c.buffer()
+    views["J_obs"] = F[STEP_ORGANS : STEP_ORGANS + 36 * n_org].reshape(3 * n_org, N)
+    views["v_full"] = F[STEP_ORGANS + 36 * n_org :].reshape(n_org, 3)
+    return F, views
+
+
+def pack_plan(
+    p_ref: np.ndarray,
+    R_ref: np.ndarray,
+    v_ref: np.ndarray,
+    w_ref: np.ndarray,
+    rcm_vel: np.ndarray,
+    posture: np.ndarray,
+) -> np.ndarray:
+    """The plan's per-step arrays as one (N, PLAN_WIDTH) C array: one argument, not six.
+
+    p_ref (N, 3) [m], R_ref (N, 3, 3), v_ref (N, 3) [m/s], w_ref (N, 3) [rad/s], rcm_vel
+    (N, 3) [m/s], posture (N,) bool (the posture term on: insertion).
+    """
+    n = len(p_ref)
+    return np.ascontiguousarray(
+        np.hstack(
+            [p_ref, R_ref.reshape(n, 9), v_ref, w_ref, rcm_vel, np.asarray(posture, float)[:, None]]
+        ),
+        dtype=np.float64,
+    )
+
+
+def pack_constants(
+    shaft_off: np.ndarray, tip_off: np.ndarray, tip_rot: np.ndarray, lim: np.ndarray,
+    gains: np.ndarray, damp2: np.ndarray, placements: np.ndarray, port: np.ndarray,
+    map_params: Sequence[float], fade_params: np.ndarray, organ_c: np.ndarray,
+    organ_r: np.ndarray, fade: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """The step's float constants as one array laid out as K_* says.
+
+    Units and shapes as :func:`stage_tasks` takes them (port [m]; gains with dt [s] in
+    slot 7); map_params: (ε, κ) of the tendon map, or empty for another motor map.
+    """
+    mp = np.zeros(2)
+    mp[: len(map_params)] = map_params
+    parts = [shaft_off, tip_off, tip_rot, lim, gains, damp2, placements, port, mp, fade_params,
+             organ_c, organ_r, fade]  # fmt: skip
+    return np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts])
+
+
+def pack_ints(n_org: int, tendon: bool, axes: np.ndarray, organ_kind: np.ndarray) -> np.ndarray:
+    """The step's integer state KI (t = 0) laid out as KI_* says."""
+    return np.concatenate([[0, n_org, int(tendon)], axes, organ_kind]).astype(np.int64)
+
+
+@njit(cache=True)
+def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data):
+    """One whole control step t = KI[KI_T] in one compiled call; returns a status (0: done).
+
+    The stages in order (:func:`stage_tasks`, level 1's QP, :func:`stage_level2`, level
+    2's, :func:`stage_level3`, level 3's, :func:`stage_finish`), the QPs solved by daqp's
+    C entry (:func:`.daqp_c.quadprog`) with the arguments the step loop used to pass to
+    ``daqp.solve``: the same arithmetic as the separate stages, without the ~20 µs a
+    step their Python glue cost (numba's argument checks, daqp's wrapper). Then t
+    advances. Status bits: FAIL_L1/2/3 a level's QP failed (its solution not used),
+    NOT_FINITE q̇* is not finite (the state is then not to be used).
+
+    Args:
+        F: :func:`step_workspace` holding x, q, Lu. K, KI: :func:`pack_constants`,
+            :func:`pack_ints`. plan: :func:`pack_plan`. rec: the record (N, K).
+        J: pinocchio's WORLD-frame joint Jacobian (6×12) at q; R7 (3×3), p7 (3,) [m]:
+            joint 7's placement (pinocchio's own arrays, read in place).
+        grid_meta, grid_data: the organs' packed distance grids (:mod:`.anatomy.sdf`).
+    """
+    t = KI[KI_T]
+    n_org = KI[KI_NORG]
+    V = _views(F)  # once: each set of views costs ~0.3 µs (their reference counts)
+    (H1, g1, l1, u1, _qdot, _H2, _g2, _H3, Z1, Hr2, gr2, lo, hi, Z2, Hr3, gr3, _lb, _ub,
+     _J_rcm, _v_rcm, _J_tip, _v_p, _x, _q, _Lu) = V  # fmt: skip
+    M7 = F[STEP_M7:STEP_CHAIN].reshape((4, 4))
+    chain = F[STEP_CHAIN:STEP_W].reshape((5, 4, 4))
+    wq = F[STEP_W:STEP_QP]
+    D = F[STEP_QP:STEP_ORGANS]
+    J_obs = F[STEP_ORGANS : STEP_ORGANS + 36 * n_org].reshape((3 * n_org, N))
+    v_full = F[STEP_ORGANS + 36 * n_org : STEP_ORGANS + 39 * n_org].reshape((n_org, 3))
+    shaft_off = K[K_SHAFT:K_TIP_OFF].reshape((N_SHAFT, 3))
+    tip_off = K[K_TIP_OFF:K_TIP_ROT]
+    tip_rot = K[K_TIP_ROT:K_LIM].reshape((3, 3))
+    lim = K[K_LIM:K_GAINS].reshape((5, N))
+    gains = K[K_GAINS:K_DAMP2]
+    damp2 = K[K_DAMP2:K_PLACEMENTS]
+    placements = K[K_PLACEMENTS:K_PORT].reshape((5, 4, 4))
+    port = K[K_PORT:K_MAP]
+    map_params = K[K_MAP : K_MAP + 2] if KI[KI_TENDON] else K[K_MAP:K_MAP]
+    fade_params = K[K_FADE_PARAMS:K_ORGANS]
+    organ_c = K[K_ORGANS : K_ORGANS + 3 * n_org].reshape((n_org, 3))
+    organ_r = K[K_ORGANS + 3 * n_org : K_ORGANS + 4 * n_org]
+    fade = K[K_ORGANS + 4 * n_org : K_ORGANS + 5 * n_org]
+    axes = KI[KI_AXES:KI_KINDS]
+    organ_kind = KI[KI_KINDS : KI_KINDS + n_org]
+    for i in range(3):  # the homogeneous placement, as pinocchio's .homogeneous forms it
+        for j in range(3):
+            M7[i, j] = R7[i, j]
+        M7[i, 3] = p7[i]
+        M7[3, i] = 0.0
+    M7[3, 3] = 1.0
+    row = plan[t]
+    posture = row[21] > 0.5
+    m1, m2 = stage_tasks(
+        V, J_obs, v_full, J, M7, chain, placements, axes, t, row[0:3],
+        row[3:12].reshape((3, 3)), row[12:15], row[15:18], row[18:21], port, organ_c,
+        organ_r, shaft_off, tip_off, tip_rot, lim, gains, damp2, rec, posture, organ_kind,
+        grid_meta, grid_data, fade, fade_params,
+    )  # fmt: skip
+    status = 0
+    # Level 1 (RCM): box bounds only (A unused: mA = 0).
+    ok = daqp_c.quadprog(H1, g1, H1, N, 0, u1, l1, D, wq) > 0
+    if not ok:
+        status |= FAIL_L1
+    stage_level2(V, wq, ok, m1)
+    # Level 2 (tip) in the null space of level 1; m1 = 0 leaves nothing to solve (no failure).
+    ok = False
+    if m1 > 0:
+        ok = daqp_c.quadprog(
+            Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], Z1[: N * m1].reshape((N, m1)),
+            m1, N, hi, lo, D, wq,
+        ) > 0  # fmt: skip
+        if not ok:
+            status |= FAIL_L2
+    stage_level3(V, J_obs, v_full, wq[:m1], ok, posture, gains, m1, m2)
+    # Level 3 (obstacles, posture during insertion) in the null space of levels 1–2.
+    ok = False
+    if m2 > 0:
+        ok = daqp_c.quadprog(
+            Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], Z2[: N * m2].reshape((N, m2)),
+            m2, N, hi, lo, D, wq,
+        ) > 0  # fmt: skip
+        if not ok:
+            status |= FAIL_L3
+    if not stage_finish(V, wq[:m2], ok, gains[7], t, rec, map_params, m2):
+        status |= NOT_FINITE
+    KI[KI_T] = t + 1
+    return status
 
 
 @njit(cache=True)
