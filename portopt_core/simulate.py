@@ -14,8 +14,9 @@ Levels (highest first), solved every control step by :class:`~portopt_core.hqp.H
    use the 4 DOF left by levels 1–2, so a separate 4th level would have no freedom.
 
 Two implementations of the same controller (``ControllerConfig.implementation``):
-"fast" (default) — pinocchio kinematics, the arithmetic compiled in
-:mod:`.step_kernel`, daqp called directly (~44 µs a step); "reference" — readable numpy
+"fast" (default) — pinocchio kinematics, then one compiled call a step
+(:func:`.step_kernel.step`: the arithmetic, and daqp's C solver called directly; 0.40 of
+the ~46 µs a step it took before issue 13, the same bits); "reference" — readable numpy
 over :mod:`.hqp` (~500 µs a step). Tests compare them port by port; a full search
 agrees to 1.6e-10 (docs/performance.md).
 """
