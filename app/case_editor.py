@@ -43,8 +43,11 @@ from portopt_core.scene_values import _positive, _vector
 
 from .messages import case_changes, plain, pretty_name
 from .page import allow_multiple_files, file_received, refuse_before_upload
-from .upload import CaseUploads, Outcome, upload_refusal
+from .upload import VOLUME_SUFFIXES, CaseUploads, Outcome, upload_refusal
 
+#: What the file chooser offers for a segmentation (".gz": some browsers match only the
+#: last suffix of ".nii.gz").
+IMPORT_SUFFIXES = (*VOLUME_SUFFIXES, ".gz")
 ERROR_STYLE = "color:#c92a2a;font-size:0.82em;padding:0 4px"
 OK_STYLE = "color:#2b8a3e;font-size:0.82em;padding:0 4px"
 
@@ -221,19 +224,26 @@ class CaseEditor:
         self.on_user_edit: Callable[[Any, str], None] | None = None
         #: Names of the organs hidden in the view: their drag handles are hidden too.
         self.hidden: set[str] = set()
+        #: Starts a staged segmentation import (app/import_case.py ``CaseImporter.start``:
+        #: returns "" or why not); the result comes back through :meth:`import_done`.
+        self.on_import: Callable[[Any, Any], str] | None = None
         gui = server.gui
         with folder:
             self.upload = gui.add_upload_button(
                 "Load scene JSON",
                 icon=viser.Icon.UPLOAD,
-                mime_type=",".join([".json", ".zip", *MESH_SUFFIXES]),
+                mime_type=",".join([".json", ".zip", *MESH_SUFFIXES, *IMPORT_SUFFIXES]),
                 hint="A scene file (docs/scene.md). A case with meshes: choose scene.json and "
-                "its mesh files together (or one after the other), or one .zip of them.",
+                "its mesh files together (or one after the other), or one .zip of them. A "
+                "segmentation (.seg.nrrd, .nii.gz, or a .zip of a TotalSegmentator or Slicer "
+                "models folder) is imported (docs/ct_to_plan.md).",
             )
             gui.add_html(
                 "<div style='font-size:0.72em;color:#666;padding:0 4px 4px 4px'>Takes a "
                 "<code>scene.json</code>; for a case with meshes choose it <b>with its mesh "
-                "files</b> (several at once) or one <b>.zip</b> of them.</div>"
+                "files</b> (several at once) or one <b>.zip</b> of them. A <b>segmentation</b> "
+                "(<code>.seg.nrrd</code>, <code>.nii.gz</code>, a zipped TotalSegmentator "
+                "or Slicer models folder) is imported as a new case.</div>"
             )
             self.save = gui.add_button(
                 "Save scene JSON",
@@ -298,7 +308,7 @@ class CaseEditor:
                 self.hidden.discard(name)
             self._show_handles()
 
-    def receive(self, name: str, content: bytes) -> Outcome:
+    def receive(self, name: str, content: bytes, client: Any = None) -> Outcome:
         """Take one uploaded file (what the upload button does; tests call it directly)."""
         if self.uploads is None:
             try:
@@ -318,6 +328,21 @@ class CaseEditor:
         elif out.scene is not None:
             with self._lock:
                 self._apply(out.scene, f"loaded from {out.source}", out.warnings)
+        elif out.job is not None:
+            why = self.on_import(out.job, client) if self.on_import else "no import here"
+            if why:
+                if self.uploads is not None and not self.on_import:
+                    self.uploads.drop_job(out.job)
+                self.show_message(f"{out.source} not imported: {why}.", False)
+            else:
+                self.show_message(
+                    f"{out.source}: a segmentation. Importing it (the default organs to "
+                    "avoid, the patient supine on the table); this takes a few seconds. The "
+                    "case on screen stays until it is done.",
+                    True,
+                )
+        elif out.note:
+            self.show_message(out.note, True)
         elif out.waiting:
             self.show_message(
                 f"{out.source} received; waiting for {len(out.waiting)} mesh file"
@@ -333,6 +358,23 @@ class CaseEditor:
                 True,
             )
         return out
+
+    def import_done(self, out: Outcome, lines: list[str], client: Any = None) -> None:
+        """An import ended: load its case and say what was imported (``lines``), or say
+        why it was refused (nothing loaded)."""
+        if out.scene is None:
+            self.show_message(
+                f"{out.source} refused: {out.error or 'nothing imported'} Nothing was "
+                "changed: the case on screen stays.",
+                False,
+            )
+            return
+        with self._lock:
+            self._on_change(out.scene, f"imported from {out.source}")
+            body = "<br>".join(html.escape(x) for x in lines)
+            self.message.content = f"<div style='{OK_STYLE}'>✓ {body}</div>"
+        if client is not None and self.on_user_edit is not None:
+            self.on_user_edit(client, "changed the case")
 
     # ------------------------------------------------------------ internals
     def _apply(self, scene: Scene, why: str, warnings: tuple[str, ...] = ()) -> None:
@@ -377,7 +419,7 @@ class CaseEditor:
         f = self.upload.value
         client = getattr(event, "client", None)
         try:
-            out = self.receive(f.name, f.content)
+            out = self.receive(f.name, f.content, client)
         finally:
             file_received(client)  # the page may send its next file
         if out.scene is not None and client is not None and self.on_user_edit is not None:

@@ -57,6 +57,7 @@ from .clearance import (
     scene_margin,
 )
 from .clearance_view import CAPSULE_RGB
+from .import_case import CaseImporter
 from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
 from .measures import (
     BY_LABEL,
@@ -278,6 +279,9 @@ class App:
             self.state, workers, self._on_search_event, store_path=self.store_path
         )
         self._build_gui()
+        # A segmentation upload is imported in the helper process (app/import_case.py).
+        self.importer = CaseImporter(self.helper, self.uploads, self.case.import_done)
+        self.case.on_import = self.importer.start
         self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
         self._request_reach()
         self._dirty.set()
@@ -1129,6 +1133,7 @@ class App:
             return
         self._closing = True
         self._dirty.set()
+        self.importer.close()
         # In parallel with the runner: one after the other, the two graces added up.
         helper = threading.Thread(
             target=self._stop_helper, args=(HELPER_GRACE_S,), name="portopt-stop-helper"

@@ -25,6 +25,16 @@ actually decompressed (a zip's declared sizes may lie), with a cap on the whole 
 are created exclusively (``O_EXCL | O_NOFOLLOW``, 0600). A loaded case's folder is named
 by the hash of its content, so the same case uploaded twice is one folder, and it is
 kept: the result store names its mesh files by absolute path and sha256.
+
+A segmentation is taken too (:mod:`app.import_case`): a ``.seg.nrrd`` or a multi-label
+NIfTI file (with a label-table JSON sent before it, held as a pending file), or a zip
+without ``scene.json`` holding NIfTI masks, Slicer models or one such file. It is staged
+in a pending folder under the same checks (a volume file at most
+:data:`MAX_VOLUME_BYTES`; a segmentation zip at most :data:`MAX_SEGMENTATION_FILES`
+files: TotalSegmentator writes one mask per class, 117 for its task "total"), and
+:meth:`CaseUploads.receive` returns it as an :class:`~app.import_case.ImportJob` for the
+helper process; :meth:`CaseUploads.finish_import` then moves the imported case into its
+content-named folder and reads it, as an uploaded case is read.
 """
 
 from __future__ import annotations
@@ -47,9 +57,11 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from portopt_core.anatomy.meshes import MAX_MESH_BYTES, MESH_SUFFIXES
-from portopt_core.errors import SceneError
+from portopt_core.errors import InputError, SceneError
 from portopt_core.scene import Scene, load_scene, scene_from_json
 from portopt_core.scene_values import MAX_ORGANS_V2, MAX_SCENE_BYTES
+
+from .import_case import ImportJob
 
 #: Files one case may hold: the scene JSON, a skin and up to 16 organ meshes.
 MAX_UPLOAD_FILES = 1 + 1 + MAX_ORGANS_V2
@@ -58,6 +70,14 @@ MAX_UPLOAD_BYTES = 200 * 2**20
 #: What a case upload may hold.
 SCENE_SUFFIX = ".json"
 ZIP_SUFFIX = ".zip"
+#: A segmentation's volume files (a NIfTI mask or label map, a 3D Slicer .seg.nrrd).
+VOLUME_SUFFIXES = (".nii.gz", ".nii", ".nrrd")
+#: Bytes one volume file may hold [B] (as sent: a .nii.gz stays compressed); the
+#: importer's own limits on the voxels (docs/imaging.md) apply after.
+MAX_VOLUME_BYTES = 200 * 2**20
+#: Files a segmentation zip may hold (TotalSegmentator's "total" task writes 117 masks,
+#: its "body" task 2 more).
+MAX_SEGMENTATION_FILES = 256
 #: Entries a zip made on macOS or Windows carries that are not part of the case.
 _JUNK = re.compile(r"(^|/)(__MACOSX/|\.DS_Store$|Thumbs\.db$|desktop\.ini$)", re.IGNORECASE)
 #: Pending folders older than this [s] are left-overs of a stopped app: removed at start.
@@ -74,8 +94,15 @@ def _shown(name: str, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
+def is_volume(name: str) -> bool:
+    """Whether ``name`` is a segmentation's volume file (:data:`VOLUME_SUFFIXES`)."""
+    return str(name).lower().endswith(VOLUME_SUFFIXES)
+
+
 def limit_for(name: str) -> int:
     """Largest size [B] of one file of a case: the command line's limit for its kind."""
+    if is_volume(name):
+        return MAX_VOLUME_BYTES
     suffix = PurePosixPath(name).suffix.lower()
     if suffix == SCENE_SUFFIX:
         return MAX_SCENE_BYTES
@@ -84,7 +111,8 @@ def limit_for(name: str) -> int:
     if suffix == ZIP_SUFFIX:
         return MAX_UPLOAD_BYTES
     raise SceneError(
-        f"{_shown(name)}: not a scene (.json), a mesh ({' '.join(MESH_SUFFIXES)}) or a .zip of them"
+        f"{_shown(name)}: not a scene (.json), a mesh ({' '.join(MESH_SUFFIXES)}), a "
+        "segmentation (.seg.nrrd .nii .nii.gz) or a .zip of them"
     )
 
 
@@ -236,7 +264,16 @@ def unzip_case(data: bytes, name: str, folder: Path) -> None:
         entries.append((info, rel, limit))
     if not entries:
         raise SceneError(f"{where} holds no files")
-    if len(entries) > MAX_UPLOAD_FILES:
+    # A zip with a volume file, or without any JSON, is a segmentation (app.import_case).
+    segmentation = any(is_volume(rel.name) for _i, rel, _l in entries) or not any(
+        rel.suffix.lower() == SCENE_SUFFIX for _i, rel, _l in entries
+    )
+    if segmentation and len(entries) > MAX_SEGMENTATION_FILES:
+        raise SceneError(
+            f"{where} holds {len(entries)} files, more than a segmentation zip may "
+            f"({MAX_SEGMENTATION_FILES})"
+        )
+    if not segmentation and len(entries) > MAX_UPLOAD_FILES:
         raise SceneError(
             f"{where} holds {len(entries)} files, more than a case has ({MAX_UPLOAD_FILES}: "
             "scene.json, a skin and up to 16 organ meshes)"
@@ -286,6 +323,80 @@ def find_scene_file(folder: Path, where: str) -> Path:
     return found[0]
 
 
+def segmentation_in(folder: Path, where: str) -> Path | None:
+    """What to import from an extracted zip (a file or the folder of its masks or models),
+    or None when the zip is a case (it has ``scene.json``, or no volume file but a JSON).
+    SceneError when it holds a segmentation in a form the importer cannot take whole."""
+    from portopt_core.imaging.models import MODEL_SUFFIXES
+
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    if any(p.name.lower() == "scene.json" for p in files):
+        return None
+    vols = [p for p in files if is_volume(p.name)]
+    models = [p for p in files if p.suffix.lower() in MODEL_SUFFIXES]
+    jsons = [p for p in files if p.suffix.lower() == SCENE_SUFFIX]
+    if not vols and (jsons or not models):
+        return None
+
+    def listing(paths: list[Path]) -> str:
+        return ", ".join(p.relative_to(folder).as_posix() or "." for p in paths[:4]) + (
+            ", ..." if len(paths) > 4 else ""
+        )
+
+    if vols:
+        nrrds = [p for p in vols if p.name.lower().endswith(".nrrd")]
+        if nrrds:
+            if len(vols) > 1:
+                raise SceneError(
+                    f"{where} holds {len(vols)} volume files with a .nrrd ({listing(vols)}): "
+                    "zip one 3D Slicer segmentation alone"
+                )
+            return nrrds[0]
+        if len(vols) == 1:
+            return vols[0]  # one label map (a multi-label NIfTI)
+        found = sorted({p.parent for p in vols})
+    else:
+        found = sorted({p.parent for p in models})
+    if len(found) > 1:
+        what = "NIfTI masks" if vols else "models"
+        raise SceneError(
+            f"{where} holds {what} in {len(found)} folders ({listing(found)}): zip one "
+            + ("TotalSegmentator output folder" if vols else "folder of models")
+        )
+    return found[0]
+
+
+def looks_like_label_table(doc: Any) -> bool:
+    """Whether a JSON document is a label table ``{"1": "kidney_left", ...}`` (whole-number
+    keys), not a scene."""
+    return (
+        isinstance(doc, dict)
+        and bool(doc)
+        and all(isinstance(k, str) and k.strip().isdigit() for k in doc)
+    )
+
+
+def read_table(path: Path, where: str) -> dict[int, str]:
+    """The label table at ``path`` (the importer's reader and checks), named ``where``
+    in its messages; SceneError with one line when it is refused."""
+    from portopt_core.imaging.labels import read_label_table
+
+    try:
+        return read_label_table(path)
+    except InputError as err:
+        text = str(err).replace(f"--label-table {path}", f"label table {where}")
+        raise SceneError(text.replace(str(path), where)) from None
+
+
+def _staged_name(name: str) -> str:
+    """A neutral file name with ``name``'s volume suffix (the importer reads suffixes)."""
+    low = name.lower()
+    for suffix in (".seg.nrrd", *VOLUME_SUFFIXES):
+        if low.endswith(suffix):
+            return "segmentation" + suffix
+    raise SceneError(f"{_shown(name)}: not a segmentation volume")
+
+
 def check_mesh_paths(scene_file: Path, folder: Path) -> None:
     """Refuse a scene of an uploaded case whose mesh paths leave the case folder."""
     try:
@@ -316,6 +427,8 @@ class Pending:
     files: dict[str, Path] = field(default_factory=dict)
     scene_name: str | None = None
     total: int = 0
+    label_table: dict[int, str] | None = None
+    table_source: str = ""
 
 
 @dataclass(frozen=True)
@@ -328,6 +441,9 @@ class Outcome:
         waiting: mesh files the pending scene still needs (by name).
         source: how the page names the upload (the zip's or the scene's file name).
         warnings: the reader's repair notes (one line each).
+        held: the pending files (by name).
+        job: a segmentation staged for import (:mod:`app.import_case`), for the helper.
+        note: what the page says of a file that waits for another ("" otherwise).
     """
 
     scene: Scene | None = None
@@ -336,6 +452,8 @@ class Outcome:
     source: str = ""
     warnings: tuple[str, ...] = ()
     held: tuple[str, ...] = ()
+    job: ImportJob | None = None
+    note: str = ""
 
 
 class CaseUploads:
@@ -367,6 +485,39 @@ class CaseUploads:
         """Forget the pending case and remove its folder."""
         with self._lock:
             self._drop_pending()
+
+    def finish_import(self, job: ImportJob, report: dict[str, Any]) -> Outcome:
+        """The case an import wrote (``report``: :func:`app.import_case.run_import`'s),
+        moved into its content-named folder and read with the command line's reader; or
+        the refusal. The job's pending folder is removed either way."""
+        with self._lock:
+            try:
+                if report.get("error"):
+                    raise SceneError(str(report["error"]))
+                out = job.out_dir
+                if not (out / "scene.json").is_file():
+                    raise SceneError(f"{job.upload}: the import wrote no scene")
+                final = self._root() / f"case-{content_hash(out)}"
+                made = not final.exists()
+                if made:
+                    os.replace(out, final)
+                try:
+                    scene = load_scene(final / "scene.json")
+                except SceneError as err:
+                    if made:
+                        shutil.rmtree(final, ignore_errors=True)
+                    raise SceneError(
+                        str(err).replace(str(final / "scene.json"), f"{job.upload}: scene.json")
+                    ) from None
+                return Outcome(scene=scene, source=job.upload, warnings=tuple(scene.warnings()))
+            except SceneError as err:
+                return Outcome(error=str(err), source=job.upload)
+            finally:
+                shutil.rmtree(job.work, ignore_errors=True)
+
+    def drop_job(self, job: ImportJob) -> None:
+        """Forget a staged import (its pending folder removed)."""
+        shutil.rmtree(job.work, ignore_errors=True)
 
     # --------------------------------------------------------------- internals
     def _root(self) -> Path:
@@ -400,21 +551,95 @@ class CaseUploads:
                 f"{_shown(name)} is {len(content):,} bytes, more than the command line's "
                 f"limit for a {suffix} file ({limit:,} bytes)"
             )
+        if is_volume(name):
+            return self._volume_file(name, content)
         if suffix == ZIP_SUFFIX:
             self._drop_pending()  # a zip is a whole case
             folder = self._new_folder()
+            staged = False
             try:
-                unzip_case(content, name, folder)
-                scene_file = find_scene_file(folder, _shown(name))
-                return self._load(folder, scene_file, _shown(name))
+                inside = folder / "in"
+                inside.mkdir(mode=0o700)
+                unzip_case(content, name, inside)
+                source = segmentation_in(inside, _shown(name))
+                if source is None:
+                    scene_file = find_scene_file(inside, _shown(name))
+                    return self._load(inside, scene_file, _shown(name))
+                table, table_source = self._zip_table(source, inside, _shown(name))
+                staged = True
+                job = ImportJob(source, folder, _shown(name), table, table_source)
+                return Outcome(job=job, source=_shown(name))
             finally:
-                shutil.rmtree(folder, ignore_errors=True)
+                if not staged:
+                    shutil.rmtree(folder, ignore_errors=True)
         pend = self.pending
         if pend is None:
             pend = self.pending = Pending(self._new_folder())
         if suffix == SCENE_SUFFIX:
             return self._scene_json(pend, name, content)
         return self._mesh_file(pend, name, content)
+
+    def _zip_table(
+        self, source: Path, inside: Path, where: str
+    ) -> tuple[dict[int, str] | None, str]:
+        """The label table beside a zipped multi-label NIfTI (a JSON of the zip that looks
+        like one), and its name in the zip; (None, "") without one."""
+        if not source.is_file() or source.name.lower().endswith(".nrrd"):
+            return None, ""
+        tables = []
+        for p in sorted(q for q in inside.rglob("*") if q.suffix.lower() == SCENE_SUFFIX):
+            try:
+                doc = json.loads(p.read_bytes().decode("utf-8-sig"))
+            except (ValueError, UnicodeDecodeError, OSError):
+                continue
+            if looks_like_label_table(doc):
+                tables.append(p)
+        if not tables:
+            return None, ""
+        if len(tables) > 1:
+            shown = ", ".join(p.relative_to(inside).as_posix() for p in tables[:4])
+            raise SceneError(f"{where} holds {len(tables)} label tables ({shown}): keep one")
+        rel = f"{where}: {tables[0].relative_to(inside).as_posix()}"
+        return read_table(tables[0], rel), rel
+
+    def _volume_file(self, name: str, content: bytes) -> Outcome:
+        """A ``.seg.nrrd`` or NIfTI file: staged for import, with the pending label table
+        (uploaded just before it) for a NIfTI."""
+        pend = self.pending
+        table, table_source = None, ""
+        if pend is not None and not name.lower().endswith(".nrrd"):
+            table, table_source = pend.label_table, pend.table_source
+        self._drop_pending()  # a segmentation is a whole case
+        folder = self._new_folder()
+        try:
+            inside = folder / "in"
+            inside.mkdir(mode=0o700)
+            staged = inside / _staged_name(name)
+            _write_new(staged, [content], MAX_VOLUME_BYTES, _shown(name))
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        job = ImportJob(staged, folder, _shown(name), table, table_source)
+        return Outcome(job=job, source=_shown(name))
+
+    def _label_table(self, pend: Pending, name: str, content: bytes) -> Outcome:
+        """A label table: checked, then held until the multi-label NIfTI comes."""
+        spot = pend.folder / ".held" / secrets.token_hex(8)
+        _write_new(spot, [content], MAX_SCENE_BYTES, _shown(name))
+        try:
+            table = read_table(spot, _shown(name))
+        finally:
+            spot.unlink(missing_ok=True)
+        pend.label_table, pend.table_source = table, _shown(name)
+        return Outcome(
+            held=tuple(sorted(pend.files)),
+            source=_shown(name),
+            note=(
+                f"{_shown(name)} received: a label table of {len(table)} structures. Now "
+                "upload the multi-label NIfTI (.nii or .nii.gz) it names; it is imported with "
+                "this table."
+            ),
+        )
 
     def _hold(self, pend: Pending, name: str, content: bytes) -> None:
         """Keep one uploaded file in the pending folder under a neutral name."""
@@ -439,6 +664,8 @@ class CaseUploads:
             doc = json.loads(content.decode("utf-8-sig"))
         except (ValueError, UnicodeDecodeError):
             doc = None
+        if looks_like_label_table(doc):
+            return self._label_table(pend, name, content)
         if not scene_meshes(doc):
             # No mesh files (a /1 scene, or not JSON at all): read it as it is, with the
             # command line's reader; the case needs no folder.

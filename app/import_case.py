@@ -1,0 +1,330 @@
+"""A segmentation uploaded in the page, imported into a case (issue 12 §1, from the app).
+
+What the upload button takes besides a case (:mod:`app.upload`):
+
+* a 3D Slicer segmentation (``.seg.nrrd``) or a multi-label NIfTI (``.nii``/``.nii.gz``,
+  labels numbered as TotalSegmentator's task "total", or by a label-table JSON
+  ``{"1": "kidney_left", ...}`` uploaded with it: the page sends JSON files first, so
+  the table waits as a pending file and the NIfTI that follows uses it);
+* a ``.zip`` without ``scene.json`` holding a TotalSegmentator output folder (one mask
+  per structure), a folder of Slicer STL/OBJ/PLY models, or one ``.seg.nrrd`` / one
+  multi-label NIfTI (with its label table, if any, beside it).
+
+:mod:`app.upload` stages the files in a private pending folder with the same safety
+checks as a case (sizes, the zip's entries) and hands back an :class:`ImportJob`.
+:class:`CaseImporter` runs :func:`run_import` in the app's helper process (an import
+takes seconds: marching cubes, smoothing, decimation; never in a server thread), then
+:meth:`app.upload.CaseUploads.finish_import` moves the written case into its
+content-named private folder and reads it with the command line's reader; only then is
+it loaded as the current case. A refusal is the importer's own one-line ``error:`` text
+(the staged paths replaced by the uploaded file's name) and nothing is loaded.
+
+The import uses the importer's defaults (docs/imaging.md): the default organs to avoid,
+the supine placement on the table, the paper's region. The one choice the command line
+asks for is the tumour (``--tumor LABEL``): the app takes the one structure whose name
+says it is the tumour (:data:`TUMOR_NAME`: ``tumor``, ``tumour``, ``lesion``, ``mass``,
+...), and refuses a segmentation without one, or with several, saying so.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from collections.abc import Callable
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from portopt_core.errors import InputError, PortOptError
+
+__all__ = [
+    "KIND_WORDS",
+    "TUMOR_NAME",
+    "CaseImporter",
+    "ImportJob",
+    "find_tumor",
+    "import_report",
+    "run_import",
+    "structure_names",
+]
+
+#: A structure whose canonical name holds one of these words is the tumour.
+TUMOR_NAME = re.compile(
+    r"(^|_)(tumou?rs?|lesions?|mass|masses|neoplasms?|carcinomas?|cancer|rcc)(_|$)"
+)
+#: The importer's input kinds in a surgeon's words.
+KIND_WORDS = {
+    "totalsegmentator-folder": "a TotalSegmentator output folder",
+    "multilabel-nifti": "a multi-label NIfTI",
+    "slicer-seg-nrrd": "a 3D Slicer segmentation",
+    "model-folder": "a folder of 3D Slicer models",
+}
+_MISSING_DEFAULT = re.compile(r"^default organ '([^']+)' (does not exist|is empty) in ")
+
+
+@dataclass(frozen=True)
+class ImportJob:
+    """A segmentation staged for import.
+
+    Attributes:
+        source: the staged file or folder the importer reads.
+        work: the job's private pending folder (it holds ``source``; the importer writes
+            the case into ``work/out``); removed when the job ends.
+        upload: the uploaded file's name (how the page names the import).
+        label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's).
+        table_source: the label table's upload name ("" without one).
+    """
+
+    source: Path
+    work: Path
+    upload: str
+    label_table: dict[int, str] | None = None
+    table_source: str = ""
+
+    @property
+    def out_dir(self) -> Path:
+        """Where the importer writes the case (inside :attr:`work`)."""
+        return self.work / "out"
+
+
+# ------------------------------------------------------------------ the helper's side
+def structure_names(path: Path, kind: str, label_table: dict[int, str] | None) -> list[str]:
+    """The canonical names of the structures an input holds (what ``--tumor`` may name),
+    read cheaply: file names, a ``.seg.nrrd``'s header, a multi-label NIfTI's table."""
+    from portopt_core.imaging import labels as lb
+    from portopt_core.imaging.models import MODEL_SUFFIXES
+    from portopt_core.imaging.volumes import is_nifti, nifti_stem, read_seg_nrrd
+
+    if kind == "totalsegmentator-folder":
+        return sorted({lb.canonical(nifti_stem(p)) for p in path.iterdir() if is_nifti(p)})
+    if kind == "model-folder":
+        return sorted(
+            {
+                lb.canonical(p.name[: -len(p.suffix)])
+                for p in path.iterdir()
+                if p.is_file() and p.suffix.lower() in MODEL_SUFFIXES
+            }
+        )
+    if kind == "multilabel-nifti":
+        return sorted({lb.canonical(n) for n in (label_table or lb.TOTAL_CLASSES).values()})
+    try:
+        import slicerio
+
+        seg = slicerio.read_segmentation(str(path), skip_voxels=True)
+        return sorted({lb.canonical(s.get("name", "")) for s in seg["segments"]} - {""})
+    except Exception:  # noqa: BLE001 - the importer's reader says what is wrong
+        masks, _grid, _notes = read_seg_nrrd(path)
+        return sorted(masks)
+
+
+def find_tumor(names: list[str], where: str, kind: str) -> str:
+    """The one structure of ``names`` that is the tumour (:data:`TUMOR_NAME`), else an
+    InputError that says how to give one."""
+    found = [n for n in names if TUMOR_NAME.search(n)]
+    if len(found) == 1:
+        return found[0]
+    shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
+    if found:
+        raise InputError(
+            f"{where} holds {len(found)} structures named as a tumour ({', '.join(found)}): "
+            "keep one, the tumour to resect, or import from the command line with --tumor LABEL"
+        )
+    hint = (
+        " (TotalSegmentator's classes have no tumour: upload a label-table JSON with the "
+        "NIfTI that names the tumour's label)"
+        if kind == "multilabel-nifti"
+        else ""
+    )
+    raise InputError(
+        f"{where} has no tumour structure (it has: {shown}){hint}: name the tumour's segment "
+        "'tumor' (or tumour, lesion, mass), or import from the command line with --tumor "
+        "LABEL or --tumor-center X Y Z --tumor-radius R"
+    )
+
+
+def _said(text: str, job: ImportJob) -> str:
+    """``text`` with the staged paths replaced by the uploaded file's name: a staged file
+    is the upload itself; a file inside a zip is ``upload.zip: its/path``."""
+    inside = job.work / "in"
+    if job.source.parent == inside and job.source.is_file():
+        text = text.replace(str(job.source), job.upload)
+    text = text.replace(str(inside) + "/", f"{job.upload}: ")
+    for p in (job.source, inside, job.work):
+        text = text.replace(str(p), job.upload)
+    return text
+
+
+def run_import(job: ImportJob) -> dict[str, Any]:
+    """Import ``job`` into ``job.out_dir`` (runs in the helper process).
+
+    Returns ``{"error": one line}`` for bad input (the importer's own text), else what
+    was imported: ``kind``, ``tumor`` (the structure used), ``tumor_host``,
+    ``structures`` (name, role, faces, faces_before), ``warnings`` and ``wall_s`` [s].
+    """
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from portopt_core.imaging import ImportOptions, check_dependencies, import_segmentation
+    from portopt_core.imaging.importer import input_kind
+
+    try:
+        check_dependencies()
+        kind = input_kind(job.source)
+        names = structure_names(job.source, kind, job.label_table)
+        tumor = find_tumor(names, job.upload, kind)
+        options = ImportOptions(
+            tumor_label=tumor, label_table=job.label_table, name=f"import of {job.upload}"
+        )
+        res = import_segmentation(job.source, job.out_dir, options)
+    except PortOptError as err:
+        return {"error": _said(str(err), job)}
+    return {
+        "kind": res.kind,
+        "tumor": tumor,
+        "tumor_host": res.tumor_host,
+        "structures": [
+            {"name": s.name, "role": s.role, "faces": s.faces, "faces_before": s.faces_before}
+            for s in res.structures
+        ],
+        "warnings": [_said(w, job) for w in res.warnings],
+        "wall_s": float(res.wall_s),
+    }
+
+
+# -------------------------------------------------------------------- the page's side
+def _pretty(name: str) -> str:
+    from .messages import pretty_name
+
+    return pretty_name(name)
+
+
+def import_report(report: dict[str, Any], upload: str, ports: int, total_s: float) -> list[str]:
+    """What was imported, in a surgeon's words: one line each (plain text).
+
+    ``ports``: the imported region's candidate ports; ``total_s``: the import's time in
+    the app [s] (upload received → case loaded).
+    """
+    kind = KIND_WORDS.get(report.get("kind", ""), "a segmentation")
+    lines = [f"Imported {upload} ({kind}) in {total_s:.1f} s."]
+    organs = []
+    for s in report.get("structures", []):
+        faces = f"{s['faces']:,} triangles"
+        if s["faces_before"] > s["faces"]:
+            faces += f", simplified from {s['faces_before']:,}"
+        if s["role"] == "skin":
+            lines.append(f"Skin: {faces}.")
+        else:
+            organs.append(f"{_pretty(s['name'])} ({faces})")
+    lines.append(f"Organs to avoid ({len(organs)}): {', '.join(organs)}.")
+    host = report.get("tumor_host")
+    lines.append(
+        f"Tumour: the structure '{report.get('tumor')}'"
+        + (f", on the {_pretty(host)}." if host else ", on no organ (none within 3 cm).")
+    )
+    lines.append(
+        "Patient placed supine on the table as in the default case (no registration "
+        f"given); ports: the paper's region, {ports} candidates over the right flank."
+    )
+    missing, other = [], []
+    for w in report.get("warnings", []):
+        m = _MISSING_DEFAULT.match(w)
+        if m:
+            missing.append(_pretty(m.group(1)))
+        elif not w.startswith("no organ surface within 3 cm"):  # said with the tumour
+            other.append(w)
+    if missing:
+        lines.append(
+            f"Not in the segmentation, so not avoided: {', '.join(missing)} (of the default "
+            "list of organs near a renal approach)."
+        )
+    lines += [f"Check: {w}." if not w.endswith(".") else f"Check: {w}" for w in other]
+    lines.append("Next: set the permitted region if needed, then Run search.")
+    return lines
+
+
+class CaseImporter:
+    """Runs staged imports in ``executor`` (the app's helper process), one at a time.
+
+    ``uploads`` (:class:`app.upload.CaseUploads`) finishes a job (the case's folder, its
+    reading); ``done(outcome, lines, client)`` is called with the result (an
+    :class:`app.upload.Outcome`: a scene, or an error) and the report's lines, from a
+    short-lived thread (never the executor's own).
+    """
+
+    def __init__(
+        self,
+        executor: Executor,
+        uploads: Any,
+        done: Callable[[Any, list[str], Any], None],
+    ) -> None:
+        self.executor = executor
+        self.uploads = uploads
+        self.done = done
+        self._lock = threading.Lock()
+        self.running: ImportJob | None = None
+        self.closed = False
+        #: The last finished import: the report and its times [s] (tests, benchmarks).
+        self.last: dict[str, Any] | None = None
+
+    def start(self, job: ImportJob, client: Any = None) -> str:
+        """Submit ``job``; returns "" or why it was not started (another import runs)."""
+        import time
+
+        with self._lock:
+            if self.closed or self.running is not None:
+                self.uploads.drop_job(job)
+                busy = self.running.upload if self.running is not None else ""
+                return (
+                    f"an import of {busy} is running: upload this one when it is done"
+                    if busy
+                    else "the app is stopping"
+                )
+            self.running = job
+        t0 = time.perf_counter()
+        try:
+            fut = self.executor.submit(run_import, job)
+        except RuntimeError:  # the executor was shut down (the app is stopping)
+            with self._lock:
+                self.running = None
+            self.uploads.drop_job(job)
+            return "the app is stopping"
+        fut.add_done_callback(lambda f: self._finished(f, job, client, t0))
+        return ""
+
+    def close(self) -> None:
+        """No new import starts; a running one's result is dropped."""
+        with self._lock:
+            self.closed = True
+
+    def _finished(self, fut: Future, job: ImportJob, client: Any, t0: float) -> None:
+        threading.Thread(
+            target=self._finish, args=(fut, job, client, t0), name="portopt-import", daemon=True
+        ).start()
+
+    def _finish(self, fut: Future, job: ImportJob, client: Any, t0: float) -> None:
+        import time
+
+        try:
+            if fut.cancelled() or self.closed:
+                self.uploads.drop_job(job)
+                return
+            try:
+                report = fut.result()
+            except Exception as err:  # noqa: BLE001 - the helper died: say it in the page
+                report = {"error": f"the import failed in the helper process ({err})"}
+            out = self.uploads.finish_import(job, report)
+        except BaseException:
+            self.uploads.drop_job(job)
+            raise
+        finally:
+            with self._lock:
+                if self.running is job:
+                    self.running = None
+        total = time.perf_counter() - t0
+        lines: list[str] = []
+        if out.scene is not None:
+            lines = import_report(report, job.upload, out.scene.region.size, total)
+        self.last = {"report": report, "total_s": total, "error": out.error}
+        if not self.closed:
+            self.done(out, lines, client)

@@ -1,0 +1,390 @@
+"""Importing a segmentation from the page (issue 12 §1, "from the CLI and the app").
+
+The upload button takes a ``.seg.nrrd``, a multi-label NIfTI (with a label-table JSON
+sent before it), or a zip of a TotalSegmentator folder or of Slicer models; the import
+runs in the app's helper process and the imported case becomes the current one. First
+the logic on a real viser server (the upload's staging, the helper's import, the private
+content-named folder, the page's report, refusals that load nothing), then one upload
+through the page's file chooser in real headless Chromium.
+
+The synthetic patient and its files come from tests/test_imaging.py's generators (an
+elliptic-cylinder body, two kidneys, a liver and a tumour at known RAS points), on an
+8 mm grid here so that each import takes about a second.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import stat
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("nibabel")
+pytest.importorskip("skimage")
+pytest.importorskip("slicerio")
+pytest.importorskip("fast_simplification")
+
+import nibabel as nib  # noqa: E402
+from browser_util import HAVE_CHROMIUM, PageErrors, button, open_ready_tab, start_app  # noqa: E402
+from test_imaging import BLOBS, _grid, _phantom, _write_seg_nrrd  # noqa: E402
+
+from app.upload import MAX_SEGMENTATION_FILES, MAX_VOLUME_BYTES, upload_refusal  # noqa: E402
+from portopt_core.scene import default_scene  # noqa: E402
+
+needs_chromium = pytest.mark.skipif(not HAVE_CHROMIUM, reason="needs /usr/bin/chromium")
+ERRORS = PageErrors()
+SPACING_MM = 8.0
+#: The supine placement of the synthetic body (what the CLI's import of it gives).
+IMPORT_TIMEOUT_S = 120.0
+
+
+def seg_nrrd_bytes(
+    tmp: Path, with_skin: bool = True, tumour: str | None = "Tumour", second: str = ""
+) -> bytes:
+    """A 3D Slicer segmentation of the synthetic patient (LPS, as Slicer writes it)."""
+    A, shape = _grid(SPACING_MM)
+    m = _phantom(A, shape)
+    # One label layer, later segments over earlier ones: the skin first.
+    named = {"Skin": m["body"]} if with_skin else {}
+    named.update({"Kidney right": m["kidney_right"], "Kidney left": m["kidney_left"]})
+    named["Liver"] = m["liver"]
+    if tumour:
+        named[tumour] = m["tumour"]
+    if second:  # a second tumour-like segment (the tumour shifted 2 cm anterior)
+        named[second] = np.roll(m["tumour"], int(20 / SPACING_MM), axis=1)
+    path = tmp / "made.seg.nrrd"
+    _write_seg_nrrd(path, A, shape, named)
+    return path.read_bytes()
+
+
+def nifti_bytes(data: np.ndarray, A: np.ndarray, tmp: Path) -> bytes:
+    path = tmp / "made.nii.gz"
+    nib.save(nib.Nifti1Image(data, A), path)
+    return path.read_bytes()
+
+
+def zipped(entries: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+#: Two more structures for a case without a body mask: an anterior colon and a
+#: posterior spine (RAS centre, semi-axes [mm]), so that the hull of the segmented
+#: structures, the importer's stand-in skin, surrounds the torso axis along the ports'
+#: z range (without them the importer refuses the case: the axis leaves that skin).
+HULL_EXTRAS = {
+    "colon": ((0.0, 50.0, 0.0), (110.0, 40.0, 150.0)),
+    "vertebrae_L1": ((0.0, -70.0, 0.0), (25.0, 25.0, 100.0)),
+}
+
+
+def ts_folder_entries(tmp: Path, prefix: str = "ts/") -> dict[str, bytes]:
+    """A TotalSegmentator output folder (one mask per structure), no body mask."""
+    A, shape = _grid(SPACING_MM)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    P = ijk @ A[:3, :3].T + A[:3, 3]
+    masks = {n: m for n, m in _phantom(A, shape).items() if n != "body"}
+    for name, (c, r) in HULL_EXTRAS.items():
+        masks[name] = (((P - np.array(c)) / np.array(r)) ** 2).sum(-1) <= 1.0
+    return {
+        f"{prefix}{name}.nii.gz": nifti_bytes(m.astype(np.uint8), A, tmp)
+        for name, m in masks.items()
+    }
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    a = start_app(tmp_path_factory.mktemp("store") / "runs.db")
+    # The helper's warm-up and first reach check done: an import then waits for nothing.
+    assert a.wait_until(lambda: "reachable" in a.case.reach.content, 300), a.case.reach.content
+    yield a
+    a.stop()
+
+
+@pytest.fixture
+def fresh(app):
+    """The app on the default case, no import running, no pending upload."""
+    assert app.wait_until(lambda: app.importer.running is None, IMPORT_TIMEOUT_S)
+    app.uploads.discard()
+    if app.scene != default_scene():
+        app.set_case(default_scene(), "reset for the test")
+    app.case.show_message("", True)
+    return app
+
+
+def pending_folders(app) -> list[str]:
+    root = app.uploads.root
+    if not root.exists():
+        return []
+    return [p.name for p in root.iterdir() if p.name.startswith(".pending")]
+
+
+def case_folders(app) -> set[str]:
+    root = app.uploads.root
+    if not root.exists():
+        return set()
+    return {p.name for p in root.iterdir() if p.name.startswith("case-")}
+
+
+def wait_imported(app, name: str) -> None:
+    """Wait for the case ``name`` and the page's report of its import."""
+    upload = name.removeprefix("import of ")
+    app.wait_until(
+        lambda: (
+            (app.scene.name == name and f"Imported {upload}" in app.case.message.content)
+            or f"{upload} refused" in app.case.message.content
+        ),
+        IMPORT_TIMEOUT_S,
+    )
+    assert app.scene.name == name and f"Imported {upload}" in app.case.message.content, (
+        app.scene.name,
+        app.case.message.content,
+    )
+
+
+def wait_refused(app, upload: str) -> str:
+    """The refusal the page shows once the import of ``upload`` ended (one line)."""
+    assert app.wait_until(
+        lambda: app.importer.running is None and f"{upload} refused" in app.case.message.content,
+        IMPORT_TIMEOUT_S,
+    ), app.case.message.content
+    return app.case.message.content
+
+
+def base_point(scene, p_ras_mm) -> np.ndarray:
+    T = np.asarray(scene.frame_to_base, dtype=float)
+    return T[:3, :3] @ (np.asarray(p_ras_mm) / 1000.0) + T[:3, 3]
+
+
+# ============================================================================ logic
+def test_a_seg_nrrd_upload_is_imported_in_the_helper_and_becomes_the_case(fresh, tmp_path):
+    """The upload call returns at once (the import runs in the helper process); the case
+    then loads from a private content-named folder, organs, tumour and ports placed."""
+    app = fresh
+    data = seg_nrrd_bytes(tmp_path)
+    before = app.scene
+    t0 = time.perf_counter()
+    out = app.case.receive("patient.seg.nrrd", data)
+    took = time.perf_counter() - t0
+    print(f"receive returned in {took * 1e3:.0f} ms ({len(data)} bytes)")
+    assert out.job is not None and out.error == "" and out.scene is None
+    assert app.scene is before and "Importing it" in app.case.message.content
+    wait_imported(app, "import of patient.seg.nrrd")
+    print(f"import in the app: {app.importer.last['total_s']:.2f} s")
+    s = app.scene
+    assert [o.name for o in s.organs] == ["kidney_right", "kidney_left", "liver"]
+    assert s.organ("kidney_right").hosts_tumor and s.skin is not None
+    # The tumour lands where the CLI's import puts it: to_base · p within one voxel.
+    err = np.linalg.norm(np.asarray(s.tumor.center_m) - base_point(s, BLOBS["tumour"][0]))
+    assert err < SPACING_MM / 1000.0, err
+    # The case folder: private, named by its content, nothing left pending.
+    folder = s.base_dir
+    assert folder.parent == app.uploads.root and folder.name.startswith("case-")
+    assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(app.uploads.root).st_mode) == 0o700
+    assert pending_folders(app) == []
+    # The page: what was imported, in a surgeon's words.
+    msg = app.case.message.content
+    for words in (
+        "Imported patient.seg.nrrd (a 3D Slicer segmentation) in ",
+        "Organs to avoid (3): right kidney (",
+        "Tumour: the structure &#x27;tumour&#x27;, on the right kidney.",
+        "Patient placed supine on the table",
+        "Not in the segmentation, so not avoided: spleen, aorta, inferior vena cava",
+    ):
+        assert words in msg, (words, msg)
+    # The ports: markers on the imported region (the paper's 175), the organ list.
+    assert s.region.size == 175 and len(app.markers.keys) == 175
+    assert len(np.asarray(app.markers.handle.batched_positions)) == 175
+    assert set(app.organs.boxes) == {"kidney_right", "kidney_left", "liver"}
+    # The same file again: the same folder (content-hashed), still one.
+    n = len(case_folders(app))
+    app.set_case(default_scene(), "back")
+    assert app.case.receive("patient.seg.nrrd", data).job is not None
+    wait_imported(app, "import of patient.seg.nrrd")
+    assert app.scene.base_dir == folder and len(case_folders(app)) == n
+
+
+def test_a_zipped_totalsegmentator_folder_without_a_body_mask_says_the_skin_is_a_hull(
+    fresh, tmp_path
+):
+    app = fresh
+    out = app.case.receive("ts_output.zip", zipped(ts_folder_entries(tmp_path)))
+    assert out.job is not None, out.error
+    wait_imported(app, "import of ts_output.zip")
+    msg = app.case.message.content
+    assert "(a TotalSegmentator output folder)" in msg
+    assert "Check: no body mask (body_trunc, body or skin): the skin is the convex hull" in msg
+    names = {o.name for o in app.scene.organs}
+    assert names == {"kidney_right", "kidney_left", "liver", "colon", "vertebrae"}, names
+    assert pending_folders(app) == []
+
+
+def test_a_multilabel_nifti_uses_the_label_table_sent_before_it(fresh, tmp_path):
+    """Without a table the TotalSegmentator classes name no tumour: refused, in one line
+    that says to send a table; with the table sent first, imported by its names."""
+    app = fresh
+    A, shape = _grid(SPACING_MM)
+    m = _phantom(A, shape)
+    labels = np.zeros(shape, dtype=np.uint8)
+    table = {"1": "body", "2": "kidney_right", "3": "kidney_left", "4": "liver", "5": "tumor"}
+    for value, name in table.items():
+        labels[m["tumour" if name == "tumor" else name]] = int(value)
+    data = nifti_bytes(labels, A, tmp_path)
+    before, cases = app.scene, case_folders(app)
+    assert app.case.receive("labels.nii.gz", data).job is not None
+    msg = wait_refused(app, "labels.nii.gz")
+    assert "labels.nii.gz has no tumour structure" in msg and "label-table JSON" in msg
+    assert app.scene is before and case_folders(app) == cases and pending_folders(app) == []
+    # The page sends JSON files first: the table waits, the NIfTI uses it.
+    out = app.case.receive("labels.json", json.dumps(table).encode())
+    assert out.job is None and out.error == "", out.error
+    assert "a label table of 5 structures" in app.case.message.content
+    assert app.case.receive("labels.nii.gz", data).job is not None
+    wait_imported(app, "import of labels.nii.gz")
+    assert [o.name for o in app.scene.organs] == ["kidney_right", "kidney_left", "liver"]
+    assert "(a multi-label NIfTI)" in app.case.message.content
+    assert app.uploads.pending is None and pending_folders(app) == []
+
+
+def test_a_zipped_folder_of_slicer_models_is_imported(fresh, tmp_path):
+    import trimesh
+
+    app = fresh
+    lps = np.array([-1.0, -1.0, 1.0])
+    entries = {}
+    for name, (c, r) in BLOBS.items():
+        mesh = trimesh.creation.icosphere(subdivisions=3)
+        mesh.apply_scale(r)
+        mesh.apply_translation(np.asarray(c) * lps)  # LPS mm, Slicer's default
+        entries[f"models/{name}.stl"] = mesh.export(file_type="stl")
+    body = trimesh.creation.cylinder(radius=1.0, height=400.0, sections=64)
+    body.apply_scale([160.0, 110.0, 1.0])
+    entries["models/skin.stl"] = body.export(file_type="stl")
+    assert app.case.receive("models.zip", zipped(entries)).job is not None
+    wait_imported(app, "import of models.zip")
+    s = app.scene
+    assert "(a folder of 3D Slicer models)" in app.case.message.content
+    err = np.linalg.norm(np.asarray(s.tumor.center_m) - base_point(s, BLOBS["tumour"][0]))
+    assert err < 1e-3, err
+
+
+def test_bad_segmentations_are_refused_in_one_line_and_load_nothing(fresh, tmp_path):
+    app = fresh
+    before, cases = app.scene, case_folders(app)
+    A, shape = _grid(SPACING_MM)
+
+    def refused(name: str, data: bytes) -> str:
+        app.case.show_message("", True)
+        out = app.case.receive(name, data)
+        if out.error:  # refused at the upload, before any import
+            text = app.case.message.content
+        else:
+            assert out.job is not None
+            text = wait_refused(app, name)
+        assert app.scene is before and case_folders(app) == cases, text
+        assert pending_folders(app) == [], pending_folders(app)
+        assert text.count("refused") == 1 and "<br>" not in text, text
+        assert str(app.uploads.root) not in text, text  # the upload's name, not our folder
+        return text
+
+    # No tumour segment: says how to give one.
+    t = refused("plain.seg.nrrd", seg_nrrd_bytes(tmp_path, tumour=None))
+    assert "plain.seg.nrrd has no tumour structure (it has: kidney_left, kidney_right" in t
+    # Two: keep one.
+    t = refused("two.seg.nrrd", seg_nrrd_bytes(tmp_path, second="Lesion 2"))
+    assert "two.seg.nrrd holds 2 structures named as a tumour (lesion_2, tumour): keep" in t, t
+    # Not a segmentation at all (the importer's reader's own words).
+    t = refused("broken.seg.nrrd", b"NRRD0004\nnot a header\n")
+    assert "broken.seg.nrrd: not a readable NRRD file" in t, t
+    # A probability map, not a mask (the importer's rule), named by its zip path.
+    prob = np.random.default_rng(7).random(shape).astype(np.float32)  # seed 7
+    entries = ts_folder_entries(tmp_path)
+    entries["ts/liver.nii.gz"] = nifti_bytes(prob, A, tmp_path)
+    t = refused("prob.zip", zipped(entries))
+    assert "prob.zip: ts/liver.nii.gz" in t and "fractional" in t, t
+    # Masks in two folders; more files than a segmentation zip may hold.
+    two = {**ts_folder_entries(tmp_path, "a/"), "b/spleen.nii.gz": entries["ts/tumour.nii.gz"]}
+    t = refused("two.zip", zipped(two))
+    assert "two.zip holds NIfTI masks in 2 folders (a, b): zip one TotalSegmentator" in t, t
+    many = {f"ts/m{k}.nii.gz": b"x" for k in range(MAX_SEGMENTATION_FILES + 1)}
+    t = refused("many.zip", zipped(many))
+    assert f"more than a segmentation zip may ({MAX_SEGMENTATION_FILES})" in t, t
+    # Over the volume size limit: refused before it is sent.
+    why = upload_refusal("huge.nii.gz", MAX_VOLUME_BYTES + 1)
+    assert why.startswith("huge.nii.gz is 200.0 MiB, more than the command line's limit"), why
+
+
+def test_a_second_import_while_one_runs_is_refused_and_the_first_completes(fresh, tmp_path):
+    app = fresh
+    data = seg_nrrd_bytes(tmp_path)
+    assert app.case.receive("first.seg.nrrd", data).job is not None
+    app.case.receive("second.seg.nrrd", data)
+    assert (
+        "second.seg.nrrd not imported: an import of first.seg.nrrd is running"
+        in app.case.message.content
+    )
+    wait_imported(app, "import of first.seg.nrrd")
+    assert pending_folders(app) == []
+
+
+# ========================================================================== browser
+@pytest.fixture
+def watched():
+    yield
+    ERRORS.check()
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp_path, watched):
+    """Through the page's own upload button: the imported organs in the legend and the
+    Organs folder, the report in the Case folder, the markers on the new region."""
+    app = fresh
+    page = open_ready_tab(browser, app, ERRORS, clients=1, width=1280, height=800)
+    try:
+        path = tmp_path / "patient.seg.nrrd"
+        path.write_bytes(seg_nrrd_bytes(tmp_path))
+        upload = button(page, "Load scene JSON")
+        if not upload.is_visible():
+            page.get_by_text("Case", exact=True).first.click()
+        upload.wait_for(timeout=10_000)
+        with page.expect_file_chooser() as chooser:
+            upload.click()
+        chooser.value.set_files(str(path))
+        wait_imported(app, "import of patient.seg.nrrd")
+        page.get_by_text("Imported patient.seg.nrrd (a 3D Slicer segmentation)").first.wait_for(
+            timeout=30_000
+        )
+        page.get_by_text("Organs to avoid (3): right kidney").first.wait_for(timeout=10_000)
+        legend = page.locator(".portopt-legend").first
+        legend.wait_for(timeout=30_000)
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('.portopt-legend')]"
+            ".some(e => e.textContent.includes('liver'))",
+            timeout=30_000,
+        )
+        text = legend.text_content()
+        assert "right kidney" in text and "left kidney" in text and "liver" in text, text
+        assert page.get_by_label("right kidney · mesh", exact=True).count() == 1
+        # The markers sent to the page stand on the imported region's ports.
+        from portopt_core.task_plan import port_geometry
+
+        s = app.scene
+        pos = np.asarray(app.markers.handle.batched_positions, dtype=float)
+        assert len(pos) == s.region.size == len(app.markers.keys)
+        k = app.markers.keys[len(app.markers.keys) // 2]
+        g = port_geometry(s, *k)
+        i = app.markers.keys.index(k)
+        assert np.linalg.norm(pos[i] - g.position_m) < 0.01
+    finally:
+        page.context.close()
