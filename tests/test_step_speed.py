@@ -191,3 +191,21 @@ def test_failed_levels_are_counted_and_make_the_port_infeasible(sim, monkeypatch
     monkeypatch.setattr(sk, "step", not_finite)
     with pytest.raises(SolverError, match="non-finite"):
         sim.run(0.10, 100.0)
+
+
+def test_another_motor_map_takes_the_python_branch_with_the_same_result(sim, monkeypatch) -> None:
+    """A motor map that is not the kernel's tendon map is evaluated in Python each step
+    (q and L written into the workspace before the call): the default map's subclass
+    takes that branch and must track like the compiled map (numpy's sin/cos against
+    numba's: last digits at most)."""
+
+    class SameTendons(TendonCouplingMap):
+        pass
+
+    want = sim.run(0.10, 100.0)
+    mm = sim.robot.motor_map
+    monkeypatch.setattr(sim.robot, "motor_map", SameTendons(mm.epsilon, mm.kappa))
+    got = sim.run(0.10, 100.0)
+    assert got.feasible == want.feasible and got.steps == want.steps
+    np.testing.assert_allclose(got.metrics.as_tuple(), want.metrics.as_tuple(), rtol=1e-9)
+    assert got.rcm_max_m == pytest.approx(want.rcm_max_m, rel=1e-6)
