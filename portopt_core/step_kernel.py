@@ -225,39 +225,44 @@ def _null_space_svd(A):
 
 
 @njit(cache=True)
-def _qrcp(W):
-    """Householder QR of W (n×m, m ≤ n) with column pivoting, in place.
+def _qrcp_rows(Wt):
+    """Householder QR with column pivoting of W = Wtᵀ (n×m, m ≤ n), given as its rows
+    Wt (m×n, C order), which it overwrites.
 
     Returns (V, beta, r): Q = H₁…H_m with H_k = I − beta_k v_k v_kᵀ (v_k = row k of V,
     zero before entry k) and r = |diag(R)|, non-increasing. Pivoting (the remaining
     column of largest norm first) makes the QR rank revealing: a rank-k W gives
     round-off-sized r after entry k. Written out because on these tiny matrices
     LAPACK's fixed cost dominates (an SVD of 8×12 from numba: ~12 µs; this: ~1 µs).
+    W's columns are Wt's rows so that every inner loop runs along memory (and no
+    transposed copy is made); the operations and their order are those of the
+    column-major form.
     """
-    n, m = W.shape
-    V = np.zeros((m, n))
-    beta = np.zeros(m)
-    r = np.zeros(m)
+    m, n = Wt.shape
+    buf = np.zeros(m * n + 2 * m)  # V, beta, r in one allocation
+    V = buf[: m * n].reshape((m, n))
+    beta = buf[m * n : m * n + m]
+    r = buf[m * n + m :]
     for k in range(m):
         best, jb = -1.0, k
         for j in range(k, m):
             nj = 0.0
             for i in range(k, n):
-                nj += W[i, j] * W[i, j]
+                nj += Wt[j, i] * Wt[j, i]
             if nj > best:
                 best, jb = nj, j
         if jb != k:
             for i in range(n):
-                tmp = W[i, k]
-                W[i, k] = W[i, jb]
-                W[i, jb] = tmp
+                tmp = Wt[k, i]
+                Wt[k, i] = Wt[jb, i]
+                Wt[jb, i] = tmp
         normx = np.sqrt(best)
         r[k] = normx
         if normx == 0.0:
             continue
-        alpha = -normx if W[k, k] >= 0.0 else normx
+        alpha = -normx if Wt[k, k] >= 0.0 else normx
         for i in range(k, n):
-            V[k, i] = W[i, k]
+            V[k, i] = Wt[k, i]
         V[k, k] -= alpha
         vv = 0.0
         for i in range(k, n):
@@ -266,16 +271,16 @@ def _qrcp(W):
         for j in range(k + 1, m):
             sj = 0.0
             for i in range(k, n):
-                sj += V[k, i] * W[i, j]
+                sj += V[k, i] * Wt[j, i]
             sj *= beta[k]
             for i in range(k, n):
-                W[i, j] -= sj * V[k, i]
+                Wt[j, i] -= sj * V[k, i]
     return V, beta, r
 
 
 @njit(cache=True)
 def _q_columns(V, beta, first, count):
-    """Columns first … first+count−1 of Q = H₁…H_m (see :func:`_qrcp`), as n×count."""
+    """Columns first … first+count−1 of Q = H₁…H_m (see :func:`_qrcp_rows`), as n×count."""
     m, n = V.shape
     Q = np.zeros((n, count))
     for c in range(count):
@@ -304,7 +309,7 @@ def _null_space(A):
     come near that band.
     """
     m, n = A.shape
-    V, beta, r = _qrcp(np.ascontiguousarray(A.T).copy())
+    V, beta, r = _qrcp_rows(A.copy())
     rank = 0
     for k in range(m):
         if 1e-12 <= r[k] <= 1e-6:
@@ -329,7 +334,7 @@ def _dexterity(J1, J2, pen):
     J1s = J1 * pen
     J2s = J2 * pen
     m1 = J1s.shape[0]
-    V, beta, r1 = _qrcp(np.ascontiguousarray(J1s.T).copy())
+    V, beta, r1 = _qrcp_rows(J1s)  # J1s, J2P1: new arrays, free to overwrite
     log_det = 0.0
     for v in r1:
         if v <= SINGULAR_TOL:
@@ -337,7 +342,7 @@ def _dexterity(J1, J2, pen):
         log_det += 2.0 * np.log(v)
     Q1 = _q_columns(V, beta, 0, m1)
     J2P1 = J2s - (J2s @ Q1) @ Q1.T
-    _, _, r2 = _qrcp(np.ascontiguousarray(J2P1.T).copy())
+    _, _, r2 = _qrcp_rows(J2P1)
     for v in r2:
         if v <= SINGULAR_TOL:
             return 0.0
