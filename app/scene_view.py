@@ -370,9 +370,16 @@ class CaseView:
         s = self.server.scene
         self._scene = scene
         kept = {id(node) for _key, node in self._organ_nodes.values()}
+        # A sphere that a mesh organ replaces under the same name is left to viser's
+        # same-name replacement (add_mesh_simple below), which sends the new node's pose:
+        # removed first, the page kept the sphere's position for the new mesh (the
+        # kidneys of a case imported over the default one were drawn 0.5 m off).
+        replaced = {
+            f"/case/organs/{i}" for i, o in enumerate(scene.organs) if isinstance(o, MeshOrgan)
+        }
         for h in [*self.organ_handles, *self.tumour_handles]:
-            if id(h) not in kept:  # mesh nodes are reused or removed below
-                h.remove()
+            if id(h) not in kept and getattr(h, "name", None) not in replaced:
+                h.remove()  # mesh nodes are reused or removed below
         self.organ_handles = []
         colours = organ_colours(scene)
         meshes = any(isinstance(o, MeshOrgan) for o in scene.organs)
@@ -471,8 +478,7 @@ class CaseView:
             if not np.array_equal(np.asarray(node.position), organ.offset_m):
                 node.position = tuple(float(x) for x in organ.offset_m)
             return node
-        if old is not None:
-            old[1].remove()
+        # The old node (if any) is replaced by name, not removed first: see draw_organs.
         node = self.server.scene.add_mesh_simple(
             f"/case/organs/{i}",
             np.asarray(organ.data.vertices, dtype=np.float32),

@@ -376,6 +376,34 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         text = legend.text_content()
         assert "right kidney" in text and "left kidney" in text and "liver" in text, text
         assert page.get_by_label("right kidney · mesh", exact=True).count() == 1
+        # The imported kidneys are drawn where they are (a sphere case's organ replaced by
+        # a mesh under the same name once kept the sphere's position in the page).
+        from test_app_mesh import canvas_image, chroma, look_at
+
+        from app.anatomy_view import organ_colours
+        from app.markers import project
+
+        app.case_view.set_skin_opacity(0.0)
+        try:
+            i = 1  # the left kidney (the tumour lies on the right one's anterior face)
+            c = np.asarray(app.scene.organs[i].center_m)
+            look_at(app, c, c + np.array([0.0, -0.05, 0.30]))
+            page.wait_for_timeout(3000)
+            img = canvas_image(page)
+            cam = next(iter(app.server.get_clients().values())).camera
+            box = page.locator("canvas[data-engine]").bounding_box()
+            u, v = project(c, cam)
+            u1, v1 = project(c + np.array([0.012, 0.0, 0.0]), cam)  # 12 mm: inside it
+            r_px = np.hypot((u1 - u) * box["width"], (v1 - v) * box["height"])
+            yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+            px = img[(xx - u * box["width"]) ** 2 + (yy - v * box["height"]) ** 2 <= r_px**2]
+            ref = chroma(np.asarray(organ_colours(app.scene)))
+            near = np.argmin(np.linalg.norm(chroma(px)[:, None] - ref[None], axis=2), axis=1)
+            share = float(np.mean(near == i))
+            print(f"left kidney's colour round its centre: {share:.2f} of {len(px)} pixels")
+            assert share > 0.8, share
+        finally:
+            app.case_view.set_skin_opacity(app.skin.value)
         # The markers sent to the page stand on the imported region's ports.
         from portopt_core.task_plan import port_geometry
 
