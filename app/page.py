@@ -141,3 +141,106 @@ def refuse_before_upload(
 
     # After viser's own handler (handlers run in the order they were registered).
     gui._websock_interface.register_handler(_messages.FileTransferStartUpload, check)
+
+
+#: How long after the last sign of change [ms] a frame nobody asked for is still drawn.
+QUIET_MS = 1000
+#: However quiet the page, one unrequested frame is drawn this often [ms] (the safety net
+#: that viser's heartbeat is, at a rate that costs nothing).
+SAFETY_FRAME_MS = 30_000
+#: The page's frame counters (drawn, skipped), for tests and benchmarks.
+FRAMES_GLOBAL = "__portoptFrames"
+
+#: Run on every page (see :func:`skip_idle_frames`).
+IDLE_FRAMES_JS = r"""
+(() => {
+  if (window.__portoptIdleFrames) return;
+  window.__portoptIdleFrames = true;
+  const QUIET_MS = %(quiet)d, SAFETY_MS = %(safety)d;
+  const stats = (window[%(key)s] = {drawn: 0, skipped: 0, suppressed: 0});
+  let lastActive = performance.now(), lastDrawn = performance.now();
+  // The frame running now: its callback, whether it draws, and for a frame that does
+  // not, how many frames its loop has run without drawing.
+  let frame = null, skipping = false;
+  const active = () => { lastActive = performance.now(); };
+  for (const type of ["pointerdown", "pointermove", "pointerup", "wheel", "keydown",
+                      "keyup", "touchstart", "touchmove", "resize", "focus",
+                      "visibilitychange"]) {
+    window.addEventListener(type, active, {capture: true, passive: true});
+  }
+  // Only the 3D view's context (three.js marks its canvas data-engine); plots keep theirs.
+  const isView = (gl) => gl.canvas && gl.canvas.hasAttribute &&
+                         gl.canvas.hasAttribute("data-engine");
+  const mute = (proto, names) => {
+    for (const name of names) {
+      const real = proto && proto[name];
+      if (typeof real !== "function") continue;
+      proto[name] = function (...args) {
+        if (skipping && isView(this)) { stats.suppressed++; return; }
+        return real.apply(this, args);
+      };
+    }
+  };
+  const draws = ["clear", "drawArrays", "drawElements", "drawArraysInstanced",
+                 "drawElementsInstanced", "drawRangeElements", "blitFramebuffer"];
+  mute(window.WebGL2RenderingContext && WebGL2RenderingContext.prototype, draws);
+  mute(window.WebGLRenderingContext && WebGLRenderingContext.prototype, draws);
+  mute(window.WEBGL_multi_draw && WEBGL_multi_draw.prototype,
+       ["multiDrawArraysWEBGL", "multiDrawElementsWEBGL",
+        "multiDrawArraysInstancedWEBGL", "multiDrawElementsInstancedWEBGL"]);
+  const raf = window.requestAnimationFrame.bind(window);
+  window.requestAnimationFrame = (cb) => {
+    // A change: asked for during an event (a server message, input), or by a loop from
+    // its own frame that drew (the render loop continuing a change: viser's 250 ms
+    // settle window, camera damping, a label rebuild). No known change: asked for by a
+    // timer (viser's 1 s heartbeat), or by another rAF user inside a frame.
+    const own = frame !== null && frame.cb === cb;
+    const asked = window.event !== undefined || (own && frame.draws);
+    // A loop that goes on from frames that drew nothing: the heartbeat's frame is
+    // followed by one more; a change that came while such a frame was pending (viser
+    // then keeps frames coming for 250 ms) makes a longer run, which draws.
+    const depth = own && !frame.draws ? frame.depth + 1 : 0;
+    if (asked) active();
+    return raf((t) => {
+      const now = performance.now();
+      const quiet = now - lastActive > QUIET_MS && now - lastDrawn < SAFETY_MS;
+      const drawing = asked || !quiet || depth >= 2;
+      frame = {cb, draws: drawing, depth};
+      skipping = !drawing;
+      try {
+        cb(t);
+      } finally {
+        frame = null;
+        skipping = false;
+        if (drawing) { stats.drawn++; lastDrawn = now; }
+        else stats.skipped++;
+      }
+    });
+  };
+})();
+"""
+
+
+def skip_idle_frames(server: viser.ViserServer) -> None:
+    """Let every page's 3D view stop redrawing when nothing changes.
+
+    viser 1.1.1's client renders on demand (its pull request #776), but keeps a safety
+    net: a heartbeat that redraws the whole scene once a second, and a 250 ms window of
+    frames after every change. With software WebGL (SwiftShader: headless Chromium,
+    machines without a GPU) one frame of this scene costs Chromium's GPU process about
+    0.3–0.8 s of CPU, so an idle page cost 0.6–0.8 of a core (docs/performance.md, "The
+    page's cost"). The client has no setting for the heartbeat; this script leaves the
+    render loop as it is and lets a frame's GL draws through only when something may
+    have changed: the frame was asked for during an event (a server message, input) or
+    by a frame before it (the loop continuing a change), or it comes within QUIET_MS
+    of such a sign. Any other frame (the heartbeat on an idle page) runs its JavaScript
+    but draws nothing, so the canvas keeps its last picture and the GPU process has no
+    work; one such frame is still drawn every SAFETY_FRAME_MS. Frames are counted in
+    ``window.__portoptFrames`` (drawn, skipped, suppressed GL calls).
+    """
+    source = IDLE_FRAMES_JS % {
+        "quiet": QUIET_MS,
+        "safety": SAFETY_FRAME_MS,
+        "key": json.dumps(FRAMES_GLOBAL),
+    }
+    run_on_every_page(server, source)

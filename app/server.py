@@ -73,7 +73,7 @@ from .measures import (
 from .messages import case_changes
 from .messages import plain as plain_words
 from .organ_list import OrganList
-from .page import set_page_title
+from .page import set_page_title, skip_idle_frames
 from .plots import empty_figure, grid_map, guard_plotly, step_curves
 from .port_panel import port_html
 from .region import PATCH_RGB, RegionEditor
@@ -109,6 +109,9 @@ PLOTLY_CONFIG = {"displayModeBar": False, "responsive": True}
 #: and with `--format slicer`.
 EXPORT_FORMATS = ("portopt port JSON", "3D Slicer markups (.mrk.json)")
 MAP_PERIOD_S = 1.5
+#: While a search runs, the ports' colours and rings are redrawn at most this often [s]
+#: (docs/performance.md, "The page's cost"); at once otherwise.
+PORTS_PERIOD_S = 2.0
 #: How long the helper's running job (a replay, a reach check, its warm-up) may take to
 #: finish when the app stops [s]; then the helper is terminated (the result would not
 #: be shown any more: this only spares a job about to end).
@@ -256,6 +259,12 @@ class App:
         self._dirty = threading.Event()
         self._map_dirty = True
         self._map_t = 0.0
+        # The ports' 3D state to draw (see _maybe_ports) and when it was last drawn [s].
+        #: (colours, sizes, best, best plain, resilient, the optima labels' tail)
+        self._ports_view: (
+            tuple[np.ndarray, np.ndarray, Key | None, Key | None, bool, str] | None
+        ) = None
+        self._ports_t = 0.0
         self._reach: dict[Key, str] = {}
         self._reach_hash = ""
         self._reach_pending: Future | None = None
@@ -301,6 +310,7 @@ class App:
         s.gui.set_panel_label("portopt — port planner")
         set_page_title(s)  # the tab says "portopt", not viser's "Viser"
         guard_plotly(s)  # before any plot: see app/plots.py
+        skip_idle_frames(s)  # an idle page draws nothing: see app/page.py
         # The default HDRI freezes software WebGL for seconds: plain lights instead.
         s.scene.configure_environment_map(None)
         s.scene.configure_default_lights(False)
@@ -541,6 +551,7 @@ class App:
             self._map_dirty = True
             self._map_t = 0.0
         self._version_drawn = -1
+        self._ports_t = 0.0  # a change asked for in the page is drawn at once
         self._dirty.set()
 
     def _on_run(self, event) -> None:
@@ -1032,6 +1043,7 @@ class App:
                 plan=plan_text(self.scene, bool(self.search_panel.resilience.value)),
             )
             if snap["version"] == self._version_drawn and not running_changed:
+                self._maybe_ports()
                 self._maybe_map()
                 return
             self._version_drawn = snap["version"]
@@ -1048,13 +1060,38 @@ class App:
                 if (p is not None and not p.get("feasible")) or (p is None and u):
                     # A collision is worth seeing: its crimson disc is less reduced.
                     scales[i] = 0.85 if collision_infeasible(p) else 0.7
-            self.markers.set_colours(colours, scales)
             resilient = self.state.resilience
             # A best of an unfinished search, or of a case/region since changed, is not
             # the answer: its label says so.
             tail = (" so far" if best_note(snap, self.state.completeness()) else "") + (
                 " (stale)" if stale else ""
             )
+            self._ports_view = (colours, scales, bk, pk, resilient, tail)
+            if not snap["running"] or running_changed:
+                self._ports_t = 0.0  # a search's last results and any edit: at once
+            self._maybe_ports()
+            self.colour_bar.content = colour_bar_html(scale, measure)
+            self.select_best.disabled = bk is None and pk is None
+            self.download_search.disabled = self.state.document is None
+            self.download_report.disabled = self.state.document is None
+            self._refresh_port_panel()
+            self._map_dirty = True
+            self._maybe_map()
+
+    def _maybe_ports(self) -> None:
+        """Draw the ports' colours, sizes and optima rings, at most every PORTS_PERIOD_S
+        while a search runs (each 3D update makes every tab redraw the whole scene,
+        ~0.3–0.8 s of CPU a frame in software WebGL), in one message batch."""
+        view = self._ports_view
+        now = time.monotonic()
+        if view is None or now - self._ports_t < PORTS_PERIOD_S:
+            return
+        self._ports_view = None
+        self._ports_t = now
+        colours, scales, bk, pk, resilient, tail = view
+        # One batch: the tab applies colours, sizes and rings in the same frame.
+        with self.server.atomic():
+            self.markers.set_colours(colours, scales)
             self.markers.mark("best", self.scene, bk if resilient else None, f"★ best F*{tail}")
             self.markers.mark(
                 "best_plain",
@@ -1064,13 +1101,6 @@ class App:
             )
             if pk == bk and resilient:
                 self.markers.mark("best_plain", self.scene, None)
-            self.colour_bar.content = colour_bar_html(scale, measure)
-            self.select_best.disabled = bk is None and pk is None
-            self.download_search.disabled = self.state.document is None
-            self.download_report.disabled = self.state.document is None
-            self._refresh_port_panel()
-            self._map_dirty = True
-            self._maybe_map()
 
     def _maybe_map(self) -> None:
         now = time.monotonic()
