@@ -74,6 +74,8 @@ class ImportJob:
         upload: the uploaded file's name (how the page names the import).
         label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's).
         table_source: the label table's upload name ("" without one).
+        inside: the extracted zip's folder (its files are named ``upload.zip: path``
+            relative to it); None for a file uploaded alone.
     """
 
     source: Path
@@ -81,6 +83,7 @@ class ImportJob:
     upload: str
     label_table: dict[int, str] | None = None
     table_source: str = ""
+    inside: Path | None = None
 
     @property
     def out_dir(self) -> Path:
@@ -146,12 +149,13 @@ def find_tumor(names: list[str], where: str, kind: str) -> str:
 def _said(text: str, job: ImportJob) -> str:
     """``text`` with the staged paths replaced by the uploaded file's name: a staged file
     is the upload itself; a file inside a zip is ``upload.zip: its/path``."""
-    inside = job.work / "in"
-    if job.source.parent == inside and job.source.is_file():
+    if job.inside is None:  # a file uploaded alone: its staged copy is the upload
         text = text.replace(str(job.source), job.upload)
-    text = text.replace(str(inside) + "/", f"{job.upload}: ")
-    for p in (job.source, inside, job.work):
-        text = text.replace(str(p), job.upload)
+    else:
+        text = text.replace(str(job.inside) + "/", f"{job.upload}: ")
+    for p in (job.source, job.inside, job.work):
+        if p is not None:
+            text = text.replace(str(p), job.upload)
     return text
 
 

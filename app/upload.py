@@ -389,12 +389,24 @@ def read_table(path: Path, where: str) -> dict[int, str]:
 
 
 def _staged_name(name: str) -> str:
-    """A neutral file name with ``name``'s volume suffix (the importer reads suffixes)."""
+    """The uploaded file's name made safe, its volume suffix kept (the importer reads
+    the suffix; the imported case's description names the file)."""
+    from portopt_core.files import safe_filename
+
     low = name.lower()
     for suffix in (".seg.nrrd", *VOLUME_SUFFIXES):
         if low.endswith(suffix):
-            return "segmentation" + suffix
+            stem = safe_filename(name[: -len(suffix)]) or "segmentation"
+            return stem[:100] + suffix
     raise SceneError(f"{_shown(name)}: not a segmentation volume")
+
+
+def _zip_stem(name: str) -> str:
+    """A zip's name without ``.zip``, made safe for a folder name."""
+    from portopt_core.files import safe_filename
+
+    stem = name[: -len(ZIP_SUFFIX)] if name.lower().endswith(ZIP_SUFFIX) else name
+    return (safe_filename(stem) or "upload")[:100]
 
 
 def check_mesh_paths(scene_file: Path, folder: Path) -> None:
@@ -558,8 +570,10 @@ class CaseUploads:
             folder = self._new_folder()
             staged = False
             try:
-                inside = folder / "in"
-                inside.mkdir(mode=0o700)
+                # Extracted under the zip's own name: an imported case's description
+                # names its source folder (a zip of loose masks is then "ts_output").
+                inside = folder / "in" / _zip_stem(name)
+                inside.mkdir(mode=0o700, parents=True)
                 unzip_case(content, name, inside)
                 source = segmentation_in(inside, _shown(name))
                 if source is None:
@@ -567,7 +581,7 @@ class CaseUploads:
                     return self._load(inside, scene_file, _shown(name))
                 table, table_source = self._zip_table(source, inside, _shown(name))
                 staged = True
-                job = ImportJob(source, folder, _shown(name), table, table_source)
+                job = ImportJob(source, folder, _shown(name), table, table_source, inside)
                 return Outcome(job=job, source=_shown(name))
             finally:
                 if not staged:

@@ -183,6 +183,7 @@ def test_a_seg_nrrd_upload_is_imported_in_the_helper_and_becomes_the_case(fresh,
     s = app.scene
     assert [o.name for o in s.organs] == ["kidney_right", "kidney_left", "liver"]
     assert s.organ("kidney_right").hosts_tumor and s.skin is not None
+    assert "from patient.seg.nrrd (slicer-seg-nrrd)" in s.description, s.description
     # The tumour lands where the CLI's import puts it: to_base · p within one voxel.
     err = np.linalg.norm(np.asarray(s.tumor.center_m) - base_point(s, BLOBS["tumour"][0]))
     assert err < SPACING_MM / 1000.0, err
@@ -222,6 +223,7 @@ def test_a_zipped_totalsegmentator_folder_without_a_body_mask_says_the_skin_is_a
     assert out.job is not None, out.error
     wait_imported(app, "import of ts_output.zip")
     msg = app.case.message.content
+    assert "from ts (totalsegmentator-folder)" in app.scene.description
     assert "(a TotalSegmentator output folder)" in msg
     assert "Check: no body mask (body_trunc, body or skin): the skin is the convex hull" in msg
     names = {o.name for o in app.scene.organs}
