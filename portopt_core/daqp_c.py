@@ -34,6 +34,9 @@ if not DAQP_VERSION.startswith(SUPPORTED):
         f"portopt's compiled step calls daqp {', '.join(SUPPORTED)}x's C structs directly; "
         f"daqp {DAQP_VERSION} is installed (pin daqp or update portopt_core/daqp_c.py)"
     )
+#: The wrapper as imported: its defaults and the self-check come from it even while a
+#: test hook stands in for ``daqp.solve`` (search's ``qpfail`` fault replaces it).
+_SOLVE = daqp.solve
 
 
 class DAQPProblem(ctypes.Structure):
@@ -144,7 +147,7 @@ _quadprog = types.ExternalFunction(
 def settings() -> DAQPSettings:
     """The settings ``daqp.solve`` uses when called without keywords (its own defaults,
     read from the installed wrapper's signature, so the two paths cannot drift apart)."""
-    params = inspect.signature(daqp.solve).parameters
+    params = inspect.signature(_SOLVE).parameters
     s = DAQPSettings()
     for name, ctype in DAQPSettings._fields_:
         setattr(s, name, ctype(params[name].default).value)
@@ -203,7 +206,7 @@ def self_check() -> None:
         m = mA if mA else n
         bu = rng.uniform(0.05, 0.2, m)
         bl = -rng.uniform(0.05, 0.2, m)
-        want, _, flag, _ = daqp.solve(H, f, A, bu, bl, np.zeros(m, dtype=np.int32))
+        want, _, flag, _ = _SOLVE(H, f, A, bu, bl, np.zeros(m, dtype=np.int32))
         x = np.full(n, np.nan)
         got = quadprog(H, f, A if mA else np.zeros((1, n)), n, mA, bu, bl, D, x)
         if got != flag or not np.array_equal(x, want):

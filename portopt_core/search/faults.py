@@ -72,16 +72,23 @@ class _EmptyBoxQP:
 
 
 def _run_with_failing_qp(sim: Simulator, z_m: float, alpha_deg: float) -> PortRun:
-    """``sim.run`` with :class:`_EmptyBoxQP` in place of ``daqp.solve`` (3 QPs a step)."""
+    """``sim.run`` with :class:`_EmptyBoxQP` in place of ``daqp.solve`` (3 QPs a step),
+    on the reference path: the compiled path calls daqp's C function from inside its
+    compiled step (portopt_core/daqp_c.py), where no Python hook can stand in for it,
+    while the reference path reaches daqp through ``daqp.solve`` (via qpsolvers)."""
+    import dataclasses
+
     import daqp
 
-    real = daqp.solve
+    real, config = daqp.solve, sim.config
     shim = _EmptyBoxQP(real, 3 * QPFAIL_STEP)
     daqp.solve = shim
+    sim.config = dataclasses.replace(config, implementation="reference")
     try:
         run = sim.run(z_m, alpha_deg)
     finally:
         daqp.solve = real
+        sim.config = config
     if shim.failed == 0:
         # Say so loudly rather than pass a clean run off as an injected failure.
         raise RuntimeError(
