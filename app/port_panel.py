@@ -155,7 +155,15 @@ def port_html(
         head.append(_row("worst error", f"RCM {err['rcm_max_m'] * 1e3:.2f} mm{tip_s}"))
     res = port.get("resilience") or {}
     inf = res.get("infeasible_neighbours") if res else None
-    if inf is not None:
+    unknown = int(res.get("unknown_neighbours") or 0) if res else 0
+    if inf is not None and unknown:
+        # The search skipped the rest (no F* whatever they give): say what is known.
+        if not port.get("feasible"):
+            text = f"{unknown} of 12 not simulated (not needed: this port is infeasible)"
+        else:
+            text = f"{inf} of 12 infeasible, {unknown} not simulated (not needed) — no F*"
+        head.append(_row("neighbours", text))
+    elif inf is not None:
         head.append(
             _row("neighbours", f"{12 - inf} of 12 feasible" + ("" if inf == 0 else " — no F*"))
         )

@@ -67,8 +67,9 @@ class SearchRunner:
         t = self._thread
         return t is not None and t.is_alive()
 
-    def start(self, scene: Scene, resilience: bool) -> int:
-        """Start a search of ``scene``'s region (cancelling one that runs); returns its id."""
+    def start(self, scene: Scene, resilience: bool, refine: bool = False) -> int:
+        """Start a search of ``scene``'s region (cancelling one that runs); returns its id.
+        ``refine``: also a 1 cm / 1° lattice round the best ports (``best_refined``)."""
         with self._lock:
             self._stop_locked(timeout=30.0)
             if self.pool is None:  # stopped before: bring the workers back
@@ -78,7 +79,7 @@ class SearchRunner:
             cancel = self._cancel
             self._thread = threading.Thread(
                 target=self._run,
-                args=(run_id, scene, resilience, cancel, self.pool),
+                args=(run_id, scene, resilience, cancel, self.pool, refine),
                 name=f"portopt-search-{run_id}",
                 daemon=True,
             )
@@ -118,6 +119,7 @@ class SearchRunner:
         resilience: bool,
         cancel: threading.Event,
         pool: WorkerPool,
+        refine: bool = False,
     ) -> None:
         self._on_event("started")
 
@@ -135,6 +137,7 @@ class SearchRunner:
                 on_result=on_result,
                 should_stop=cancel.is_set,
                 progress=False,
+                refine=refine and resilience,
             )
         except PortOptError as err:
             self.state.finish(run_id, None, str(err))
@@ -156,6 +159,13 @@ class SearchPanel:
             True,
             hint="Also simulate each port's 12 neighbours (±1, ±3, ±5 cm / °) and rank by F*. "
             "Off: a quick look ranked by F (about 10× faster).",
+        )
+        self.refine = gui.add_checkbox(
+            "Refine (1 cm / 1°)",
+            False,
+            hint="After the grid, also score a 1 cm / 1° lattice round the best resilient "
+            "ports (reusing every simulation) and report the refined optimum beside the "
+            "grid's. Needs resilience.",
         )
         self.run = gui.add_button(
             "Run search",
@@ -182,6 +192,7 @@ class SearchPanel:
         blocked: str = "",
         stale: str = "",
         plan: str = "",
+        refined: str = "",
     ) -> None:
         """Reflect a :meth:`SearchState.snapshot` in the widgets.
 
@@ -209,6 +220,11 @@ class SearchPanel:
             text = f"Simulations: <b>{done} / {total}</b> · search {state} · {scored}"
         else:
             text = "Ready. Set the region, then Run search."
+        skipped = snap.get("skipped", 0)
+        if skipped and (running or snap["finished"]) and not snap["error"]:
+            text += f"<div style='color:#555'>{skipped_text(skipped)}</div>"
+        if refined and snap["finished"] and not running:
+            text += f"<div style='color:#333'>{refined}</div>"
         if stale and not running:
             text += (
                 "<div style='color:#b35c00'>⚠ <b>Stale results</b>: changed since this search: "
@@ -261,11 +277,43 @@ def case_stale(searched: Scene | None, current: Scene) -> bool:
     return any(c != "the permitted region" for c in case_changes(searched, current))
 
 
+def refined_text(doc: dict | None) -> str:
+    """The refined optimum beside the grid's, in the page's words ("" if not refined)."""
+    if not doc or "best_refined" not in doc:
+        return ""
+    r, b = doc["best_refined"], doc.get("best")
+    extra = doc["stats"].get("refine_simulations", 0)
+
+    def where(p: dict) -> str:
+        fs = (p.get("resilience") or {}).get("F_star")
+        return f"z {p['z_m'] * 100:+.0f} cm, α {p['alpha_deg']:g}°, F* {fs:.3g}"
+
+    if r is None:
+        return "Refine (1 cm / 1°): no port with a full F* to refine round."
+    same = b is not None and (r["z_m"], r["alpha_deg"]) == (b["z_m"], b["alpha_deg"])
+    grid = "the grid's best itself" if same else f"grid's best: {where(b)}" if b else ""
+    return f"<b>Refined optimum</b> (1 cm / 1°): {where(r)} ({grid}; {extra} more simulations)."
+
+
+def skipped_text(n: int) -> str:
+    """What the search left out, and why, in the page's words."""
+    what = "1 neighbour simulation" if n == 1 else f"{n} neighbour simulations"
+    return (
+        f"{what} skipped: they could not change any score (their port is infeasible, or "
+        "already has an infeasible neighbour, so it has no F* whatever they give)."
+    )
+
+
 @functools.lru_cache(maxsize=64)
 def _plan(region, resilience: bool) -> str:
     n, sims = search_size(region, resilience)
-    extra = " with their 12 neighbours each" if resilience else ""
-    return f"{n} candidate ports{extra}: {sims} simulations (stored ones are reused)"
+    if resilience:
+        return (
+            f"{n} candidate ports with their 12 neighbours each: at most {sims} simulations "
+            "(a port's remaining neighbours are skipped once it has no F*; stored ones are "
+            "reused)"
+        )
+    return f"{n} candidate ports: {sims} simulations (stored ones are reused)"
 
 
 def plan_text(scene: Scene, resilience: bool) -> str:

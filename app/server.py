@@ -94,6 +94,7 @@ from .search_panel import (
     case_stale,
     plan_text,
     port_notes,
+    refined_text,
     run_blocker,
     stale_reason,
 )
@@ -560,9 +561,12 @@ class App:
             if event.client is not None:
                 event.client.add_notification("Run search is off", blocked, auto_close_seconds=6)
             return
-        self.run_search(resilience=bool(self.search_panel.resilience.value))
+        self.run_search(
+            resilience=bool(self.search_panel.resilience.value),
+            refine=bool(self.search_panel.refine.value),
+        )
 
-    def run_search(self, resilience: bool = True) -> int:
+    def run_search(self, resilience: bool = True, refine: bool = False) -> int:
         """Start a search of the current region (replacing any previous one); returns its id.
 
         One search at a time for the whole session: a call while a search runs (this tab
@@ -579,7 +583,7 @@ class App:
                 self.search_panel.cancel.disabled = False
             # Outside App.lock: stopping the old run may take a second or two and the
             # redraw loop and the other tabs' callbacks must not wait for it.
-            run_id = self.runner.start(scene, resilience)
+            run_id = self.runner.start(scene, resilience, refine)
             self.search_panel.started()
             self._touch(map_too=True)
             return run_id
@@ -639,11 +643,17 @@ class App:
             self._cases_dirty = True
             self._touch(map_too=True)
             st = result.stats
-            missing = st["unique_locations"] - st["reused"]
+            # Not stored and still needed (a location no answer depends on is not missing).
+            missing = st["unique_locations"] - st["reused"] - st.get("skipped", 0)
             self.stored.show(
                 f"Opened <b>{html.escape(scene.name or 'unnamed case')}</b>: "
                 f"{st['reused']} stored simulations shown, {st['simulations']} new"
-                + (f"; {missing} not stored (Run search computes only those)." if missing else ".")
+                + (
+                    f"; at most {missing} not stored (Run search computes only those that "
+                    "can still change a score)."
+                    if missing
+                    else "."
+                )
             )
             return run_id
 
@@ -1041,6 +1051,7 @@ class App:
                 blocked=run_blocker(self.region, self.case),
                 stale=stale,
                 plan=plan_text(self.scene, bool(self.search_panel.resilience.value)),
+                refined=refined_text(self.state.document),
             )
             if snap["version"] == self._version_drawn and not running_changed:
                 self._maybe_ports()

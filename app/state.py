@@ -58,6 +58,9 @@ class SearchState:
         self.error = ""
         self.done = 0
         self.total = 0
+        #: Distinct locations of the whole problem (grid + neighbours); ``unique - total``
+        #: were skipped: no answer depends on them (portopt_core.search.needed).
+        self.unique = 0
         self.grid: list[Key] = []
         self.summaries: dict[Key, dict[str, Any]] = {}
         self.ports: dict[Key, dict[str, Any]] = {}
@@ -77,7 +80,7 @@ class SearchState:
             self.error = ""
             self.done = 0
             self.grid = [key(z, a) for z, a in scene.region.ports()]
-            self.total = search_size(scene, resilience)[1]
+            self.total = self.unique = search_size(scene, resilience)[1]
             self.summaries = {}
             self.ports = {}
             self.result = None
@@ -119,7 +122,9 @@ class SearchState:
                 # ports they scored.
                 st = result.stats
                 self.done = int(st["simulations"]) + int(st["reused"])
-                self.total = int(st["unique_locations"])
+                # Locations the search skipped (no answer depended on them) are not work
+                # left: a finished search's bar is full.
+                self.total = int(st["unique_locations"]) - int(st.get("skipped", 0))
             self.version += 1
             return True
 
@@ -133,7 +138,7 @@ class SearchState:
             self.ports = {}
             self.result = None
             self.document = None
-            self.done = self.total = 0
+            self.done = self.total = self.unique = 0
             self.grid = []
             self.error = ""
             self.cancelled = False
@@ -202,6 +207,7 @@ class SearchState:
                 "running": self.running,
                 "done": self.done,
                 "total": self.total,
+                "skipped": max(0, self.unique - self.total),
                 "cancelled": self.cancelled,
                 "error": self.error,
                 "finished": self.document is not None,
@@ -233,6 +239,7 @@ class SearchState:
         if not self.resilience:
             self.ports[g] = dict(center, resilience=None)
             return
+        # Neighbours not (yet) simulated are None: the engine's own rule then says whether
+        # F* is already decided (an infeasible centre or neighbour) or still open.
         ns = [key(z, a) for z, a in neighbours(*g)]
-        neigh = [self.summaries[n] for n in ns] if all(n in self.summaries for n in ns) else None
-        self.ports[g] = assemble_port(center, neigh)
+        self.ports[g] = assemble_port(center, [self.summaries.get(n) for n in ns])

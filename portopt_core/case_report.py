@@ -457,7 +457,15 @@ def _port_section(
          f"{_mm(err.get('tip_max_m'))} mm; {_mm(err.get('tip_cut_max_m'))} mm"),
         ("Reach accuracy", f"{_mm(err.get('rcm_reach_m'), 4)} mm"),
     ]  # fmt: skip
-    if r and r.get("infeasible_neighbours"):
+    if r and r.get("unknown_neighbours"):
+        rows.append(
+            (
+                "Infeasible neighbours",
+                f"{int(r['infeasible_neighbours'])} known of 12, "
+                f"{int(r['unknown_neighbours'])} not simulated (not needed: no F*)",
+            )
+        )
+    elif r and r.get("infeasible_neighbours"):
         rows.append(("Infeasible neighbours", f"{int(r['infeasible_neighbours'])} of 12 (no F*)"))
     if resim is not None:
         rm = resim.get("metrics") or {}
@@ -507,11 +515,21 @@ def _neighbours_table(port: dict[str, Any]) -> str:
     for n in nb:
         m = n.get("metrics") or {}
         ok = n.get("feasible")
+        # A neighbour the search skipped (the port's F* was decided without it).
+        skipped = n.get("simulated") is False
+        said = (
+            "not simulated (not needed)"
+            if skipped
+            else "yes"
+            if ok
+            else "no: " + _e(n.get("reason"))
+        )
         rows.append(
-            f"<tr{'' if ok else ' class=bad'}><td>{(float(n['z_m']) - z0) * 100:+.0f}</td>"
+            f"<tr{'' if ok or skipped else ' class=bad'}>"
+            f"<td>{(float(n['z_m']) - z0) * 100:+.0f}</td>"
             f"<td>{float(n['alpha_deg']) - a0:+.0f}</td><td>{float(n['z_m']) * 100:.0f}</td>"
             f"<td>{float(n['alpha_deg']):g}</td>"
-            f"<td>{'yes' if ok else 'no: ' + _e(n.get('reason'))}</td>"
+            f"<td>{said}</td>"
             + "".join(
                 f"<td>{_num(m.get(k))}</td>"
                 for k in ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max", "F")

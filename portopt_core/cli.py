@@ -110,6 +110,18 @@ def build_parser() -> argparse.ArgumentParser:
         se.add_argument(flag, type=_finite, metavar=unit, help="override the scene's region")
     se.add_argument("--no-resilience", action="store_true", help="skip the 12-neighbour check")
     se.add_argument(
+        "--refine",
+        action="store_true",
+        help="after the grid, score a 1 cm / 1 deg lattice round the best resilient ports "
+        "(reusing every simulation) and report best_refined",
+    )
+    se.add_argument(
+        "--exhaustive",
+        action="store_true",
+        help="simulate every neighbour, also those no answer depends on (the check of the "
+        "default shortcut: same F, F*, best and table)",
+    )
+    se.add_argument(
         "--workers", type=_positive_int, metavar="N", help="processes (default: all cores)"
     )
     se.add_argument("--dask", metavar="ADDRESS", help="run on a dask.distributed scheduler")
@@ -457,6 +469,8 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         res = run_search(
             scene,
             resilience=not args.no_resilience,
+            exhaustive=args.exhaustive,
+            refine=args.refine,
             workers=args.workers,
             store_path=args.store,
             should_stop=stop.event.is_set,
@@ -470,7 +484,8 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
     best, plain = res.best, res.best_plain
     sys.stderr.write(
         f"{st['grid_ports']} ports ({st['feasible_ports']} feasible), {st['simulations']} "
-        f"simulations, {st['reused']} reused, {st['wall_s']:.1f} s on {st['workers']} workers\n"
+        f"simulations, {st['reused']} reused, {st['skipped']} skipped (not needed), "
+        f"{st['wall_s']:.1f} s on {st['workers']} workers\n"
     )
     if best is not None:
         sys.stderr.write(
@@ -480,6 +495,14 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         sys.stderr.write(
             f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
             f"alpha = {plain['alpha_deg']:.1f} deg\n"
+        )
+    if args.refine:
+        r = res.extra.get("best_refined")
+        sys.stderr.write(
+            "refined (1 cm / 1 deg): no port with a full F* to refine round\n"
+            if r is None
+            else f"best refined: z = {r['z_m'] * 100:.1f} cm, alpha = {r['alpha_deg']:.1f} deg "
+            f"({st['refine_simulations']} more simulations)\n"
         )
     sys.stderr.write(f"wrote {out}\n")
     return 130 if res.cancelled else 0

@@ -42,15 +42,17 @@ MEDIUM = dict(
     alpha_step_deg=4.0,
 )
 
-#: A 21-port region for the two-tab test (~250 simulations with resilience: tab A's search
-#: still runs when tab B presses Run search).
+#: A 21-port region for the two-tab test: on top of the torso, where 13 ports have a full
+#: F*, so the search needs ~200 simulations even with its shortcut (issue 13: the
+#: neighbours of infeasible ports are skipped) and tab A's search still runs when tab B
+#: presses Run search.
 TWO_TABS = dict(
-    z_min_m=0.05,
-    z_max_m=0.15,
+    z_min_m=-0.05,
+    z_max_m=0.05,
     z_step_m=0.05,
-    alpha_min_deg=130.0,
-    alpha_max_deg=190.0,
-    alpha_step_deg=10.0,
+    alpha_min_deg=95.0,
+    alpha_max_deg=125.0,
+    alpha_step_deg=5.0,
 )
 
 from browser_util import (  # noqa: E402
@@ -509,7 +511,7 @@ def test_two_tabs_share_one_session_and_run_search_in_one_replaces_the_others_ru
         assert len(grid) == 21
         # Tab B shows the region tab A typed (one shared set of controls).
         wait_for(
-            lambda: tab_b.get_by_label("α step [°]", exact=True).input_value() == "10",
+            lambda: tab_b.get_by_label("α step [°]", exact=True).input_value() == "5",
             10,
             "tab B's α step",
         )

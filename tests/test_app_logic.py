@@ -300,12 +300,15 @@ def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_proces
 
     before = {p.pid for p in mp.active_children()}
     a = serve(
+        # Feasible ports on top of the torso: their neighbours are needed (~140
+        # simulations). A region where the robot collides everywhere ends after its grid
+        # ports (the neighbours of an infeasible port are skipped), before the stop.
         default_scene().with_region(
-            z_min_m=-0.1,
-            z_max_m=0.0,
+            z_min_m=0.0,
+            z_max_m=0.1,
             z_step_m=0.05,
-            alpha_min_deg=160,
-            alpha_max_deg=180,
+            alpha_min_deg=100,
+            alpha_max_deg=130,
             alpha_step_deg=10,
         ),
         port=0,
@@ -473,8 +476,9 @@ def test_an_unknown_case_key_is_refused_in_the_folder_and_the_page_keeps_its_cas
 
 def test_a_cancelled_case_reopens_with_what_finished_and_simulates_nothing(app):
     app.set_case(default_scene(), "reset")
-    # 15 ports, ~170 simulations: cancelled long before the end.
-    assert app.region.set_region(-0.15, -0.05, 0.05, 120.0, 160.0, 10.0)
+    # 15 ports on top of the torso, ~150 simulations still needed with the search's
+    # shortcut (most ports have a full F*): cancelled long before the end.
+    assert app.region.set_region(0.0, 0.10, 0.05, 100.0, 140.0, 10.0)
     searched = app.scene
     app.run_search(resilience=True)
     assert app.wait_until(lambda: app.state.snapshot()["done"] >= 5, 90), "no results"
@@ -487,14 +491,17 @@ def test_a_cancelled_case_reopens_with_what_finished_and_simulates_nothing(app):
     assert run_id is not None and app.scene == searched
     st = app.state.document["stats"]
     assert st["simulations"] == 0 and 5 <= st["reused"] < st["unique_locations"]
-    missing = st["unique_locations"] - st["reused"]
-    assert f"{missing} not stored (Run search computes only those)" in app.stored.status.content
+    missing = st["unique_locations"] - st["reused"] - st["skipped"]
+    assert f"at most {missing} not stored (Run search computes only those that can still " in (
+        app.stored.status.content
+    )
     assert len(app.state.summaries) == st["reused"]
-    # Run search then computes only the missing ones.
+    # Run search then computes only missing ones: at most those, the rest skipped.
     app.run_search(resilience=True)
     assert app.wait_until(lambda: _finished(app), 180), app.state.snapshot()
     again = app.state.document["stats"]
-    assert again["reused"] == st["reused"] and again["simulations"] == missing
+    assert again["reused"] == st["reused"] and 0 < again["simulations"] <= missing
+    assert again["simulations"] + again["skipped"] == st["unique_locations"] - st["reused"]
 
 
 # ------------------------------------------------- issue 9.6: a surgeon's session
@@ -651,8 +658,9 @@ def test_ranges_are_typed_exactly_and_the_sliders_snap_to_the_step(app):
 
 def test_a_cancelled_search_shows_its_best_as_best_so_far_with_consistent_counts(app):
     app.set_case(default_scene(), "reset")
-    # 15 ports, ~170 simulations: cancelled long before the end.
-    assert app.region.set_region(-0.15, -0.05, 0.05, 110.0, 150.0, 10.0)
+    # 15 ports where the robot mostly clears the patient (their neighbours are needed:
+    # ~120 simulations with the search's shortcut): cancelled long before the end.
+    assert app.region.set_region(-0.05, 0.05, 0.05, 95.0, 135.0, 10.0)
     app.run_search(resilience=True)
     assert app.wait_until(lambda: app.state.snapshot()["done"] >= 30, 120), "no results"
     app.cancel_search()
@@ -664,7 +672,8 @@ def test_a_cancelled_search_shows_its_best_as_best_so_far_with_consistent_counts
     # The counters are the search's own: every simulation it kept is counted, so no
     # more ports can be scored than simulations ran.
     assert snap["done"] == st["simulations"] + st["reused"] < snap["total"]
-    assert snap["total"] == st["unique_locations"]
+    # What the search skipped is not work left (the bar's total shrinks as it goes).
+    assert snap["total"] == st["unique_locations"] - st["skipped"]
     scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
     assert snap["scored"] == scored <= len(doc["ports"]) <= snap["done"]
     status = _wait_status(app, "search cancelled")

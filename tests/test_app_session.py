@@ -179,7 +179,8 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     doc = app.state.document
     assert doc["cancelled"]
     st = doc["stats"]
-    done, total = st["simulations"] + st["reused"], st["unique_locations"]
+    # The bar's total leaves out what the search skipped (no answer depended on it).
+    done, total = st["simulations"] + st["reused"], st["unique_locations"] - st["skipped"]
     scored = sum(1 for p in doc["ports"] if p["resilience"] is not None)
     assert scored <= len(doc["ports"]) <= done < total
     # The page's counts are the search's own: no more ports scored than simulations.

@@ -32,7 +32,9 @@ REGION = (
     "--alpha-min", "95", "--alpha-max", "105", "--alpha-step", "5",
 )  # fmt: skip
 #: Stats that legitimately differ between a resumed and a clean run.
-RUN_DEPENDENT = {"wall_s", "reused", "simulations", "steps", "worker_deaths", "pool_restarts"}
+RUN_DEPENDENT = {
+    "wall_s", "reused", "simulations", "steps", "worker_deaths", "pool_restarts", "rounds",
+}  # fmt: skip
 
 
 def _summary(z: float, a: float, F: float = -1.0) -> dict:

@@ -218,6 +218,7 @@ def _run_dask(
     should_stop: Callable[[], bool] | None,
 ) -> tuple[bool, int]:
     """Run the batches on a dask.distributed cluster. Returns (cancelled, worker threads).
+    The client stays open (the search's rounds share it; the search closes it).
 
     dask retries a task whose worker died on another worker; when it gives up
     (``KilledWorker``) or a task fails, that batch's ports are marked with the reason.
@@ -225,28 +226,23 @@ def _run_dask(
     from distributed import as_completed
 
     batches = [pending[i : i + batch_size] for i in range(0, len(pending), batch_size)]
-    with client:
-        workers = max(
-            1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values())
-        )
-        futs = {
-            client.submit(_dask_batch, scene_doc, config_doc, b, pure=False): b for b in batches
-        }
-        for f in as_completed(list(futs)):
-            try:
-                summaries = f.result()
-            except Exception as err:
-                died = type(err).__name__ == "KilledWorker"
-                why = (
-                    f"worker died while simulating this port (dask: {type(err).__name__})"
-                    if died
-                    else f"simulation error: {type(err).__name__}: {err}"
-                )
-                kind = "worker_died" if died else "simulation_error"
-                summaries = [fault_summary(scene, z, a, why, kind) for z, a in futs[f]]
-            for summary in summaries:
-                deliver(summary)
-            if should_stop is not None and should_stop():
-                client.cancel(list(futs))
-                return True, workers
+    workers = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
+    futs = {client.submit(_dask_batch, scene_doc, config_doc, b, pure=False): b for b in batches}
+    for f in as_completed(list(futs)):
+        try:
+            summaries = f.result()
+        except Exception as err:
+            died = type(err).__name__ == "KilledWorker"
+            why = (
+                f"worker died while simulating this port (dask: {type(err).__name__})"
+                if died
+                else f"simulation error: {type(err).__name__}: {err}"
+            )
+            kind = "worker_died" if died else "simulation_error"
+            summaries = [fault_summary(scene, z, a, why, kind) for z, a in futs[f]]
+        for summary in summaries:
+            deliver(summary)
+        if should_stop is not None and should_stop():
+            client.cancel(list(futs))
+            return True, workers
     return False, workers

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..metrics import Aggregates
-from ..resilience import deltas, resilient_fitness
+from ..resilience import deltas, neighbours, resilient_fitness
 from .summary import _finite
 
 
@@ -19,19 +19,59 @@ def _agg(summary: dict[str, Any]) -> Aggregates | None:
     return Aggregates(m["c_mean"], m["c_max"], m["dex_mean"], m["dex_min"], m["s_mean"], m["s_max"])
 
 
-def assemble_port(center: dict[str, Any], neigh: list[dict[str, Any]] | None) -> dict[str, Any]:
-    """A port's entry of the search JSON, with its resilience block from its 12 neighbours."""
+def scored(summary: dict[str, Any]) -> bool:
+    """A location that counts as feasible for resilience: feasible, with all six
+    aggregates (an infeasible neighbour, or centre, leaves the port without F*)."""
+    return bool(summary["feasible"]) and _agg(summary) is not None
+
+
+def assemble_port(
+    center: dict[str, Any], neigh: list[dict[str, Any] | None] | None
+) -> dict[str, Any]:
+    """A port's entry of the search JSON, with its resilience block from its 12 neighbours
+    (in :func:`~portopt_core.resilience.neighbours` order).
+
+    ``neigh`` None: no resilience block (``resilience`` null). An entry None is a
+    neighbour not simulated (skipped because no answer depends on it, or not reached
+    before a cancel). With every neighbour known the block is the paper's (Δ1..Δ6 and
+    F* when the centre and all 12 are feasible). With some unknown:
+
+    * if F* is already known not to exist (the centre, or a known neighbour, is
+      infeasible) the block says so: ``F_star`` null, ``infeasible_neighbours`` counts the
+      known infeasible ones (the true count is at least that and at most that plus
+      ``unknown_neighbours``), each unknown neighbour is listed with ``"simulated":
+      false`` and null ``feasible``, ``reason`` and ``metrics``;
+    * otherwise F* is still open: ``resilience`` is null (not scored yet).
+    """
     port = dict(center)
     if neigh is None:
         port["resilience"] = None
         return port
-    infeasible = sum(1 for n in neigh if not n["feasible"] or _agg(n) is None)
+    unknown = sum(1 for n in neigh if n is None)
+    known = [n for n in neigh if n is not None]
+    infeasible = sum(1 for n in known if not scored(n))
     agg = _agg(center)
-    block: dict[str, Any] = {
-        "deltas": None,
-        "F_star": None,
-        "infeasible_neighbours": infeasible,
-        "neighbours": [
+    centre_ok = agg is not None and bool(center["feasible"])
+    if unknown and centre_ok and infeasible == 0:
+        port["resilience"] = None  # F* still open
+        return port
+    where = neighbours(center["z_m"], center["alpha_deg"]) if unknown else []
+    entries = []
+    for i, n in enumerate(neigh):
+        if n is None:
+            z, a = where[i]
+            entries.append(
+                {
+                    "z_m": z,
+                    "alpha_deg": a,
+                    "feasible": None,
+                    "reason": None,
+                    "metrics": None,
+                    "simulated": False,
+                }
+            )
+            continue
+        entries.append(
             {
                 "z_m": n["z_m"],
                 "alpha_deg": n["alpha_deg"],
@@ -39,11 +79,19 @@ def assemble_port(center: dict[str, Any], neigh: list[dict[str, Any]] | None) ->
                 "reason": n["reason"],
                 "metrics": n["metrics"],
             }
-            for n in neigh
-        ],
+        )
+    block: dict[str, Any] = {
+        "deltas": None,
+        "F_star": None,
+        "infeasible_neighbours": infeasible,
+        "neighbours": entries,
     }
-    if agg is not None and center["feasible"] and infeasible == 0:
-        d = deltas(agg, [_agg(n) for n in neigh])  # type: ignore[misc]
+    if unknown:
+        # Written only then: a search that knows every neighbour writes the same block
+        # as before this key existed.
+        block["unknown_neighbours"] = unknown
+    if centre_ok and infeasible == 0 and not unknown:
+        d = deltas(agg, [_agg(n) for n in known])  # type: ignore[misc]
         block["deltas"] = [float(v) for v in d]
         block["F_star"] = _finite(resilient_fitness(agg, d))
     port["resilience"] = block

@@ -19,8 +19,12 @@ from ..scene import Scene
 from ..simulate import ControllerConfig, Simulator
 from ..store import ResultStore, case_key
 from .backends import _batches, _run_dask, _run_local
+from .needed import next_round, upper_bound
 from .pool import PORT_TIMEOUT_S, WorkerPool, default_workers
 from .ranking import assemble_port, rank_key_plain, rank_key_resilient, table_one
+from .refine import FINE_ALPHA_STEP_DEG, FINE_Z_STEP_M, MAX_CLIMBS
+from .refine import seeds as refine_seeds
+from .refine import window as refine_window
 from .summary import SCHEMA, Key, key, summarise
 
 #: When a search that made its own pool ends, how long a batch still running may take
@@ -57,6 +61,9 @@ class SearchResult:
             "best_plain": self.best_plain,
             "table": self.table,
             "stats": self.stats,
+            # Only what was asked for: `best_refined` and `refined` with refine=True (a
+            # search without them writes the document as before).
+            **self.extra,
         }
 
 
@@ -75,6 +82,8 @@ def run_search(
     pool: WorkerPool | None = None,
     compute: bool = True,
     port_timeout_s: float | None = PORT_TIMEOUT_S,
+    exhaustive: bool = False,
+    refine: bool = False,
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
@@ -100,6 +109,13 @@ def run_search(
         compute: False to simulate nothing: only stored runs are used (reopen a case).
         port_timeout_s: local workers only: a simulation not finished after this long
             [s] is stopped and its port marked (``None``: wait for ever).
+        exhaustive: simulate every location (every neighbour of every grid port), as
+            before the shortcut of :mod:`.needed`: the check of that shortcut. By
+            default a neighbour is simulated only while some port's F* depends on it;
+            every F, F*, rank, ``best``, ``best_plain`` and Table I are the same either
+            way, and ``stats.skipped`` counts the locations left out.
+        refine: after the grid, score a 1 cm / 1° lattice round the best resilient
+            ports (module .refine) and report ``best_refined`` (needs resilience).
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
@@ -133,12 +149,22 @@ def run_search(
             if hit is not None:
                 results[k] = hit
                 reused += 1
-    pending = [k for k in todo if k not in results] if compute else []
-    total = len(todo)
+    # The shortcut (module .needed): grid ports first, then only the neighbours whose
+    # result can still change an F*, in rounds. Without resilience there is nothing to
+    # skip; exhaustive simulates every location, as before the shortcut.
+    shortcut = resilience and not exhaustive
     done = len(results)
+    # Every port scored like a grid port: the grid, then (refine) the fine windows.
+    scored_ports: list[Key] = list(grid)
+    everything: dict[Key, None] = dict.fromkeys(todo)
+
+    def total_now() -> int:
+        return upper_bound(scored_ports, neigh_of, results) if shortcut else len(everything)
+
+    total = total_now()
 
     client = None
-    if dask_address is not None and pending:
+    if dask_address is not None and compute and len(results) < len(todo):
         from distributed import Client
 
         # Connect before any progress output, so a bad address is one clean error.
@@ -162,7 +188,7 @@ def run_search(
     store_broken = False
 
     def deliver(summary: dict[str, Any]) -> None:
-        nonlocal done, steps, faults, store_broken
+        nonlocal done, steps, faults, store_broken, total
         k = key(summary["z_m"], summary["alpha_deg"])
         if k in results:  # a lost batch's partner already arrived (never twice)
             return
@@ -183,7 +209,12 @@ def run_search(
                     "goes on without storing its results\n"
                 )
         done += 1
+        if shortcut:
+            total = total_now()
         if bar is not None:
+            if bar.total != total:
+                bar.total = total
+                bar.refresh()
             bar.update(1)
         if on_result is not None:
             on_result(summary, done, total)
@@ -194,45 +225,85 @@ def run_search(
 
     cancelled = False
     counts = {"worker_deaths": 0, "pool_restarts": 0, "timeouts": 0}
-    try:
-        if pending and client is not None:
+    own = pool is None
+    use: WorkerPool | None = pool
+    rounds = 0
+
+    def simulate(keys: list[Key]) -> None:
+        """One round: these locations, on the chosen back-end (sets ``cancelled``)."""
+        nonlocal cancelled, workers, use, rounds
+        keys = [k for k in dict.fromkeys(keys) if k not in results]
+        if not keys or not compute or cancelled:
+            return
+        rounds += 1
+        if client is not None:
             cancelled, workers = _run_dask(
-                client, scene, scene_doc, config_doc, pending, batch_size, deliver, should_stop
+                client, scene, scene_doc, config_doc, keys, batch_size, deliver, should_stop
             )
-        elif pending:
-            batches = _batches(pending, batch_size, first=workers)
-            own = pool is None
-            use = pool or WorkerPool(min(workers, len(batches)), warm=None)
-            try:
-                use.port_timeout_s = port_timeout_s
-                cancelled, counts = _run_local(
-                    use, scene, scene_doc, config_doc, batches, deliver, should_stop
-                )
-            finally:
-                if own:
-                    # Our own pool: no worker outlives the search. A search that ran to
-                    # its end has no batch left running; after a cancel, an error or a
-                    # second Ctrl-C the running batches' results are dropped anyway, so
-                    # they get a short grace, not a wait that could outlast the 10 s a
-                    # service manager gives a stopping process.
-                    use.shutdown(grace_s=OWN_POOL_GRACE_S)
+            return
+        batches = _batches(keys, batch_size, first=workers if rounds == 1 else 0)
+        if use is None:
+            use = WorkerPool(min(workers, len(batches)), warm=None)
+        use.port_timeout_s = port_timeout_s
+        cancelled, c = _run_local(use, scene, scene_doc, config_doc, batches, deliver, should_stop)
+        for name, v in c.items():
+            counts[name] += v
+
+    def score(new_ports: list[Key]) -> None:
+        """Score ports like grid ports: the ports, then (shortcut) rounds of the neighbours
+        that can still change an F*: each open port's next 1, 2, 4, 8 (module .needed);
+        exhaustive: every neighbour at once."""
+        for g in new_ports:
+            if resilience and g not in neigh_of:
+                neigh_of[g] = [key(z, a) for z, a in neighbours(*g)]
+        have = set(scored_ports)
+        scored_ports.extend(k for k in dict.fromkeys(new_ports) if k not in have)
+        if not shortcut:
+            extra = [n for g in new_ports for n in neigh_of.get(g, [])]
+            everything.update(dict.fromkeys([*new_ports, *extra]))
+            simulate([*new_ports, *extra])
+            return
+        simulate(new_ports)
+        for r in range(4):
+            if cancelled:
+                return
+            simulate(next_round(scored_ports, neigh_of, results, 2**r))
+
+    def assemble_at(k: Key) -> dict[str, Any] | None:
+        """Port k's entry as the search JSON has it (None: not simulated)."""
+        if k not in results:
+            return None
+        c = {kk: vv for kk, vv in results[k].items() if kk != "grid"}
+        if not resilience:
+            return dict(c, resilience=None)
+        return assemble_port(c, [results.get(n) for n in neigh_of[k]])
+
+    refined: dict[str, Any] | None = None
+    grid_skipped = grid_done = 0
+    try:
+        score(grid)
+        # The grid's own problem ends here: what it skipped, what it simulated.
+        grid_skipped, grid_done = len(todo) - total_now(), done
+        if refine and resilience and compute and not cancelled:
+            refined = _refine(scene, grid, assemble_at, score, lambda: cancelled)
     finally:
+        if own and use is not None:
+            # Our own pool: no worker outlives the search. A search that ran to its end
+            # has no batch left running; after a cancel, an error or a second Ctrl-C the
+            # running batches' results are dropped anyway, so they get a short grace, not
+            # a wait that could outlast the 10 s a service manager gives a stopping
+            # process.
+            use.shutdown(grace_s=OWN_POOL_GRACE_S)
+        if client is not None:
+            client.close()
         if bar is not None:
             bar.close()
         if store is not None:
             store.close()
 
-    ports = []
-    for g in grid:
-        if g not in results:
-            continue
-        ns = neigh_of.get(g) if resilience else None
-        if ns is not None and not all(n in results for n in ns):
-            ns_res = None
-        else:
-            ns_res = [results[n] for n in ns] if ns is not None else None
-        c = {kk: vv for kk, vv in results[g].items() if kk != "grid"}
-        ports.append(assemble_port(c, ns_res) if resilience else dict(c, resilience=None))
+    # A neighbour not simulated is None in assemble_at: skipped (no answer depends on
+    # it) or not reached before a cancel; assemble_port says what is known then.
+    ports = [p for p in (assemble_at(g) for g in grid) if p is not None]
     rank_key = rank_key_resilient if resilience else rank_key_plain
     order = sorted(range(len(ports)), key=lambda i: rank_key(ports[i]))
     for r, i in enumerate(order, start=1):
@@ -247,10 +318,16 @@ def run_search(
         best = best_plain
     wall = time.perf_counter() - t0
     stats = {
-        "simulations": done - reused,
+        "simulations": grid_done - reused,
         "requested_simulations": requested,
-        "unique_locations": total,
-        "shared_with_grid_or_other_neighbours": requested - total,
+        "unique_locations": len(todo),
+        "shared_with_grid_or_other_neighbours": requested - len(todo),
+        # Locations not simulated because no F, F* or ranking depends on them (module
+        # .needed); 0 with exhaustive or without resilience. After a cancel, locations
+        # still needed and not reached are not counted here.
+        "skipped": grid_skipped,
+        "exhaustive": not shortcut,
+        "rounds": rounds,
         "steps": steps,
         "wall_s": wall,
         "workers": workers,
@@ -282,6 +359,31 @@ def run_search(
         )
         return out
 
+    extra: dict[str, Any] = {}
+    if refine:
+        stats["refine_simulations"] = done - grid_done
+        extra = {"best_refined": None, "refined": None}
+        if refined is not None:
+            fine = [p for p in (assemble_at(k) for k in refined["explored"]) if p is not None]
+            cand = [p for p in [*ports, *fine] if rank_key_resilient(p)[0] == 0]
+            extra["best_refined"] = slim(min(cand, key=rank_key_resilient)) if cand else None
+            extra["refined"] = {
+                "z_step_m": FINE_Z_STEP_M,
+                "alpha_step_deg": FINE_ALPHA_STEP_DEG,
+                "seeds": [list(k) for k in refined["seeds"]],
+                "windows": [list(k) for k in refined["windows"]],
+                "ports": [
+                    {
+                        "z_m": p["z_m"],
+                        "alpha_deg": p["alpha_deg"],
+                        "feasible": p["feasible"],
+                        "F": (p.get("metrics") or {}).get("F"),
+                        "F_star": (p.get("resilience") or {}).get("F_star"),
+                    }
+                    for p in fine
+                ],
+            }
+
     return SearchResult(
         scene,
         config,
@@ -292,7 +394,51 @@ def run_search(
         stats,
         resilience,
         cancelled,
+        extra,
     )
+
+
+def _refine(
+    scene: Scene,
+    grid: list[Key],
+    assemble: Callable[[Key], dict[str, Any] | None],
+    score: Callable[[list[Key]], None],
+    cancelled: Callable[[], bool],
+) -> dict[str, Any]:
+    """The windows of module .refine: seeds, then climbs towards the best port found.
+    Returns {"seeds", "windows", "explored"} (keys in the order scored)."""
+    region = scene.region
+
+    def best_of(keys) -> Key | None:
+        ports = [p for p in (assemble(k) for k in keys) if p is not None]
+        ok = [p for p in ports if rank_key_resilient(p)[0] == 0]
+        if not ok:
+            return None
+        b = min(ok, key=rank_key_resilient)
+        return key(b["z_m"], b["alpha_deg"])
+
+    explored: dict[Key, None] = {}
+    windows: list[Key] = []
+
+    def explore(centre: Key) -> bool:
+        new = [k for k in refine_window(region, centre) if k not in explored]
+        if not new:
+            return False
+        windows.append(centre)
+        explored.update(dict.fromkeys(new))
+        score(new)
+        return True
+
+    starts = refine_seeds([p for p in (assemble(g) for g in grid) if p is not None])
+    for s in starts:
+        if cancelled():
+            break
+        explore(s)
+    for _ in range(MAX_CLIMBS):
+        b = best_of([*grid, *explored])
+        if b is None or cancelled() or not explore(b):
+            break
+    return {"seeds": starts, "windows": windows, "explored": list(explored)}
 
 
 def simulate_many(

@@ -1,0 +1,51 @@
+"""Checking the search's shortcut against the exhaustive search (issue 13 §1).
+
+:func:`shortcut_differences` lists what differs between a search document made with
+the shortcut (:mod:`.needed`) and one made with ``exhaustive=True`` for the same case,
+beyond what the shortcut documents: statistics aside, the two must have the same F, F*,
+ranks, ``best``, ``best_plain`` and Table I, the same result at every neighbour both
+simulated, and for a port without F* whose neighbours were not all simulated, a known
+count of infeasible neighbours that bounds the exhaustive one from below (the exhaustive
+count is at most the known count plus ``unknown_neighbours``). Used by
+tests/test_search_skip.py and benchmarks/bench_skip.py.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+#: Top-level keys that must be equal (``stats`` differs by design).
+SAME_KEYS = ("best", "best_plain", "table", "scene", "scene_hash", "controller", "cancelled")
+
+
+def shortcut_differences(fast: dict[str, Any], full: dict[str, Any]) -> list[str]:
+    """What differs between a shortcut search ``fast`` and an exhaustive one ``full`` of
+    the same case (``[]``: nothing beyond what the shortcut documents)."""
+    out: list[str] = [k for k in SAME_KEYS if fast.get(k) != full.get(k)]
+    if len(fast["ports"]) != len(full["ports"]):
+        return [*out, f"ports: {len(fast['ports'])} != {len(full['ports'])}"]
+    for p, q in zip(fast["ports"], full["ports"], strict=True):
+        where = f"z {p['z_m']:g} m, alpha {p['alpha_deg']:g} deg"
+        own = {k: v for k, v in p.items() if k != "resilience"}
+        if own != {k: v for k, v in q.items() if k != "resilience"}:
+            out.append(f"{where}: its own result differs")
+        pr, qr = p["resilience"], q["resilience"]
+        if pr == qr:
+            continue
+        u = (pr or {}).get("unknown_neighbours", 0)
+        if not u or pr["F_star"] is not None or qr is None or qr["F_star"] is not None:
+            out.append(f"{where}: resilience differs")
+            continue
+        known = pr["infeasible_neighbours"]
+        if not known <= qr["infeasible_neighbours"] <= known + u:
+            out.append(
+                f"{where}: {known} known infeasible neighbours (+{u} unknown) but "
+                f"{qr['infeasible_neighbours']} exhaustive"
+            )
+        for a, b in zip(pr["neighbours"], qr["neighbours"], strict=True):
+            if (a["z_m"], a["alpha_deg"]) != (b["z_m"], b["alpha_deg"]):
+                out.append(f"{where}: neighbours in another order")
+                break
+            if a.get("simulated", True) and a != b:
+                out.append(f"{where}: neighbour {a['z_m']:g}, {a['alpha_deg']:g} differs")
+    return out

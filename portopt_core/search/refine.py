@@ -1,0 +1,68 @@
+"""Finer answers without the full fine grid (issue 13 §3): ``run_search(refine=True)``.
+
+The paper's 5 cm / 5° grid can miss the optimum between its points. After the grid,
+the search looks at a finer lattice (:data:`FINE_Z_STEP_M`, :data:`FINE_ALPHA_STEP_DEG`:
+1 cm / 1°, anchored at the region's lower corner, clipped to the region) only near the
+best resilient ports, reusing every simulation already made (a 1 cm / 1° lattice holds
+the coarse grid and every neighbour at ±1, ±3, ±5 cm / °):
+
+1. **Seeds**: the :data:`SEEDS` best grid ports by F* (only ports with a full F*).
+2. **Windows**: every fine port within ±:data:`WINDOW` lattice steps of a seed (in z and
+   α), scored like grid ports (the neighbour shortcut of :mod:`.needed` included).
+3. **Climb**: while the best fine port found so far has an unexplored fine port within
+   ±WINDOW steps, a window round it is scored too (at most :data:`MAX_CLIMBS` times).
+
+``best_refined`` is the best by F* of every port scored (grid and fine). When it can
+miss: the fine optimum lies in a basin whose grid ports are not among the SEEDS best
+(F* spans ~27 decades and is rough: a narrow peak between two poor grid ports), or it
+is reached only through a valley the climb does not cross (the climb moves only to a
+better port). benchmarks/bench_refine.py compares it with the full fine search.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from ..scene import Region
+from .ranking import rank_key_resilient
+from .summary import Key, key
+
+#: The fine lattice [m], [deg].
+FINE_Z_STEP_M = 0.01
+FINE_ALPHA_STEP_DEG = 1.0
+#: Grid ports whose surroundings are refined (best F* first).
+SEEDS = 3
+#: Half-width of a window in fine steps: ±3 covers a 5 cm / 5° grid cell round its port.
+WINDOW = 3
+#: Windows added round the best port found, at most.
+MAX_CLIMBS = 8
+
+
+def lattice(region: Region) -> tuple[list[float], list[float]]:
+    """The fine lattice's z [m] and α [deg] values inside the region (its lower corner
+    first; the region's own grid lies on it when its steps are multiples)."""
+    nz = int(math.floor((region.z_max_m - region.z_min_m) / FINE_Z_STEP_M + 1e-9)) + 1
+    na = int(math.floor((region.alpha_max_deg - region.alpha_min_deg) / FINE_ALPHA_STEP_DEG + 1e-9))
+    zs = [region.z_min_m + i * FINE_Z_STEP_M for i in range(nz)]
+    als = [region.alpha_min_deg + j * FINE_ALPHA_STEP_DEG for j in range(na + 1)]
+    return zs, als
+
+
+def window(region: Region, centre: Key) -> list[Key]:
+    """The fine ports within ±WINDOW lattice steps of ``centre`` (in the region)."""
+    zs, als = lattice(region)
+    i0 = round((centre[0] - region.z_min_m) / FINE_Z_STEP_M)
+    j0 = round((centre[1] - region.alpha_min_deg) / FINE_ALPHA_STEP_DEG)
+    return [
+        key(zs[i], als[j])
+        for i in range(max(0, i0 - WINDOW), min(len(zs), i0 + WINDOW + 1))
+        for j in range(max(0, j0 - WINDOW), min(len(als), j0 + WINDOW + 1))
+    ]
+
+
+def seeds(ports: list[dict[str, Any]]) -> list[Key]:
+    """The grid ports refined first: the SEEDS best with a full F*."""
+    ok = [p for p in ports if rank_key_resilient(p)[0] == 0]
+    ok.sort(key=rank_key_resilient)
+    return [key(p["z_m"], p["alpha_deg"]) for p in ok[:SEEDS]]

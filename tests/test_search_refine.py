@@ -1,0 +1,90 @@
+"""``run_search(refine=True)`` (issue 13 §3): a 1 cm / 1° lattice round the best
+resilient ports, reusing every simulation, and ``best_refined``.
+
+The lattice and window bookkeeping first, then a real refinement of a small region of
+the default case against the full 1 cm / 1° search of the same region: the same best
+port (or one at least as good), with fewer simulations than that search.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from portopt_core.scene import default_scene
+from portopt_core.search import key, run_search
+from portopt_core.search.refine import WINDOW, lattice, seeds, window
+
+
+def test_the_lattice_holds_the_grid_and_windows_stay_in_the_region():
+    region = default_scene().region  # z -15..15 cm by 5, α 90..210 by 5
+    zs, als = lattice(region)
+    assert len(zs) == 31 and len(als) == 121
+    grid = {key(z, a) for z, a in region.ports()}
+    assert grid <= {key(z, a) for z in zs for a in als}
+    # A window is ±WINDOW fine steps round its centre, clipped at the region's edges.
+    w = window(region, key(0.0, 150.0))
+    assert len(w) == (2 * WINDOW + 1) ** 2
+    corner = window(region, key(region.z_min_m, region.alpha_min_deg))
+    assert len(corner) == (WINDOW + 1) ** 2
+    assert all(region.z_min_m - 1e-9 <= z <= region.z_max_m + 1e-9 for z, _ in corner)
+    assert all(region.alpha_min_deg - 1e-9 <= a for _, a in corner)
+
+
+def test_seeds_are_the_best_ports_with_a_full_f_star():
+    def port(z, a, F_star, feasible=True):
+        res = {"F_star": F_star, "deltas": None, "infeasible_neighbours": 0}
+        return {"z_m": z, "alpha_deg": a, "feasible": feasible, "metrics": {"F": -1.0},
+                "resilience": res}  # fmt: skip
+
+    ports = [
+        port(0.0, 100.0, -1e3), port(0.0, 105.0, None), port(0.0, 110.0, -1e9),
+        port(0.0, 115.0, -1e5), port(0.0, 120.0, -1e7), port(0.0, 125.0, -1e20, False),
+    ]  # fmt: skip
+    assert seeds(ports) == [key(0.0, 110.0), key(0.0, 120.0), key(0.0, 115.0)]
+
+
+@pytest.fixture(scope="module")
+def refined_and_fine():
+    # z 0, α 100..110 on the default case: the grid has 3 ports; its 1° lattice 11.
+    coarse = default_scene().with_region(
+        z_min_m=0.0, z_max_m=0.0, alpha_min_deg=100.0, alpha_max_deg=110.0
+    )
+    fine = coarse.with_region(alpha_step_deg=1.0)
+    return (
+        run_search(coarse, workers=2, refine=True).to_dict(),
+        run_search(fine, workers=2).to_dict(),
+        run_search(coarse, workers=2).to_dict(),
+    )
+
+
+def test_refine_finds_the_full_fine_searchs_best_reusing_the_grid(refined_and_fine):
+    doc, full, _ = refined_and_fine
+    assert full["best"] is not None and doc["best_refined"] is not None
+    got, want = doc["best_refined"], full["best"]
+    # The same port, or one at least as good (more negative F* is better).
+    assert got["resilience"]["F_star"] <= want["resilience"]["F_star"]
+    assert (got["z_m"], got["alpha_deg"]) == (want["z_m"], want["alpha_deg"])
+    # At least as good as the grid's own best, which it reports beside.
+    assert got["resilience"]["F_star"] <= doc["best"]["resilience"]["F_star"]
+    st = doc["stats"]
+    # Every grid simulation is reused: the refinement itself runs fewer than the fine
+    # search, and grid plus refinement no more (here the windows cover this tiny region;
+    # on the default region benchmarks/bench_refine.py measures the saving).
+    assert 0 < st["refine_simulations"] < full["stats"]["simulations"]
+    assert st["simulations"] + st["refine_simulations"] <= full["stats"]["simulations"]
+    # Every refined port's F* is the full fine search's own value (same simulations).
+    by_key = {key(p["z_m"], p["alpha_deg"]): p for p in full["ports"]}
+    for p in doc["refined"]["ports"]:
+        q = by_key[key(p["z_m"], p["alpha_deg"])]
+        assert p["F"] == q["metrics"]["F"] if q["metrics"] else p["F"] is None
+        assert p["F_star"] == (q["resilience"] or {}).get("F_star")
+
+
+def test_the_grid_answers_are_those_of_a_search_without_refine(refined_and_fine):
+    doc, full, plain = refined_and_fine
+    for d in (full, plain):
+        assert "best_refined" not in d and "refined" not in d
+        assert "refine_simulations" not in d["stats"]
+    assert doc["refined"]["z_step_m"] == 0.01 and doc["refined"]["alpha_step_deg"] == 1.0
+    for k in ("ports", "best", "best_plain", "table"):
+        assert doc[k] == plain[k], k
