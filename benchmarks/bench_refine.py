@@ -35,6 +35,7 @@ def _search(out: Path, workers: int, extra: list[str]) -> tuple[dict, float]:
     r = subprocess.run(
         [*cmd, "--workers", str(workers), *extra],
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        cwd=str(ROOT),
         capture_output=True,
         text=True,
     )

@@ -47,8 +47,13 @@ def _search(src: Path, out: Path, workers: int, extra: list[str], cache: Path) -
     env = dict(os.environ, PYTHONPATH=str(src), NUMBA_CACHE_DIR=str(cache))
     cmd = [sys.executable, "-m", "portopt_core.cli", "search", "--quiet", "--out", str(out)]
     t = time.perf_counter()
+    # cwd too: `python -m` puts the working directory before PYTHONPATH on sys.path.
     r = subprocess.run(
-        [*cmd, "--workers", str(workers), *extra], env=env, capture_output=True, text=True
+        [*cmd, "--workers", str(workers), *extra],
+        env=env,
+        cwd=str(src),
+        capture_output=True,
+        text=True,
     )
     wall = time.perf_counter() - t
     if r.returncode != 0:

@@ -7,5 +7,5 @@ PY=${PYTHON:-python3}
 [ -d .venv ] || "$PY" -m venv .venv
 . .venv/bin/activate
 python -m pip install -q --upgrade pip
-python -m pip install -q -e .
+python -m pip install -q -e ".[imaging]"  # imaging: the app imports segmentations (docs/imaging.md)
 exec portopt serve "$@"
