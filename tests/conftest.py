@@ -43,6 +43,22 @@ def _session_grid_cache(tmp_path_factory: pytest.TempPathFactory):
         os.environ["PORTOPT_CACHE_DIR"] = old
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_step(_session_grid_cache):
+    """Compile the control step once, in this process, before any test runs.
+
+    numba compiles the step (step_kernel, daqp_c) on its first call and keeps it in its
+    on-disk cache; on a fresh clone that first call takes ~50 s of CPU. Done here, the
+    worker processes every search spawns load it from the cache (~1 s) instead of each
+    compiling it inside a test's timeout or a port's 120 s watchdog (seen on a loaded
+    machine: a timed-out port, a search fixture past its wait).
+    """
+    from portopt_core.scene import default_scene
+    from portopt_core.simulate import Simulator
+
+    Simulator(default_scene()).run(0.0, 100.0)
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _module_result_store(tmp_path_factory: pytest.TempPathFactory):
     """A fresh store per test module (module-scoped apps are built with this one)."""
