@@ -63,6 +63,19 @@ def _search(src: Path, out: Path, workers: int, extra: list[str], cache: Path) -
     return doc
 
 
+def _warm(src: Path, cache: Path) -> None:
+    """Compile the control step into ``cache`` before any timed run: a fresh numba cache
+    costs ~50 s of CPU in each worker's first port, inside the search's 120 s watchdog
+    (on a loaded machine a port then times out and the results differ)."""
+    code = (
+        "from portopt_core.scene import default_scene;"
+        "from portopt_core.simulate import Simulator;"
+        "Simulator(default_scene()).run(0.0, 100.0)"
+    )
+    env = dict(os.environ, PYTHONPATH=str(src), NUMBA_CACHE_DIR=str(cache))
+    subprocess.run([sys.executable, "-c", code], env=env, cwd=str(src), check=True)
+
+
 def _without_stats(doc: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in doc.items() if k not in ("stats", "_process_wall_s", "software")}
 
@@ -91,6 +104,8 @@ def main() -> int:
         f"default case, {args.workers} workers, {args.repeats} repeats, load at start "
         f"{os.getloadavg()[0]:.2f}; baseline {args.baseline if not args.no_baseline else '-'}"
     )
+    for name, (src, _) in kinds.items():
+        _warm(src, tmp / f"nc_{name}")
     runs: dict[str, list[dict]] = {k: [] for k in kinds}
     failures: list[str] = []
     try:
