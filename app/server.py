@@ -266,6 +266,7 @@ class App:
             tuple[np.ndarray, np.ndarray, Key | None, Key | None, bool, str] | None
         ) = None
         self._ports_t = 0.0
+        self._ports_first = -1  # the run whose first results have been drawn
         self._reach: dict[Key, str] = {}
         self._reach_hash = ""
         self._reach_pending: Future | None = None
@@ -1080,6 +1081,11 @@ class App:
             self._ports_view = (colours, scales, bk, pk, resilient, tail)
             if not snap["running"] or running_changed:
                 self._ports_t = 0.0  # a search's last results and any edit: at once
+            if snap["running"] and snap["ports"] and self._ports_first != snap["run_id"]:
+                # A search's first results too: the surgeon sees it working at once (a
+                # small search may end within one PORTS_PERIOD_S).
+                self._ports_first = snap["run_id"]
+                self._ports_t = 0.0
             self._maybe_ports()
             self.colour_bar.content = colour_bar_html(scale, measure)
             self.select_best.disabled = bk is None and pk is None

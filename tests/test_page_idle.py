@@ -113,6 +113,9 @@ def canvas(page) -> np.ndarray:
 
 
 def test_an_idle_page_gets_no_message_and_draws_no_frame(app, page, sent):
+    # The region's reach check (in the helper process) answers once, seconds after the
+    # start on a loaded machine: the page is idle only after it has been drawn.
+    wait_for(lambda: "candidate ports reachable" in app.case.reach.content, 120, "reach")
     wait_quiet(page, sent)
     t0, before = time.monotonic(), frames(page)
     page.wait_for_timeout(6000)  # playwright's wait: the page's events keep flowing
