@@ -18,10 +18,35 @@ from typing import Any
 SAME_KEYS = ("best", "best_plain", "table", "scene", "scene_hash", "controller", "cancelled")
 
 
+BESTS = ("best", "best_plain")
+
+
+def _same_port(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """A best's copy equal but for a known count of infeasible neighbours that bounds the
+    exhaustive one (``unknown_neighbours`` given)."""
+    if a == b:
+        return True
+    ra, rb = a.get("resilience") or {}, b.get("resilience") or {}
+    u = ra.get("unknown_neighbours", 0)
+    rest = {k: v for k, v in a.items() if k != "resilience"}
+    if not u or rest != {k: v for k, v in b.items() if k != "resilience"}:
+        return False
+    n = ra["infeasible_neighbours"]
+    return (
+        ra["F_star"] is None
+        and rb.get("F_star") is None
+        and n <= rb.get("infeasible_neighbours", -1) <= n + u
+    )
+
+
 def shortcut_differences(fast: dict[str, Any], full: dict[str, Any]) -> list[str]:
     """What differs between a shortcut search ``fast`` and an exhaustive one ``full`` of
     the same case (``[]``: nothing beyond what the shortcut documents)."""
-    out: list[str] = [k for k in SAME_KEYS if fast.get(k) != full.get(k)]
+    out: list[str] = [k for k in SAME_KEYS if fast.get(k) != full.get(k) and k not in BESTS]
+    for k in BESTS:  # their copies of a port: its resilience block by the same rule
+        a, b = fast.get(k), full.get(k)
+        if (a is None) != (b is None) or (a is not None and not _same_port(a, b)):
+            out.append(k)
     if len(fast["ports"]) != len(full["ports"]):
         return [*out, f"ports: {len(fast['ports'])} != {len(full['ports'])}"]
     for p, q in zip(fast["ports"], full["ports"], strict=True):

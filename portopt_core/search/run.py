@@ -355,6 +355,8 @@ def run_search(
                 "deltas": r["deltas"],
                 "F_star": r["F_star"],
                 "infeasible_neighbours": r["infeasible_neighbours"],
+                # The count is then of the known ones (a lower bound): say so here too.
+                **{k: r[k] for k in ("unknown_neighbours",) if k in r},
             }
         )
         return out
