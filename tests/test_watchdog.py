@@ -110,3 +110,28 @@ def _alive(pid: int) -> bool:
         return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
     except psutil.NoSuchProcess:
         return False
+
+
+def test_a_workers_first_simulator_loads_the_compiled_step_before_any_port_is_timed() -> None:
+    """A fresh process (as a spawned worker is) building its first Simulator leaves with
+    numba's compiled step loaded: on a fresh install that is its ~50 s compile, which
+    must not fall inside the first port's watchdog time (`pool._warm`)."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys\n"
+        "from portopt_core.search import pool\n"
+        "from portopt_core import step_kernel\n"
+        "from portopt_core.scene import default_scene\n"
+        "doc = default_scene().with_region(z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95,"
+        " alpha_max_deg=110, alpha_step_deg=5).to_dict()\n"
+        "before = len(step_kernel.step.signatures)\n"
+        "pool._new_simulator(doc, {})\n"
+        "print(json.dumps([before, len(step_kernel.step.signatures), pool._TRACKED]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    before, after, tracked = json.loads(out.stdout.strip().splitlines()[-1])
+    assert before == 0 and after >= 1 and tracked

@@ -47,16 +47,40 @@ SIMULATORS_PER_WORKER = 4
 
 _SIMS: OrderedDict[str, Simulator] = OrderedDict()
 _ANNOUNCE_DIR: str | None = None
+#: Whether this process has run a port into the tracked phases (:func:`_warm`).
+_TRACKED = False
 
 
 def _new_simulator(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
     """A Simulator with its collision model built now (1.5-4 s once per worker), before
     any port's watchdog timer starts (it times the simulation, not the worker's set-up,
-    as for the organs' distance grids, built in the Simulator's constructor)."""
+    as for the organs' distance grids, built in the Simulator's constructor). The
+    process's first one also runs a port (:func:`_warm`)."""
     sim = Simulator(scene_from_dict(scene_doc), ControllerConfig(**config_doc))
     if sim.config.clearance:
         sim.collision  # noqa: B018 - built here on purpose
+    if not _TRACKED and sim.config.implementation == "fast":
+        _warm(sim)
     return sim
+
+
+def _warm(sim: Simulator) -> None:
+    """Run ports of the case until one reaches the tracked phases, so that numba's
+    compiled control step is loaded (~1 s from its on-disk cache) or, on a fresh install,
+    compiled (~50 s of CPU) here, before any port's watchdog timer starts: inside the
+    first port's 120 s a loaded machine lost that port to the watchdog. A port the arm
+    reaches, from the region's centre outwards (an unreachable port stops after the
+    reach phase). The runs' results are not kept; a run depends on its port alone, so
+    the ports simulated later are the same."""
+    global _TRACKED
+    ports = list(sim.scene.region.ports())
+    zc = sum(z for z, _ in ports) / len(ports)
+    ac = sum(a for _, a in ports) / len(ports)
+    ports.sort(key=lambda p: (p[0] - zc) ** 2 / 0.01 + (p[1] - ac) ** 2 / 100.0)
+    for z, a in ports[:WARM_TRIES]:
+        if sim.run(z, a).steps > 0:
+            _TRACKED = True
+            return
 
 
 def _simulator_for(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
@@ -106,18 +130,10 @@ def _init_worker(announce_dir: str, warm: tuple[dict, dict] | None) -> None:
     # a signal or os._exit (the faults the pool tells apart) never reach atexit.
     atexit.register(_quick_exit)
     if warm is not None:
-        # Build the case's Simulator and run one port: the first run pays one-off costs
-        # (lazy imports, caches) that would otherwise delay the first result.
-        # A port the arm reaches, so that the tracking code runs too: from the region's
-        # centre outwards (an unreachable port stops after the reach phase).
-        sim = _simulator_for(*warm)
-        ports = list(sim.scene.region.ports())
-        zc = sum(z for z, _ in ports) / len(ports)
-        ac = sum(a for _, a in ports) / len(ports)
-        ports.sort(key=lambda p: (p[0] - zc) ** 2 / 0.01 + (p[1] - ac) ** 2 / 100.0)
-        for z, a in ports[:WARM_TRIES]:
-            if sim.run(z, a).steps > 0:
-                break
+        # Build the case's Simulator while the user is still looking at the page: its
+        # first one-off costs (lazy imports, caches, the compiled step: _warm) would
+        # otherwise delay the first result.
+        _simulator_for(*warm)
     with open(os.path.join(announce_dir, f"ready-{os.getpid()}"), "w"):
         pass
 
