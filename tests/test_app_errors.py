@@ -98,7 +98,11 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         doc = app.state.document
         assert doc is not None and not doc["cancelled"]
         assert len(maps) >= 3, f"the map was redrawn only {len(maps)} times during the search"
-        total = doc["stats"]["unique_locations"]
+        # The finished bar counts what the search had to do: the locations it skipped
+        # (no answer depended on them, portopt_core.search.needed) are not work left.
+        st = doc["stats"]
+        total = st["unique_locations"] - st["skipped"]
+        assert st["simulations"] + st["reused"] == total
         page.get_by_text(f"{total} / {total}").first.wait_for(timeout=15_000)
         time.sleep(1.0)
         ERRORS.check()
