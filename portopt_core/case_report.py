@@ -26,6 +26,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
+from .export import search_entry
 from .scene import Organ, Scene
 from .search import Key, key
 
@@ -97,7 +98,6 @@ def choose_port(
     """The search's entry of ``port`` (z [m], α [deg]); None: its ``best`` (the resilient
     optimum), else ``best_plain``. InputError when the port is not one of the search's
     region, was not simulated (a cancelled search), or has no result (metrics None)."""
-    ports = search_doc.get("ports") or []
     if port is None:
         best = search_doc.get("best") or search_doc.get("best_plain")
         if best is None:
@@ -105,14 +105,14 @@ def choose_port(
         port = (float(best["z_m"]), float(best["alpha_deg"]))
     z, a = float(port[0]), float(port[1])
     k = key(z, a)
-    for p in ports:
-        if key(p["z_m"], p["alpha_deg"]) == k:
-            if not p.get("metrics"):
-                raise InputError(
-                    f"--z/--alpha: the port at z={z:g} m, alpha={a:g} deg has no result "
-                    f"({p.get('reason') or 'not scored'}); choose a port with metrics"
-                )
-            return p
+    p = search_entry(search_doc, z, a)  # a grid port, or the refined optimum
+    if p is not None:
+        if not p.get("metrics"):
+            raise InputError(
+                f"--z/--alpha: the port at z={z:g} m, alpha={a:g} deg has no result "
+                f"({p.get('reason') or 'not scored'}); choose a port with metrics"
+            )
+        return p
     in_region = k in {key(zz, aa) for zz, aa in scene.region.ports()}
     if in_region:
         raise InputError(
@@ -437,10 +437,16 @@ def _port_section(
     is_best = best is not None and key(best["z_m"], best["alpha_deg"]) == key(
         port["z_m"], port["alpha_deg"]
     )
+    refined = doc.get("best_refined")
+    is_refined = refined is not None and key(refined["z_m"], refined["alpha_deg"]) == key(
+        port["z_m"], port["alpha_deg"]
+    )
     rows = [
         ("Port", f"<b>z = {float(port['z_m']) * 100:.1f} cm, α = {float(port['alpha_deg']):g}°</b>"
                  + (" — the search's resilient optimum" if is_best and doc.get("resilience_enabled")
-                    else " — the search's best port" if is_best else "")),
+                    else " — the search's best port" if is_best
+                    else " — the refined optimum (--refine: the 1 cm / 1° lattice round the "
+                         "grid's best ports)" if is_refined else "")),
         ("Status", status),
         ("Position", f"{_vec(port.get('position_m'), 100, 2)} cm (robot base frame)"),
         ("Insertion direction", _vec(port.get("direction"), 1, 4)),

@@ -38,14 +38,38 @@ def _list(a: np.ndarray) -> list:
     return fix(out)
 
 
+def search_entry(search_doc: dict[str, Any], z_m: float, alpha_deg: float) -> dict[str, Any] | None:
+    """The search's whole entry of the port at (z [m], α [deg]): one of its ``ports``, or
+    its refined optimum ``best_refined`` (a 1 cm / 1° lattice port, kept whole only
+    there); None if neither."""
+    k = key(z_m, alpha_deg)
+    for p in search_doc.get("ports") or []:
+        if key(p["z_m"], p["alpha_deg"]) == k:
+            return p
+    r = search_doc.get("best_refined")
+    if r is not None and key(r["z_m"], r["alpha_deg"]) == k:
+        return r
+    return None
+
+
+def is_optimum(search_doc: dict[str, Any], port: dict[str, Any]) -> bool:
+    """Whether ``port`` is the search's resilient optimum: ``best``, or ``best_refined``
+    (the optimum of the refined lattice, with ``--refine``)."""
+    k = key(port["z_m"], port["alpha_deg"])
+    return any(
+        b is not None and key(b["z_m"], b["alpha_deg"]) == k
+        for b in (search_doc.get("best"), search_doc.get("best_refined"))
+    )
+
+
 def find_port(
     search_doc: dict[str, Any], z_m: float | None = None, alpha_deg: float | None = None
 ) -> tuple[dict[str, Any], bool]:
-    """The port of a search at (z, α), or its resilient optimum (``best``) when both are None.
+    """The port of a search at (z, α) (:func:`search_entry`), or its resilient optimum
+    (``best``) when both are None.
 
-    Returns (port, is_resilient_optimum). Raises InputError if absent.
+    Returns (port, is_resilient_optimum: :func:`is_optimum`). Raises InputError if absent.
     """
-    ports = search_doc.get("ports") or []
     if z_m is None and alpha_deg is None:
         best = search_doc.get("best")
         if best is None:
@@ -53,18 +77,24 @@ def find_port(
         z_m, alpha_deg = best["z_m"], best["alpha_deg"]
     elif z_m is None or alpha_deg is None:
         raise InputError("--z and --alpha must be given together")
-    k = key(z_m, alpha_deg)
-    for p in ports:
-        if key(p["z_m"], p["alpha_deg"]) == k:
-            if collides(p):
-                raise InputError(
-                    f"--z/--alpha: the robot collides at z={z_m} m, alpha={alpha_deg} deg "
-                    f"({p['reason']}); such a port is not exported"
-                )
-            best = search_doc.get("best")
-            is_best = best is not None and key(best["z_m"], best["alpha_deg"]) == k
-            return p, is_best
-    raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
+    p = search_entry(search_doc, z_m, alpha_deg)
+    if p is None:
+        k = key(z_m, alpha_deg)
+        fine = (search_doc.get("refined") or {}).get("ports") or []
+        if any(key(q["z_m"], q["alpha_deg"]) == k for q in fine):
+            r = search_doc["best_refined"]
+            raise InputError(
+                f"--z/--alpha: z={z_m} m, alpha={alpha_deg} deg is a refined lattice port; "
+                "only the refined optimum is kept whole: export it with "
+                f"--z {r['z_m']:g} --alpha {r['alpha_deg']:g}"
+            )
+        raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
+    if collides(p):
+        raise InputError(
+            f"--z/--alpha: the robot collides at z={z_m} m, alpha={alpha_deg} deg "
+            f"({p['reason']}); such a port is not exported"
+        )
+    return p, is_optimum(search_doc, p)
 
 
 def search_summary(search_doc: dict[str, Any], scene: Scene | None = None) -> dict[str, Any]:

@@ -88,3 +88,73 @@ def test_the_grid_answers_are_those_of_a_search_without_refine(refined_and_fine)
     assert doc["refined"]["z_step_m"] == 0.01 and doc["refined"]["alpha_step_deg"] == 1.0
     for k in ("ports", "best", "best_plain", "table"):
         assert doc[k] == plain[k], k
+
+
+def _cli(*args: str):
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "portopt_core.cli", *args], capture_output=True, text=True
+    )
+
+
+@pytest.fixture(scope="module")
+def refined_off_grid():
+    # z 0..5 cm, α 100..110 on the default case: the grid's best (0, 100) refines to a
+    # lattice port between the grid's (measured: (1 cm, 100°)).
+    scene = default_scene().with_region(
+        z_min_m=0.0, z_max_m=0.05, alpha_min_deg=100.0, alpha_max_deg=110.0
+    )
+    return run_search(scene, workers=2, refine=True).to_dict()
+
+
+def test_the_refined_optimum_is_exported_and_reported_like_a_grid_port(refined_off_grid, tmp_path):
+    """best_refined is a lattice port, in no other list of the document: `portopt export`
+    (both formats) and `portopt report` take it by its (z, α), as the resilient optimum;
+    another lattice port, kept only as its F and F*, is refused in one line that names
+    the port to use."""
+    import json
+
+    doc = refined_off_grid
+    r = doc["best_refined"]
+    grid = {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]}
+    assert key(r["z_m"], r["alpha_deg"]) not in grid, "expected a lattice optimum here"
+    run = tmp_path / "s.json"
+    run.write_text(json.dumps(doc))
+    z, a = f"{r['z_m']:g}", f"{r['alpha_deg']:g}"
+
+    out = _cli(
+        "export", "--run", str(run), "--z", z, "--alpha", a, "--out", str(tmp_path / "p.json")
+    )
+    assert out.returncode == 0, out.stderr
+    port = json.loads((tmp_path / "p.json").read_text())
+    assert (port["z_m"], port["alpha_deg"]) == (r["z_m"], r["alpha_deg"])
+    assert port["resilient"] is True and port["position_base_m"] == r["position_m"]
+    assert port["metrics"]["F"] == r["metrics"]["F"]
+    assert port["metrics"]["F_star"] == r["resilience"]["F_star"] is not None
+    assert r["resilience"]["F_star"] <= doc["best"]["resilience"]["F_star"]
+
+    out = _cli("export", "--run", str(run), "--z", z, "--alpha", a, "--format", "slicer",
+               "--out", str(tmp_path / "p.mrk.json"))  # fmt: skip
+    assert out.returncode == 0, out.stderr
+
+    out = _cli(
+        "report", "--run", str(run), "--z", z, "--alpha", a, "--out", str(tmp_path / "r.html")
+    )
+    assert out.returncode == 0, out.stderr
+    html = (tmp_path / "r.html").read_text()
+    assert "<b>Stale</b>" not in html  # the re-simulation agrees with the search's F
+    assert "the refined optimum" in html
+    assert html.count("<tr") > 0 and "id='neighbours'" in html  # its 12 neighbours listed
+
+    other = next(
+        p for p in doc["refined"]["ports"]
+        if key(p["z_m"], p["alpha_deg"]) not in grid | {key(r["z_m"], r["alpha_deg"])}
+    )  # fmt: skip
+    out = _cli("export", "--run", str(run), "--z", f"{other['z_m']:g}", "--alpha",
+               f"{other['alpha_deg']:g}", "--out", str(tmp_path / "q.json"))  # fmt: skip
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ")
+    assert "refined lattice port" in lines[0] and f"--z {z} --alpha {a}" in lines[0]
+    assert not (tmp_path / "q.json").exists()

@@ -368,7 +368,10 @@ def run_search(
         if refined is not None:
             fine = [p for p in (assemble_at(k) for k in refined["explored"]) if p is not None]
             cand = [p for p in [*ports, *fine] if rank_key_resilient(p)[0] == 0]
-            extra["best_refined"] = slim(min(cand, key=rank_key_resilient)) if cand else None
+            # Whole (its neighbours included), not slim like `best`: it is usually a
+            # lattice port, in no other list of the document, and `portopt export` and
+            # `portopt report` take it from here.
+            extra["best_refined"] = min(cand, key=rank_key_resilient) if cand else None
             extra["refined"] = {
                 "z_step_m": FINE_Z_STEP_M,
                 "alpha_step_deg": FINE_ALPHA_STEP_DEG,
