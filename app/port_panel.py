@@ -70,6 +70,7 @@ def port_html(
     source: str,
     pending: bool = False,
     off_skin: str = "",
+    is_refined: bool = False,
 ) -> str:
     """The panel's HTML for port k.
 
@@ -99,6 +100,11 @@ def port_html(
         badges.append(
             "<span style='background:#c8cdd7;color:#222;border-radius:3px;"
             "padding:0 4px'>◆ plain optimum (min F)</span>"
+        )
+    if is_refined:
+        badges.append(
+            "<span style='background:#ffe08a;color:#222;border-radius:3px;"
+            "padding:0 4px'>✦ refined optimum (min F* on the 1 cm / 1° lattice)</span>"
         )
     where = [
         _row("z", f"<b data-z-m='{z:.9g}'>{z * 100:+.1f}</b>", "cm along the torso"),

@@ -292,7 +292,9 @@ def refined_text(doc: dict | None) -> str:
         return "Refine (1 cm / 1°): no port with a full F* to refine round."
     same = b is not None and (r["z_m"], r["alpha_deg"]) == (b["z_m"], b["alpha_deg"])
     grid = "the grid's best itself" if same else f"grid's best: {where(b)}" if b else ""
-    return f"<b>Refined optimum</b> (1 cm / 1°): {where(r)} ({grid}; {extra} more simulations)."
+    return f"<b>Refined optimum</b> (1 cm / 1°): {where(r)} ({grid}; {extra} more simulations)." + (
+        "" if same else " <b>Select refined optimum</b> to see, replay and export it."
+    )
 
 
 def skipped_text(n: int) -> str:

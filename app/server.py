@@ -391,6 +391,13 @@ class App:
                 disabled=True,
                 hint="Select the resilient optimum (min F*); the plain one if none is resilient.",
             )
+            self.select_refined = gui.add_button(
+                "Select refined optimum",
+                icon=viser.Icon.FOCUS_2,
+                disabled=True,
+                hint="Select the optimum of the 1 cm / 1° refinement (tick Refine before "
+                "Run search): a port between the grid's, to see, replay and export.",
+            )
             self.download_search = gui.add_button(
                 "Download search JSON", icon=viser.Icon.FILE_DOWNLOAD, disabled=True
             )
@@ -471,6 +478,7 @@ class App:
         self.search_panel.cancel.on_click(lambda _e: self.cancel_search())
         self.colour_by.on_update(lambda _e: self._touch(map_too=True))
         self.select_best.on_click(self._on_select_best)
+        self.select_refined.on_click(self._on_select_refined)
         self.export.on_click(self._on_export)
         self.download_search.on_click(self._on_download_search)
         self.download_report.on_click(self._on_download_report)
@@ -540,6 +548,7 @@ class App:
         v.track(self.search_panel.resilience, "switched resilience")
         v.track(self.colour_by, "changed Colour by")
         v.track(self.select_best, "selected the best port")
+        v.track(self.select_refined, "selected the refined optimum")
         v.track(self.skin, "changed the skin opacity")
         v.track(self.show_torso, "toggled the torso cylinder")
         self.markers.on_pick_client = lambda c: v.changed(c, "selected a port")
@@ -760,6 +769,11 @@ class App:
             )
         self.select(key(target["z_m"], target["alpha_deg"]))
 
+    def _on_select_refined(self, event) -> None:
+        r = self.state.refined()
+        if r is not None:
+            self.select(key(r["z_m"], r["alpha_deg"]))
+
     def select(self, k: Key) -> None:
         """Select port k: show its numbers now, simulate its replay in the helper process."""
         with self.lock:
@@ -836,6 +850,8 @@ class App:
         best, plain = self.state.best()
         is_best = best is not None and k == key(best["z_m"], best["alpha_deg"])
         is_plain = plain is not None and k == key(plain["z_m"], plain["alpha_deg"])
+        refined = self.state.refined()
+        is_refined = refined is not None and k == key(refined["z_m"], refined["alpha_deg"])
         from_search = port is not None and not source.startswith("single")
         # The best of an unfinished search, or of a case edited since, is not "the
         # optimum": the note replaces the optimum badges then (search_panel.port_notes).
@@ -862,6 +878,7 @@ class App:
             resilience=self.state.resilience,
             source="single run" if source.startswith("single") else source,
             pending=self._replay_pending == k,
+            is_refined=is_refined and optimum_ok,
         )
         exportable = (
             k is not None
@@ -1089,6 +1106,7 @@ class App:
             self._maybe_ports()
             self.colour_bar.content = colour_bar_html(scale, measure)
             self.select_best.disabled = bk is None and pk is None
+            self.select_refined.disabled = self.state.refined() is None
             self.download_search.disabled = self.state.document is None
             self.download_report.disabled = self.state.document is None
             self._refresh_port_panel()

@@ -146,9 +146,20 @@ class SearchState:
 
     # ------------------------------------------------------------ reading
     def port(self, k: Key) -> dict[str, Any] | None:
-        """The port entry at k (live or final), or None."""
+        """The port entry at k (live or final; the refined optimum, a lattice port in no
+        list but ``best_refined``, too), or None."""
         with self.lock:
-            return self.ports.get(k)
+            p = self.ports.get(k)
+            if p is None:
+                r = self.refined()
+                if r is not None and key(r["z_m"], r["alpha_deg"]) == k:
+                    return r
+            return p
+
+    def refined(self) -> dict[str, Any] | None:
+        """The finished search's refined optimum (``best_refined``, with Refine), or None."""
+        with self.lock:
+            return (self.document or {}).get("best_refined")
 
     def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         """(resilient optimum, plain optimum) — the search's own once it has ended."""
