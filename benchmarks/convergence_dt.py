@@ -57,10 +57,7 @@ def main() -> None:
         steps = next(r.steps for r in runs.values() if r.steps)
         cols = []
         for m in MEASURES:
-            rel = [
-                abs(getattr(runs[k].metrics, m) if m != "F" else runs[k].metrics.F)
-                for k in ok
-            ]
+            rel = [abs(getattr(runs[k].metrics, m) if m != "F" else runs[k].metrics.F) for k in ok]
             want = [abs(getattr(ref[k].metrics, m) if m != "F" else ref[k].metrics.F) for k in ok]
             d = [abs(a - b) / b for a, b in zip(rel, want, strict=True)]
             cols.append(f"{100 * statistics.median(d):6.2f}/{100 * max(d):6.1f}%")
