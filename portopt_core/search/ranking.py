@@ -3,6 +3,7 @@ rankings and the paper's Table I."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from ..metrics import Aggregates
@@ -114,6 +115,16 @@ def rank_key_resilient(p: dict[str, Any]) -> tuple[int, float]:
     if p.get("feasible") and F is not None:
         return (1, F)
     return (2, 0.0)
+
+
+def best_by(
+    ports: Iterable[dict[str, Any]], rank_key: Callable[[dict[str, Any]], tuple[int, float]]
+) -> dict[str, Any] | None:
+    """The first of ``ports`` by ``rank_key`` among those in its first class (a feasible
+    port with F for :func:`rank_key_plain`, with a full F* for :func:`rank_key_resilient`),
+    or None if there is none: the search's optimum."""
+    ok = [p for p in ports if rank_key(p)[0] == 0]
+    return min(ok, key=rank_key) if ok else None
 
 
 TABLE_ROWS = (

@@ -21,7 +21,7 @@ from ..store import ResultStore, case_key
 from .backends import _batches, _run_dask, _run_local
 from .needed import next_round, upper_bound
 from .pool import PORT_TIMEOUT_S, WorkerPool, default_workers
-from .ranking import assemble_port, rank_key_plain, rank_key_resilient, table_one
+from .ranking import assemble_port, best_by, rank_key_plain, rank_key_resilient, table_one
 from .refine import FINE_ALPHA_STEP_DEG, FINE_Z_STEP_M, MAX_CLIMBS
 from .refine import seeds as refine_seeds
 from .refine import window as refine_window
@@ -308,14 +308,8 @@ def run_search(
     order = sorted(range(len(ports)), key=lambda i: rank_key(ports[i]))
     for r, i in enumerate(order, start=1):
         ports[i]["rank"] = r
-    plain_ok = [p for p in ports if rank_key_plain(p)[0] == 0]
-    best_plain = min(plain_ok, key=rank_key_plain) if plain_ok else None
-    best = None
-    if resilience:
-        cand = [p for p in ports if rank_key_resilient(p)[0] == 0]
-        best = min(cand, key=rank_key_resilient) if cand else None
-    else:
-        best = best_plain
+    best_plain = best_by(ports, rank_key_plain)
+    best = best_by(ports, rank_key_resilient) if resilience else best_plain
     wall = time.perf_counter() - t0
     stats = {
         "simulations": grid_done - reused,
@@ -367,11 +361,10 @@ def run_search(
         extra = {"best_refined": None, "refined": None}
         if refined is not None:
             fine = [p for p in (assemble_at(k) for k in refined["explored"]) if p is not None]
-            cand = [p for p in [*ports, *fine] if rank_key_resilient(p)[0] == 0]
             # Whole (its neighbours included), not slim like `best`: it is usually a
             # lattice port, in no other list of the document, and `portopt export` and
             # `portopt report` take it from here.
-            extra["best_refined"] = min(cand, key=rank_key_resilient) if cand else None
+            extra["best_refined"] = best_by([*ports, *fine], rank_key_resilient)
             extra["refined"] = {
                 "z_step_m": FINE_Z_STEP_M,
                 "alpha_step_deg": FINE_ALPHA_STEP_DEG,
@@ -415,12 +408,8 @@ def _refine(
     region = scene.region
 
     def best_of(keys) -> Key | None:
-        ports = [p for p in (assemble(k) for k in keys) if p is not None]
-        ok = [p for p in ports if rank_key_resilient(p)[0] == 0]
-        if not ok:
-            return None
-        b = min(ok, key=rank_key_resilient)
-        return key(b["z_m"], b["alpha_deg"])
+        b = best_by([p for p in (assemble(k) for k in keys) if p is not None], rank_key_resilient)
+        return None if b is None else key(b["z_m"], b["alpha_deg"])
 
     explored: dict[Key, None] = {}
     windows: list[Key] = []
