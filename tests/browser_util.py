@@ -9,10 +9,12 @@ the messages in the failure text.
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import threading
 import time
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -172,3 +174,12 @@ def set_region_in_page(page, app, region: dict) -> None:
         10,
         f"region {want}, have {r}",
     )
+
+
+def zipped(entries: dict[str, bytes]) -> bytes:
+    """A zip archive (deflated) of ``entries`` (name -> bytes), as a browser uploads one."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    return buf.getvalue()

@@ -14,12 +14,10 @@ elliptic-cylinder body, two kidneys, a liver and a tumour at known RAS points), 
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import stat
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +29,14 @@ pytest.importorskip("slicerio")
 pytest.importorskip("fast_simplification")
 
 import nibabel as nib  # noqa: E402
-from browser_util import HAVE_CHROMIUM, PageErrors, button, open_ready_tab, start_app  # noqa: E402
+from browser_util import (  # noqa: E402
+    HAVE_CHROMIUM,
+    PageErrors,
+    button,
+    open_ready_tab,
+    start_app,
+    zipped,
+)
 from test_imaging import BLOBS, _grid, _phantom, _write_seg_nrrd  # noqa: E402
 
 from app.upload import MAX_SEGMENTATION_FILES, MAX_VOLUME_BYTES, upload_refusal  # noqa: E402
@@ -67,14 +72,6 @@ def nifti_bytes(data: np.ndarray, A: np.ndarray, tmp: Path) -> bytes:
     path = tmp / "made.nii.gz"
     nib.save(nib.Nifti1Image(data, A), path)
     return path.read_bytes()
-
-
-def zipped(entries: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
 
 
 #: Two more structures for a case without a body mask: an anterior colon and a

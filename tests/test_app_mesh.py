@@ -35,6 +35,7 @@ from browser_util import (  # noqa: E402
     open_ready_tab,
     start_app,
     wait_for,
+    zipped,
 )
 
 from app.anatomy_view import MIN_COLOUR_DISTANCE, PALETTE, organ_colours
@@ -79,14 +80,6 @@ def build_case(folder: Path, *, skin: trimesh.Trimesh | None = None) -> Path:
     doc["region"] = dict(REGION)
     (folder / "scene.json").write_text(json.dumps(doc, indent=2))
     return folder / "scene.json"
-
-
-def zipped(entries: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
 
 
 def case_files(folder: Path) -> dict[str, bytes]:
