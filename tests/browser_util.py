@@ -15,6 +15,8 @@ import re
 import threading
 import time
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,6 +129,34 @@ def start_app(store_path, workers: int = 2, scene=None):
         test_mode=True,
         store_path=store_path,
     )
+
+
+@contextmanager
+def held_search(app, after: int) -> Iterator[None]:
+    """Inside the block, the next search ``app`` runs stops in its search thread once it
+    has ``after`` results, and stays running there until it is cancelled (Cancel, or a
+    Run search that replaces it) or the block ends. Later searches are not held.
+
+    A real search, held at a known point: tests that must act while a search runs no
+    longer race one that may end first on a loaded machine (two CI runs failed so).
+    """
+    release = threading.Event()
+    held: list[int] = []  # the run held (the first that reached the hook)
+
+    def hold(run_id: int, done: int, cancel: threading.Event) -> None:
+        if not held:
+            held.append(run_id)
+        if run_id != held[0] or done < after:
+            return
+        while not (cancel.is_set() or release.is_set()):
+            cancel.wait(0.05)
+
+    app.runner.after_result = hold
+    try:
+        yield
+    finally:
+        release.set()
+        app.runner.after_result = None
 
 
 def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, height=700):

@@ -60,6 +60,7 @@ from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
     PageErrors,
     button,
+    held_search,
     launch,
     open_ready_tab,
     set_region_in_page,
@@ -451,14 +452,15 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     set_region_in_page(page, app, MEDIUM)
     set_resilience(page, True)
     first_grid = {key(z, a) for z, a in app.scene.region.ports()}
-    button(page, "Run search").click()
-    wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "the first results")
-    # The page learns of the running search through the redraw loop (4 Hz, slow
-    # software WebGL frames): wait for the button rather than racing it.
-    wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel to be enabled")
-    assert app.state.running, "the search must still be running when Cancel is pressed"
-    button(page, "Cancel").click()
-    wait_for(lambda: not app.state.running, 30, "the search to stop")
+    with held_search(app, after=2):  # still running when Cancel is pressed
+        button(page, "Run search").click()
+        wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "the first results")
+        # The page learns of the running search through the redraw loop (4 Hz, slow
+        # software WebGL frames): wait for the button rather than racing it.
+        wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel to be enabled")
+        assert app.state.running, "the search must still be running when Cancel is pressed"
+        button(page, "Cancel").click()
+        wait_for(lambda: not app.state.running, 30, "the search to stop")
     wait_for(lambda: app.state.document is not None, 10, "the cancelled result")
     assert app.state.document["cancelled"] is True
     snap = app.state.snapshot()
@@ -500,9 +502,14 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     assert "F fitness" in page.get_by_label("Colour by", exact=True).input_value()
 
 
-def test_two_tabs_share_one_session_and_run_search_in_one_replaces_the_others_run(app: App, page):
-    """Tab B presses Run search (quick look) while tab A's resilient search runs: one
-    clean search remains, both tabs show it, and a selection in one shows in the other."""
+def test_two_tabs_share_one_session_and_tab_b_cancels_tab_as_search_and_runs_its_own(
+    app: App, page
+):
+    """While tab A's resilient search runs, tab B sees it (Run search off, Cancel on),
+    cancels it and runs a quick look: one clean search remains, both tabs show it, and a
+    selection in one shows in the other. (Run search is off in every tab while a search
+    runs; a Run that reaches the server before its tab knows replaces the running search
+    cleanly: tests/test_app_logic.py.)"""
     tab_b = open_tab(page.context.browser, app, clients=2)
     try:
         set_region_in_page(page, app, TWO_TABS)
@@ -515,12 +522,18 @@ def test_two_tabs_share_one_session_and_run_search_in_one_replaces_the_others_ru
             10,
             "tab B's α step",
         )
-        button(page, "Run search").click()
-        wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "tab A's first results")
-        wait_for(lambda: button(tab_b, "Cancel").is_enabled(), 15, "tab B to see the search")
-        a_run = app.state.run_id
-        assert app.state.running, "tab A's search must still run when tab B presses Run"
+        with held_search(app, after=2):  # tab A's search runs until tab B's Cancel
+            button(page, "Run search").click()
+            wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "tab A's first results")
+            wait_for(lambda: button(tab_b, "Cancel").is_enabled(), 15, "tab B to see it")
+            a_run = app.state.run_id
+            assert app.state.running, "tab A's search must still run when tab B cancels it"
+            assert button(tab_b, "Run search").is_disabled()
+            button(tab_b, "Cancel").click()
+            wait_for(lambda: not app.state.running, 30, "tab A's search to stop")
+        assert app.state.document is not None and app.state.document["cancelled"]
         set_resilience(tab_b, False)
+        wait_for(lambda: button(tab_b, "Run search").is_enabled(), 15, "tab B's Run search")
         button(tab_b, "Run search").click()
         wait_for(
             lambda: (

@@ -10,6 +10,7 @@ import threading
 
 import numpy as np
 import pytest
+from browser_util import held_search
 
 from app.case_editor import edited_scene, parse_scene_upload
 from app.measures import (
@@ -391,17 +392,18 @@ def test_two_tabs_starting_searches_at_once_leave_one_consistent_run(app):
 def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanly(app):
     """Tab B starts a quick look (no resilience) while tab A's resilient search runs:
     none of tab A's neighbour results may land in tab B's search."""
-    # 6 ports, ~70 simulations with resilience: still running after the first three.
+    # 6 ports, ~70 simulations with resilience, held after the first three results.
     assert app.region.set_region(-0.05, 0.0, 0.05, 95.0, 105.0, 5.0)
     grid = {key(z, a) for z, a in app.scene.region.ports()}
     assert len(grid) == 6
-    a_id = app.run_search(resilience=True)
-    assert app.wait_until(lambda: app.state.snapshot()["done"] >= 3, 90), "tab A got no results"
-    assert app.state.running, "tab A's search must still run when tab B presses Run"
-    tab_b: list[int] = []
-    t = threading.Thread(target=lambda: tab_b.append(app.run_search(resilience=False)))
-    t.start()
-    t.join(60)
+    with held_search(app, after=3):  # tab A's search runs until tab B's Run
+        a_id = app.run_search(resilience=True)
+        assert app.wait_until(lambda: app.state.snapshot()["done"] >= 3, 90), "no results"
+        assert app.state.running, "tab A's search must still run when tab B presses Run"
+        tab_b: list[int] = []
+        t = threading.Thread(target=lambda: tab_b.append(app.run_search(resilience=False)))
+        t.start()
+        t.join(60)
     assert tab_b == [a_id + 1]
     assert app.wait_until(lambda: _finished(app), 120), app.state.snapshot()
     st = app.state

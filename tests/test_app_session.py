@@ -22,6 +22,7 @@ from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
     PageErrors,
     button,
+    held_search,
     launch,
     open_ready_tab,
     start_app,
@@ -154,9 +155,9 @@ def test_a_bad_step_is_refused_shown_and_run_search_is_off(app: App, page):
 
 
 def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
-    # 93 ports with resilience (~850 simulations, a minute or more here): still running
-    # when Cancel is pressed. (15 ports, ~170 simulations, took about 10 s: under CI load
-    # the search ended before the click.)
+    # 93 ports with resilience (~850 simulations), held after 25 results (held_search):
+    # still running when Cancel is pressed. (Unheld, 15 ports ended before the click
+    # under CI load.)
     z_box = vector_inputs(page, app.region.z_ends)
     a_box = vector_inputs(page, app.region.a_ends)
     # On top of the torso (the robot clears the table and body there: issue 11), away
@@ -171,11 +172,13 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
     if not box.is_checked():
         box.click()
-    button(page, "Run search").click()
-    wait_for(lambda: app.state.snapshot()["done"] >= 25, 120, "the first results")
-    wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel enabled")
-    button(page, "Cancel").click()
-    wait_for(lambda: app.state.document is not None and not app.state.running, 60, "stop")
+    with held_search(app, after=25):  # still running when Cancel is pressed
+        button(page, "Run search").click()
+        wait_for(lambda: app.state.snapshot()["done"] >= 25, 120, "the first results")
+        wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel enabled")
+        assert app.state.running, "the search must still run when Cancel is pressed"
+        button(page, "Cancel").click()
+        wait_for(lambda: app.state.document is not None and not app.state.running, 60, "stop")
     doc = app.state.document
     assert doc["cancelled"]
     st = doc["stats"]
