@@ -322,12 +322,14 @@ def _segment_point(ax, ay, az, bx, by, bz, p) -> float:  # pragma: no cover - co
 @njit(cache=True)
 def _broad_phase(
     q, placements, H, rows, joint, ends, radius, kind, sphere_c, sphere_r, bseg, brad,
-    baxes, bhalf, inner, keep, changed, shaft_row, shaft_a, shaft_u, shaft_len, port,
+    baxes, bhalf, inner, lbs, order, shaft_row, shaft_a, shaft_u, shaft_len, port,
     has_port, exclusion, axis_tol,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """For the moving capsules ``rows``: keep[n, o] = obstacle o can be capsule n's closest
-    (CollisionModel._candidates), changed[n] = row n differs from before; returns the
-    shaft's capsule length [m] (its end is set in ``ends``: see _shaft_length).
+    """For the moving capsules ``rows``: lbs[n, o] = a lower bound [m] of capsule n's
+    distance to obstacle o (−inf where their volumes overlap), +inf where o cannot be its
+    closest (CollisionModel._candidates); order[n] = the obstacles by lbs[n], smallest
+    first. Returns the shaft's capsule length [m] (its end is set in ``ends``: see
+    _shaft_length).
 
     q (7,) arm angles [rad] → H (8, 4, 4) joint poses (_forward); joint (n,), ends
     (n, 2, 3) in the joint's frame, radius (n,): the capsules; per obstacle a bounding
@@ -356,7 +358,6 @@ def _broad_phase(
         ub = np.inf
         for o in range(m_ob):
             ub = min(ub, _segment_point(ax, ay, az, bx, by, bz, inner[o]) - r)
-        diff = False
         for o in range(m_ob):
             # The bounding sphere first (cheap); if it cannot rule the obstacle out, the
             # tighter volume. Overlapping volumes bound nothing (a deep penetration can
@@ -380,11 +381,8 @@ def _broad_phase(
                     lb = _segment_segment(seg_a, seg_b, bseg[o, 0], bseg[o, 1]) - brad[o] - r
                 if lb <= 0.0:
                     lb = -np.inf
-            k_new = lb <= ub
-            if k_new != keep[n, o]:
-                diff = True
-                keep[n, o] = k_new
-        changed[n] = diff
+            lbs[n, o] = lb if lb <= ub else np.inf
+        order[n] = np.argsort(lbs[n], kind="mergesort")  # stable: ties in pair order
     return s_end
 
 
@@ -533,6 +531,10 @@ class CollisionModel:
         self._shaft_u = self._local[self._shaft].rotation[:, 2].copy()
         self._shaft_rot = self._local[self._shaft].rotation.copy()
         self._shaft_half = 0.5 * self._shaft_len
+        # The shaft's length the last broad phase found [m]; put on its capsule only when
+        # the shaft is evaluated or drawn (setting it costs ~10 µs; a check of other links
+        # skips it).
+        self._shaft_end = self._shaft_len
 
         # ---- obstacles
         self.scene = scene
@@ -553,9 +555,9 @@ class CollisionModel:
         self._table_pairs = [obstacles[0].pairs[i] for i in range(n_caps)]
         self._skin_pairs = {p for ob in obstacles if ob.name == OBSTACLE_SKIN for p in ob.pairs}
         self._pair_obstacle = {p: ob for ob in obstacles for p in ob.pairs}
-        # One GeometryData per capsule, only that capsule's pairs active: coal's distances
-        # and the capsule's minimum are computed in C++ (computeDistances returns the
-        # closest active pair); reading a result from Python costs more than a far pair.
+        # One GeometryData per capsule, only that capsule's pairs active: a fixed capsule's
+        # minimum is computed in C++ once (computeDistances returns the closest active
+        # pair); a moving capsule's pairs one by one, nearest bound first (_eval_moving).
         self._gdata: list[pin.GeometryData] = []
         for i in range(n_caps):
             gd = pin.GeometryData(gm)
@@ -606,14 +608,16 @@ class CollisionModel:
         self._ob_half = np.array([ob.box_half for ob in obstacles])
         self._ob_inner = np.array([0.5 * (ob.inner[0] + ob.inner[1]) for ob in obstacles])
         self._ob_sphere_c, self._ob_sphere_r = self._bounding_spheres(obstacles)
-        self._ob_index = np.array([ob.index for ob in obstacles])
         self._bp_all = np.arange(len(dyn), dtype=np.int64)
         self._no_port = np.zeros(3)
-        # keep: the pairs each GeometryData has active (all, as constructed).
-        self._bp_keep = np.ones((len(dyn), len(obstacles)), dtype=np.bool_)
-        self._bp_changed = np.zeros(len(dyn), dtype=np.bool_)
+        # The broad phase's lower bound of each moving capsule's distance to each obstacle
+        # (+inf: cannot be its closest), and the obstacles in the order of that bound.
+        self._bp_lb = np.full((len(dyn), len(obstacles)), np.inf)
+        self._bp_order = np.zeros((len(dyn), len(obstacles)), dtype=np.int64)
+        self._bp_row = {i: n for n, i in enumerate(dyn)}
+        # Per obstacle (in obstacle order) the pair index of each capsule with it.
+        self._ob_pairs = [[ob.pairs[i] for ob in obstacles] for i in range(n_caps)]
         self._q7 = np.zeros(N_ARM)
-        self._map = np.zeros((gm.ngeoms, gm.ngeoms), dtype=bool)
         # Joints 1..7's fixed placements for the compiled forward kinematics.
         self._placements = np.array(
             [np.eye(4)] + [model.jointPlacements[j].homogeneous for j in range(1, N_ARM + 1)]
@@ -730,12 +734,45 @@ class CollisionModel:
         d = self._d_static.copy()
         k = list(self._k_static)
         for i in todo:
-            d[i], k[i] = self._eval_link(i)
+            d[i], k[i] = self._eval_moving(i)
         return d, k
 
+    def _eval_moving(self, i: int) -> tuple[float, int]:
+        """:meth:`_eval_link` for a moving capsule after the broad phase: its obstacles are
+        computed in the order of their lower bounds, until the next bound exceeds the
+        closest distance found (no obstacle left can be closer). The same distance and
+        pair as coal's over every candidate (``pin.computeDistances``: the first pair of
+        the smallest distance), at one or two pairs instead of 4–11."""
+        n = self._bp_row[i]
+        gd = self._gdata[i]
+        if i == self._shaft:
+            self._set_shaft_length(self._shaft_end)
+        pin.updateGeometryPlacements(self.model, self.data, self.geom_model, gd)
+        lb = self._bp_lb[n]
+        pairs = self._ob_pairs[i]
+        gm = self.geom_model
+        best, k = np.inf, -1
+        for o in self._bp_order[n].tolist():
+            if lb[o] > best:
+                break
+            p = pairs[o]
+            dist = pin.computeDistance(gm, gd, p).min_distance
+            if dist < best or (dist == best and p < k):
+                best, k = dist, p
+        if best < 0.0 and k in self._skin_pairs:
+            best = min(0.0, self._skin_depth(i, gd))
+            t = self._table_pairs[i]
+            # The table's pair may not have been computed (its bound was above): do it.
+            dt = pin.computeDistance(gm, gd, t).min_distance
+            if dt < best:
+                return dt, t
+            return best, -1 - i
+        return best, k
+
     def _candidates(self, port_m: np.ndarray | None, todo: list[int]) -> None:
-        """Broad phase: set the shaft's length from the port, and activate, for each moving
-        capsule in ``todo``, only the obstacles that can be its closest (FK done).
+        """Broad phase: find the shaft's length from the port, and bound, for each moving
+        capsule in ``todo``, its distance to each obstacle that can be its closest (FK
+        done; :meth:`_eval_moving` computes those in the order of their bounds).
 
         With s the capsule's segment and r its radius: an obstacle holding the point x is
         at most dist(s, x) − r away (also as −depth when they overlap), and one inside a
@@ -746,24 +783,18 @@ class CollisionModel:
         forward kinematics (reading pinocchio's joint poses from Python cost more).
         """
         rows = self._bp_all if len(todo) == len(self._dynamic) else self._bp_rows(todo)
-        keep, changed = self._bp_keep, self._bp_changed
         s_end = _broad_phase(
             self._q7, self._placements, self._bp_H, rows, self._bp_joint, self._bp_ends,
             self._bp_radius, self._ob_kind, self._ob_sphere_c, self._ob_sphere_r, self._ob_seg,
-            self._ob_rad, self._ob_axes, self._ob_half, self._ob_inner, keep, changed,
-            self._bp_shaft, self._shaft_a, self._shaft_u, self._shaft_len,
+            self._ob_rad, self._ob_axes, self._ob_half, self._ob_inner, self._bp_lb,
+            self._bp_order, self._bp_shaft, self._shaft_a, self._shaft_u, self._shaft_len,
             self._no_port if port_m is None else np.asarray(port_m, dtype=float),
             port_m is not None, PORT_EXCLUSION_M, PORT_AXIS_TOL_M,
         )  # fmt: skip
-        self._set_shaft_length(s_end)
-        for n in rows[changed[rows]]:
-            i = self._dynamic[n]
-            self._map[:] = False
-            self._map[i, self._ob_index[keep[n]]] = True
-            self._gdata[i].setActiveCollisionPairs(self.geom_model, self._map, True)
+        self._shaft_end = s_end
 
     def _bp_rows(self, todo: list[int]) -> np.ndarray:
-        return np.array([self._dynamic.index(i) for i in todo], dtype=np.int64)
+        return np.array([self._bp_row[i] for i in todo], dtype=np.int64)
 
     # ----------------------------------------------------------------------- API
     def per_link(self, q: np.ndarray, port_m: np.ndarray | None) -> np.ndarray:
@@ -823,6 +854,7 @@ class CollisionModel:
         pin.forwardKinematics(self.model, self.data, q)
         self._q7[:] = q[:N_ARM]
         self._candidates(port_m, [self._shaft])
+        self._set_shaft_length(self._shaft_end)
         pin.updateGeometryPlacements(self.model, self.data, self.geom_model, self._draw)
         out = []
         for i in range(len(self.links)):
@@ -1005,16 +1037,21 @@ class CollisionModel:
         D = np.full((n, n_l), np.nan)
         mins = np.full(n_l, np.inf)
 
+        memo: list[np.ndarray] = []  # threshold() of the current mins (it depends on no more)
+
         def ev(t: int, which: list[int] | None = None) -> None:
             d, _ = self._evaluate(qs[t], None if t < n_free else port_m, which)
             got = ~np.isnan(d)
             D[t, got] = d[got]
             np.fmin(mins, d, out=mins)
+            memo.clear()
 
         def threshold() -> np.ndarray:
-            tol = tolerance_m + rel_tolerance * np.maximum(mins - margin, 0.0)
-            # A link found below its margin needs only its minimum: not every step below.
-            return np.where(mins < margin, mins - tol, np.maximum(margin, mins - tol))
+            if not memo:
+                tol = tolerance_m + rel_tolerance * np.maximum(mins - margin, 0.0)
+                # A link found below its margin needs only its minimum, not every step below.
+                memo.append(np.where(mins < margin, mins - tol, np.maximum(margin, mins - tol)))
+            return memo[0]
 
         C = _cumulative_displacement(self.capsule_path(qs, port_m, n_free))
         # Checks, in time order: a link is evaluated at a check only if its bound from its

@@ -597,6 +597,41 @@ def test_the_broad_phase_leaves_every_distance_as_all_pairs_give_it(
             assert d[i] == pytest.approx(full, abs=1e-5), (cm.links[i], d[i], full)
 
 
+@pytest.mark.parametrize("which", ["cm", "cm_skin"])
+def test_nearest_bound_first_gives_the_distance_and_pair_of_every_pair_computed(
+    which: str, request, run_top
+) -> None:
+    """A moving capsule's obstacles are computed nearest lower bound first, stopping when
+    no bound left is below the closest found (_eval_moving): the distance and pair equal,
+    to the bit, every one of its pairs computed with the same requests (the first pair of
+    the smallest distance, as pin.computeDistances picks it), at 60 random configurations
+    (seed 12) and along (0, 120)'s trajectory with its port."""
+    cm: CollisionModel = request.getfixturevalue(which)
+    rng = np.random.default_rng(12)
+    print("seed 12")
+    model = cm.model
+    tr = run_top.trajectory
+    n_free = tr.phases[0][2]
+    port = run_top.geometry.position_m
+    cases = [(rng.uniform(model.lowerPositionLimit, model.upperPositionLimit), None)]
+    cases += [(rng.uniform(model.lowerPositionLimit, model.upperPositionLimit), None)
+              for _ in range(59)]  # fmt: skip
+    cases += [(tr.q[t], None if t < n_free else port) for t in range(0, len(tr.q), 31)]
+    computed = 0
+    for q, p in cases:
+        d, k = cm._evaluate(q, p)
+        for i in cm._dynamic:
+            gd = cm._gdata[i]
+            pairs = [ob.pairs[i] for ob in cm.obstacles]
+            full = [pin.computeDistance(cm.geom_model, gd, pair).min_distance for pair in pairs]
+            j = int(np.argmin(full))  # the first of the smallest
+            if k[i] < 0 or (full[j] < 0 and pairs[j] in cm._skin_pairs):
+                continue  # a capsule inside the skin: its depth is the grid's
+            computed += 1
+            assert (d[i], k[i]) == (full[j], pairs[j]), (cm.links[i], d[i], full[j])
+    assert computed > 0.8 * len(cases) * len(cm._dynamic)
+
+
 def test_segment_distance_kernel_matches_dense_sampling() -> None:
     """The compiled segment–segment distance (broad phase) against the two segments
     sampled 2001 × 2001 (seed 5), parallel and degenerate segments included."""
