@@ -159,6 +159,23 @@ def held_search(app, after: int) -> Iterator[None]:
         app.runner.after_result = None
 
 
+@contextmanager
+def paced_search(app, per_result_s: float) -> Iterator[None]:
+    """Inside the block, each result of ``app``'s searches reaches the page no sooner than
+    ``per_result_s`` [s] after the one before (the search thread waits after it): a real
+    search that lasts at least (results × per_result_s), however fast the machine, for
+    tests that watch the page while results arrive. A Cancel ends the wait at once."""
+
+    def pace(run_id: int, done: int, cancel: threading.Event) -> None:
+        cancel.wait(per_result_s)
+
+    app.runner.after_result = pace
+    try:
+        yield
+    finally:
+        app.runner.after_result = None
+
+
 def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, height=700):
     """A new tab on ``app``'s page, watched by ``errors``, once its 3D view and controls
     are shown and the server counts ``clients`` connected tabs."""

@@ -24,6 +24,7 @@ from browser_util import (  # noqa: E402
     PageErrors,
     button,
     open_page,
+    paced_search,
     set_region_in_page,
     start_app,
     wait_for,
@@ -38,8 +39,8 @@ sync_api = pytest.importorskip("playwright.sync_api")
 
 from app.server import App  # noqa: E402
 
-#: 20 ports (~215 simulations with resilience): a search of ~15 s here, long enough for
-#: the map (redrawn at most every 1.5 s) to be replaced several times while it runs.
+#: 20 ports (178 simulations with resilience, 6.5 s here), paced so that the map (redrawn
+#: at most every 1.5 s) is replaced several times while it runs (paced_search).
 REGION = dict(  # on top of the torso: ports whose robot clears the table and body
     z_min_m=-0.05,
     z_max_m=0.10,
@@ -87,14 +88,17 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         if not box.is_checked():
             box.click()
         assert len(app.markers.keys) == 20
-        button(page, "Run search").click()
-        wait_for(lambda: app.state.running, 15, "the search to start")
         maps = set()  # figures the map showed while the search ran
-        end = time.monotonic() + 300
-        while time.monotonic() < end and not (app.state.document and not app.state.running):
-            if app.state.running:
-                maps.add(id(app.map.figure))
-            time.sleep(0.05)
+        # 178 results (the set simulated does not depend on timing) 0.05 s apart: ≥ 8.9 s,
+        # five map periods, however fast the machine.
+        with paced_search(app, per_result_s=0.05):
+            button(page, "Run search").click()
+            wait_for(lambda: app.state.running, 15, "the search to start")
+            end = time.monotonic() + 300
+            while time.monotonic() < end and not (app.state.document and not app.state.running):
+                if app.state.running:
+                    maps.add(id(app.map.figure))
+                time.sleep(0.05)
         doc = app.state.document
         assert doc is not None and not doc["cancelled"]
         assert len(maps) >= 3, f"the map was redrawn only {len(maps)} times during the search"
