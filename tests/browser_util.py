@@ -159,6 +159,26 @@ def held_search(app, after: int) -> Iterator[None]:
         app.runner.after_result = None
 
 
+def run_then_cancel(page, app, after: int, cancel_in=None) -> int:
+    """Press Run search in ``page``, hold the search (:func:`held_search`) once it has
+    ``after`` results, press Cancel in ``cancel_in`` (default: the same page) once that tab
+    shows the search running (Run search off, Cancel on), and wait until it has stopped.
+    Returns the cancelled run's id."""
+    tab = page if cancel_in is None else cancel_in
+    with held_search(app, after=after):
+        button(page, "Run search").click()
+        wait_for(lambda: app.state.snapshot()["done"] >= after, 120, "the first results")
+        # The page learns of the running search through the redraw loop (4 Hz, slow
+        # software WebGL frames): wait for the button rather than racing it.
+        wait_for(lambda: button(tab, "Cancel").is_enabled(), 15, "Cancel to be enabled")
+        assert app.state.running, "the search must still run when Cancel is pressed"
+        assert button(tab, "Run search").is_disabled(), "Run search is off while it runs"
+        run_id = app.state.run_id
+        button(tab, "Cancel").click()
+        wait_for(lambda: app.state.document is not None and not app.state.running, 60, "the stop")
+    return run_id
+
+
 @contextmanager
 def paced_search(app, per_result_s: float) -> Iterator[None]:
     """Inside the block, each result of ``app``'s searches reaches the page no sooner than

@@ -60,9 +60,9 @@ from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
     PageErrors,
     button,
-    held_search,
     launch,
     open_ready_tab,
+    run_then_cancel,
     set_region_in_page,
     wait_for,
 )
@@ -452,16 +452,7 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     set_region_in_page(page, app, MEDIUM)
     set_resilience(page, True)
     first_grid = {key(z, a) for z, a in app.scene.region.ports()}
-    with held_search(app, after=2):  # still running when Cancel is pressed
-        button(page, "Run search").click()
-        wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "the first results")
-        # The page learns of the running search through the redraw loop (4 Hz, slow
-        # software WebGL frames): wait for the button rather than racing it.
-        wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel to be enabled")
-        assert app.state.running, "the search must still be running when Cancel is pressed"
-        button(page, "Cancel").click()
-        wait_for(lambda: not app.state.running, 30, "the search to stop")
-    wait_for(lambda: app.state.document is not None, 10, "the cancelled result")
+    run_then_cancel(page, app, after=2)
     assert app.state.document["cancelled"] is True
     snap = app.state.snapshot()
     assert snap["done"] < snap["total"], "cancelled before the end"
@@ -522,16 +513,9 @@ def test_two_tabs_share_one_session_and_tab_b_cancels_tab_as_search_and_runs_its
             10,
             "tab B's α step",
         )
-        with held_search(app, after=2):  # tab A's search runs until tab B's Cancel
-            button(page, "Run search").click()
-            wait_for(lambda: app.state.snapshot()["done"] >= 2, 60, "tab A's first results")
-            wait_for(lambda: button(tab_b, "Cancel").is_enabled(), 15, "tab B to see it")
-            a_run = app.state.run_id
-            assert app.state.running, "tab A's search must still run when tab B cancels it"
-            assert button(tab_b, "Run search").is_disabled()
-            button(tab_b, "Cancel").click()
-            wait_for(lambda: not app.state.running, 30, "tab A's search to stop")
-        assert app.state.document is not None and app.state.document["cancelled"]
+        # Tab A runs; tab B sees it running and cancels it.
+        a_run = run_then_cancel(page, app, after=2, cancel_in=tab_b)
+        assert app.state.document["cancelled"]
         set_resilience(tab_b, False)
         wait_for(lambda: button(tab_b, "Run search").is_enabled(), 15, "tab B's Run search")
         button(tab_b, "Run search").click()

@@ -22,9 +22,9 @@ from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
     PageErrors,
     button,
-    held_search,
     launch,
     open_ready_tab,
+    run_then_cancel,
     start_app,
     wait_for,
 )
@@ -172,13 +172,7 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
     if not box.is_checked():
         box.click()
-    with held_search(app, after=25):  # still running when Cancel is pressed
-        button(page, "Run search").click()
-        wait_for(lambda: app.state.snapshot()["done"] >= 25, 120, "the first results")
-        wait_for(lambda: button(page, "Cancel").is_enabled(), 15, "Cancel enabled")
-        assert app.state.running, "the search must still run when Cancel is pressed"
-        button(page, "Cancel").click()
-        wait_for(lambda: app.state.document is not None and not app.state.running, 60, "stop")
+    run_then_cancel(page, app, after=25)
     doc = app.state.document
     assert doc["cancelled"]
     st = doc["stats"]
