@@ -319,7 +319,13 @@ def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_proces
         store_path=tmp_path / "runs.db",
     )
     a.run_search(resilience=True)
-    assert a.wait_until(lambda: a.state.snapshot()["done"] >= 1, 90), "no result arrived"
+
+    def why() -> str:  # what the search was doing, for a failure (once seen in CI, 1 in 7)
+        pool = a.runner.pool
+        ready = None if pool is None else f"{pool.ready()} of {pool.workers} workers warm"
+        return f"{a.state.snapshot()}; search thread alive: {a.runner.running}; {ready}"
+
+    assert a.wait_until(lambda: a.state.snapshot()["done"] >= 1, 90), f"no result: {why()}"
     t0 = time.monotonic()
     a.stop()
     assert time.monotonic() - t0 < 30
