@@ -693,11 +693,16 @@ class CollisionModel:
         gd = self._gdata[i]
         pin.updateGeometryPlacements(self.model, self.data, self.geom_model, gd)
         k = pin.computeDistances(self.geom_model, gd)
-        d = gd.distanceResults[k].min_distance
+        return self._inside_skin(i, gd, gd.distanceResults[k].min_distance, k)
+
+    def _inside_skin(self, i: int, gd: pin.GeometryData, d: float, k: int) -> tuple[float, int]:
+        """(d, k) of capsule i's closest pair, unless that is the skin's and they overlap:
+        then the skin grid's depth (pair −1 − i) or the table's pair if it is deeper."""
         if d < 0.0 and k in self._skin_pairs:
             d = min(0.0, self._skin_depth(i, gd))
             t = self._table_pairs[i]
-            # The table's pair may have been left out by the broad phase: compute it.
+            # The table's pair may not have been computed (the broad phase or its bound
+            # left it out): compute it.
             dt = pin.computeDistance(self.geom_model, gd, t).min_distance
             if dt < d:
                 return dt, t
@@ -759,15 +764,7 @@ class CollisionModel:
             dist = pin.computeDistance(gm, gd, p).min_distance
             if dist < best or (dist == best and p < k):
                 best, k = dist, p
-        if best < 0.0 and k in self._skin_pairs:
-            best = min(0.0, self._skin_depth(i, gd))
-            t = self._table_pairs[i]
-            # The table's pair may not have been computed (its bound was above): do it.
-            dt = pin.computeDistance(gm, gd, t).min_distance
-            if dt < best:
-                return dt, t
-            return best, -1 - i
-        return best, k
+        return self._inside_skin(i, gd, best, k)
 
     def _candidates(self, port_m: np.ndarray | None, todo: list[int]) -> None:
         """Broad phase: find the shaft's length from the port, and bound, for each moving

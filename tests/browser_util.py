@@ -138,7 +138,7 @@ def held_search(app, after: int) -> Iterator[None]:
     Run search that replaces it) or the block ends. Later searches are not held.
 
     A real search, held at a known point: tests that must act while a search runs no
-    longer race one that may end first on a loaded machine (two CI runs failed so).
+    longer race one that may end first on a loaded machine (four CI runs failed so).
     """
     release = threading.Event()
     held: list[int] = []  # the run held (the first that reached the hook)

@@ -613,9 +613,8 @@ def test_nearest_bound_first_gives_the_distance_and_pair_of_every_pair_computed(
     tr = run_top.trajectory
     n_free = tr.phases[0][2]
     port = run_top.geometry.position_m
-    cases = [(rng.uniform(model.lowerPositionLimit, model.upperPositionLimit), None)]
-    cases += [(rng.uniform(model.lowerPositionLimit, model.upperPositionLimit), None)
-              for _ in range(59)]  # fmt: skip
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    cases = [(rng.uniform(lo, hi), None) for _ in range(60)]
     cases += [(tr.q[t], None if t < n_free else port) for t in range(0, len(tr.q), 31)]
     computed = 0
     for q, p in cases:
