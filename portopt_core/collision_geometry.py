@@ -62,12 +62,16 @@ __all__ = [
     "TABLE_DEPTH_M",
     "Capsule",
     "ConvexPiece",
+    "MAX_NEIGHBOURS",
+    "MAX_SPLITS",
     "LinkSpec",
     "body_pieces",
     "bounding_capsule",
     "capsule_mesh",
     "capsule_overshoot_m",
     "capsule_surface_points",
+    "coal_pieces",
+    "coal_ready",
     "convex_slabs",
     "fit_capsule",
     "hull_overshoot_m",
@@ -78,6 +82,7 @@ __all__ = [
     "skin_slabs",
     "slab_hulls",
     "table_box",
+    "vertex_neighbours",
 ]
 
 #: Depth [m] of the collision table below its top (an operating table's top is 0.7–1 m
@@ -512,18 +517,235 @@ def convex_slabs(
         else:
             done.append((e0, e1, h, gap))
     done.sort(key=lambda d: d[0])
-    return [
-        ConvexPiece(
-            name if len(done) == 1 else f"{name} slab {k}",
-            np.asarray(h.vertices),
-            np.asarray(h.faces),
-            g,
-        )
-        for k, (_, _, h, g) in enumerate(done)
-    ]
+    return coal_ready(
+        [
+            ConvexPiece(
+                name if len(done) == 1 else f"{name} slab {k}",
+                np.asarray(h.vertices),
+                np.asarray(h.faces),
+                g,
+            )
+            for k, (_, _, h, g) in enumerate(done)
+        ]
+    )
 
 
 _WINDING = igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER
+
+
+# -------------------------------------------------------- pieces coal can take
+def _edges(F: np.ndarray) -> np.ndarray:
+    """(e, 2) a triangle mesh's distinct edges, each (low, high)."""
+    E = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    n = int(E.max()) + 1
+    k = np.unique(E[:, 0] * n + E[:, 1])
+    return np.column_stack([k // n, k % n])
+
+
+def vertex_neighbours(faces: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
+    """(n,) how many distinct vertices share an edge with each vertex of a triangle mesh
+    (what coal's ``Convex::fillNeighbors`` counts)."""
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = (int(F.max()) + 1 if len(F) else 0) if n_vertices is None else int(n_vertices)
+    if len(F) == 0:
+        return np.zeros(n, dtype=np.int64)
+    return np.bincount(_edges(F).ravel(), minlength=n)
+
+
+def _zigzag(loop: list[int]) -> list[tuple[int, int, int]]:
+    """Triangles of a convex polygon (vertex ids in order round it) as a strip that
+    zig-zags across it: no vertex gets more than 4 diagonals (a fan gives one all). The
+    triangles turn as the loop does."""
+    i, j = 0, len(loop) - 1
+    out: list[tuple[int, int, int]] = []
+    left = True
+    while j - i >= 2:
+        if left:
+            out.append((loop[i], loop[i + 1], loop[j]))
+            i += 1
+        else:
+            out.append((loop[i], loop[j - 1], loop[j]))
+            j -= 1
+        left = not left
+    return out
+
+
+#: Two triangles of a hull across an edge lie in one flat facet when each one's corners
+#: are within this of the other's plane [m, times the piece's size when that is above 1 m].
+FLAT_TOL_M = 1e-9
+
+
+def _flat_facets(V: np.ndarray, F: np.ndarray) -> list[np.ndarray]:
+    """Groups of 2 or more edge-adjacent triangles of a closed mesh that lie in one plane:
+    the connected groups of pairs across an edge whose corners lie within
+    :data:`FLAT_TOL_M` of each other's plane, facing the same way."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    tol = FLAT_TOL_M * max(1.0, float(np.ptp(V, axis=0).max()))
+    E = np.sort(np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(len(F)), 3)
+    order = np.lexsort((E[:, 1], E[:, 0]))
+    Es, Os = E[order], owner[order]
+    k = np.flatnonzero(np.all(Es[1:] == Es[:-1], axis=1))
+    a, b = Os[k], Os[k + 1]
+    N = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N /= np.maximum(np.linalg.norm(N, axis=1), 1e-300)[:, None]
+    d = np.einsum("ij,ij->i", N, V[F[:, 0]])
+
+    def within(f: np.ndarray, g: np.ndarray) -> np.ndarray:  # g's corners on f's plane
+        off = np.einsum("ij,ikj->ik", N[f], V[F[g]]) - d[f][:, None]
+        return np.all(np.abs(off) <= tol, axis=1)
+
+    flat = (np.einsum("ij,ij->i", N[a], N[b]) > 0.0) & within(a, b) & within(b, a)
+    a, b = a[flat], b[flat]
+    n = len(F)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    order = np.argsort(label, kind="stable")
+    bounds = np.flatnonzero(np.diff(label[order])) + 1
+    return [g for g in np.split(order, bounds) if len(g) > 1]
+
+
+def _boundary_loop(F: np.ndarray) -> list[int] | None:
+    """The corners of a consistently oriented group of triangles ``F`` (k, 3) in order
+    round its boundary, turning as the triangles do (None unless that boundary is one
+    simple loop)."""
+    directed = {(int(a), int(b)) for t in F for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    nxt: dict[int, int] = {}
+    for a, b in directed:
+        if (b, a) not in directed:
+            if a in nxt:
+                return None
+            nxt[a] = b
+    if not nxt:
+        return None
+    start = next(iter(nxt))
+    loop = [start]
+    while (step := nxt.get(loop[-1])) != start:
+        if step is None or len(loop) > len(nxt):
+            return None
+        loop.append(step)
+    return loop if len(loop) == len(nxt) else None
+
+
+def _retriangulate_facets(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A convex hull (outward triangles) with each flat facet of more than 3 corners
+    re-triangulated by :func:`_zigzag` (qhull fans a flat facet out from one corner: a
+    cylinder's end cap of n sections gives that corner n neighbours). The same surface;
+    corners left inside a facet (on its plane, so inside the hull) are dropped."""
+    keep = np.ones(len(F), dtype=bool)
+    new: list[tuple[int, int, int]] = []
+    for group in _flat_facets(V, F):
+        if len(group) < 3:  # a flat quad: no fan to undo
+            continue
+        loop = _boundary_loop(F[group])
+        if loop is None:
+            continue
+        keep[group] = False
+        new += _zigzag(loop)
+    if not new:
+        return V, F
+    F2 = np.vstack([F[keep], np.asarray(new, dtype=F.dtype)])
+    used = np.unique(F2)
+    index = np.full(len(V), -1, dtype=np.int64)
+    index[used] = np.arange(len(used))
+    return V[used], index[F2]
+
+
+def _split_at(piece: ConvexPiece, v: int) -> list[ConvexPiece]:
+    """The piece cut in two by a plane through its vertex ``v`` and the mean of v's
+    neighbours, turned round that line so that each side holds half of them (of 64
+    turns, the most even). Each half is the hull of the piece's vertices on its side and
+    the points where the piece's edges cross the plane; the halves' union is the piece."""
+    V = np.asarray(piece.vertices, dtype=float)
+    E = _edges(np.asarray(piece.faces, dtype=np.int64))
+    nb = np.concatenate([E[E[:, 0] == v, 1], E[E[:, 1] == v, 0]])
+    p = V[v]
+    u = V[nb].mean(axis=0) - p
+    u = u / np.linalg.norm(u)
+    e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    X = V[nb] - p
+    theta = np.arctan2(X @ e2, X @ e1)  # the neighbours round u
+    phis = np.pi * np.arange(64) / 64
+    imbalance = [abs(int(np.sum(np.cos(theta - f) > 0.0)) - len(nb) // 2) for f in phis]
+    phi = phis[int(np.argmin(imbalance))]
+    n = np.cos(phi) * e1 + np.sin(phi) * e2  # the plane's normal, ⟂ u
+    s = (V - p) @ n
+    sa, sb = s[E[:, 0]], s[E[:, 1]]
+    m = sa * sb < 0.0
+    t = sa[m] / (sa[m] - sb[m])
+    cut = V[E[m, 0]] + t[:, None] * (V[E[m, 1]] - V[E[m, 0]])
+    on = V[s == 0.0]
+    halves = []
+    for side in (s < 0.0, s > 0.0):
+        h = _hull(np.vstack([V[side], cut, on, p[None, :]]))
+        halves.append(
+            ConvexPiece(piece.name, np.asarray(h.vertices), np.asarray(h.faces), piece.gap_m)
+        )
+    return halves
+
+
+#: coal keeps a convex's vertex neighbour count in an unsigned char and refuses a vertex
+#: with 255 or more (``Too many neighbors`` in ``Convex::fillNeighbors``); pieces are
+#: made to stay at or below this.
+MAX_NEIGHBOURS = 250
+#: At most this many cuts of one piece (:func:`coal_pieces`; each halves the neighbours
+#: of the vertex it is made through).
+MAX_SPLITS = 256
+
+
+def coal_pieces(piece: ConvexPiece, max_neighbours: int = MAX_NEIGHBOURS) -> list[ConvexPiece]:
+    """The piece as convex pieces coal can build: no vertex with more than
+    ``max_neighbours`` neighbours.
+
+    A piece within the bound is returned as it is (the same object: every case that
+    worked keeps its geometry to the bit). Otherwise its flat facets are re-triangulated
+    (:func:`_retriangulate_facets`: the same surface); a vertex that still has
+    too many (an apex whose edges are all real edges of the hull, a cone's) gets the
+    piece cut in two through it (:func:`_split_at`), and each half is made so in turn.
+    The parts (if more than one) are named ``"<name> part k"``; their union is the piece,
+    so each keeps the piece's ``gap_m`` (the clearance to them all is the clearance to the
+    piece).
+    """
+    if (
+        len(piece.faces) == 0
+        or vertex_neighbours(piece.faces, len(piece.vertices)).max() <= max_neighbours
+    ):
+        return [piece]
+    todo = [piece]
+    done: list[ConvexPiece] = []
+    splits = 0
+    while todo:
+        p = todo.pop()
+        V, F = np.asarray(p.vertices, dtype=float), np.asarray(p.faces, dtype=np.int64)
+        nb = vertex_neighbours(F, len(V))
+        if nb.max() > max_neighbours:
+            V, F = _retriangulate_facets(V, F)
+            nb = vertex_neighbours(F, len(V))
+        if nb.max() <= max_neighbours:
+            done.append(ConvexPiece(p.name, V, F, piece.gap_m))
+            continue
+        splits += 1
+        if splits > MAX_SPLITS:
+            raise RuntimeError(
+                f"convex piece {piece.name!r}: a vertex still has {int(nb.max())} "
+                f"neighbours after {MAX_SPLITS} cuts (coal takes at most 254)"
+            )
+        todo += _split_at(ConvexPiece(p.name, V, F, piece.gap_m), int(np.argmax(nb)))
+    if len(done) == 1:
+        return done
+    return [
+        ConvexPiece(f"{piece.name} part {k}", p.vertices, p.faces, piece.gap_m)
+        for k, p in enumerate(done)
+    ]
+
+
+def coal_ready(pieces: list[ConvexPiece]) -> list[ConvexPiece]:
+    """Every piece through :func:`coal_pieces` (in order)."""
+    return [q for p in pieces for q in coal_pieces(p)]
 
 
 def body_pieces(scene) -> list[ConvexPiece]:
@@ -558,7 +780,7 @@ def body_pieces(scene) -> list[ConvexPiece]:
                     V, F, a, f"{part.name} {side} the cylinder", BODY_GAP_TOL_M,
                     BODY_MIN_SLAB_M, span=(float(e0), float(e1)),
                 )  # fmt: skip
-    return pieces
+    return coal_ready(pieces)
 
 
 def skin_slabs(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -> list[ConvexPiece]:

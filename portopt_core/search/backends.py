@@ -6,6 +6,9 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import sys
+import traceback
+import weakref
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
@@ -38,6 +41,48 @@ def _dask_batch(
         sim = _DASK_SIMS[k] = _new_simulator(scene_doc, config_doc)
     faults = parse_faults(os.environ.get(FAULT_ENV))
     return [_run_port(sim, z, a, faults) for z, a in batch]
+
+
+#: The causes already logged, per search (keyed by the search's ``deliver`` callback,
+#: which every round of one search shares): a batch that fails outside any one port (its
+#: worker could not build the case's Simulator) is logged once with its cause, however
+#: many batches fail the same way.
+_LOGGED: weakref.WeakKeyDictionary[Callable[..., Any], set[str]] = weakref.WeakKeyDictionary()
+
+
+def _first_line(err: BaseException) -> str:
+    text = f"{type(err).__name__}: {err}"
+    return " ".join(text.split()) if "\n" in text else text
+
+
+def _error_reason(err: BaseException) -> str:
+    """The port's reason for an exception outside its own simulation (one line)."""
+    return f"simulation error: {_first_line(err)}"
+
+
+def _log_batch_error(deliver: Callable[..., Any], err: BaseException, keys: list[Key]) -> None:
+    """Write to stderr, once per search and cause, that a batch failed outside any one
+    port's simulation, with the worker's traceback (a process pool keeps it as the
+    exception's cause; dask's as its traceback)."""
+    cause = _first_line(err)
+    seen = _LOGGED.setdefault(deliver, set())
+    if cause in seen:
+        return
+    seen.add(cause)
+    where = ", ".join(f"z={z:g} m alpha={a:g} deg" for z, a in keys[:3])
+    more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
+    remote = err.__cause__
+    tb = (
+        str(remote).strip().strip('"').strip()  # a process pool's _RemoteTraceback
+        if remote is not None and "Traceback" in str(remote)
+        else "".join(traceback.format_exception(type(err), err, err.__traceback__)).strip()
+    )
+    sys.stderr.write(
+        f"portopt: a batch of {len(keys)} port(s) ({where}{more}) failed before its "
+        f"simulations could run; each is a fault (stats.faults), and later batches that "
+        f"fail the same way are not logged again:\n{tb}\n"
+    )
+    sys.stderr.flush()
 
 
 def _exit_text(code: int | None) -> str:
@@ -124,14 +169,9 @@ def _run_local(
                     broken = True
                     continue
                 except Exception as err:  # the batch failed outside any one port
+                    _log_batch_error(deliver, err, t.keys)
                     summaries = [
-                        fault_summary(
-                            scene,
-                            z,
-                            a,
-                            f"simulation error: {type(err).__name__}: {err}",
-                            "simulation_error",
-                        )
+                        fault_summary(scene, z, a, _error_reason(err), "simulation_error")
                         for z, a in t.keys
                     ]
                 for summary in summaries:
@@ -236,9 +276,11 @@ def _run_dask(
             why = (
                 f"worker died while simulating this port (dask: {type(err).__name__})"
                 if died
-                else f"simulation error: {type(err).__name__}: {err}"
+                else _error_reason(err)
             )
             kind = "worker_died" if died else "simulation_error"
+            if not died:
+                _log_batch_error(deliver, err, futs[f])
             summaries = [fault_summary(scene, z, a, why, kind) for z, a in futs[f]]
         for summary in summaries:
             deliver(summary)

@@ -123,11 +123,18 @@ def fault_summary(scene: Scene, z_m: float, alpha_deg: float, reason: str, kind:
             "tip_cut_max_m": None,
             "rcm_reach_m": None,
             "clearance_link": None,
+            "organ": None,
         },
         "steps": 0,
         "qp_fallbacks": 0,
         "fault": kind,
     }
+
+
+#: Causes (``"Type: message"``) whose traceback this process has written (at most
+#: :data:`MAX_LOGGED_CAUSES` are remembered).
+_LOGGED_CAUSES: set[str] = set()
+MAX_LOGGED_CAUSES = 1000
 
 
 def _run_port(sim: Simulator, z_m: float, alpha_deg: float, faults: dict[Key, str]) -> dict:
@@ -155,16 +162,18 @@ def _run_port(sim: Simulator, z_m: float, alpha_deg: float, faults: dict[Key, st
             run = sim.run(z_m, alpha_deg)
         return summarise(run)
     except Exception as err:
-        # The traceback goes to stderr once, here; the result keeps one line.
-        sys.stderr.write(
-            f"portopt worker {os.getpid()}: simulation of z={z_m:g} m, alpha={alpha_deg:g} deg "
-            f"raised:\n{traceback.format_exc()}"
-        )
+        # The traceback goes to stderr once, here, the first time this process meets the
+        # cause (a bug that fails every port would otherwise print it at every port); the
+        # result keeps one line.
+        cause = " ".join(f"{type(err).__name__}: {err}".split())
+        where = f"portopt worker {os.getpid()}: simulation of z={z_m:g} m, alpha={alpha_deg:g} deg"
+        if cause in _LOGGED_CAUSES:
+            sys.stderr.write(f"{where} raised {cause} again (traceback above)\n")
+        else:
+            if len(_LOGGED_CAUSES) < MAX_LOGGED_CAUSES:
+                _LOGGED_CAUSES.add(cause)
+            sys.stderr.write(f"{where} raised:\n{traceback.format_exc()}")
         sys.stderr.flush()
         return fault_summary(
-            sim.scene,
-            z_m,
-            alpha_deg,
-            f"simulation error: {type(err).__name__}: {err}",
-            "simulation_error",
+            sim.scene, z_m, alpha_deg, f"simulation error: {cause}", "simulation_error"
         )

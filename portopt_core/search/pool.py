@@ -46,6 +46,10 @@ SIMULATORS_PER_WORKER = 4
 
 
 _SIMS: OrderedDict[str, Simulator] = OrderedDict()
+#: Cases whose Simulator this process could not build: (when, the error, its traceback).
+_FAILED: OrderedDict[str, tuple[float, Exception, Any]] = OrderedDict()
+#: How long a failed build is not retried [s] (:func:`_simulator_for`).
+FAILED_BUILD_TTL_S = 60.0
 _ANNOUNCE_DIR: str | None = None
 #: Whether this process has run a port into the tracked phases (:func:`_warm`).
 _TRACKED = False
@@ -84,11 +88,25 @@ def _warm(sim: Simulator) -> None:
 
 
 def _simulator_for(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> Simulator:
-    """This process's Simulator for the case (built once, kept for the next searches)."""
+    """This process's Simulator for the case (built once, kept for the next searches).
+
+    A case whose Simulator cannot be built raises that error again at once for
+    :data:`FAILED_BUILD_TTL_S` (each batch of its search fails the same way, and
+    rebuilding costs seconds a batch) instead of trying again."""
     k = case_key(scene_doc, config_doc)
     sim = _SIMS.get(k)
     if sim is None:
-        sim = _new_simulator(scene_doc, config_doc)
+        failed = _FAILED.get(k)
+        if failed is not None and time.monotonic() - failed[0] < FAILED_BUILD_TTL_S:
+            raise failed[1].with_traceback(failed[2])
+        try:
+            sim = _new_simulator(scene_doc, config_doc)
+        except Exception as err:
+            _FAILED[k] = (time.monotonic(), err, err.__traceback__)
+            while len(_FAILED) > SIMULATORS_PER_WORKER:
+                _FAILED.popitem(last=False)
+            raise
+        _FAILED.pop(k, None)
         _SIMS[k] = sim
         while len(_SIMS) > SIMULATORS_PER_WORKER:
             _SIMS.popitem(last=False)
