@@ -12,6 +12,7 @@ from portopt_core.measures import (  # noqa: F401
     INFEASIBLE_RGB,
     MEASURES,
     NO_VALUE_RGB,
+    ORGAN_RGB,
     PENDING_RGB,
     ROBUST_MIN_COUNT,
     ROBUST_QUANTILES,

@@ -154,6 +154,14 @@ def port_html(
     clear = clearance_row(port)
     if clear:
         head.append(clear)
+    organ = organ_row(port)
+    if organ:
+        head.append(organ)
+    for w in (port or {}).get("warnings") or []:
+        head.append(
+            _row("warning", f"<span class='portopt-warning' style='color:#b35c00'>⚠ "
+                 f"{html.escape(str(w))}</span>")
+        )  # fmt: skip
     err = port.get("errors") or {}
     if err.get("rcm_max_m") is not None:
         tip = err.get("tip_max_m")
@@ -232,6 +240,33 @@ def clearance_row(port: dict[str, Any] | None) -> str:
         "clearance",
         f"<span class='portopt-clearance' style='color:{colour}'>Robot clearance: "
         f"<b>{text}</b></span>{tail}",
+    )
+
+
+def organ_row(port: dict[str, Any] | None) -> str:
+    """The panel's "Organ clearance" row: the tool's closest approach to the organs it must
+    not cross ("1.5 cm (tool tip to the kidney_right)"; negative: inside by that depth),
+    red when it crosses one beyond the tolerance. "" when the port was not checked."""
+    block = (port or {}).get("organs")
+    if not isinstance(block, dict) or block.get("min_m") is None:
+        return ""
+    d = float(block["min_m"])
+    tol = float(block.get("tolerance_m") or 0.0)
+    nearest = next(
+        (o for o in block.get("organs") or [] if o.get("name") == block.get("organ")), {}
+    )
+    part = str(nearest.get("part") or "tool")
+    name = html.escape(str(block.get("organ")))
+    where = f"{part} inside the {name}" if d < 0 else f"{part} to the {name}"
+    colour = "#c92a2a" if d < -tol else "#2b8a3e"
+    tail = f" <span style='color:#555'>· tolerance {tol * 1e3:g} mm"
+    if nearest.get("phase"):
+        tail += f", {html.escape(str(nearest['phase']))}"
+    tail += "</span>"
+    return _row(
+        "organs",
+        f"<span class='portopt-organ-clearance' style='color:{colour}'>Organ clearance: "
+        f"<b>{cm(d)} cm ({where})</b></span>{tail}",
     )
 
 

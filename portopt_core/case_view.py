@@ -29,6 +29,7 @@ ROBOT_RGB = (0.35, 0.37, 0.42)
 SHAFT_RGB = (0.10, 0.10, 0.12)
 REGION_RGB = {"feasible": (0.17, 0.55, 0.24), "infeasible": (0.35, 0.35, 0.38)}
 COLLIDES_RGB = (214 / 255, 22 / 255, 48 / 255)
+CROSSES_RGB = (205 / 255, 100 / 255, 20 / 255)  # measures.ORGAN_RGB
 
 
 @dataclass(frozen=True)
@@ -116,11 +117,13 @@ def _extent(scene: Scene, port: np.ndarray, tumour: np.ndarray, capsules) -> tup
 
 
 def _port_category(p: dict[str, Any]) -> str:
-    from .port_clearance import collision_infeasible
+    from .port_clearance import collision_infeasible, organ_infeasible
 
     if p.get("feasible"):
         return "feasible"
-    return "collides" if collision_infeasible(p) else "infeasible"
+    if collision_infeasible(p):
+        return "collides"
+    return "crosses" if organ_infeasible(p) else "infeasible"
 
 
 def render_views(
@@ -212,12 +215,16 @@ def render_views(
             ax.text(*(tumour * cm), "   tumour", fontsize=6.5, color="#6b5500", zorder=20,
                     ha="left", va="bottom")  # fmt: skip
         # The permitted region's ports.
-        for cat, rgb in (*REGION_RGB.items(), ("collides", COLLIDES_RGB)):
+        for cat, rgb in (
+            *REGION_RGB.items(), ("collides", COLLIDES_RGB), ("crosses", CROSSES_RGB)
+        ):  # fmt: skip
             pts = np.array(
                 [p["position_m"] for p in ports if _port_category(p) == cat and p.get("position_m")]
             )
             if len(pts):
-                name = "robot collides" if cat == "collides" else cat
+                name = {"collides": "robot collides", "crosses": "tool crosses an organ"}.get(
+                    cat, cat
+                )
                 ax.scatter(*(pts.T * cm), color=rgb, s=5, depthshade=False, zorder=12,
                            label=f"ports: {name}")  # fmt: skip
         # The insertion axis: inside the body to the tumour (solid), outside (dashed).

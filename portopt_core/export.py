@@ -11,6 +11,7 @@ import numpy as np
 from . import __version__
 from .clearance_check import collides
 from .errors import InputError
+from .port_clearance import organ_infeasible
 from .scene import Scene
 from .search import key
 
@@ -94,6 +95,11 @@ def find_port(
             f"--z/--alpha: the robot collides at z={z_m} m, alpha={alpha_deg} deg "
             f"({p['reason']}); such a port is not exported"
         )
+    if organ_infeasible(p):
+        raise InputError(
+            f"--z/--alpha: the tool crosses an organ at z={z_m} m, alpha={alpha_deg} deg "
+            f"({p['reason']}); such a port is not exported"
+        )
     return p, is_optimum(search_doc, p)
 
 
@@ -160,7 +166,10 @@ def port_document(
             "F": m.get("F"),
             "F_star": r.get("F_star"),
             "deltas": r.get("deltas"),
+            # The tool's least clearance to the organs it must not cross [m] (issue 18).
+            **({"organ_clearance_m": m["organ_clearance_m"]} if "organ_clearance_m" in m else {}),
         },
+        **({"warnings": list(port["warnings"])} if port.get("warnings") else {}),
         "errors": port.get("errors"),
         "robot": {
             "name": scene.robot.name,

@@ -20,12 +20,13 @@ from .measures import (
     COLLISION_RGB,
     INFEASIBLE_RGB,
     NO_VALUE_RGB,
+    ORGAN_RGB,
     Measure,
     Scale,
     hex_rgb,
     raw_value,
 )
-from .port_clearance import collision_infeasible
+from .port_clearance import collision_infeasible, organ_infeasible
 from .search import Key, key
 
 #: Colours (RGB 0-255) of the task's phases: the replay's tip path and the curves' bands.
@@ -82,8 +83,8 @@ def grid_map(
     """The chosen measure over the (z, α) grid, as the paper's Fig. 6.
 
     Cells: the measure's colour (log10|·| when the scale is logarithmic), dark grey when
-    the port is infeasible (crimson when the robot collides there), lilac when feasible
-    without a value, blank when not run.
+    the port is infeasible (crimson when the robot collides there, burnt orange when the
+    tool crosses an organ), lilac when feasible without a value, blank when not run.
     """
     zs = [float(z) for z in z_values]
     al = [float(a) for a in alpha_values]
@@ -96,7 +97,7 @@ def grid_map(
                 continue
             v = raw_value(p, measure)
             if not p.get("feasible"):
-                bad[i, j] = 2.0 if collision_infeasible(p) else 0.0
+                bad[i, j] = 2.0 if collision_infeasible(p) else 3.0 if organ_infeasible(p) else 0.0
             elif v is None or scale is None:
                 bad[i, j] = 1.0
             else:
@@ -131,25 +132,29 @@ def grid_map(
     g = hex_rgb(INFEASIBLE_RGB)
     lil = hex_rgb(NO_VALUE_RGB)
     col = hex_rgb(COLLISION_RGB)
+    org = hex_rgb(ORGAN_RGB)
     fig.add_trace(
         go.Heatmap(
             x=al,
             y=y,
             z=bad,
             zmin=0,
-            zmax=2,
+            zmax=3,
             colorscale=[
                 [0, g],
-                [1 / 3, g],
-                [1 / 3, lil],
-                [2 / 3, lil],
-                [2 / 3, col],
-                [1, col],
+                [1 / 4, g],
+                [1 / 4, lil],
+                [2 / 4, lil],
+                [2 / 4, col],
+                [3 / 4, col],
+                [3 / 4, org],
+                [1, org],
             ],
             showscale=False,
             hoverongaps=False,
             hovertemplate="α %{x}°<br>z %{y} cm<br>%{z}"
-            "<extra>0 infeasible, 1 no value, 2 robot collides</extra>",
+            "<extra>0 infeasible, 1 no value, 2 robot collides, 3 tool crosses an organ"
+            "</extra>",
         )
     )
     marks = (

@@ -11,6 +11,7 @@ values beyond it take the end colours and the colour bar says how many.
 
 from __future__ import annotations
 
+import html
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .port_clearance import collision_infeasible
+from .port_clearance import collision_infeasible, organ_infeasible
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,10 @@ UNREACHABLE_RGB = INFEASIBLE_RGB
 #: table or the patient's body (port_clearance.collision_infeasible): crimson, unlike
 #: the dark grey of the other infeasible ports and every colour of the scale.
 COLLISION_RGB = (214, 22, 48)
+#: Infeasible because the tool crosses an organ it must not (port_clearance.
+#: organ_infeasible): burnt orange, unlike the collisions' crimson, the no-value pink, the
+#: grey and every colour of the scale.
+ORGAN_RGB = (205, 100, 20)
 
 # Matplotlib's viridis at 11 stops: perceptually uniform, readable in grey, colour-blind safe.
 _VIRIDIS = np.array(
@@ -192,7 +197,13 @@ def port_colours(
             bad = unreachable is not None and unreachable[i]
             out[i] = UNREACHABLE_RGB if bad else PENDING_RGB
         elif not p.get("feasible"):
-            out[i] = COLLISION_RGB if collision_infeasible(p) else INFEASIBLE_RGB
+            out[i] = (
+                COLLISION_RGB
+                if collision_infeasible(p)
+                else ORGAN_RGB
+                if organ_infeasible(p)
+                else INFEASIBLE_RGB
+            )
         elif v is None or scale is None:
             out[i] = NO_VALUE_RGB
         else:
@@ -276,13 +287,22 @@ def _tick_span(pos: float, label: str) -> str:
     )
 
 
-def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
-    """The colour bar of the current colouring, with its numbers, units and the better end."""
+#: What the colour bar says with no values and no search to explain it.
+NO_VALUES_YET = "no values yet. Run a search."
+
+
+def colour_bar_html(scale: Scale | None, measure: Measure, empty: str | None = None) -> str:
+    """The colour bar of the current colouring, with its numbers, units and the better end.
+
+    ``empty``: what to say when there is no value (``scale`` None), as plain text; None:
+    :data:`NO_VALUES_YET` (before any search; after one the page says why instead).
+    """
     unit = f" [{measure.unit}]" if measure.unit else ""
     if scale is None:
+        say = html.escape(empty) if empty else NO_VALUES_YET
         return (
-            f"<div style='font-size:0.8em;color:#666'>Colour by <b>{measure.symbol}</b>"
-            f"{unit}: no values yet. Run a search.</div>"
+            f"<div class='portopt-colour-bar-empty' style='font-size:0.8em;color:#666'>"
+            f"Colour by <b>{measure.symbol}</b>{unit}: {say}</div>"
         )
     stops = ", ".join(f"{_hex(colormap(u))} {u * 100:.0f}%" for u in np.linspace(0, 1, 11))
     ticks = "".join(_tick_span(p, lab) for p, lab in _ticks(scale))
@@ -311,6 +331,7 @@ def colour_bar_html(scale: Scale | None, measure: Measure) -> str:
         f"<div style='color:#555'>{scale.count} ports with a value · "
         f"<span style='color:{_hex(INFEASIBLE_RGB)}'>■</span> infeasible · "
         f"<span style='color:{_hex(COLLISION_RGB)}'>■</span> robot collides · "
+        f"<span style='color:{_hex(ORGAN_RGB)}'>■</span> tool crosses an organ · "
         f"<span style='color:{_hex(NO_VALUE_RGB)}'>■</span> no value"
         f"{' (a neighbour is infeasible)' if measure.key == 'F_star' else ''} · "
         f"<span style='color:#999'>□</span> pending</div></div>"

@@ -66,3 +66,23 @@ def collision_infeasible(
     if not math.isfinite(d):
         return False
     return d < binding_margin(port, default_margin)
+
+
+def organ_infeasible(port: dict[str, Any] | None) -> bool:
+    """Whether the tool crossing an organ makes this port infeasible: the port is not
+    feasible and its ``organs`` block (:mod:`.organ_check`) has an organ that is not
+    displaceable with ``clearance_m < -tolerance_m``, the engine's own test. A port the
+    robot's clearance already made infeasible counts as a collision first (its reason)."""
+    if not port or port.get("feasible") or collision_infeasible(port):
+        return False
+    block = port.get("organs")
+    if not isinstance(block, dict):
+        return False
+    tol = block.get("tolerance_m")
+    if not isinstance(tol, (int, float)):
+        return False
+    for o in block.get("organs") or []:
+        d = o.get("clearance_m")
+        if not o.get("displaceable") and isinstance(d, (int, float)) and d < -tol:
+            return True
+    return False

@@ -44,6 +44,8 @@ from .scene_values import (
     MAX_POSITION_M,
     MAX_SCENE_BYTES,
     MIN_CONTOUR_POINTS,
+    ORGAN_TOLERANCE_DEFAULT_M,
+    ORGAN_TOLERANCE_MAX_M,
     ORTHOGONALITY_TOL,
     SCHEMA,
     SCHEMA_V2,
@@ -84,6 +86,7 @@ __all__ = [
     "RobotPlacement",
     "Safety",
     "Scene",
+    "Table",
     "TaskTiming",
     "Torso",
     "Tumor",
@@ -226,6 +229,8 @@ class Organ(_ValueEq):
         where: (init only) how error messages name this organ, e.g. ``organs[1]``.
         hosts_tumor: the tumour sits on this organ: its field fades near the tumour (see
             :mod:`.anatomy.fields`); a /2 field, false in every /1 scene.
+        displaceable: the surgeon may push this organ aside (bowel): the tool crossing it
+            is a warning on the port, not infeasibility (:mod:`.organ_check`); /2.
     """
 
     name: str
@@ -233,15 +238,17 @@ class Organ(_ValueEq):
     radius_m: float
     where: InitVar[str] = "organ"
     hosts_tumor: bool = False
+    displaceable: bool = False
 
     def __post_init__(self, where: str) -> None:
         _text(self.name, f"{where}.name")
         _set(self, "center_m", _vector(self.center_m, f"{where}.center_m"))
         _set(self, "radius_m", _positive(self.radius_m, f"{where}.radius_m"))
-        if not isinstance(self.hosts_tumor, bool):
-            raise SceneError(
-                f"{where}.hosts_tumor must be true or false, got {_show(self.hosts_tumor)}"
-            )
+        for flag in ("hosts_tumor", "displaceable"):
+            if not isinstance(getattr(self, flag), bool):
+                raise SceneError(
+                    f"{where}.{flag} must be true or false, got {_show(getattr(self, flag))}"
+                )
 
     @property
     def field_extent_m(self) -> float:
@@ -257,6 +264,8 @@ class Organ(_ValueEq):
         }
         if self.hosts_tumor:
             doc["hosts_tumor"] = True
+        if self.displaceable:
+            doc["displaceable"] = True
         return doc
 
 
@@ -577,9 +586,13 @@ class Safety(_ValueEq):
             the table and the body in every phase, else the port is infeasible. 0 allows
             touching. The tool shaft is judged by contact (margin 0): it must pass
             through the port, so it is meant to come close to the skin.
+        organ_tolerance_m: how deep [m] the tool may go into an organ that is not
+            displaceable before the port is infeasible, 0 to ``ORGAN_TOLERANCE_MAX_M``
+            (default 2 mm; :mod:`.organ_check`).
     """
 
     clearance_m: float = CLEARANCE_DEFAULT_M
+    organ_tolerance_m: float = ORGAN_TOLERANCE_DEFAULT_M
 
     def __post_init__(self) -> None:
         raw = self.clearance_m
@@ -593,10 +606,54 @@ class Safety(_ValueEq):
                 "(units: metres)"
             )
         _set(self, "clearance_m", x)
+        raw = self.organ_tolerance_m
+        x = _number(raw, "safety.organ_tolerance_m")
+        if not x >= 0.0:
+            raise SceneError(
+                f"safety.organ_tolerance_m must be >= 0, got {_show(raw)} (units: metres)"
+            )
+        if not x <= ORGAN_TOLERANCE_MAX_M:
+            raise SceneError(
+                f"safety.organ_tolerance_m must be <= {ORGAN_TOLERANCE_MAX_M:g}, got "
+                f"{_show(raw)} (units: metres)"
+            )
+        _set(self, "organ_tolerance_m", x)
 
     def to_dict(self) -> dict[str, float]:
-        """The ``safety`` object of the scene document."""
-        return {"clearance_m": self.clearance_m}
+        """The ``safety`` object of the scene document (the organ tolerance only when it
+        is not the default: a scene written before it existed keeps its document)."""
+        doc = {"clearance_m": self.clearance_m}
+        if self.organ_tolerance_m != ORGAN_TOLERANCE_DEFAULT_M:
+            doc["organ_tolerance_m"] = self.organ_tolerance_m
+        return doc
+
+
+@dataclass(frozen=True, eq=False)
+class Table(_ValueEq):
+    """Where the operating table's top is (optional, /2; written by ``portopt import
+    segmentation --ct``): the clearance check's table is posed there instead of from the
+    human model fitted to the torso (``human.table_top_m``).
+
+    Attributes:
+        top_m: the table top's height [m] along the body's anterior direction from the
+            world origin (the measure ``human.table_top_m`` returns), finite, within
+            ±``MAX_POSITION_M``.
+    """
+
+    top_m: float
+
+    def __post_init__(self) -> None:
+        x = _number(self.top_m, "table.top_m")
+        if not abs(x) <= MAX_POSITION_M:
+            raise SceneError(
+                f"table.top_m must be within ±{MAX_POSITION_M:g}, got {_show(self.top_m)} "
+                "(units: metres)"
+            )
+        _set(self, "top_m", x)
+
+    def to_dict(self) -> dict[str, float]:
+        """The ``table`` object of the scene document."""
+        return {"top_m": self.top_m}
 
 
 @dataclass(frozen=True, eq=False)
@@ -665,7 +722,8 @@ class Scene(_ValueEq):
         base_dir: the scene file's folder (relative mesh paths); not part of equality.
 
     ``safety`` (optional, /1 and /2: the whole-robot clearance margin) is written only when
-    it is not the default, so a scene without it keeps its document and hash.
+    it is not the default, so a scene without it keeps its document and hash; ``table``
+    (optional, /2: the operating table's top, :class:`Table`) only when given.
     """
 
     name: str
@@ -680,6 +738,7 @@ class Scene(_ValueEq):
     frame_to_base: np.ndarray | None = None
     base_dir: Path | None = None
     safety: Safety = field(default_factory=Safety)
+    table: Table | None = None
 
     def __post_init__(self) -> None:
         _text(self.name, "name")
@@ -706,6 +765,8 @@ class Scene(_ValueEq):
         _set(self, "organs", organs)
         if self.skin is not None and not isinstance(self.skin, Skin):
             raise SceneError(f"skin must be a Skin, got {type(self.skin).__name__}")
+        if self.table is not None and not isinstance(self.table, Table):
+            raise SceneError(f"table must be a Table, got {type(self.table).__name__}")
         self._check_geometry()
         if self.uses_v2:
             from .scene_checks import check_anatomy
@@ -718,8 +779,9 @@ class Scene(_ValueEq):
         return (
             self.skin is not None
             or self.frame_to_base is not None
+            or self.table is not None
             or self.tumor.contour_m is not None
-            or any(isinstance(o, MeshOrgan) or o.hosts_tumor for o in self.organs)
+            or any(isinstance(o, MeshOrgan) or o.hosts_tumor or o.displaceable for o in self.organs)
         )
 
     @property
@@ -856,6 +918,9 @@ class Scene(_ValueEq):
             # Only when not the default: a scene without a margin of its own keeps the
             # document, the hash and the store's case key it had before the field existed.
             doc["safety"] = self.safety.to_dict()
+        if self.table is not None:
+            # Only when given (a /2 field): every scene without one keeps its document.
+            doc["table"] = self.table.to_dict()
         return doc
 
     def _mesh_entry(self, entry: dict[str, Any], data: MeshData, mesh_paths: str) -> dict[str, Any]:
@@ -944,6 +1009,7 @@ def scene_from_dict(doc: Mapping[str, Any], base_dir: str | Path | None = None) 
         robot=RobotPlacement(**robot),
         task=TaskTiming(**task),
         safety=Safety(**safety),
+        table=Table(**doc["table"]) if "table" in doc else None,
         skin=skin,
         frame_to_base=to_base,
         base_dir=folder,
@@ -977,7 +1043,10 @@ def _organ(
             f"missing key {missing[0]!r} in {where} (a sphere organ needs center_m and "
             "radius_m; a mesh organ needs mesh)"
         )
-    return Organ(o["name"], o["center_m"], o["radius_m"], where, o.get("hosts_tumor", False))
+    return Organ(
+        o["name"], o["center_m"], o["radius_m"], where, o.get("hosts_tumor", False),
+        o.get("displaceable", False),
+    )  # fmt: skip
 
 
 def _check_sha(entry: Mapping[str, Any], data: MeshData, where: str) -> None:

@@ -89,6 +89,8 @@ class MeshOrgan:
         hosts_tumor: the tumour sits on this organ: its field fades near the tumour.
         offset_m: translation [m] in the base frame, applied after ``frame.to_base``.
         data: the triangles in the base frame (before ``offset_m``) and the file's hash.
+        displaceable: the surgeon may push it aside (bowel): the tool crossing it is a
+            warning on the port, not infeasibility (:mod:`.organ_check`).
     """
 
     name: str
@@ -98,6 +100,7 @@ class MeshOrgan:
     hosts_tumor: bool
     offset_m: np.ndarray
     data: MeshData = field(repr=False)
+    displaceable: bool = False
 
     @classmethod
     def load(
@@ -116,12 +119,15 @@ class MeshOrgan:
         hosts = doc.get("hosts_tumor", False)
         if not isinstance(hosts, bool):
             raise SceneError(f"{where}.hosts_tumor must be true or false, got {_show(hosts)}")
+        movable = doc.get("displaceable", False)
+        if not isinstance(movable, bool):
+            raise SceneError(f"{where}.displaceable must be true or false, got {_show(movable)}")
         offset = _vector(doc.get("offset_m", [0.0, 0.0, 0.0]), f"{where}.offset_m")
         mesh = check_mesh_path(doc["mesh"], f"{where}.mesh")
         data = read_mesh(
             resolve(mesh, base_dir), units=units, to_base=to_base, where=f"{where}.mesh"
         )
-        return cls(name, mesh, units, delta, hosts, offset, data)
+        return cls(name, mesh, units, delta, hosts, offset, data, movable)
 
     def __post_init__(self) -> None:
         off = np.asarray(self.offset_m, dtype=float).reshape(3).copy()
@@ -159,6 +165,7 @@ class MeshOrgan:
             self.hosts_tumor,
             np.asarray(offset_m, dtype=float),
             self.data,
+            self.displaceable,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -171,6 +178,8 @@ class MeshOrgan:
         }
         if self.hosts_tumor:
             doc["hosts_tumor"] = True
+        if self.displaceable:
+            doc["displaceable"] = True
         if np.any(self.offset_m != 0.0):
             doc["offset_m"] = self.offset_m.tolist()
         return doc
@@ -179,7 +188,7 @@ class MeshOrgan:
         """What makes two organs the same: the entry's values and the file's content."""
         # The base-frame triangles follow from these and the scene's frame.to_base.
         return (self.name, self.units, self.field_extent_m, self.hosts_tumor,
-                tuple(self.offset_m.tolist()), self.data.sha256)  # fmt: skip
+                tuple(self.offset_m.tolist()), self.data.sha256, self.displaceable)  # fmt: skip
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not MeshOrgan:
@@ -206,6 +215,7 @@ class Skin:
     mesh: str
     units: str
     data: MeshData = field(repr=False)
+    displaceable: bool = False
 
     @classmethod
     def load(cls, doc: dict[str, Any], base_dir: Path | None, to_base: np.ndarray | None) -> Skin:

@@ -29,6 +29,7 @@ from .scene_values import (
     MAX_PATH_CHARS,
     MAX_POSITION_M,
     MIN_CONTOUR_POINTS,
+    ORGAN_TOLERANCE_MAX_M,
     SCHEMA,
     SCHEMA_V2,
     _BadNumber,
@@ -188,7 +189,13 @@ SCHEMA_JSON: dict[str, Any] = {
                         "table and the body (default 0.02; the tool shaft: by contact)",
                         minimum=0,
                         maximum=CLEARANCE_MAX_M,
-                    )
+                    ),
+                    "organ_tolerance_m": _num(
+                        "how deep [m] the tool may go into an organ that is not displaceable "
+                        "(default 0.002)",
+                        minimum=0,
+                        maximum=ORGAN_TOLERANCE_MAX_M,
+                    ),
                 },
                 [],
                 "how close the robot may come to the table and the patient",
@@ -254,8 +261,25 @@ def _v2_schema(v1: dict[str, Any]) -> dict[str, Any]:
                 "type": "boolean",
                 "description": "the organ carries the tumour: its field fades near the contour",
             },
+            "displaceable": {
+                "type": "boolean",
+                "description": "the surgeon may push it aside (bowel): crossing it is a "
+                "warning, not infeasible",
+            },
             "sha256": _sha(),
         }
+    )
+    props["table"] = _obj(
+        {
+            "top_m": _num(
+                "height [m] of the operating table's top along the body's anterior "
+                "direction (default: posed from the human model)",
+                minimum=-MAX_POSITION_M,
+                maximum=MAX_POSITION_M,
+            )
+        },
+        ["top_m"],
+        "where the operating table's top is (written by an import with --ct)",
     )
     props["skin"] = _obj(
         {
@@ -421,8 +445,10 @@ def _message(err: jsonschema.ValidationError, doc: Any) -> str:
 
 
 #: Keys that exist only in /2 documents, where they may appear.
-_V2_TOP_KEYS = ("frame", "skin")
-_V2_ORGAN_KEYS = ("mesh", "units", "field_extent_m", "offset_m", "hosts_tumor", "sha256")
+_V2_TOP_KEYS = ("frame", "skin", "table")
+_V2_ORGAN_KEYS = (
+    "mesh", "units", "field_extent_m", "offset_m", "hosts_tumor", "displaceable", "sha256",
+)  # fmt: skip
 
 
 def _v2_field(doc: Mapping[str, Any]) -> str | None:
@@ -457,7 +483,7 @@ def _check_document(doc: Any) -> None:
         raise SceneError(
             f'{v2} is a {SCHEMA_V2} field, but the document says "schema": "{SCHEMA}" '
             f'(set "schema": "{SCHEMA_V2}" to use meshes, a skin, a frame, a contour '
-            "polyline or hosts_tumor)"
+            "polyline, hosts_tumor, displaceable or a table)"
         )
     _scan(doc, _SCHEMAS[version])
     errors = list(_VALIDATORS[version].iter_errors(doc))

@@ -35,6 +35,11 @@ CLEARANCE_DEFAULT_M = 0.02
 #: Largest clearance margin accepted [m]: more is a unit mistake (centimetres typed as
 #: metres); 20 cm of air round every link leaves no port.
 CLEARANCE_MAX_M = 0.2
+#: Default depth [m] the tool may go into an organ it must not cross
+#: (``safety.organ_tolerance_m``; :mod:`.organ_check`): contact, not a crossing.
+ORGAN_TOLERANCE_DEFAULT_M = 0.002
+#: Largest organ tolerance accepted [m]: more is a crossing, or a unit mistake.
+ORGAN_TOLERANCE_MAX_M = 0.05
 #: Longest mesh path [characters].
 MAX_PATH_CHARS = 1000
 #: Largest number of candidate ports a region may hold.

@@ -24,7 +24,7 @@ agrees to 1.6e-10 (docs/performance.md).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,6 +39,7 @@ from .errors import SolverError
 from .hqp import HQPSolver, Level
 from .metrics import Aggregates, aggregate, multitask_dexterity, step_cost
 from .motor_map import TendonCouplingMap
+from .organ_check import OrganCheck, check_organs, mesh_boxes
 from .reach import (
     CLEARANCE_SEEDS,
     READY_POSTURES,
@@ -91,6 +92,10 @@ class ControllerConfig:
             round the torso (:func:`.clearance_check.reach_replay`).
         table_raise_m: moves the operating table along the body's anterior direction [m]
             (what-if and test cases: a table raised into the arm's path); 0 in use.
+        organ_check: check the tool inside the body against every organ but the tumour's
+            host over the tracked phases (:mod:`.organ_check`); crossing one deeper than
+            the scene's ``safety.organ_tolerance_m`` makes the port infeasible (a
+            displaceable organ: a warning).
     """
 
     damping_arm: float = 0.02
@@ -114,6 +119,7 @@ class ControllerConfig:
     approach_standoff_m: float = 0.15
     approach_step_deg: float = 30.0
     table_raise_m: float = 0.0
+    organ_check: bool = True
 
     def damping(self) -> np.ndarray:
         return np.concatenate(
@@ -167,6 +173,9 @@ class PortRun:
         clearance: the robot's clearance over the run (None: not checked or not tracked).
         postures_tried: arm postures (IK seeds' solutions) simulated for this port: more
             than 1 when the first one's arm came too close and another was tried.
+        organs: the tool's approach to each organ over the run (None: not checked or
+            not tracked); warnings: what the surgeon must know of a feasible port (a
+            displaceable organ crossed).
     """
 
     geometry: PortGeometry
@@ -184,11 +193,14 @@ class PortRun:
     trajectory: Trajectory | None = field(default=None, repr=False)
     clearance: Clearance | None = None
     postures_tried: int = 1
+    organs: OrganCheck | None = None
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass
 class _Series:
-    """Per-step arrays of one tracked run (N steps; the state arrays have N + 1 rows)."""
+    """Per-step arrays of one tracked run (N steps; the state arrays have N + 1 rows);
+    tool (N, 6, 3) the tool's centre line [m] and seg (N,) its segment at the port."""
 
     c: np.ndarray
     dex: np.ndarray
@@ -204,6 +216,8 @@ class _Series:
     fallbacks: int
     failures: int
     first_fail: str
+    tool: np.ndarray
+    seg: np.ndarray
 
 
 def obstacle_level(
@@ -260,6 +274,7 @@ class Simulator:
         self._organ_c = self.fields.center
         self._organ_r = self.fields.delta
         self._kconst: dict[str, np.ndarray] | None = None
+        self._organ_boxes = mesh_boxes(scene)
         self._cm: CollisionModel | None = None
         if self.config.implementation not in ("fast", "reference"):
             raise ValueError(
@@ -324,15 +339,23 @@ class Simulator:
             if np.min(cm.per_link(alt.x, geom.position_m) - margins) >= 0.0:
                 picked.append(alt)
         tried = [reach.x]
+        other: list[str] = []  # why a posture that clears was still not feasible
         for alt in picked:
             tried.append(alt.x)
             run = self._tracked(geom, alt, record)
             if run.feasible:
                 run.postures_tried = len(tried)
                 return run
+            if run.clearance is None or not run.clearance.violated:
+                other.append(run.reason)
         first.postures_tried = len(tried)
-        if len(tried) > 1:
+        if len(tried) > 1 and not other:
             first.reason += f"; {len(tried) - 1} other arm postures tried, none clears"
+        elif other:
+            first.reason += (
+                f"; {len(tried) - 1} other arm postures tried, none is feasible "
+                f"({len(other)} clear{'s' if len(other) == 1 else ''} but: {other[0]})"
+            )
         return first
 
     def _tracked(self, geom: PortGeometry, reach: ReachResult, record: bool) -> PortRun:
@@ -429,6 +452,8 @@ class Simulator:
         rcm_pts = np.empty((N + 1, 3))
         nearest = np.empty((N + 1, n_org, 3))
         vreps = np.empty((N + 1, n_org, 3))
+        tool = np.empty((N, 6, 3))
+        segs = np.empty(N, dtype=np.int64)
         fallbacks = failures = 0
         first_fail = ""
         x = reach.x.copy()
@@ -449,6 +474,7 @@ class Simulator:
             # Level 1: RCM rows perpendicular to the local tool axis at the port.
             verts, owners = robot.tool_polyline()
             seg, p_star, u = closest_on_polyline(verts, port)
+            tool[t], segs[t] = verts, seg
             e = p_star - port
             e_perp = e - (e @ u) * u
             Nb = _perp_basis(u)
@@ -497,7 +523,7 @@ class Simulator:
         xs[N] = x
         return _Series(
             c, dex, s, rcm_err, on_shaft, tip_err, xs, tips, rcm_pts, nearest, vreps,
-            fallbacks, failures, first_fail,
+            fallbacks, failures, first_fail, tool, segs,
         )  # fmt: skip
 
     def _track_fast(self, plan: TaskPlan, reach: ReachResult) -> _Series:
@@ -571,6 +597,8 @@ class Simulator:
             fallbacks,
             failures,
             first_fail,
+            rec[:, lay["tool"]].reshape(N, 6, 3).copy(),
+            rec[:, lay["rcm_segment"]].astype(np.int64),
         )
 
     def _kernel_constants(self) -> dict[str, np.ndarray]:
@@ -683,6 +711,18 @@ class Simulator:
             )  # fmt: skip
             if feasible and clearance.violated:
                 feasible, reason = False, clearance.reason()
+        organs = None
+        if cfg.organ_check:
+            organs = check_organs(
+                self.scene, self.fields, ser.tool, rcm_pts[:N], ser.seg, plan.phase_ranges(),
+                dt, len(pre) if pre is not None else 0, self._organ_boxes,
+            )  # fmt: skip
+            if pre is None and (organs.crossed(False) or organs.crossed(True)):
+                # Times as the replay shows them, which starts with the reach (only
+                # replayed here when something is to be said).
+                organs = replace(organs, step_offset=len(self._reach_path(reach, geom)))
+            if feasible and organs.violated:
+                feasible, reason = False, organs.reason()
         run = PortRun(
             geom,
             feasible,
@@ -697,6 +737,8 @@ class Simulator:
             failures,
             reach,
             clearance=clearance,
+            organs=organs,
+            warnings=organs.warnings() if organs is not None else [],
         )
         if record:
             if pre is None:

@@ -54,6 +54,9 @@ POSTURE = (8, 9, 10)
 POINT_JOINT = np.array([7] * N_SHAFT + [8, 9, 10, 11, 12, 11], dtype=np.int64)
 #: Joint owning each of the 5 segments of the tool's centre line.
 SEGMENT_JOINT = np.array([7, 8, 9, 10, 11], dtype=np.int64)
+#: Record columns after the scores: the centre line's 6 vertices (18) [m] and the index
+#: of the segment at the port (1), see :func:`record_layout`.
+TOOL_COLUMNS = 19
 
 
 @njit(cache=True)
@@ -626,6 +629,12 @@ def stage_tasks(
     for r in range(3):
         t3[r] = p_ref_t[r] - p[r]
     rec[t, base + 5] = np.sqrt(t3 @ t3)
+    # The tool's centre line and the segment at the port, for the organ check after the
+    # run (:mod:`..organ_check`); recorded only, no arithmetic of the step depends on it.
+    for i in range(6):
+        for r in range(3):
+            rec[t, base + 6 + 3 * i + r] = verts[i, r]
+    rec[t, base + 24] = seg_best
     # --- null spaces of levels 1 and 1–2, and the reduced Hessians (they do not depend
     # on the higher levels' solutions; only the linear terms and bounds do)
     z1 = _null_space(J_rcm)
@@ -894,7 +903,7 @@ def finish_step(qdot, J_rcm, v_rcm, J_tip, v_p, x, dt, t, rec, map_params, q, Lu
             return False
     r1 = v_rcm - J_rcm @ qdot
     r2 = v_p - J_tip @ qdot
-    base = rec.shape[1] - 6
+    base = rec.shape[1] - 6 - TOOL_COLUMNS
     rec[t, base] = 0.5 * np.sqrt(r1 @ r1) + 0.5 * np.sqrt(r2 @ r2)
     x += qdot * dt
     if map_params.size == 2:
@@ -938,7 +947,9 @@ def record_layout(n_org: int) -> dict[str, slice | int]:
         "rcm_error": b + 3,
         "on_shaft": b + 4,
         "tip_error": b + 5,
-        "width": b + 6,
+        "tool": slice(b + 6, b + 24),
+        "rcm_segment": b + 24,
+        "width": b + 6 + TOOL_COLUMNS,
     }
 
 

@@ -691,3 +691,48 @@ def test_screenshot_of_the_collision_replay(app, page, searched):
     time.sleep(1.5)
     page.screenshot(path="/tmp/portopt_clearance.png")
     assert math.isfinite(tr["clearance"][i]) and tr["clearance"][i] < 0
+
+
+#: Issue 18 §1: the default case's port whose tool tip dips into kidney_right's sphere
+#: in the cut, beside a port that crosses nothing (2 simulations, no resilience).
+CROSSING_PORT = key(-0.1, 130.0)
+ORGAN_REGION = (-0.1, -0.1, 0.05, 125.0, 130.0, 5.0)
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_a_port_whose_tool_crosses_an_organ_has_its_own_colour_and_says_which(app, page, searched):
+    """Last in this module: it replaces the module's 4-port search with its own."""
+    from app.measures import ORGAN_RGB
+    from portopt_core.port_clearance import organ_infeasible
+
+    assert app.region.set_region(*ORGAN_REGION)
+    app.run_search(resilience=False)
+    wait_for(
+        lambda: (
+            app.state.document is not None
+            and not app.state.running
+            and app.state.port(CROSSING_PORT) is not None
+        ),
+        240,
+        "the 2-port search",
+    )
+    bad = app.state.port(CROSSING_PORT)
+    assert organ_infeasible(bad) and not collision_infeasible(bad), bad["reason"]
+    assert bad["errors"]["organ"] == "kidney_right"
+    assert bad["metrics"]["organ_clearance_m"] < -0.002
+    wait_for(
+        lambda: (
+            tuple(app.markers.handle.batched_colors[app.markers.index(CROSSING_PORT)]) == ORGAN_RGB
+        ),
+        10,
+        "the organ colour",
+    )
+    page.get_by_text("tool crosses an organ").first.wait_for(timeout=10_000)
+    app.select(CROSSING_PORT)
+    panel = page.locator(".portopt-selected").first
+    wait_for(lambda: "Organ clearance:" in (panel.text_content() or ""), 15, "the organ row")
+    text = panel.text_content() or ""
+    assert "inside the kidney_right" in text and "passes" in text and "(not ranked)" in text
+    page.get_by_text("Selected port", exact=True).first.scroll_into_view_if_needed()
+    page.screenshot(path="/tmp/portopt_organ_panel.png")

@@ -61,13 +61,15 @@ def _cylinder_skin(scene: Scene, folder: Path) -> Path:
     return path
 
 
-NO_CLEARANCE = ControllerConfig(clearance=False)
+NO_CLEARANCE = ControllerConfig(clearance=False, organ_check=False)
 
 
 def _search(scene: Scene) -> dict:
     # These searches compare ways of describing organs and skin; the whole-robot clearance
     # (a cylinder's posed body vs a skin's slabs are different obstacles) is tested on its
-    # own (tests/test_clearance_runs.py), so it is left out here.
+    # own (tests/test_clearance_runs.py), so it is left out here, and so is the organ
+    # check (tests/test_organ_check.py): it turns ports whose tool dips into a kidney
+    # infeasible, which would only thin out the ports these tests compare the fields on.
     return run_search(scene, resilience=False, workers=2, config=NO_CLEARANCE).to_dict()
 
 
@@ -169,7 +171,11 @@ def _host_push_during_cut(scene: Scene, z: float, a: float) -> float:
 def test_the_host_kidney_as_a_mesh_keeps_the_cut_as_accurate(tmp_path):
     base = _base()
     host = _tumour_host(base, tmp_path / "host", hosts=True)
-    sa, sb = Simulator(base), Simulator(host)
+    # The cut's accuracy, not the organ check: the default case's kidney_right is a 5 cm
+    # bounding sphere that the cut's tip dips into (tests/test_organ_check.py), which the
+    # host mesh, never checked, is not; both are simulated without the check.
+    unchecked = ControllerConfig(organ_check=False)
+    sa, sb = Simulator(base, unchecked), Simulator(host, unchecked)
     worse = []
     # Every fourth port of the region that today's case can cut from.
     for z, a in base.region.ports()[::4]:

@@ -96,6 +96,11 @@ DEFAULT_ORGANS: tuple[str, ...] = (
     "ribs",
 )
 
+#: Organs the surgeon may push aside (retract), so that the tool crossing one is a warning
+#: on the port, not infeasibility (``"displaceable": true``; see docs/imaging.md): the
+#: hollow, mobile bowel. Solid organs, vessels and bones are never displaceable.
+DISPLACEABLE_ORGANS: frozenset[str] = frozenset({"colon", "small_bowel", "duodenum", "stomach"})
+
 _SEP = re.compile(r"[\s\-]+")
 
 

@@ -54,6 +54,16 @@ def summarise(run: PortRun) -> dict[str, Any]:
             out["metrics"]["clearance_m"] = _finite(run.clearance.min_m)
         out["errors"]["clearance_link"] = run.clearance.binding.label
         out["clearance"] = run.clearance.to_dict()
+    if run.organs is not None:
+        # The tool against the organs it must not cross (issue 18): the binding organ's
+        # clearance of the tool's surface [m] (< 0: inside by that depth), which organ,
+        # and every organ's closest approach.
+        if out["metrics"] is not None:
+            out["metrics"]["organ_clearance_m"] = _finite(run.organs.min_m)
+        out["errors"]["organ"] = None if run.organs.binding is None else run.organs.binding.name
+        out["organs"] = run.organs.to_dict()
+    if run.warnings:
+        out["warnings"] = list(run.warnings)
     if run.postures_tried > 1:
         out["postures_tried"] = run.postures_tried
     if g.on_skin:
