@@ -20,15 +20,21 @@ from pathlib import Path
 
 import viser
 
+from portopt_core.controller_cache import COMPILING, controller_compiled
 from portopt_core.errors import PortOptError
 from portopt_core.scene import Scene
 from portopt_core.search import WorkerPool, run_search
+from portopt_core.search.ranking import document_no_resilient_reason
 
 from .messages import case_changes
 from .state import SearchState, search_size
 
 #: How long running simulations may take to finish when the app stops [s] (then killed).
 WORKER_GRACE_S = 2.0
+#: No time estimate before this many simulations of the search have finished.
+ETA_MIN_RESULTS = 5
+#: How often a running search's first wait re-checks whether the controller compiles [s].
+COMPILE_CHECK_PERIOD_S = 1.0
 
 
 class SearchRunner:
@@ -191,6 +197,11 @@ class SearchPanel:
         self.progress = gui.add_progress_bar(0.0, animated=False, color="teal")
         self.status = gui.add_html(_status_html("Ready. Set the region, then Run search."))
         self._t0 = 0.0
+        #: (seconds since the start, results) when this search's first results were seen:
+        #: its rate is measured from then, not over the workers' start-up.
+        self._first: tuple[float, int] | None = None
+        self._compiled: bool | None = None
+        self._compiled_t = -1e9
 
     def show(
         self,
@@ -201,6 +212,7 @@ class SearchPanel:
         stale: str = "",
         plan: str = "",
         refined: str = "",
+        no_resilient: str = "",
     ) -> None:
         """Reflect a :meth:`SearchState.snapshot` in the widgets.
 
@@ -208,6 +220,8 @@ class SearchPanel:
         it would search something other than what the page shows), "" when it may.
         ``stale``: what changed since the results on screen were computed, "" if nothing.
         ``plan``: what Run search will simulate ("2 ports, 26 simulations").
+        ``no_resilient``: why the finished search has no port with an F*
+        (:func:`no_resilient_text`), "" when it has one.
         """
         running = snap["running"]
         self.run.disabled = running or bool(blocked)
@@ -218,9 +232,11 @@ class SearchPanel:
         scored = f"{snap.get('scored', snap['ports'])} of {snap['grid']} ports scored"
         if running:
             el = time.monotonic() - self._t0
-            rate = done / el if el > 0 and done else 0.0
-            eta = f" · ~{(total - done) / rate:.0f} s left" if rate > 0 else ""
-            text = f"Simulations: <b>{done} / {total}</b> · {el:.0f} s{eta} · {scored}"
+            if done and self._first is None:
+                self._first = (el, done)
+            compiling = not done and self._compiling()
+            text = progress_text(done, total, el, first=self._first, compiling=compiling)
+            text += f" · {scored}"
         elif snap["error"]:
             text = f"<span style='color:#c92a2a'>Search failed: {snap['error']}</span>"
         elif snap["finished"]:
@@ -228,9 +244,17 @@ class SearchPanel:
             text = f"Simulations: <b>{done} / {total}</b> · search {state} · {scored}"
         else:
             text = "Ready. Set the region, then Run search."
+        faults = int(snap.get("faults") or 0)
+        if faults and snap["finished"] and not running:
+            text += (
+                f"<div style='color:#c92a2a'>⚠ {faults} port(s) could not be simulated "
+                "(faults): their reasons say why; the cause is in the server's log.</div>"
+            )
         skipped = snap.get("skipped", 0)
         if skipped and (running or snap["finished"]) and not snap["error"]:
             text += f"<div style='color:#555'>{skipped_text(skipped)}</div>"
+        if no_resilient and snap["finished"] and not running and not snap["error"]:
+            text += f"<div style='color:#b35c00'>{html.escape(sentence(no_resilient))}</div>"
         if refined and snap["finished"] and not running:
             text += f"<div style='color:#333'>{refined}</div>"
         if stale and not running:
@@ -247,10 +271,101 @@ class SearchPanel:
 
     def started(self) -> None:
         self._t0 = time.monotonic()
+        self._first = None
+
+    def _compiling(self) -> bool:
+        """Whether the controller is still being compiled (numba's cache has no compiled
+        step yet: the workers compile it), checked at most every COMPILE_CHECK_PERIOD_S;
+        once compiled it stays so."""
+        now = time.monotonic()
+        if self._compiled is not True and now - self._compiled_t >= COMPILE_CHECK_PERIOD_S:
+            self._compiled_t = now
+            self._compiled = controller_compiled()
+        return self._compiled is False
 
 
 def _status_html(text: str) -> str:
     return f"<div style='font-size:0.82em;color:#333;padding:0 4px'>{text}</div>"
+
+
+def sentence(text: str) -> str:
+    """A one-line reason as a sentence of the page ("No resilient port: … .")."""
+    text = text.strip()
+    return (text[:1].upper() + text[1:] + ("" if text.endswith(".") else ".")) if text else ""
+
+
+def eta_s(done: int, total: int, elapsed_s: float, first: tuple[float, int] | None) -> float | None:
+    """Seconds left of a running search, or None when it cannot be told yet.
+
+    None before :data:`ETA_MIN_RESULTS` simulations have finished. The rate is measured
+    from ``first`` = (seconds since the start, results then), when the first results
+    were seen, to now (not from the start: the workers' start-up, compiling the
+    controller on a fresh install, is not a rate), over at least ETA_MIN_RESULTS - 1
+    more results; the estimate is then bounded by the search's average rate since its
+    start (never more than the remaining simulations at that rate).
+    """
+    left = max(0, total - done)
+    if done < ETA_MIN_RESULTS or first is None or elapsed_s <= 0:
+        return None
+    t1, d1 = first
+    n, span = done - d1, elapsed_s - t1
+    if n < ETA_MIN_RESULTS - 1 or span <= 0:
+        return None
+    return min(left * span / n, left * elapsed_s / done)
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min"
+
+
+def progress_text(
+    done: int,
+    total: int,
+    elapsed_s: float,
+    *,
+    first: tuple[float, int] | None = None,
+    compiling: bool = False,
+) -> str:
+    """The progress line of a running search: "Simulations: 12 / 175 · 9 s · ~40 s
+    left", or, while its first result waits for the controller to compile (a fresh
+    install), "Simulations: 0 / 175 · compiling the controller (first run only)… 23 s".
+    The estimate is :func:`eta_s`'s."""
+    head = f"Simulations: <b>{done} / {total}</b> · "
+    if compiling and not done:
+        return head + f"{COMPILING} {elapsed_s:.0f} s"
+    eta = eta_s(done, total, elapsed_s, first)
+    return head + f"{elapsed_s:.0f} s" + (f" · ~{_duration(eta)} left" if eta is not None else "")
+
+
+def no_resilient_text(doc: dict | None) -> str:
+    """Why a finished resilient search has no port with an F*, in one line with counts
+    (:func:`~portopt_core.search.ranking.document_no_resilient_reason`: the document's
+    ``stats.no_resilient_reason``), "" when it has one or is not resilient."""
+    return document_no_resilient_reason(doc)
+
+
+def colour_bar_note(snap: dict, measure_key: str, doc: dict | None) -> str | None:
+    """What the colour bar says when no port has a value of the measure (None: the
+    default "no values yet. Run a search."): while a search runs, that it runs; after a
+    search, why (F*: :func:`no_resilient_text`; any measure: no feasible port)."""
+    if snap.get("running"):
+        return "no values yet (the search is running)."
+    if snap.get("error"):
+        return "no values (the search failed)."
+    if doc is None:
+        return None
+    ports = doc.get("ports") or []
+    if not ports:
+        return "no values: no port finished before the search ended."
+    if not any(p.get("feasible") for p in ports):
+        return f"no values: none of the {len(ports)} ports simulated is feasible."
+    if measure_key == "F_star":
+        why = no_resilient_text(doc)
+        if why:
+            return f"no port has a value. {sentence(why)}"
+        if not doc.get("resilience_enabled"):
+            return "no values: the search ran without resilience (colour by F)."
+    return "no port of this search has a value."
 
 
 # ---------------------------------------------------------------------------------------

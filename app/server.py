@@ -65,6 +65,7 @@ from .measures import (
     INFEASIBLE_RGB,
     MEASURES,
     NO_VALUE_RGB,
+    ORGAN_RGB,
     PENDING_RGB,
     colour_bar_html,
     hex_rgb,
@@ -92,10 +93,13 @@ from .search_panel import (
     SearchRunner,
     best_note,
     case_stale,
+    colour_bar_note,
+    no_resilient_text,
     plan_text,
     port_notes,
     refined_text,
     run_blocker,
+    sentence,
     stale_reason,
 )
 from .state import SearchState
@@ -206,7 +210,8 @@ def legend_html(columns: int = 2, scene: Scene | None = None) -> str:
         f"{sw(PLANE_RGB)} cutting plane",
         f"{sw((245, 120, 0))} robot: KUKA LBR iiwa 14 + Micro-IGES",
         f"ports: {dot(PENDING_RGB)} to simulate {dot(INFEASIBLE_RGB)} infeasible "
-        f"{dot(COLLISION_RGB)} robot collides {dot(NO_VALUE_RGB)} no F*",
+        f"{dot(COLLISION_RGB)} robot collides {dot(ORGAN_RGB)} tool crosses an organ "
+        f"{dot(NO_VALUE_RGB)} no F*",
         f"rings: {sw(BEST_RGB, '◯')} best F* {sw(BEST_PLAIN_RGB, '◯')} best F "
         f"{sw(SELECTED_RGB, '◯')} selected",
         "tip path: "
@@ -762,9 +767,10 @@ class App:
                 )
             return
         if best is None and event.client is not None and self.state.resilience:
+            why = no_resilient_text(self.state.document) or "every port has an infeasible neighbour"
             event.client.add_notification(
                 "No resilient port",
-                "Every port has an infeasible neighbour: selected the plain optimum (min F).",
+                f"{sentence(why)} Selected the plain optimum (min F).",
                 auto_close_seconds=6,
             )
         self.select(key(target["z_m"], target["alpha_deg"]))
@@ -875,7 +881,9 @@ class App:
             rank=self.state.rank_of(k) if k is not None else (None, 0),
             is_best=is_best and self.state.resilience and optimum_ok,
             is_best_plain=is_plain and optimum_ok,
-            resilience=self.state.resilience,
+            # Ranked "by F*" only when some port has one: without any, the resilient
+            # ranking is the plain one (by F), and says so.
+            resilience=self.state.resilience and best is not None,
             source="single run" if source.startswith("single") else source,
             pending=self._replay_pending == k,
             is_refined=is_refined and optimum_ok,
@@ -1070,6 +1078,7 @@ class App:
                 stale=stale,
                 plan=plan_text(self.scene, bool(self.search_panel.resilience.value)),
                 refined=refined_text(self.state.document),
+                no_resilient=no_resilient_text(self.state.document),
             )
             if snap["version"] == self._version_drawn and not running_changed:
                 self._maybe_ports()
@@ -1104,7 +1113,8 @@ class App:
                 self._ports_first = snap["run_id"]
                 self._ports_t = 0.0
             self._maybe_ports()
-            self.colour_bar.content = colour_bar_html(scale, measure)
+            empty = None if scale else colour_bar_note(snap, measure.key, self.state.document)
+            self.colour_bar.content = colour_bar_html(scale, measure, empty)
             self.select_best.disabled = bk is None and pk is None
             self.select_refined.disabled = self.state.refined() is None
             self.download_search.disabled = self.state.document is None

@@ -222,6 +222,8 @@ class SearchState:
                 "cancelled": self.cancelled,
                 "error": self.error,
                 "finished": self.document is not None,
+                # Simulations that raised (stats.faults): never a quiet "infeasible".
+                "faults": int(((self.document or {}).get("stats") or {}).get("faults") or 0),
                 "version": self.version,
                 "ports": len(self.ports),
                 "grid": len(self.grid),

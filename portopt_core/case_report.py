@@ -29,6 +29,7 @@ from .errors import InputError
 from .export import search_entry
 from .scene import Organ, Scene
 from .search import Key, key
+from .search.ranking import document_no_resilient_reason
 
 SEARCH_SCHEMA = "portopt.search/1"
 #: Width [px] of one Fig. 6 map (two per row) and of the full-width figures: an A4 page at
@@ -297,11 +298,16 @@ def _case_section(doc: dict[str, Any], scene: Scene, now: str) -> str:
 
 
 def _counts(ports: Sequence[dict[str, Any]]) -> dict[str, int]:
-    from .port_clearance import collision_infeasible
+    from .port_clearance import collision_infeasible, organ_infeasible
 
     feas = sum(1 for p in ports if p.get("feasible"))
     coll = sum(1 for p in ports if collision_infeasible(p))
-    return {"feasible": feas, "collides": coll, "other": len(ports) - feas - coll}
+    organ = sum(1 for p in ports if organ_infeasible(p))
+    warned = sum(1 for p in ports if p.get("feasible") and p.get("warnings"))
+    return {
+        "feasible": feas, "collides": coll, "crosses": organ, "warned": warned,
+        "other": len(ports) - feas - coll - organ,
+    }  # fmt: skip
 
 
 def _region_section(doc: dict[str, Any], scene: Scene) -> str:
@@ -314,13 +320,18 @@ def _region_section(doc: dict[str, Any], scene: Scene) -> str:
          f"{r.alpha_min_deg:g} … {r.alpha_max_deg:g}°, step {r.alpha_step_deg:g}° "
          f"({r.n_alpha} values)"),
         ("Candidate ports", f"{r.size} ({r.n_z} × {r.n_alpha})"),
-        ("Simulated", f"{len(doc.get('ports') or [])}: {c['feasible']} feasible, "
+        ("Simulated", f"{len(doc.get('ports') or [])}: {c['feasible']} feasible "
+                      f"({c['warned']} with a warning), "
                       f"{c['collides']} infeasible because the robot collides, "
+                      f"{c['crosses']} because the tool crosses an organ, "
                       f"{c['other']} infeasible otherwise"),
         ("Resilience (Algorithm 1)",
          "on: 12 neighbours per port at ±1, ±3, ±5 cm / °" if doc.get("resilience_enabled")
          else "off: no F*, the best port is the plain optimum"),
     ]  # fmt: skip
+    why = document_no_resilient_reason(doc)
+    if why:
+        rows.append(("No F*", _e(why[:1].upper() + why[1:])))
     return "<section id='region'><h2>2. The permitted region</h2>" + _kv_table(rows) + "</section>"
 
 
@@ -421,7 +432,7 @@ def _table_section(doc: dict[str, Any], chosen: Key) -> str:
 def _port_section(
     doc: dict[str, Any], port: dict[str, Any], scene: Scene, resim: dict[str, Any] | None
 ) -> str:
-    from .port_clearance import collision_infeasible
+    from .port_clearance import collision_infeasible, organ_infeasible
 
     m = port.get("metrics") or {}
     r = port.get("resilience") or {}
@@ -431,6 +442,7 @@ def _port_section(
         if port.get("feasible")
         else "<span class='bad'>infeasible"
         + (" (the robot collides)" if collision_infeasible(port) else "")
+        + (" (the tool crosses an organ)" if organ_infeasible(port) else "")
         + f": {_e(port.get('reason'))}</span>"
     )
     best = doc.get("best")
@@ -491,6 +503,19 @@ def _port_section(
             f"{_num(clear.get('t_s'))} s in the {_e(clear.get('phase'))}"
         )
     rows.append(("Robot clearance (binding part)", ctext))
+    organs = port.get("organs") or {}
+    otext = "not checked"
+    if organs.get("min_m") is not None:
+        near = next((o for o in organs.get("organs") or [] if o.get("name") == organs["organ"]), {})
+        otext = (
+            f"{_cm(organs['min_m'])} cm: {_e(near.get('part', 'tool'))} to the "
+            f"{_e(organs['organ'])} in the {_e(near.get('phase'))} (negative: inside by that "
+            f"depth; tolerance {float(organs.get('tolerance_m') or 0) * 1e3:g} mm; every organ "
+            "but the tumour's host)"
+        )
+    rows.append(("Organ clearance (tool inside the body)", otext))
+    for w in port.get("warnings") or []:
+        rows.append(("Warning", f"<span class='bad'>{_e(w)}</span>"))
     links = clear.get("links") or []
     ltab = ""
     if links:
@@ -623,9 +648,20 @@ def _warnings(
         )
     if not doc.get("resilience_enabled"):
         out.append("The search ran <b>without resilience</b>: no F*, no neighbours.")
+    why = document_no_resilient_reason(doc)
+    if why:
+        # One line with counts (stats.no_resilient_reason), as the CLI and the page say it.
+        out.append(
+            f"<b>{_e(why[:1].upper() + why[1:])}</b>. The best port is the plain optimum "
+            "(min F), not a resilient one."
+        )
     if not port.get("feasible"):
         out.append(f"The chosen port is <b>infeasible</b>: {_e(port.get('reason'))}.")
-    elif doc.get("resilience_enabled") and (port.get("resilience") or {}).get("F_star") is None:
+    elif (
+        doc.get("resilience_enabled")
+        and not why
+        and (port.get("resilience") or {}).get("F_star") is None
+    ):
         out.append("The chosen port is <b>not resilient</b>: a neighbour is infeasible.")
     if resim is not None:
         f0 = (port.get("metrics") or {}).get("F")

@@ -242,6 +242,12 @@ def _add_import(sub: Any) -> None:
         metavar="RAS|LPS",
         help="coordinate system of model files without a SPACE= tag (default LPS, as 3D Slicer)",
     )
+    seg.add_argument(
+        "--ct",
+        metavar="CT.nii.gz",
+        help="the CT (HU) the segmentation was made from: the skin is its body when there "
+        "is no body mask, and the table top is the skin's back (docs/imaging.md)",
+    )
 
 
 # ------------------------------------------------------------------ helpers
@@ -464,6 +470,11 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
     except SceneError as err:
         raise _flagged(err) from None
 
+    if args.quiet and not args.dask:
+        from .controller_cache import COMPILING_LONG, controller_compiled
+
+        if controller_compiled() is False:  # the bar says it with the time; quiet: once
+            sys.stderr.write(f"{COMPILING_LONG}\n")
     stop.started()  # from here a signal stops the search cleanly (what finished is kept)
     try:
         res = run_search(
@@ -487,10 +498,23 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         f"simulations, {st['reused']} reused, {st['skipped']} skipped (not needed), "
         f"{st['wall_s']:.1f} s on {st['workers']} workers\n"
     )
+    lost = {k: int(st.get(k) or 0) for k in ("faults", "timeouts", "worker_deaths")}
+    if lost["faults"]:
+        # A simulation that raised is a fault, never a quiet "infeasible": say so.
+        extra = ", ".join(
+            f"{v} {k.replace('_', ' ')}" for k, v in lost.items() if v and k != "faults"
+        )
+        sys.stderr.write(
+            f"{lost['faults']} port(s) could not be simulated (faults"
+            + (f": {extra}" if extra else "")
+            + "; their reasons say why, the cause is logged above)\n"
+        )
     if best is not None:
         sys.stderr.write(
             f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = {best['alpha_deg']:.1f} deg\n"
         )
+    if best is None and st.get("no_resilient_reason"):
+        sys.stderr.write(f"{st['no_resilient_reason']}\n")
     if plain is not None and res.resilience:
         sys.stderr.write(
             f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
@@ -625,6 +649,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         to_base_file=args.to_base,
         label_table=None if args.label_table is None else read_label_table(Path(args.label_table)),
         mesh_space=check_mesh_space(args.mesh_space),
+        ct=None if args.ct is None else Path(args.ct),
     )
     res = import_segmentation(Path(args.path), Path(args.out), options)
     for line in res.warnings:

@@ -34,6 +34,7 @@ REGION = (
 #: Stats that legitimately differ between a resumed and a clean run.
 RUN_DEPENDENT = {
     "wall_s", "reused", "simulations", "steps", "worker_deaths", "pool_restarts", "rounds",
+    "first_result_s",
 }  # fmt: skip
 
 

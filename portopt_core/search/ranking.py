@@ -164,3 +164,109 @@ def table_one(ports: list[dict[str, Any]], resilience: bool) -> list[dict[str, A
             rows.append(_row("Optimal Location", best))
     rows.append(_row("Optimal Location Not Resilient", min(ok, key=rank_key_plain)))
     return rows
+
+
+#: What makes a neighbour (or a port) unscored, from the engine's reason text: the order
+#: is the order of the checks' wording (an off-skin ray first: it is not simulated).
+_REASON_KINDS = (
+    ("off the skin", lambda r: "no skin there" in r),
+    ("reach", lambda r: r.startswith("reach:")),
+    ("collision", lambda r: " comes within " in r or (" comes " in r and " inside the " in r)),
+    ("organ", lambda r: " passes " in r and " through the " in r),
+    ("RCM", lambda r: r.startswith("RCM")),
+    ("QP", lambda r: r.startswith("QP")),
+    ("fault", lambda r: r.startswith("simulation error") or "worker" in r or "timed out" in r),
+)
+
+
+def reason_kind(reason: str | None) -> str:
+    """A short name for why a location is infeasible: "off the skin", "reach",
+    "collision", "organ", "RCM", "QP", "fault" or "other" (from the engine's reason)."""
+    r = (reason or "").strip()
+    for name, test in _REASON_KINDS:
+        if test(r):
+            return name
+    return "other"
+
+
+def _count(n: int, of: int, what: str) -> str:
+    return f"{n} of {of} {'has' if n == 1 else 'have'} {what}"
+
+
+def no_resilient_reason(ports: Iterable[dict[str, Any]]) -> str | None:
+    """Why no port of a resilient search has an F*, in one line with counts, or None when
+    some port has one.
+
+    ``ports``: the search document's ``ports`` (grid ports with their resilience blocks).
+    Each port without F* is counted by what is known of it: infeasible itself; a
+    neighbour off the skin (the ray misses the skin mesh: "no skin there"); a neighbour
+    infeasible for another reason (named with its kinds: reach, collision, organ, RCM,
+    QP, fault); neighbours not simulated (the search ended before its F* was decided).
+    A port whose neighbours fail for both reasons counts under both. For example
+    "no resilient port: 25 of 25 have a neighbour off the skin".
+    """
+    ports = list(ports)
+    if any(p.get("feasible") and (p.get("resilience") or {}).get("F_star") is not None
+           for p in ports):  # fmt: skip
+        return None
+    n = len(ports)
+    if n == 0:
+        return "no resilient port: no port was simulated"
+    itself = off = bad = open_ = other = 0
+    kinds: dict[str, int] = {}
+    for p in ports:
+        if not p.get("feasible"):
+            itself += 1
+            continue
+        r = p.get("resilience")
+        if not r:
+            open_ += 1  # F* still open: its neighbours were not all simulated
+            continue
+        seen: set[str] = set()
+        for e in r.get("neighbours") or []:
+            if e.get("simulated") is False:
+                continue
+            if e.get("feasible") and e.get("metrics") is not None:
+                continue
+            k = reason_kind(e.get("reason")) if not e.get("feasible") else "no scores"
+            seen.add(k)
+        if "off the skin" in seen:
+            off += 1
+        rest = sorted(seen - {"off the skin"})
+        if rest:
+            bad += 1
+            for k in rest:
+                kinds[k] = kinds.get(k, 0) + 1
+        if not seen:
+            # Every known neighbour scored and still no F*: neighbours not simulated
+            # (a cancelled search), else a non-finite F*.
+            if int(r.get("unknown_neighbours") or 0):
+                open_ += 1
+            else:
+                other += 1
+    parts = []
+    if off:
+        parts.append(_count(off, n, "a neighbour off the skin"))
+    if bad:
+        order = sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0]))
+        detail = ", ".join(f"{k} {v}" for k, v in order)
+        parts.append(_count(bad, n, f"an infeasible neighbour ({detail})"))
+    if open_:
+        parts.append(_count(open_, n, "neighbours not simulated (the search did not finish)"))
+    if other:
+        parts.append(_count(other, n, "no finite F*"))
+    if itself:
+        what = "is infeasible itself" if itself == 1 else "are infeasible themselves"
+        parts.append(f"{itself} of {n} {what}")
+    return "no resilient port: " + "; ".join(parts)
+
+
+def document_no_resilient_reason(doc: dict[str, Any] | None) -> str:
+    """The one-line reason of a search document with resilience and no resilient optimum:
+    its ``stats.no_resilient_reason`` (a document written before that key: the same rule
+    on its ports); "" when it has a resilient optimum or ran without resilience. The
+    CLI, the page and the case report all say this line."""
+    if not doc or not doc.get("resilience_enabled") or doc.get("best") is not None:
+        return ""
+    why = (doc.get("stats") or {}).get("no_resilient_reason")
+    return why or no_resilient_reason(doc.get("ports") or []) or ""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import sqlite3
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..controller_cache import COMPILING, controller_compiled
 from ..resilience import neighbours
 from ..scene import Scene
 from ..simulate import ControllerConfig, Simulator
@@ -21,7 +23,14 @@ from ..store import ResultStore, case_key
 from .backends import _batches, _run_dask, _run_local
 from .needed import next_round, upper_bound
 from .pool import PORT_TIMEOUT_S, WorkerPool, default_workers
-from .ranking import assemble_port, best_by, rank_key_plain, rank_key_resilient, table_one
+from .ranking import (
+    assemble_port,
+    best_by,
+    no_resilient_reason,
+    rank_key_plain,
+    rank_key_resilient,
+    table_one,
+)
 from .refine import FINE_ALPHA_STEP_DEG, FINE_Z_STEP_M, MAX_CLIMBS
 from .refine import seeds as refine_seeds
 from .refine import window as refine_window
@@ -186,6 +195,21 @@ def run_search(
     steps = 0
     faults = 0
     store_broken = False
+    # Seconds from the start to the first port result (a stored one counts: it is what
+    # the caller sees first); None until there is one.
+    first_result_s: float | None = None
+    compiling = (
+        _CompileNote.start(bar, t0)
+        if bar is not None and compute and client is None and pool is None
+        else None
+    )
+
+    def first_result() -> None:
+        nonlocal first_result_s
+        if first_result_s is None:
+            first_result_s = time.perf_counter() - t0
+            if compiling is not None:
+                compiling.stop()
 
     def deliver(summary: dict[str, Any]) -> None:
         nonlocal done, steps, faults, store_broken, total
@@ -194,6 +218,7 @@ def run_search(
             return
         summary = dict(summary, grid=k in grid_set)
         results[k] = summary
+        first_result()
         steps += summary.get("steps") or 0
         if summary.get("fault"):
             faults += 1
@@ -220,6 +245,7 @@ def run_search(
             on_result(summary, done, total)
 
     for k in list(results):
+        first_result()
         if on_result is not None:
             on_result(dict(results[k], grid=k in grid_set), done, total)
 
@@ -296,6 +322,8 @@ def run_search(
             use.shutdown(grace_s=OWN_POOL_GRACE_S)
         if client is not None:
             client.close()
+        if compiling is not None:
+            compiling.stop()
         if bar is not None:
             bar.close()
         if store is not None:
@@ -324,6 +352,7 @@ def run_search(
         "rounds": rounds,
         "steps": steps,
         "wall_s": wall,
+        "first_result_s": first_result_s,
         "workers": workers,
         "backend": "dask" if dask_address is not None else "local",
         "reused": reused,
@@ -335,6 +364,9 @@ def run_search(
         "feasible_ports": sum(1 for p in ports if p["feasible"]),
         "dt_s": scene.task.dt_s,
         "damping": [config.damping_arm, config.damping_iges],
+        # Why no port has an F*, in one line with counts (ranking.no_resilient_reason);
+        # None when there is a resilient optimum or resilience is off.
+        "no_resilient_reason": no_resilient_reason(ports) if resilience and best is None else None,
     }
 
     def slim(p: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -394,6 +426,41 @@ def run_search(
         cancelled,
         extra,
     )
+
+
+class _CompileNote:
+    """While the controller compiles in the workers (numba's cache was cold at the start),
+    the progress bar's description says so with the elapsed time, once a second, until
+    the first result (then it is "simulations" again)."""
+
+    PERIOD_S = 1.0
+
+    def __init__(self, bar: Any, t0: float) -> None:
+        self._bar, self._t0 = bar, t0
+        self._desc = bar.desc
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._tick, name="portopt-compiling", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def start(cls, bar: Any, t0: float) -> _CompileNote | None:
+        """A note on ``bar`` when the controller is not compiled yet, else None."""
+        return cls(bar, t0) if controller_compiled() is False else None
+
+    def _tick(self) -> None:
+        while True:
+            self._bar.set_description_str(
+                f"{COMPILING} {time.perf_counter() - self._t0:.0f} s", refresh=True
+            )
+            if self._stop.wait(self.PERIOD_S):
+                return
+
+    def stop(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(5.0)
+        self._bar.set_description_str(self._desc, refresh=True)
 
 
 def _refine(
