@@ -49,6 +49,7 @@ __all__ = [
     "BodyPart",
     "BodyPose",
     "CylinderFit",
+    "anterior_direction",
     "body_pose",
     "fit_torso_cylinder",
     "human_urdf_path",
@@ -379,11 +380,7 @@ def body_pose(scene: Scene, align: Literal["kidneys", "torso"] = "kidneys") -> B
     torso = scene.torso
     fit = _model_fit()
     axis = torso.axis
-    up = np.array([0.0, 0.0, 1.0])
-    anterior = up - (up @ axis) * axis
-    if np.linalg.norm(anterior) < 0.1:  # axis (nearly) vertical: no "up" to lie towards
-        anterior = torso.normal(90.0)
-    anterior = anterior / np.linalg.norm(anterior)
+    anterior = anterior_direction(torso)
     right = np.cross(anterior, axis)  # ISB: z = x × y
     rotation = np.column_stack([anterior, axis, right])  # model x, y, z → world
     scale = torso.radius_m / fit.radius_m
@@ -395,6 +392,18 @@ def body_pose(scene: Scene, align: Literal["kidneys", "torso"] = "kidneys") -> B
         raise ValueError(f"align must be 'kidneys' or 'torso', got {align!r}")
     translation = torso.center_m - scale * (rotation @ anchor)
     return BodyPose(rotation, translation, float(scale))
+
+
+def anterior_direction(torso) -> np.ndarray:
+    """(3,) unit: the body's anterior direction of a supine pose on the torso (world up
+    made perpendicular to the axis; the torso's α = 90° when the axis is nearly vertical).
+    Heights along it are what :func:`table_top_m` and the scene's ``table.top_m`` give."""
+    axis = torso.axis
+    up = np.array([0.0, 0.0, 1.0])
+    anterior = up - (up @ axis) * axis
+    if np.linalg.norm(anterior) < 0.1:  # axis (nearly) vertical: no "up" to lie towards
+        anterior = torso.normal(90.0)
+    return anterior / np.linalg.norm(anterior)
 
 
 def patient_body(scene: Scene, align: Literal["kidneys", "torso"] = "kidneys") -> list[BodyPart]:
@@ -422,7 +431,12 @@ def posed_torso_mesh(
 
 def table_top_m(scene: Scene, align: Literal["kidneys", "torso"] = "kidneys") -> float:
     """Height [m] of the table top along the body's anterior direction from the world
-    origin: the lowest point of the posed torso+abdomen (the back rests on the table)."""
+    origin: the scene's ``table.top_m`` when it has one (an import with ``--ct``: the
+    imported body's back), else the lowest point of the posed torso+abdomen (the back
+    rests on the table)."""
+    table = getattr(scene, "table", None)
+    if table is not None:
+        return float(table.top_m)
     pose = body_pose(scene, align)
     anterior = pose.rotation[:, 0]
     return float((posed_torso_mesh(scene, align).vertices @ anterior).min())

@@ -432,3 +432,50 @@ def test_round_trip_import_search_export_slicer_maps_back_to_the_port(supine_cas
     ras = lps_mm * np.array([-1.0, -1.0, 1.0]) / 1000.0
     T = supine_case.to_base
     assert np.linalg.norm(T[:3, :3] @ ras + T[:3, 3] - np.array(port["position_m"])) < 1e-6
+
+
+def test_bowel_is_displaceable_and_solid_organs_are_not(tmp_path):
+    """The import sets ``displaceable`` on colon, small bowel, duodenum and stomach only
+    (issue 18 §1): the tool crossing bowel is a warning, crossing the liver is not allowed."""
+    A, shape = _grid(6.0)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    P = ijk @ A[:3, :3].T + A[:3, 3]
+    colon = ((((P - np.array([-40.0, 60.0, -60.0])) / np.array([30.0, 20.0, 40.0])) ** 2).sum(-1)
+             <= 1.0)  # fmt: skip
+    src = _save_folder(tmp_path / "ts", A, shape, colon=colon)
+    res = import_segmentation(src, tmp_path / "case", ImportOptions(tumor_label="tumour"))
+    scene = load_scene(res.scene_path)
+    flags = {o.name: o.displaceable for o in scene.organs}
+    assert flags == {"kidney_right": False, "kidney_left": False, "liver": False, "colon": True}
+    doc = json.loads(res.scene_path.read_text())
+    assert [o.get("displaceable", False) for o in doc["organs"]] == list(flags.values())
+
+
+def test_a_tumour_given_by_hand_must_be_on_an_organ_inside_the_body(tmp_path, small_folder, capsys):
+    """--tumor-center/--tumor-radius bad input (issue 18 §2, as the page's tumour step
+    refuses it): a radius <= 0 or > 5 cm, a centre on no organ, a centre outside the body.
+    One error line each, exit 2, nothing written."""
+    out = tmp_path / "case"
+    kidney = [f"{v:g}" for v in BLOBS["kidney_right"][0]]
+    cases = [
+        ([*kidney, "--tumor-radius", "0"], ("--tumor-radius must be > 0 and <= 50 mm", "got 0")),
+        ([*kidney, "--tumor-radius", "60"], ("--tumor-radius must be > 0 and <= 50 mm",)),
+        # Below the kidneys and the liver, more than 3 cm from every organ's surface.
+        (["0", "60", "-150", "--tumor-radius", "10"], ("--tumor-center", "lies on no organ")),
+        # Far outside the body.
+        (["400", "0", "0", "--tumor-radius", "10"], ("--tumor-center", "lies on no organ")),
+    ]
+    for argv, words in cases:
+        code, err = _run(
+            ["import", "segmentation", str(small_folder), "--tumor-center", *argv, "--out",
+             str(out)], capsys,
+        )  # fmt: skip
+        _one_error(code, err, *words)
+        assert not out.exists(), argv
+    # On the kidney: imported, the kidney its host.
+    code, err = _run(
+        ["import", "segmentation", str(small_folder), "--tumor-center", *kidney,
+         "--tumor-radius", "12", "--out", str(out)], capsys,
+    )  # fmt: skip
+    assert code == 0, err
+    assert load_scene(out / "scene.json").organ("kidney_right").hosts_tumor

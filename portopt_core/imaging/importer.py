@@ -28,6 +28,7 @@ import numpy as np
 
 from ..errors import InputError, SceneError
 from . import labels as lb
+from .ct_body import CTVolume, check_covers, ct_body_mask, read_ct
 from .models import MODEL_SUFFIXES, read_model
 from .registration import (
     AXIS_MARGIN_M,
@@ -37,7 +38,14 @@ from .registration import (
     torso_entry,
 )
 from .surfaces import MAX_FACES, Surface, mask_surface, merge_surfaces, write_stl
-from .tumor import RESECTION_MARGIN_M, host_organ, tumor_from_sphere, tumor_from_surface
+from .tumor import (
+    HOST_REACH_M,
+    RESECTION_MARGIN_M,
+    check_radius_mm,
+    host_organ,
+    tumor_from_sphere,
+    tumor_from_surface,
+)
 from .volumes import (
     Grid,
     Mask,
@@ -81,6 +89,9 @@ class ImportOptions:
         label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's).
         mesh_space: "RAS"/"LPS" for model files (None: their SPACE tag, else LPS).
         name: the scene's name (None: from the input's file name).
+        ct: the CT (NIfTI, HU) the segmentation was made from: the skin is its body
+            when the segmentation has no body mask (:mod:`.ct_body`), and the scene's
+            ``table.top_m`` is the skin's most posterior point (None: neither).
     """
 
     organs: Sequence[str] | None = None
@@ -94,6 +105,7 @@ class ImportOptions:
     label_table: dict[int, str] | None = None
     mesh_space: str | None = None
     name: str | None = None
+    ct: Path | None = None
 
     def __post_init__(self) -> None:
         if self.tumor_label is not None and self.tumor_center_ras_mm is not None:
@@ -105,6 +117,8 @@ class ImportOptions:
             )
         if self.tumor_center_ras_mm is not None and self.tumor_radius_mm is None:
             raise InputError("--tumor-center needs --tumor-radius R (mm)")
+        if self.tumor_radius_mm is not None:
+            check_radius_mm(float(self.tumor_radius_mm))  # before any heavy work
         if self.tumor_center_ras_mm is None and (
             self.tumor_radius_mm is not None or self.tumor_normal_ras is not None
         ):
@@ -279,16 +293,24 @@ class _Source:
                                          f"{len(members)} structures"))  # fmt: skip
         return merge_surfaces(name, [self.surface(m) for m in members], MAX_FACES)
 
-    def body(self) -> Surface:
+    def body(self, ct: CTVolume | None = None) -> Surface:
         """The skin: the first body structure present (:data:`~.labels.BODY_NAMES`), its
-        holes filled slice by slice and only its largest part kept; without one, the
-        convex hull, slice by slice, of every structure of the volume (a warning)."""
+        holes filled slice by slice and only its largest part kept (it wins over ``ct``);
+        else the CT's body (:func:`~.ct_body.ct_body_mask`); else the convex hull, slice
+        by slice, of every structure of the volume (a warning)."""
         for name in lb.BODY_NAMES:
             if name in self.names:
+                if ct is not None:
+                    self.notes.append(
+                        f"--ct {ct.path.name}: the skin is the segmentation's body mask "
+                        f"({name}), which wins over the CT's threshold; the CT poses the table"
+                    )
                 if self.kind == "model-folder":
                     return self.surface(name).renamed("skin")
                 mask = self.mask(name)
                 return mask_surface(_solid_body(mask, self.notes)).renamed("skin")
+        if ct is not None:
+            return mask_surface(ct_body_mask(ct, self.notes)).renamed("skin")
         if self.kind == "model-folder":
             raise InputError(
                 f"{self.path}: no body model ({', '.join(n + '.stl' for n in lb.BODY_NAMES)}); "
@@ -478,12 +500,20 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
                 f"--tumor: the mask of {tumor_name!r} in {src.where(tumor_name)} is empty"
             )
 
-    body = src.body()
-    surfaces: dict[str, Surface] = {}
-    for name, members in organs:
-        surfaces[name] = (
-            src.surface(members[0]).renamed(name) if members == [name] else src.group(name, members)
-        )
+    ct = None
+    if options.ct is not None:
+        ct = read_ct(Path(options.ct))  # refused before the heavy work
+        src.notes.extend(ct.notes)
+        surfaces = _organ_surfaces(src, organs)
+        held = {n: s.vertices * 1000.0 for n, s in surfaces.items()}
+        if tumor_name is not None:
+            held[tumor_name] = src.surface(tumor_name).vertices * 1000.0
+        else:
+            held["tumour centre (--tumor-center)"] = np.asarray(options.tumor_center_ras_mm)
+        check_covers(ct, held)
+    body = src.body(ct)
+    if ct is None:
+        surfaces = _organ_surfaces(src, organs)
     centroids = {
         k: src.centroid_m(k)
         for k in ("kidney_right", "kidney_left", "vertebrae_L1", "vertebrae_L2")
@@ -526,6 +556,15 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
             f"{options.tumor_radius_mm:g} mm"
         )
     host, host_d = host_organ(tumour_ras, surfaces)
+    if host is None and tumor_name is None:
+        # A point given by hand that lies on no organ is a mistake (a click beside the
+        # organ, a typo in a coordinate): a tumour sits on or in an organ.
+        c = ", ".join(f"{v:g}" for v in options.tumor_center_ras_mm)  # type: ignore[union-attr]
+        raise InputError(
+            f"--tumor-center ({c}) mm RAS lies on no organ: no organ surface is within "
+            f"{HOST_REACH_M * 100:g} cm of it (give a point on or in the organ that carries "
+            "the tumour)"
+        )
     if host is None:
         notes.append("no organ surface within 3 cm of the tumour: no organ hosts it")
 
@@ -540,6 +579,8 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
                                     "field_extent_m": FIELD_EXTENT_M}  # fmt: skip
         if name == host:
             entry["hosts_tumor"] = True
+        elif name in lb.DISPLACEABLE_ORGANS:
+            entry["displaceable"] = True
         organ_docs.append(entry)
 
     name = options.name or f"import of {path.name}"
@@ -559,9 +600,18 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
         "tumor": tumor,
         "region": region,
     }
+    if ct is not None:
+        # The operating table's top at the skin's most posterior point (docs/imaging.md).
+        doc["table"] = {"top_m": _skin_back_m(body, to_base, torso)}
+        doc["description"] = str(doc["description"]).replace(
+            " See docs/imaging.md.",
+            f" CT: {Path(options.ct).name} (the skin from {Path(body.source).name}; the "
+            "table top at the skin's most posterior point). See docs/imaging.md.",
+        )
     notes = src.notes + notes
     scene_path, scene = _write_case(out_dir, doc, body, surfaces, notes)
-    _table_gap(scene, body, to_base, notes)
+    if ct is None:
+        _table_gap(scene, body, to_base, notes)
     return ImportResult(
         scene_path=scene_path,
         kind=kind,
@@ -604,9 +654,31 @@ def _write_case(
     return out_dir / "scene.json", scene
 
 
+def _organ_surfaces(src: _Source, organs: list[tuple[str, list[str]]]) -> dict[str, Surface]:
+    """Each organ's surface (a group's members joined)."""
+    return {
+        name: src.surface(members[0]).renamed(name) if members == [name]
+        else src.group(name, members)
+        for name, members in organs
+    }  # fmt: skip
+
+
+def _skin_back_m(body: Surface, to_base: np.ndarray, torso: dict) -> float:
+    """The skin's most posterior point's height [m] along the body's anterior direction
+    (``human.anterior_direction`` of the scene's torso): the scene's ``table.top_m``."""
+    from ..human import anterior_direction
+    from ..scene import Torso
+
+    t = Torso(torso["center_m"], torso["axis"], torso["alpha_zero_direction"],
+              torso["radius_m"], torso["length_m"])  # fmt: skip
+    base = body.vertices @ to_base[:3, :3].T + to_base[:3, 3]
+    return round(float((base @ anterior_direction(t)).min()), 9)
+
+
 def _table_gap(scene: Scene, body: Surface, to_base: np.ndarray, notes: list[str]) -> None:
     """Warn when the clearance check's table (posed from the torso cylinder,
-    ``human.table_top_m``) is more than 1 cm from the imported body's back."""
+    ``human.table_top_m``; an import without ``--ct``) is more than 1 cm from the
+    imported body's back."""
     from ..human import table_top_m
 
     up = np.array([0.0, 0.0, 1.0])
@@ -616,5 +688,6 @@ def _table_gap(scene: Scene, body: Surface, to_base: np.ndarray, notes: list[str
         where = "above" if gap > 0 else "below"
         notes.append(
             f"the clearance check's table top (posed from the torso cylinder) is "
-            f"{abs(gap) * 100:.1f} cm {where} the imported body's back"
+            f"{abs(gap) * 100:.1f} cm {where} the imported body's back (give --ct CT.nii.gz "
+            "to pose it at the body's back)"
         )

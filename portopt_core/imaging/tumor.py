@@ -51,6 +51,9 @@ CONTOUR_POINTS = 64
 ROUND_TOL = 0.10
 #: Largest distance [m] from the tumour centre to its host organ's surface.
 HOST_REACH_M = 0.03
+#: Largest ``--tumor-radius`` [mm]: the resection contour of a keyhole partial resection;
+#: a circle 10 cm across is not one (was 200 mm; issue 18 lists > 5 cm as bad input).
+MAX_RADIUS_MM = 50.0
 
 
 def _approach(center_b: np.ndarray, port_b: np.ndarray) -> np.ndarray:
@@ -126,6 +129,14 @@ def _outer_radius(d: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(out), out, np.inf)
 
 
+def check_radius_mm(radius_mm: float) -> None:
+    """Refuse a ``--tumor-radius`` outside 0 < R ≤ MAX_RADIUS_MM (one line)."""
+    if not (np.isfinite(radius_mm) and 0.0 < radius_mm <= MAX_RADIUS_MM):
+        raise InputError(
+            f"--tumor-radius must be > 0 and <= {MAX_RADIUS_MM:g} mm, got {radius_mm:g}"
+        )
+
+
 def tumor_from_sphere(
     center_ras_mm: np.ndarray,
     radius_mm: float,
@@ -135,8 +146,7 @@ def tumor_from_sphere(
 ) -> dict[str, object]:
     """The scene's ``tumor`` entry (base frame) from a centre and radius in RAS mm
     (``port_b``: the region's middle port, see :func:`tumor_from_surface`)."""
-    if not 0.0 < radius_mm <= 200.0:
-        raise InputError(f"--tumor-radius must be > 0 and <= 200 mm, got {radius_mm:g}")
+    check_radius_mm(radius_mm)
     R, t = to_base[:3, :3], to_base[:3, 3]
     c = R @ (np.asarray(center_ras_mm, dtype=float) / 1000.0) + t  # RAS mm → m → base
     if normal_ras is None:
