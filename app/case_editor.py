@@ -43,7 +43,8 @@ from portopt_core.scene_values import _positive, _vector
 
 from .messages import case_changes, plain, pretty_name
 from .page import allow_multiple_files, file_received, refuse_before_upload
-from .upload import VOLUME_SUFFIXES, CaseUploads, Outcome, upload_refusal
+from .tumour_step import Preview, TumourStep
+from .upload import VOLUME_SUFFIXES, CaseUploads, Outcome, UploadToasts, upload_refusal
 
 #: What the file chooser offers for a segmentation (".gz": some browsers match only the
 #: last suffix of ".nii.gz").
@@ -136,7 +137,7 @@ def _edited_parts(scene: Scene, path: tuple, value: Any) -> Scene:
             radius = value if what == "radius_m" else o.radius_m
             if what not in ("center_m", "radius_m"):
                 raise SceneError(f"{where}.{what} cannot be edited here")
-            organs[i] = Organ(o.name, centre, radius, where, o.hosts_tumor)
+            organs[i] = Organ(o.name, centre, radius, where, o.hosts_tumor, o.displaceable)
     elif path[0] == "tumor" and len(path) == 2:
         what = path[1]
         if what == "center_m":
@@ -260,6 +261,12 @@ class CaseEditor:
             )
             self.message = gui.add_html("")
             self.reach = gui.add_html("")
+        # An upload with no tumour stops at "Place the tumour" (app/tumour_step.py).
+        self.tumour = TumourStep(server, folder, self._place_tumour, self.show_message)
+        #: The staged import waiting for the tumour step (None: no step open).
+        self._tumour_job: Any = None
+        #: viser's "uploaded successfully" toast, rewritten as the refusal for a refused file.
+        self.toasts = UploadToasts(server, self.upload)
         allow_multiple_files(server, self.upload)
         refuse_before_upload(server, self.upload, upload_refusal, self._refused_upload)
         self.upload.on_upload(self._uploaded)
@@ -310,6 +317,7 @@ class CaseEditor:
 
     def receive(self, name: str, content: bytes, client: Any = None) -> Outcome:
         """Take one uploaded file (what the upload button does; tests call it directly)."""
+        self._close_tumour_step(drop=True)  # a new file: the waiting segmentation is let go
         if self.uploads is None:
             try:
                 scene = parse_scene_upload(name, content)
@@ -325,6 +333,7 @@ class CaseEditor:
                 + (" Nothing was changed: the case on screen stays." if out.source else ""),
                 False,
             )
+            self.toasts.refused(client, name, out.error)
         elif out.scene is not None:
             with self._lock:
                 self._apply(out.scene, f"loaded from {out.source}", out.warnings)
@@ -360,15 +369,21 @@ class CaseEditor:
         return out
 
     def import_done(self, out: Outcome, lines: list[str], client: Any = None) -> None:
-        """An import ended: load its case and say what was imported (``lines``), or say
-        why it was refused (nothing loaded)."""
+        """An import ended: load its case and say what was imported (``lines``), open the
+        tumour step (a segmentation with no tumour), or say why it was refused (nothing
+        loaded)."""
+        if out.preview is not None and out.job is not None:
+            self._open_tumour_step(out)
+            return
         if out.scene is None:
             self.show_message(
                 f"{out.source} refused: {out.error or 'nothing imported'} Nothing was "
                 "changed: the case on screen stays.",
                 False,
             )
+            self.toasts.refused(client, out.source, out.error or "nothing imported")
             return
+        self._close_tumour_step(drop=False)  # its job ended with this import
         with self._lock:
             self._on_change(out.scene, f"imported from {out.source}")
             body = "<br>".join(html.escape(x) for x in lines)
@@ -376,8 +391,63 @@ class CaseEditor:
         if client is not None and self.on_user_edit is not None:
             self.on_user_edit(client, "changed the case")
 
+    # ------------------------------------------------------------ the tumour step
+    def _open_tumour_step(self, out: Outcome) -> None:
+        """Show the organs of a segmentation with no tumour and the step's inputs."""
+        import trimesh
+
+        from portopt_core.scene import load_scene
+
+        self._close_tumour_step(drop=True)  # an older step's staged files
+        try:
+            preview = load_scene(out.preview)
+        except SceneError as err:
+            self.uploads.drop_job(out.job)
+            self.show_message(f"{out.source} refused: {err}", False)
+            return
+        organs = {
+            o.name: trimesh.Trimesh(o.vertices_m, o.faces, process=False)
+            for o in preview.organs
+            if isinstance(o, MeshOrgan)
+        }
+        self._tumour_job = out.job
+        self.tumour.show(Preview(organs, preview.frame_to_base, out.source))
+        self.show_message(
+            f"{out.source} has no tumour structure: place the tumour below (Case panel, "
+            "'Place the tumour'), then the case is imported. The case on screen stays until "
+            "then.",
+            True,
+        )
+
+    def _close_tumour_step(self, drop: bool) -> None:
+        job, self._tumour_job = self._tumour_job, None
+        if job is not None and drop and self.uploads is not None:
+            self.uploads.drop_job(job)
+        if self.tumour.open:
+            self.tumour.close()
+
+    def _place_tumour(
+        self, centre: tuple[float, float, float], radius: float, organ: str, client: Any
+    ) -> str:
+        """'Place tumour': import the staged segmentation with the tumour the step holds
+        (the CLI's --tumor-center/--tumor-radius); "" or why it did not start."""
+        job = self._tumour_job
+        if job is None or self.on_import is None:
+            return "no segmentation waits for a tumour"
+        placed = dataclasses.replace(job, tumor_center_ras_mm=centre, tumor_radius_mm=radius)
+        why = self.on_import(placed, client)
+        if not why:
+            self._tumour_job = placed
+            self.show_message(
+                f"Importing {job.upload} with the tumour on the {organ} at R {centre[0]:.1f}, "
+                f"A {centre[1]:.1f}, S {centre[2]:.1f} mm, radius {radius:g} mm …",
+                True,
+            )
+        return why
+
     # ------------------------------------------------------------ internals
     def _apply(self, scene: Scene, why: str, warnings: tuple[str, ...] = ()) -> None:
+        self._close_tumour_step(drop=True)
         self._on_change(scene, why)  # the app calls set_scene back
         note = "".join(f" Repaired on reading: {w}." for w in warnings)
         self.show_message(f"Case {why}: {scene.name}.{note}", True)
@@ -428,6 +498,7 @@ class CaseEditor:
     def _refused_upload(self, client: Any, why: str) -> None:
         """A file refused from its announced size or kind, before it was sent."""
         self.show_message(f"{why} Nothing was changed: the case on screen stays.", False)
+        self.toasts.refused(client, None, why)
         file_received(client)  # the page may send its next file
 
     def _save(self, event) -> None:

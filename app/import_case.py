@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from portopt_core.errors import InputError, PortOptError
 
 __all__ = [
@@ -76,6 +78,9 @@ class ImportJob:
         table_source: the label table's upload name ("" without one).
         inside: the extracted zip's folder (its files are named ``upload.zip: path``
             relative to it); None for a file uploaded alone.
+        tumor_center_ras_mm, tumor_radius_mm: the tumour placed in the page ("Place the
+            tumour", :mod:`app.tumour_step`): the CLI's ``--tumor-center R A S
+            --tumor-radius R`` (RAS mm); None: the structure named as the tumour.
     """
 
     source: Path
@@ -84,23 +89,44 @@ class ImportJob:
     label_table: dict[int, str] | None = None
     table_source: str = ""
     inside: Path | None = None
+    tumor_center_ras_mm: tuple[float, float, float] | None = None
+    tumor_radius_mm: float | None = None
 
     @property
     def out_dir(self) -> Path:
         """Where the importer writes the case (inside :attr:`work`)."""
         return self.work / "out"
 
+    @property
+    def preview_dir(self) -> Path:
+        """Where a segmentation with no tumour is imported for the tumour step (a
+        provisional tumour; never loaded as a case)."""
+        return self.work / "preview"
+
 
 # ------------------------------------------------------------------ the helper's side
 def structure_names(path: Path, kind: str, label_table: dict[int, str] | None) -> list[str]:
     """The canonical names of the structures an input holds (what ``--tumor`` may name),
-    read cheaply: file names, a ``.seg.nrrd``'s header, a multi-label NIfTI's table."""
+    read cheaply: file names, a ``.seg.nrrd``'s header, a multi-label NIfTI's table.
+
+    A NIfTI file's header is read first (:func:`~portopt_core.imaging.volumes.
+    read_nifti_header`, no voxels): a file that is not a readable NIfTI is refused in the
+    importer's own words, as the command line refuses it, before any name is listed (a
+    PNG renamed ``.nii.gz`` was once said to hold TotalSegmentator's 117 classes)."""
     from portopt_core.imaging import labels as lb
     from portopt_core.imaging.models import MODEL_SUFFIXES
-    from portopt_core.imaging.volumes import is_nifti, nifti_stem, read_seg_nrrd
+    from portopt_core.imaging.volumes import (
+        is_nifti,
+        nifti_stem,
+        read_nifti_header,
+        read_seg_nrrd,
+    )
 
     if kind == "totalsegmentator-folder":
-        return sorted({lb.canonical(nifti_stem(p)) for p in path.iterdir() if is_nifti(p)})
+        files = sorted(p for p in path.iterdir() if is_nifti(p))
+        for p in files:
+            read_nifti_header(p)
+        return sorted({lb.canonical(nifti_stem(p)) for p in files})
     if kind == "model-folder":
         return sorted(
             {
@@ -110,6 +136,7 @@ def structure_names(path: Path, kind: str, label_table: dict[int, str] | None) -
             }
         )
     if kind == "multilabel-nifti":
+        read_nifti_header(path)
         return sorted({lb.canonical(n) for n in (label_table or lb.TOTAL_CLASSES).values()})
     try:
         import slicerio
@@ -176,22 +203,109 @@ def run_import(job: ImportJob) -> dict[str, Any]:
         check_dependencies()
         kind = input_kind(job.source)
         names = structure_names(job.source, kind, job.label_table)
-        tumor = find_tumor(names, job.upload, kind)
-        options = ImportOptions(
-            tumor_label=tumor, label_table=job.label_table, name=f"import of {job.upload}"
-        )
+        name = f"import of {job.upload}"
+        if job.tumor_center_ras_mm is not None:
+            # Placed in the page: the command line's --tumor-center/--tumor-radius.
+            tumor = None
+            options = ImportOptions(
+                tumor_center_ras_mm=tuple(job.tumor_center_ras_mm),
+                tumor_radius_mm=job.tumor_radius_mm,
+                label_table=job.label_table,
+                name=name,
+            )
+        else:
+            try:
+                tumor = find_tumor(names, job.upload, kind)
+            except InputError:
+                if any(TUMOR_NAME.search(n) for n in names):
+                    raise  # several tumours: the surgeon keeps one
+                return _preview(job, kind, names)
+            options = ImportOptions(tumor_label=tumor, label_table=job.label_table, name=name)
         res = import_segmentation(job.source, job.out_dir, options)
     except PortOptError as err:
         return {"error": _said(str(err), job)}
     return {
         "kind": res.kind,
         "tumor": tumor,
+        "tumor_center_ras_mm": (
+            None if job.tumor_center_ras_mm is None else list(job.tumor_center_ras_mm)
+        ),
+        "tumor_radius_mm": job.tumor_radius_mm,
         "tumor_host": res.tumor_host,
         "structures": [
             {"name": s.name, "role": s.role, "faces": s.faces, "faces_before": s.faces_before}
             for s in res.structures
         ],
         "warnings": [_said(w, job) for w in res.warnings],
+        "wall_s": float(res.wall_s),
+    }
+
+
+#: Where the preview's provisional tumour goes: the first of these present (else the
+#: first organ the import keeps). It only makes the preview a valid scene; the surgeon
+#: places the real one.
+_PREVIEW_ORGANS = ("kidney_right", "kidney_left", "liver", "spleen", "pancreas")
+
+
+def _provisional_centre(job: ImportJob, kind: str, names: list[str]) -> np.ndarray:
+    """RAS [mm]: the centroid of an organ of the input (see _PREVIEW_ORGANS)."""
+    from portopt_core.imaging import labels as lb
+    from portopt_core.imaging.models import read_model
+    from portopt_core.imaging.volumes import (
+        is_nifti,
+        masks_from_labels,
+        nifti_stem,
+        read_label_nifti,
+        read_mask_nifti,
+        read_seg_nrrd,
+    )
+
+    pool = [n for n in (*_PREVIEW_ORGANS, *lb.DEFAULT_ORGANS) if n in names]
+    pool += [n for n in names if n not in pool and n not in lb.BODY_NAMES]
+    if not pool:
+        raise InputError(f"{job.upload} holds no organ to place a tumour on")
+    want = pool[0]
+    if kind == "totalsegmentator-folder":
+        files = {lb.canonical(nifti_stem(p)): p for p in job.source.iterdir() if is_nifti(p)}
+        for n in pool:
+            try:
+                mask, _ = read_mask_nifti(files[n], n)
+            except (KeyError, InputError):  # TotalSegmentator writes empty masks too
+                continue
+            return mask.centroid_ras_mm()
+    if kind == "model-folder":
+        for p in sorted(job.source.iterdir()):
+            if lb.canonical(p.stem.split(".")[0]) == want:
+                surface, _ = read_model(p, None)
+                return surface.centroid_m() * 1000.0
+    if kind == "multilabel-nifti":
+        labels, grid, _ = read_label_nifti(job.source)
+        masks, _ = masks_from_labels(labels, grid, job.label_table or lb.TOTAL_CLASSES, "")
+    else:
+        masks, _grid, _ = read_seg_nrrd(job.source)
+    for n in pool:
+        if n in masks:
+            return masks[n].centroid_ras_mm()
+    raise InputError(f"{job.upload} holds no organ to place a tumour on")
+
+
+def _preview(job: ImportJob, kind: str, names: list[str]) -> dict[str, Any]:
+    """A segmentation with no tumour: imported into :attr:`ImportJob.preview_dir` with a
+    provisional 10 mm tumour (only so that it is a valid scene), for the tumour step to
+    draw its organs; the real import runs once the tumour is placed."""
+    from portopt_core.imaging import ImportOptions, import_segmentation
+
+    centre = _provisional_centre(job, kind, names)
+    options = ImportOptions(
+        tumor_center_ras_mm=tuple(float(v) for v in centre), tumor_radius_mm=10.0,
+        label_table=job.label_table, name=f"import of {job.upload}",
+    )  # fmt: skip
+    res = import_segmentation(job.source, job.preview_dir, options)
+    return {
+        "needs_tumor": True,
+        "kind": res.kind,
+        "preview": str(res.scene_path),
+        "warnings": [_said(w, job) for w in res.warnings if "tumour" not in w],
         "wall_s": float(res.wall_s),
     }
 
@@ -222,8 +336,15 @@ def import_report(report: dict[str, Any], upload: str, ports: int, total_s: floa
             organs.append(f"{_pretty(s['name'])} ({faces})")
     lines.append(f"Organs to avoid ({len(organs)}): {', '.join(organs)}.")
     host = report.get("tumor_host")
+    placed = report.get("tumor_center_ras_mm")
+    what = (
+        f"placed in the page at R {placed[0]:.1f}, A {placed[1]:.1f}, S {placed[2]:.1f} mm "
+        f"(RAS), radius {float(report.get('tumor_radius_mm') or 0):g} mm"
+        if placed is not None
+        else f"the structure '{report.get('tumor')}'"
+    )
     lines.append(
-        f"Tumour: the structure '{report.get('tumor')}'"
+        f"Tumour: {what}"
         + (f", on the {_pretty(host)}." if host else ", on no organ (none within 3 cm).")
     )
     lines.append(

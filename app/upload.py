@@ -39,6 +39,7 @@ content-named folder and reads it, as an uploaded case is read.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
@@ -456,6 +457,9 @@ class Outcome:
         held: the pending files (by name).
         job: a segmentation staged for import (:mod:`app.import_case`), for the helper.
         note: what the page says of a file that waits for another ("" otherwise).
+        preview: a segmentation with no tumour: its preview case (``scene.json``, a
+            provisional tumour), for the tumour step; ``job`` is then kept for the
+            import that follows once the tumour is placed (:mod:`app.tumour_step`).
     """
 
     scene: Scene | None = None
@@ -466,6 +470,7 @@ class Outcome:
     held: tuple[str, ...] = ()
     job: ImportJob | None = None
     note: str = ""
+    preview: Path | None = None
 
 
 class CaseUploads:
@@ -503,9 +508,16 @@ class CaseUploads:
         moved into its content-named folder and read with the command line's reader; or
         the refusal. The job's pending folder is removed either way."""
         with self._lock:
+            # A tumour placed in the page and refused: the staged files stay, so that the
+            # surgeon can correct the inputs and place it again.
+            keep = bool(report.get("error")) and job.tumor_center_ras_mm is not None
             try:
                 if report.get("error"):
                     raise SceneError(str(report["error"]))
+                if report.get("needs_tumor"):
+                    # No tumour: the staged files wait for the tumour step's import.
+                    keep = True
+                    return Outcome(source=job.upload, job=job, preview=Path(report["preview"]))
                 out = job.out_dir
                 if not (out / "scene.json").is_file():
                     raise SceneError(f"{job.upload}: the import wrote no scene")
@@ -525,7 +537,8 @@ class CaseUploads:
             except SceneError as err:
                 return Outcome(error=str(err), source=job.upload)
             finally:
-                shutil.rmtree(job.work, ignore_errors=True)
+                if not keep:
+                    shutil.rmtree(job.work, ignore_errors=True)
 
     def drop_job(self, job: ImportJob) -> None:
         """Forget a staged import (its pending folder removed)."""
@@ -764,3 +777,89 @@ class CaseUploads:
                 str(err).replace(str(final / rel), f"{source}: {rel.as_posix()}")
             ) from None
         return Outcome(scene=scene, source=source, warnings=tuple(scene.warnings()))
+
+
+# ------------------------------------------------------------ viser's upload toast
+#: A refused upload's toast: how long it stays [s], and when after the refusal it is
+#: (re)written [s]. viser's client shows "File uploaded successfully." as soon as the
+#: server has acknowledged the last part (before the server has looked at the content),
+#: from a React effect that runs after the acknowledgement is handled; an update sent in
+#: the same websocket batch would be overwritten by it, so it is sent again a moment later.
+REFUSED_TOAST_S = 12.0
+REFUSED_TOAST_DELAYS_S = (0.0, 0.25, 1.0)
+
+
+class UploadToasts:
+    """Turns viser's "File uploaded successfully." toast of a refused upload into the
+    refusal.
+
+    viser 1.1.1's upload button acknowledges every part of a file as it comes, and its
+    client shows the success toast (notification id ``"upload-" + transfer uuid``) when
+    the last acknowledgement arrives: the server cannot hold it back until the content
+    is checked (a button whose last part is not acknowledged stays disabled). What viser
+    allows is to update that notification by its id: this watches the button's
+    transfers (``FileTransferStartUpload``: their uuid, file name and tab) and
+    :meth:`refused` rewrites the tab's toast of that file as "<file> refused" with the
+    reason, in red (a toast already closed stays closed: the Case panel says it too).
+    """
+
+    def __init__(self, server: Any, upload: Any) -> None:
+        from viser import _messages
+
+        self._messages = _messages
+        self._server = server
+        self._uuid = upload._impl.uuid
+        self._lock = threading.Lock()
+        #: client id → [(file name, transfer uuid)], the latest last (a few kept).
+        self._sent: dict[int, list[tuple[str, str]]] = {}
+        server.gui._websock_interface.register_handler(
+            _messages.FileTransferStartUpload, self._started
+        )
+
+    def _started(self, client_id: int, message: Any) -> None:
+        if message.source_component_uuid != self._uuid:
+            return
+        with self._lock:
+            sent = self._sent.setdefault(client_id, [])
+            sent.append((str(message.filename), str(message.transfer_uuid)))
+            del sent[:-8]
+
+    def transfer_of(self, client_id: int, name: str | None = None) -> str | None:
+        """The uuid of the tab's latest upload (of the file ``name``, if given)."""
+        with self._lock:
+            for sent_name, tid in reversed(self._sent.get(client_id, [])):
+                if name is None or sent_name == name or name.startswith(f"{sent_name}:"):
+                    return tid
+        return None
+
+    def refused(self, client: Any, name: str | None, why: str) -> bool:
+        """Rewrite ``client``'s toast of its upload ``name`` (None: its latest) as
+        refused, with ``why``. Returns whether there was such an upload to rewrite."""
+        if client is None:
+            return False
+        tid = self.transfer_of(int(client.client_id), name)
+        if tid is None:
+            return False
+        m = self._messages
+        props = m.NotificationProps(
+            title=f"{_shown(name or 'The file')} refused",
+            body=why,
+            loading=False,
+            with_close_button=True,
+            auto_close_seconds=REFUSED_TOAST_S,
+            color="red",
+        )
+        message = m.NotificationUpdateMessage(f"upload-{tid}", props)
+
+        def send() -> None:
+            with contextlib.suppress(Exception):  # the tab has gone: nothing to rewrite
+                client._websock_connection.queue_message(message)
+
+        for delay in REFUSED_TOAST_DELAYS_S:
+            if delay <= 0.0:
+                send()
+            else:
+                t = threading.Timer(delay, send)
+                t.daemon = True
+                t.start()
+        return True

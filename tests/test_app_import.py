@@ -14,6 +14,7 @@ elliptic-cylinder body, two kidneys, a liver and a tumour at known RAS points), 
 
 from __future__ import annotations
 
+import html
 import json
 import os
 import stat
@@ -296,10 +297,7 @@ def test_bad_segmentations_are_refused_in_one_line_and_load_nothing(fresh, tmp_p
         assert str(app.uploads.root) not in text, text  # the upload's name, not our folder
         return text
 
-    # No tumour segment: says how to give one.
-    t = refused("plain.seg.nrrd", seg_nrrd_bytes(tmp_path, tumour=None))
-    assert "plain.seg.nrrd has no tumour structure (it has: kidney_left, kidney_right" in t
-    # Two: keep one.
+    # (No tumour segment: the tumour step opens, tested below.) Two: keep one.
     t = refused("two.seg.nrrd", seg_nrrd_bytes(tmp_path, second="Lesion 2"))
     assert "two.seg.nrrd holds 2 structures named as a tumour (lesion_2, tumour): keep" in t, t
     # Not a segmentation at all (the importer's reader's own words).
@@ -321,6 +319,69 @@ def test_bad_segmentations_are_refused_in_one_line_and_load_nothing(fresh, tmp_p
     # Over the volume size limit: refused before it is sent.
     why = upload_refusal("huge.nii.gz", MAX_VOLUME_BYTES + 1)
     assert why.startswith("huge.nii.gz is 200.0 MiB, more than the command line's limit"), why
+
+
+#: A PNG file's first bytes (a real PNG header and an IHDR chunk): a file renamed
+#: ``x.nii.gz`` that is not a NIfTI file (issue 18 §7).
+PNG_BYTES = (
+    b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00\x10\x00\x00\x00\x10\x08\x02"
+    b"\x00\x00\x00\x90\x91h6" + bytes(64)
+)
+
+
+def _cli_import_error(path: Path, tmp: Path, capsys) -> str:
+    """The command line's one ``error:`` line for importing ``path`` (with a tumour given,
+    as the page finds one), the path replaced by the file's name."""
+    from portopt_core.cli import main
+
+    capsys.readouterr()
+    code = main(["import", "segmentation", str(path), "--out", str(tmp / "cli-out"),
+                 "--tumor", "tumour"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: ") and "\n" not in err, (code, err)
+    return err.removeprefix("error: ").replace(str(path), path.name)
+
+
+def test_a_png_named_nii_gz_is_described_as_the_cli_describes_it(tmp_path, capsys):
+    """The helper's import of a staged PNG renamed .nii.gz (no app): the CLI's words,
+    never TotalSegmentator's class list (the page once said "adrenal_gland_left, ...
+    (117 in all)"); also a TotalSegmentator zip holding such a file."""
+    from app.import_case import ImportJob, run_import, structure_names
+    from portopt_core.errors import InputError
+
+    path = tmp_path / "x.nii.gz"
+    path.write_bytes(PNG_BYTES)
+    cli = _cli_import_error(path, tmp_path, capsys)
+    assert cli.startswith("x.nii.gz: not a readable NIfTI file ("), cli
+    work = tmp_path / "work"
+    work.mkdir()
+    staged = work / "staged.nii.gz"
+    staged.write_bytes(PNG_BYTES)
+    report = run_import(ImportJob(source=staged, work=work, upload="x.nii.gz"))
+    assert report == {"error": cli}, report
+    with pytest.raises(InputError, match="not a readable NIfTI file"):
+        structure_names(staged, "multilabel-nifti", None)
+    # A folder of masks with one PNG among them: refused by that file's name.
+    folder = tmp_path / "ts"
+    folder.mkdir()
+    for name, data in ts_folder_entries(tmp_path, "").items():
+        (folder / name).write_bytes(data)
+    (folder / "spleen.nii.gz").write_bytes(PNG_BYTES)
+    with pytest.raises(InputError, match=r"spleen\.nii\.gz: not a readable NIfTI file"):
+        structure_names(folder, "totalsegmentator-folder", None)
+
+
+def test_a_png_named_nii_gz_uploaded_is_refused_in_the_cli_words(fresh, tmp_path, capsys):
+    app = fresh
+    before = app.scene
+    path = tmp_path / "x.nii.gz"
+    path.write_bytes(PNG_BYTES)
+    cli = _cli_import_error(path, tmp_path, capsys)
+    out = app.case.receive("x.nii.gz", PNG_BYTES)
+    text = app.case.message.content if out.error else wait_refused(app, "x.nii.gz")
+    assert cli in text, (cli, text)
+    assert "in all" not in text and "adrenal" not in text and "tumour" not in text, text
+    assert app.scene is before and pending_folders(app) == []
 
 
 def test_a_second_import_while_one_runs_is_refused_and_the_first_completes(fresh, tmp_path):
@@ -414,4 +475,176 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         i = app.markers.keys.index(k)
         assert np.linalg.norm(pos[i] - g.position_m) < 0.01
     finally:
+        page.context.close()
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_a_png_named_nii_gz_chosen_in_the_page_is_refused_in_the_cli_words(
+    fresh, browser, tmp_path, watched, capsys
+):
+    """Through the page's file chooser: the Case panel says what the CLI says."""
+    app = fresh
+    path = tmp_path / "x.nii.gz"
+    path.write_bytes(PNG_BYTES)
+    cli = _cli_import_error(path, tmp_path, capsys)
+    page = open_ready_tab(browser, app, ERRORS, clients=1, width=1280, height=800)
+    try:
+        upload = button(page, "Load scene JSON")
+        if not upload.is_visible():
+            page.get_by_text("Case", exact=True).first.click()
+        upload.wait_for(timeout=10_000)
+        with page.expect_file_chooser() as chooser:
+            upload.click()
+        chooser.value.set_files(str(path))
+        wait_refused(app, "x.nii.gz")
+        page.get_by_text(cli, exact=False).first.wait_for(timeout=30_000)
+        body = page.locator("body").text_content()
+        assert "(117 in all)" not in body and "adrenal" not in body, body
+    finally:
+        page.context.close()
+
+
+# ===================================================================== the tumour step
+def _cli_case(path: Path, out: Path, centre, radius: float) -> dict:
+    from portopt_core.cli import main
+
+    code = main(["import", "segmentation", str(path), "--out", str(out), "--tumor-center",
+                 *(f"{v:g}" for v in centre), "--tumor-radius", f"{radius:g}"])  # fmt: skip
+    assert code == 0
+    return json.loads((out / "scene.json").read_text())
+
+
+def _without_created(doc: dict) -> dict:
+    return {k: v for k, v in doc.items() if k != "created"}
+
+
+class _Click:
+    client = None
+
+
+def test_an_upload_with_no_tumour_places_it_in_the_page_as_the_cli_would(fresh, tmp_path):
+    """TotalSegmentator gives no tumour: the upload opens "Place the tumour" (organs drawn,
+    the inputs in RAS mm), a refusal changes nothing, and the case placed equals the CLI's
+    ``--tumor-center … --tumor-radius …`` import of the same file."""
+    from app.tumour_step import ras_mm_to_base
+
+    app = fresh
+    before = app.scene
+    data = seg_nrrd_bytes(tmp_path, tumour=None)
+    out = app.case.receive("plain.seg.nrrd", data)
+    assert out.job is not None and not out.error
+    step = app.case.tumour
+    assert app.wait_until(lambda: step.open, IMPORT_TIMEOUT_S), app.case.message.content
+    assert app.scene is before  # nothing loaded yet
+    assert "has no tumour structure: place the tumour" in app.case.message.content
+    pv = step.preview
+    assert sorted(pv.organs) == ["kidney_left", "kidney_right", "liver"]
+    assert step.organ.value == "kidney_right" and step.folder.visible
+    # Choosing an organ puts the centre at its centroid (RAS mm): the liver's blob centre.
+    step.organ.value = "liver"
+    assert app.wait_until(lambda: abs(step.r.value - BLOBS["liver"][0][0]) < SPACING_MM, 10)
+    c, _r, _o = step.values()
+    assert np.linalg.norm(np.subtract(c, BLOBS["liver"][0])) < SPACING_MM, c
+    # A click straight down (base −z) onto the liver's top: the point is on its surface,
+    # at R and S of its centre, A = its centre's + its anterior semi-axis (a known place).
+    (cr, ca, cs), (_sr, sa, _ss) = BLOBS["liver"]
+    top = ras_mm_to_base([cr, ca + sa, cs], pv.to_base)
+    assert step.pick(top + np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -1.0])) == ""
+    c, _r, organ = step.values()
+    assert organ == "liver"
+    assert np.linalg.norm(np.subtract(c, [cr, ca + sa, cs])) < SPACING_MM, c
+    # A click on no organ changes nothing.
+    why = step.pick(top + np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, 1.0]))
+    assert why.startswith("the click is on no organ") and step.values()[0] == c
+    # Bad radii: one line, nothing imported.
+    for bad in (0.0, 60.0):
+        step.radius.value = bad
+        step._clicked(_Click())
+        said = html.unescape(app.case.message.content)
+        assert f"Not placed: --tumor-radius must be > 0 and <= 50 mm, got {bad:g}." in said
+        assert app.importer.running is None and app.scene is before
+    # A centre outside the body: the importer's refusal, the step stays for a correction.
+    step.r.value, step.a.value, step.s.value = 400.0, 0.0, 0.0
+    step.radius.value = 14.0
+    step._clicked(_Click())
+    text = wait_refused(app, "plain.seg.nrrd")
+    assert text.count("refused") == 1 and app.scene is before and step.open, text
+    # The tumour where the CLI would put it: the same case as the CLI's.
+    centre, radius = BLOBS["tumour"][0], 14.0
+    step.r.value, step.a.value, step.s.value = centre
+    step.radius.value = radius
+    step._clicked(_Click())
+    wait_imported(app, "import of plain.seg.nrrd")
+    assert not step.open and not step.folder.visible
+    page_doc = json.loads((app.scene.base_dir / "scene.json").read_text())
+    path = tmp_path / "plain.seg.nrrd"
+    path.write_bytes(data)
+    cli_doc = _cli_case(path, tmp_path / "cli", centre, radius)
+    assert _without_created(page_doc) == _without_created(cli_doc)
+    assert "placed in the page at R 55.0, A -2.0, S 25.0 mm" in app.case.message.content
+    assert pending_folders(app) == []
+
+
+@needs_chromium
+@pytest.mark.browser
+def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser, tmp_path, watched):
+    """The whole path in the page: a segmentation with no tumour chosen in the file
+    chooser, the step's inputs by their labels, a click on the liver in the 3D view fills
+    the centre, the radius typed, Place tumour, and the case imported."""
+    from test_app_mesh import look_at
+
+    from app.markers import project
+    from app.tumour_step import LABEL_A, LABEL_ORGAN, LABEL_R, LABEL_RADIUS, LABEL_S
+
+    app = fresh
+    page = open_ready_tab(browser, app, ERRORS, clients=1, width=1280, height=800)
+    try:
+        path = tmp_path / "ts_plain.seg.nrrd"
+        path.write_bytes(seg_nrrd_bytes(tmp_path, tumour=None))
+        upload = button(page, "Load scene JSON")
+        if not upload.is_visible():
+            page.get_by_text("Case", exact=True).first.click()
+        upload.wait_for(timeout=10_000)
+        with page.expect_file_chooser() as chooser:
+            upload.click()
+        chooser.value.set_files(str(path))
+        page.get_by_text("Place the tumour", exact=True).first.wait_for(timeout=120_000)
+        for label in (LABEL_ORGAN, LABEL_R, LABEL_A, LABEL_S, LABEL_RADIUS):
+            page.get_by_label(label, exact=True).first.wait_for(timeout=10_000)
+        # Click the liver's top in the canvas, seen from above.
+        step = app.case.tumour
+        (cr, ca, cs), (_sr, sa, _ss) = BLOBS["liver"]
+        from app.tumour_step import ras_mm_to_base
+
+        top = ras_mm_to_base([cr, ca + sa, cs], step.preview.to_base)
+        app.case_view.set_skin_opacity(0.0)
+        look_at(app, top, top + np.array([0.0, -0.05, 0.45]))
+        page.wait_for_timeout(2500)
+        cam = next(iter(app.server.get_clients().values())).camera
+        u, v = project(top, cam)
+        box = page.locator("canvas[data-engine]").bounding_box()
+        page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
+        assert app.wait_until(lambda: step.organ.value == "liver", 15), step.values()
+        field = page.get_by_label(LABEL_S, exact=True).first
+        page.wait_for_function(
+            "([el, want]) => Math.abs(parseFloat(el.value) - want) < 8",
+            arg=[field.element_handle(), cs],
+            timeout=15_000,
+        )
+        c, _r, _o = step.values()
+        assert np.linalg.norm(np.subtract(c, [cr, ca + sa, cs])) < 2 * SPACING_MM, c
+        page.get_by_text("Place the tumour", exact=True).first.scroll_into_view_if_needed()
+        page.screenshot(path="/tmp/portopt_tumour_step.png")
+        radius = page.get_by_label(LABEL_RADIUS, exact=True).first
+        radius.fill("12")
+        radius.press("Enter")
+        assert app.wait_until(lambda: step.radius.value == 12.0, 10)
+        page.get_by_role("button", name="Place tumour").first.click()
+        wait_imported(app, "import of ts_plain.seg.nrrd")
+        page.get_by_text("placed in the page at R").first.wait_for(timeout=30_000)
+        assert not step.open
+        page.screenshot(path="/tmp/portopt_tumour_placed.png")
+    finally:
+        app.case_view.set_skin_opacity(app.skin.value)
         page.context.close()
