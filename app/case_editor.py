@@ -412,10 +412,16 @@ class CaseEditor:
         }
         self._tumour_job = out.job
         self.tumour.show(Preview(organs, preview.frame_to_base, out.source))
+        table = (
+            " If the NIfTI's labels are not TotalSegmentator's, upload its label-table JSON "
+            "first, then the NIfTI again."
+            if out.source.lower().endswith((".nii", ".nii.gz")) and out.job.label_table is None
+            else ""
+        )
         self.show_message(
             f"{out.source} has no tumour structure: place the tumour below (Case panel, "
             "'Place the tumour'), then the case is imported. The case on screen stays until "
-            "then.",
+            f"then.{table}",
             True,
         )
 

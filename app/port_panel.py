@@ -157,6 +157,16 @@ def port_html(
     organ = organ_row(port)
     if organ:
         head.append(organ)
+    if (port or {}).get("extrapolated"):
+        head.append(
+            _row("skin", "<span class='portopt-extrapolated' style='color:#b35c00'>⚠ "
+                 "extrapolated: this port lies on skin swept beyond the short scan's end; "
+                 "the body there is a guess and organs beyond the scan are unknown</span>")
+        )  # fmt: skip
+    res_n = ((port or {}).get("resilience") or {}).get("neighbours") or []
+    n_ext = sum(1 for n in res_n if n.get("extrapolated"))
+    if n_ext:
+        head.append(_row("skin", f"⚠ {n_ext} of its 12 neighbours lie on extrapolated skin"))
     for w in (port or {}).get("warnings") or []:
         head.append(
             _row("warning", f"<span class='portopt-warning' style='color:#b35c00'>⚠ "

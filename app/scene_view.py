@@ -150,6 +150,21 @@ def mesh_label_point(scene: Scene, organ: MeshOrgan) -> np.ndarray:
     return V[int(np.argmax((V - t.center_m) @ (radial / np.linalg.norm(radial))))]
 
 
+#: Colour of a short scan's extrapolated skin (its wireframe), RGB 0-255.
+EXTRAPOLATED_RGB = (70, 110, 200)
+
+
+def extrapolated_faces(scene: Scene) -> np.ndarray | None:
+    """Indices of the skin's faces beyond the scanned range (``skin.scanned_z_m``: z along
+    the torso axis from its centre [m], by the face's centroid); None without one."""
+    if scene.skin is None or scene.skin.scanned_z_m is None:
+        return None
+    lo, hi = scene.skin.scanned_z_m
+    V, F = scene.skin.data.vertices, scene.skin.data.faces
+    z = (V[F].mean(axis=1) - scene.torso.center_m) @ scene.torso.axis
+    return np.flatnonzero((z < lo) | (z > hi))
+
+
 class CaseView:
     """Draws the patient, the table, the torso cylinder, the kidneys and the tumour."""
 
@@ -165,6 +180,8 @@ class CaseView:
         self._body_key: tuple | None = None
         #: The skin mesh node of a /2 case (None: the human body is drawn instead).
         self.skin_handle = None
+        #: A short scan's extrapolated skin, drawn as a wireframe over it (None: none).
+        self.skin_ext_handle = None
         self._skin_key: str | None = None
         #: Organ nodes by index: (geometry key, node); a mesh node is reused while its key
         #: (triangles and colour) stays the same.
@@ -217,6 +234,22 @@ class CaseView:
         if self.skin_handle is None or key != self._skin_key:
             if self.skin_handle is not None:
                 self.skin_handle.remove()
+            if self.skin_ext_handle is not None:
+                self.skin_ext_handle.remove()
+                self.skin_ext_handle = None
+            ext = extrapolated_faces(scene)
+            if ext is not None and len(ext):
+                # A short scan's skin beyond its ends: drawn distinctly (a wireframe in its
+                # own colour over the skin), for the surgeon sees it is a guess.
+                self.skin_ext_handle = self.server.scene.add_mesh_simple(
+                    "/case/skin_extrapolated",
+                    np.asarray(data.vertices, dtype=np.float32),
+                    np.asarray(data.faces[ext], dtype=np.int32),
+                    color=EXTRAPOLATED_RGB,
+                    wireframe=True,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
             self.skin_handle = self.server.scene.add_mesh_simple(
                 "/case/skin",
                 np.asarray(data.vertices, dtype=np.float32),

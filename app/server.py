@@ -81,6 +81,7 @@ from .region import PATCH_RGB, RegionEditor
 from .replay import NEAREST_RGB, PHASE_RGB, RCM_RGB, Replay
 from .scene_view import (
     CONTOUR_RGB,
+    EXTRAPOLATED_RGB,
     KIDNEY_RGB,
     PLANE_RGB,
     TORSO_RGB,
@@ -189,6 +190,11 @@ def legend_html(columns: int = 2, scene: Scene | None = None) -> str:
             f"{sw(BODY_COLOR)} patient's skin (mesh): the ports lie on it",
             f"{sw(TORSO_RGB)} torso cylinder: its axis gives z and α",
         ]
+        if scene.skin.scanned_z_m is not None:
+            body.append(
+                f"{sw(EXTRAPOLATED_RGB, '▦')} skin extrapolated beyond the short scan (its end "
+                "slices swept): ports there are a guess, organs beyond unknown"
+            )
     else:
         body = [
             f"{sw(BODY_COLOR)} patient (translucent skin) on the table",

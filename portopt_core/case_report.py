@@ -516,6 +516,16 @@ def _port_section(
     rows.append(("Organ clearance (tool inside the body)", otext))
     for w in port.get("warnings") or []:
         rows.append(("Warning", f"<span class='bad'>{_e(w)}</span>"))
+    n_ext = sum(1 for n in (r.get("neighbours") or []) if n.get("extrapolated"))
+    if port.get("extrapolated") or n_ext:
+        rows.append((
+            "Extrapolated skin",
+            "<span class='bad'>"
+            + ("this port lies on skin swept beyond the short scan's end; " if
+               port.get("extrapolated") else "")
+            + (f"{n_ext} of its 12 neighbours do; " if n_ext else "")
+            + "the body there is a guess and organs beyond the scan are unknown</span>",
+        ))  # fmt: skip
     links = clear.get("links") or []
     ltab = ""
     if links:

@@ -21,7 +21,7 @@ import numpy as np
 
 from .anatomy.meshes import UNITS, MeshData, read_mesh
 from .errors import SceneError
-from .scene_values import _positive, _printable, _set, _show, _text, _vector
+from .scene_values import _number, _positive, _printable, _set, _show, _text, _vector
 
 __all__ = [
     "DEFAULT_FIELD_EXTENT_M",
@@ -210,20 +210,41 @@ class Skin:
     Attributes:
         mesh: the file as the scene names it; units: "m" or "mm".
         data: the triangles in the base frame and the file's hash.
+        scanned_z_m: (z_lo, z_hi) [m] along the torso axis from its centre where the skin
+            is the scan's own; beyond it, it is extrapolated (a short scan's end
+            cross-sections swept along the body axis, :mod:`.imaging.importer`), and a
+            port there is ``"extrapolated": true``. None: the whole skin is real.
     """
 
     mesh: str
     units: str
     data: MeshData = field(repr=False)
-    displaceable: bool = False
+    scanned_z_m: tuple[float, float] | None = None
 
     @classmethod
     def load(cls, doc: dict[str, Any], base_dir: Path | None, to_base: np.ndarray | None) -> Skin:
         """Read the skin of scene entry ``doc``."""
         units = check_units(doc.get("units", "m"), "skin.units")
         mesh = check_mesh_path(doc["mesh"], "skin.mesh")
+        scanned = None
+        if "scanned_z_m" in doc:
+            lo, hi = (
+                _number(v, f"skin.scanned_z_m[{i}]") for i, v in enumerate(doc["scanned_z_m"])
+            )
+            if not lo < hi:
+                raise SceneError(
+                    f"skin.scanned_z_m must be [z_lo, z_hi] with z_lo < z_hi, got {[lo, hi]}"
+                )
+            scanned = (lo, hi)
         data = read_mesh(resolve(mesh, base_dir), units=units, to_base=to_base, where="skin.mesh")
-        return cls(mesh, units, data)
+        return cls(mesh, units, data, scanned)
+
+    def extrapolated(self, z_m: float) -> bool:
+        """Whether the skin at z [m] (along the torso axis) lies beyond the scan."""
+        if self.scanned_z_m is None:
+            return False
+        lo, hi = self.scanned_z_m
+        return not (lo - 1e-9 <= z_m <= hi + 1e-9)
 
     def surface(self):  # -> SkinSurface (imported lazily: ray casting is not always needed)
         """The ray-casting surface of this skin (built once, then cached)."""
@@ -237,10 +258,13 @@ class Skin:
 
     def to_dict(self) -> dict[str, Any]:
         """The skin's entry of the scene document."""
-        return {"mesh": self.mesh, "units": self.units}
+        doc: dict[str, Any] = {"mesh": self.mesh, "units": self.units}
+        if self.scanned_z_m is not None:
+            doc["scanned_z_m"] = [float(v) for v in self.scanned_z_m]
+        return doc
 
     def identity(self) -> tuple[Any, ...]:
-        return (self.units, self.data.sha256)
+        return (self.units, self.data.sha256, self.scanned_z_m)
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not Skin:

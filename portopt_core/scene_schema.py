@@ -286,6 +286,14 @@ def _v2_schema(v1: dict[str, Any]) -> dict[str, Any]:
             "mesh": _mesh_ref("the body surface: STL/OBJ/PLY/GLB"),
             "units": _units(),
             "sha256": _sha(),
+            "scanned_z_m": {
+                "type": "array",
+                "description": "[z_lo, z_hi] along the torso axis from its centre [m] where "
+                "the skin is the scan's; beyond, it is extrapolated (a short scan's ends swept)",
+                "items": {"type": "number"},
+                "minItems": 2,
+                "maxItems": 2,
+            },
         },
         ["mesh"],
         "the patient's skin: ports lie where the ray from the torso axis leaves it",

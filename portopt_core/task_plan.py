@@ -70,6 +70,8 @@ class PortGeometry:
         off_skin: why there is no port at (z, α) (the ray misses the skin), else "". Then
             position and normal are the torso cylinder's, for display only.
         on_skin: the port is a skin point (position and normal from the skin mesh).
+        extrapolated: the port lies on skin extrapolated beyond a short scan's end
+            (``skin.scanned_z_m``): the body there is a guess, organs beyond are unknown.
     """
 
     z_m: float
@@ -80,6 +82,7 @@ class PortGeometry:
     depth_m: float
     off_skin: str = ""
     on_skin: bool = False
+    extrapolated: bool = False
 
 
 #: Skin ports kept per scene (a search asks for each port and its 12 neighbours).
@@ -108,7 +111,10 @@ def port_geometry(scene: Scene, z_m: float, alpha_deg: float) -> PortGeometry:
             (p, n), on_skin = hit, True
     d = scene.tumor.center_m - p
     depth = float(np.linalg.norm(d))
-    return PortGeometry(float(z_m), float(alpha_deg), p, n, d / depth, depth, off, on_skin)
+    extra = scene.skin is not None and scene.skin.extrapolated(float(z_m))
+    return PortGeometry(
+        float(z_m), float(alpha_deg), p, n, d / depth, depth, off, on_skin, extra
+    )  # fmt: skip
 
 
 def skin_port(scene: Scene, z_m: float, alpha_deg: float) -> tuple[np.ndarray, np.ndarray] | None:

@@ -230,8 +230,8 @@ def test_a_zipped_totalsegmentator_folder_without_a_body_mask_says_the_skin_is_a
 
 
 def test_a_multilabel_nifti_uses_the_label_table_sent_before_it(fresh, tmp_path):
-    """Without a table the TotalSegmentator classes name no tumour: refused, in one line
-    that says to send a table; with the table sent first, imported by its names."""
+    """Without a table the TotalSegmentator classes name no tumour: the tumour step opens
+    and says a table may be sent; with the table sent first, imported by its names."""
     app = fresh
     A, shape = _grid(SPACING_MM)
     m = _phantom(A, shape)
@@ -242,12 +242,15 @@ def test_a_multilabel_nifti_uses_the_label_table_sent_before_it(fresh, tmp_path)
     data = nifti_bytes(labels, A, tmp_path)
     before, cases = app.scene, case_folders(app)
     assert app.case.receive("labels.nii.gz", data).job is not None
-    msg = wait_refused(app, "labels.nii.gz")
+    assert app.wait_until(lambda: app.case.tumour.open, IMPORT_TIMEOUT_S)
+    msg = app.case.message.content
     assert "labels.nii.gz has no tumour structure" in msg and "label-table JSON" in msg
-    assert app.scene is before and case_folders(app) == cases and pending_folders(app) == []
-    # The page sends JSON files first: the table waits, the NIfTI uses it.
+    assert app.scene is before and case_folders(app) == cases
+    # The page sends JSON files first: the table waits, the NIfTI uses it (the step and
+    # its staged files are let go).
     out = app.case.receive("labels.json", json.dumps(table).encode())
     assert out.job is None and out.error == "", out.error
+    assert not app.case.tumour.open
     assert "a label table of 5 structures" in app.case.message.content
     assert app.case.receive("labels.nii.gz", data).job is not None
     wait_imported(app, "import of labels.nii.gz")

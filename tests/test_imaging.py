@@ -479,3 +479,56 @@ def test_a_tumour_given_by_hand_must_be_on_an_organ_inside_the_body(tmp_path, sm
     )  # fmt: skip
     assert code == 0, err
     assert load_scene(out / "scene.json").organ("kidney_right").hosts_tumor
+
+
+def test_a_short_scan_is_extended_and_its_ports_are_extrapolated(tmp_path):
+    """A 9 cm scan (issue 18 §3): the skin is extended beyond both ends (the end slices
+    swept along S, at most 15 cm), the region is the paper's whole z range, the scene says
+    where the skin is the scan's own, and ports beyond it are extrapolated."""
+    from portopt_core.imaging.importer import MAX_EXTENSION_M
+    from portopt_core.task_plan import port_geometry
+
+    A, shape = _grid(6.0)
+    masks = _phantom(A, shape)
+    s = (A[:3, :3] @ np.stack([np.zeros(shape[2]), np.zeros(shape[2]), np.arange(shape[2])]))[2]
+    s += A[2, 3]
+    keep = np.flatnonzero(np.abs(s) <= 45.0)  # S −45 … +45 mm: 9 cm round the kidneys
+    k0, k1 = int(keep[0]), int(keep[-1]) + 1
+    A2 = A.copy()
+    A2[:3, 3] = A[:3, :3] @ np.array([0.0, 0.0, k0]) + A[:3, 3]
+    folder = tmp_path / "ts"
+    folder.mkdir()
+    for name, m in masks.items():
+        if name == "liver":
+            continue  # above the scan
+        nib.save(nib.Nifti1Image(m[:, :, k0:k1].astype(np.uint8), A2), folder / f"{name}.nii.gz")
+    res = import_segmentation(folder, tmp_path / "case", ImportOptions(tumor_label="tumour"))
+    notes = " | ".join(res.warnings)
+    assert "the scan covers S -45 … +45 mm (9.0 cm)" in notes, notes
+    assert "short scan: the skin is extended 15.0 cm below and 15.0 cm above it" in notes, notes
+    scene = load_scene(res.scene_path)
+    assert scene.region.z_min_m == -0.15 and scene.region.z_max_m == 0.15  # not clipped
+    lo, hi = scene.skin.scanned_z_m
+    renal_s = np.mean([BLOBS["kidney_right"][0][2], BLOBS["kidney_left"][0][2]])
+    assert (
+        abs(lo - (-0.048 - renal_s / 1000)) < 0.006 and abs(hi - (0.048 - renal_s / 1000)) < 0.006
+    )
+    # The extended skin reaches (scan end ± 15 cm) along the torso axis.
+    z = (scene.skin.data.vertices - scene.torso.center_m) @ scene.torso.axis
+    assert z.min() < lo - MAX_EXTENSION_M + 0.01 and z.max() > hi + MAX_EXTENSION_M - 0.01
+    inside, outside = port_geometry(scene, 0.0, 150.0), port_geometry(scene, 0.15, 150.0)
+    assert not inside.extrapolated and outside.extrapolated
+    assert not outside.off_skin and outside.on_skin  # a port there, on the swept skin
+    # Beyond the scan's end plus the 15 cm cap (+4 cm + 15 cm < 20 cm): no skin, as said.
+    far = port_geometry(scene, 0.20, 150.0)
+    assert far.extrapolated and "no skin there" in far.off_skin
+    # The search output and the page say so.
+    from app.scene_view import extrapolated_faces
+    from portopt_core.search.summary import summarise
+    from portopt_core.simulate import Simulator
+
+    sim = Simulator(scene)
+    assert summarise(sim.run(0.15, 150.0)).get("extrapolated") is True
+    assert "extrapolated" not in summarise(sim.run(0.0, 150.0))
+    ext = extrapolated_faces(scene)
+    assert 0 < len(ext) < len(scene.skin.data.faces)

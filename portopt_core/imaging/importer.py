@@ -32,6 +32,7 @@ from .ct_body import CTVolume, check_covers, ct_body_mask, read_ct
 from .models import MODEL_SUFFIXES, read_model
 from .registration import (
     AXIS_MARGIN_M,
+    RAS_S,
     fit_body_axis,
     renal_level,
     supine_to_base,
@@ -293,11 +294,18 @@ class _Source:
                                          f"{len(members)} structures"))  # fmt: skip
         return merge_surfaces(name, [self.surface(m) for m in members], MAX_FACES)
 
-    def body(self, ct: CTVolume | None = None) -> Surface:
+    def body(
+        self, ct: CTVolume | None = None, renal_s_mm: float | None = None
+    ) -> tuple[Surface, tuple[float, float] | None]:
         """The skin: the first body structure present (:data:`~.labels.BODY_NAMES`), its
         holes filled slice by slice and only its largest part kept (it wins over ``ct``);
         else the CT's body (:func:`~.ct_body.ct_body_mask`); else the convex hull, slice
-        by slice, of every structure of the volume (a warning)."""
+        by slice, of every structure of the volume (a warning).
+
+        A volume's body is then extended beyond a scan too short for the region round
+        ``renal_s_mm`` (:func:`_extend_short_scan`); returns the surface and the scanned
+        S range [mm] when it was extended (else None)."""
+        mask: Mask | None = None
         for name in lb.BODY_NAMES:
             if name in self.names:
                 if ct is not None:
@@ -306,17 +314,20 @@ class _Source:
                         f"({name}), which wins over the CT's threshold; the CT poses the table"
                     )
                 if self.kind == "model-folder":
-                    return self.surface(name).renamed("skin")
-                mask = self.mask(name)
-                return mask_surface(_solid_body(mask, self.notes)).renamed("skin")
-        if ct is not None:
-            return mask_surface(ct_body_mask(ct, self.notes)).renamed("skin")
-        if self.kind == "model-folder":
+                    return self.surface(name).renamed("skin"), None
+                mask = _solid_body(self.mask(name), self.notes)
+                break
+        if mask is None and ct is not None:
+            mask = ct_body_mask(ct, self.notes)
+        if mask is None and self.kind == "model-folder":
             raise InputError(
                 f"{self.path}: no body model ({', '.join(n + '.stl' for n in lb.BODY_NAMES)}); "
                 "export the body (skin) segment too"
             )
-        return mask_surface(self._hull_body()).renamed("skin")
+        if mask is None:
+            mask = self._hull_body()
+        mask, scanned = _extend_short_scan(mask, renal_s_mm, self.notes, ct is None)
+        return mask_surface(mask).renamed("skin"), scanned
 
     def _hull_body(self) -> Mask:
         from skimage.morphology import convex_hull_image
@@ -344,6 +355,79 @@ def _slice_axis(grid: Grid) -> int:
     """The voxel axis closest to the patient's S (axial slices are across it)."""
     D = grid.affine[:3, :3] / grid.spacing_mm
     return int(np.argmax(np.abs(D[2])))
+
+
+#: A short scan's skin is extended until it covers the paper's region (±15 cm round the
+#: renal level) plus the neighbours' ±5 cm and this much more [m] …
+SCAN_NEED_M = 0.21
+#: … by at most this much at each end [m] (the end cross-section swept along the body
+#: axis): beyond it the body is too far from what was scanned to be guessed.
+MAX_EXTENSION_M = 0.15
+
+
+def _slices_s_mm(mask: Mask, k: int) -> np.ndarray:
+    """S [mm] of each slice (along voxel axis k) of the mask's box, at the box's centre."""
+    n = mask.voxels.shape[k]
+    ijk = np.tile(np.asarray(mask.offset, dtype=float) + 0.5 * (np.array(mask.voxels.shape) - 1),
+                  (n, 1))  # fmt: skip
+    ijk[:, k] = mask.offset[k] + np.arange(n)
+    return mask.grid.to_ras_mm(ijk)[:, 2]
+
+
+def _extend_short_scan(
+    mask: Mask, renal_s_mm: float | None, notes: list[str], say_reach: bool = True
+) -> tuple[Mask, tuple[float, float] | None]:
+    """A body mask extended beyond a scan that is too short (see SCAN_NEED_M), and the
+    scanned S range [mm] (None: not extended).
+
+    The rule: along the voxel axis nearest the patient's S (the axial slices'), where
+    the scan cut the body (it reaches the grid's first or last slice), that end slice of
+    the body is repeated outwards, slice by slice, until the
+    body reaches ``renal ± SCAN_NEED_M`` or MAX_EXTENSION_M beyond the scan's end. The
+    region's z range then follows the extended body, and the scene's
+    ``skin.scanned_z_m`` says where the skin is the scan's own: ports and neighbours
+    beyond it are ``"extrapolated": true``. Organs beyond the scan are not known.
+    ``say_reach``: say how far the scan reaches (False when the CT's note says it).
+    """
+    k = _slice_axis(mask.grid)
+    s = _slices_s_mm(mask, k)
+    half = 0.5 * abs(float(s[1] - s[0])) if len(s) > 1 else 0.5 * float(mask.grid.spacing_mm[k])
+    lo_s, hi_s = float(min(s[0], s[-1])) - half, float(max(s[0], s[-1])) + half
+    renal = 0.5 * (lo_s + hi_s) if renal_s_mm is None else float(renal_s_mm)
+    need, cap = SCAN_NEED_M * 1000.0, MAX_EXTENSION_M * 1000.0
+    # Only an end the scan cut (the body reaches the grid's first or last slice) is
+    # extended: a body that ends inside the scan (the hull of organs that end) is whole.
+    up = len(s) < 2 or s[-1] >= s[0]
+    cut_first = mask.offset[k] == 0
+    cut_last = mask.offset[k] + mask.voxels.shape[k] == mask.grid.shape[k]
+    cut_lo, cut_hi = (cut_first, cut_last) if up else (cut_last, cut_first)
+    add_lo = min(cap, max(0.0, lo_s - (renal - need))) if cut_lo else 0.0
+    add_hi = min(cap, max(0.0, (renal + need) - hi_s)) if cut_hi else 0.0
+    if say_reach:
+        notes.append(
+            f"the scan covers S {lo_s:+.0f} … {hi_s:+.0f} mm ({(hi_s - lo_s) / 10:.1f} cm), "
+            f"{(renal - lo_s) / 10:.1f} cm below and {(hi_s - renal) / 10:.1f} cm above the "
+            "renal level"
+        )
+    if add_lo <= 0.0 and add_hi <= 0.0:
+        return mask, None
+    ds = abs(float(s[1] - s[0])) if len(s) > 1 else float(mask.grid.spacing_mm[k])
+    vox = np.moveaxis(mask.voxels, k, 0)
+    n_lo, n_hi = int(np.ceil(add_lo / ds)), int(np.ceil(add_hi / ds))
+    first, last = (vox[:1], vox[-1:]) if up else (vox[-1:], vox[:1])
+    low, high = np.repeat(first, n_lo, axis=0), np.repeat(last, n_hi, axis=0)
+    stacked = np.concatenate([low, vox, high] if up else [high, vox, low], axis=0)
+    offset = list(mask.offset)
+    offset[k] -= n_lo if up else n_hi
+    ext = Mask(mask.name, np.ascontiguousarray(np.moveaxis(stacked, 0, k)), tuple(offset),
+               mask.grid, mask.source)  # fmt: skip
+    notes.append(
+        f"short scan: the skin is extended {n_lo * ds / 10:.1f} cm below and "
+        f"{n_hi * ds / 10:.1f} cm above it (its end cross-sections swept along S, at most "
+        f"{MAX_EXTENSION_M * 100:g} cm): ports and neighbours there are extrapolated; organs "
+        "beyond the scan are not known"
+    )
+    return ext, (lo_s, hi_s)
 
 
 def _solid_body(mask: Mask, notes: list[str]) -> Mask:
@@ -511,14 +595,21 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
         else:
             held["tumour centre (--tumor-center)"] = np.asarray(options.tumor_center_ras_mm)
         check_covers(ct, held)
-    body = src.body(ct)
-    if ct is None:
-        surfaces = _organ_surfaces(src, organs)
     centroids = {
         k: src.centroid_m(k)
         for k in ("kidney_right", "kidney_left", "vertebrae_L1", "vertebrae_L2")
         if k in src.names and not src.is_empty(k)
     }
+    # The renal level (for a short scan's extension) before the body: from the kidneys
+    # or L1/L2; without them the body's middle (renal_level's own fallback).
+    early = [centroids[k] for k in ("kidney_right", "kidney_left") if k in centroids] or [
+        centroids[k] for k in ("vertebrae_L1", "vertebrae_L2") if k in centroids
+    ]
+    body, scanned_s_mm = src.body(
+        ct, float(np.mean(early, axis=0) @ RAS_S) * 1000.0 if early else None
+    )
+    if ct is None:
+        surfaces = _organ_surfaces(src, organs)
     renal, renal_rule = renal_level(centroids, body)
     axis = fit_body_axis(body, renal)
     if options.to_base is not None:
@@ -532,6 +623,13 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
             f"level at the default torso centre; renal level = {renal_rule})"
         )
     torso = torso_entry(axis, to_base)
+    skin_entry: dict[str, object] = {"mesh": "skin.stl", "units": "m"}
+    if scanned_s_mm is not None:
+        # Where the skin is the scan's own, as z along the torso axis from its centre
+        # (the renal level on the body's axis, which runs along RAS S): RAS S [mm] → m,
+        # minus the centre's S.
+        s_r = float(axis.point_m @ RAS_S)
+        skin_entry["scanned_z_m"] = [round(v / 1000.0 - s_r, 6) for v in scanned_s_mm]
     region = _region(axis.extent_m, notes)
     port_mid = _middle_port(torso, region)
 
@@ -595,7 +693,7 @@ def import_segmentation(path: Path, out_dir: Path, options: ImportOptions) -> Im
         ),
         "torso": torso,
         "frame": {"to_base": [[float(x) for x in row] for row in to_base]},
-        "skin": {"mesh": "skin.stl", "units": "m"},
+        "skin": skin_entry,
         "organs": organ_docs,
         "tumor": tumor,
         "region": region,

@@ -72,15 +72,16 @@ def assemble_port(
                 }
             )
             continue
-        entries.append(
-            {
-                "z_m": n["z_m"],
-                "alpha_deg": n["alpha_deg"],
-                "feasible": n["feasible"],
-                "reason": n["reason"],
-                "metrics": n["metrics"],
-            }
-        )
+        entry = {
+            "z_m": n["z_m"],
+            "alpha_deg": n["alpha_deg"],
+            "feasible": n["feasible"],
+            "reason": n["reason"],
+            "metrics": n["metrics"],
+        }
+        if n.get("extrapolated"):  # on skin beyond a short scan (written only then)
+            entry["extrapolated"] = True
+        entries.append(entry)
     block: dict[str, Any] = {
         "deltas": None,
         "F_star": None,

@@ -66,6 +66,10 @@ def summarise(run: PortRun) -> dict[str, Any]:
         out["warnings"] = list(run.warnings)
     if run.postures_tried > 1:
         out["postures_tried"] = run.postures_tried
+    if g.extrapolated:
+        # On skin swept beyond a short scan's end (issue 18 §3): written only when so, so
+        # every other document stays byte-identical.
+        out["extrapolated"] = True
     if g.on_skin:
         # A skin port: its outward normal (a /1 or cylinder port's is n(α), not written, so
         # old documents stay byte-identical).
