@@ -91,6 +91,12 @@ class ImportJob:
     inside: Path | None = None
     tumor_center_ras_mm: tuple[float, float, float] | None = None
     tumor_radius_mm: float | None = None
+    #: The CLI's --to-base (a JSON {"to_base": 4×4} uploaded with it) and --ct (a CT
+    #: NIfTI named ``ct.nii.gz``, or ``*_ct.nii.gz``, in the zip or uploaded before it).
+    to_base: tuple[tuple[float, ...], ...] | None = None
+    to_base_source: str = ""
+    ct: Path | None = None
+    ct_source: str = ""
 
     @property
     def out_dir(self) -> Path:
@@ -176,6 +182,8 @@ def find_tumor(names: list[str], where: str, kind: str) -> str:
 def _said(text: str, job: ImportJob) -> str:
     """``text`` with the staged paths replaced by the uploaded file's name: a staged file
     is the upload itself; a file inside a zip is ``upload.zip: its/path``."""
+    if job.ct is not None:
+        text = text.replace(str(job.ct), job.ct_source or job.ct.name)
     if job.inside is None:  # a file uploaded alone: its staged copy is the upload
         text = text.replace(str(job.source), job.upload)
     else:
@@ -212,6 +220,7 @@ def run_import(job: ImportJob) -> dict[str, Any]:
                 tumor_radius_mm=job.tumor_radius_mm,
                 label_table=job.label_table,
                 name=name,
+                **_extra_options(job),
             )
         else:
             try:
@@ -220,7 +229,9 @@ def run_import(job: ImportJob) -> dict[str, Any]:
                 if any(TUMOR_NAME.search(n) for n in names):
                     raise  # several tumours: the surgeon keeps one
                 return _preview(job, kind, names)
-            options = ImportOptions(tumor_label=tumor, label_table=job.label_table, name=name)
+            options = ImportOptions(
+                tumor_label=tumor, label_table=job.label_table, name=name, **_extra_options(job)
+            )
         res = import_segmentation(job.source, job.out_dir, options)
     except PortOptError as err:
         return {"error": _said(str(err), job)}
@@ -231,6 +242,8 @@ def run_import(job: ImportJob) -> dict[str, Any]:
             None if job.tumor_center_ras_mm is None else list(job.tumor_center_ras_mm)
         ),
         "tumor_radius_mm": job.tumor_radius_mm,
+        "to_base_source": job.to_base_source if job.to_base is not None else "",
+        "ct_source": job.ct_source if job.ct is not None else "",
         "tumor_host": res.tumor_host,
         "structures": [
             {"name": s.name, "role": s.role, "faces": s.faces, "faces_before": s.faces_before}
@@ -239,6 +252,17 @@ def run_import(job: ImportJob) -> dict[str, Any]:
         "warnings": [_said(w, job) for w in res.warnings],
         "wall_s": float(res.wall_s),
     }
+
+
+def _extra_options(job: ImportJob) -> dict[str, Any]:
+    """The CLI's --to-base and --ct of a staged import, as ImportOptions' keywords."""
+    out: dict[str, Any] = {}
+    if job.to_base is not None:
+        out["to_base"] = np.asarray(job.to_base, dtype=float)
+        out["to_base_file"] = job.to_base_source
+    if job.ct is not None:
+        out["ct"] = job.ct
+    return out
 
 
 #: Where the preview's provisional tumour goes: the first of these present (else the
@@ -298,7 +322,7 @@ def _preview(job: ImportJob, kind: str, names: list[str]) -> dict[str, Any]:
     centre = _provisional_centre(job, kind, names)
     options = ImportOptions(
         tumor_center_ras_mm=tuple(float(v) for v in centre), tumor_radius_mm=10.0,
-        label_table=job.label_table, name=f"import of {job.upload}",
+        label_table=job.label_table, name=f"import of {job.upload}", **_extra_options(job),
     )  # fmt: skip
     res = import_segmentation(job.source, job.preview_dir, options)
     return {
@@ -347,10 +371,14 @@ def import_report(report: dict[str, Any], upload: str, ports: int, total_s: floa
         f"Tumour: {what}"
         + (f", on the {_pretty(host)}." if host else ", on no organ (none within 3 cm).")
     )
-    lines.append(
-        "Patient placed supine on the table as in the default case (no registration "
-        f"given); ports: the paper's region, {ports} candidates over the right flank."
+    placed = (
+        f"Patient placed by the registration {report['to_base_source']}"
+        if report.get("to_base_source")
+        else "Patient placed supine on the table as in the default case (no registration given)"
     )
+    lines.append(f"{placed}; ports: the paper's region, {ports} candidates over the right flank.")
+    if report.get("ct_source"):
+        lines.append(f"Skin and table from the CT {report['ct_source']}.")
     missing, other = [], []
     for w in report.get("warnings", []):
         m = _MISSING_DEFAULT.match(w)

@@ -442,6 +442,78 @@ class Pending:
     total: int = 0
     label_table: dict[int, str] | None = None
     table_source: str = ""
+    #: A ``{"to_base": 4×4}`` JSON and a CT NIfTI uploaded before the segmentation (the
+    #: CLI's --to-base and --ct), held for it.
+    to_base: tuple[tuple[float, ...], ...] | None = None
+    to_base_source: str = ""
+    ct: Path | None = None
+    ct_source: str = ""
+
+
+def is_ct_name(name: str) -> bool:
+    """Whether an uploaded NIfTI is the CT (the CLI's --ct), by its name: ``ct.nii(.gz)``,
+    ``*_ct.nii(.gz)`` or ``ct_*.nii(.gz)`` (TotalSegmentator's masks never are)."""
+    low = PurePosixPath(name).name.lower()
+    for suffix in (".nii.gz", ".nii"):
+        if low.endswith(suffix):
+            stem = low[: -len(suffix)]
+            return stem == "ct" or stem.endswith("_ct") or stem.startswith("ct_")
+    return False
+
+
+def _take_ct(inside: Path, folder: Path, where: str) -> tuple[Path | None, str]:
+    """The CT of an extracted zip (:func:`is_ct_name`), moved out of it into
+    ``folder/ct``; (None, "") without one; SceneError if there are several."""
+    cts = sorted(p for p in inside.rglob("*") if p.is_file() and is_ct_name(p.name))
+    if not cts:
+        return None, ""
+    if len(cts) > 1:
+        shown = ", ".join(p.relative_to(inside).as_posix() for p in cts[:4])
+        raise SceneError(f"{where} holds {len(cts)} CT files ({shown}): keep one")
+    (folder / "ct").mkdir(mode=0o700, exist_ok=True)
+    dest = folder / "ct" / cts[0].name
+    os.replace(cts[0], dest)
+    return dest, f"{where}: {cts[0].relative_to(inside).as_posix()}"
+
+
+def _take_to_base(inside: Path, where: str) -> tuple[tuple[tuple[float, ...], ...] | None, str]:
+    """The ``{"to_base": …}`` JSON of an extracted zip, read and removed from it; (None, "")
+    without one; SceneError if there are several or it is not rigid."""
+    found = []
+    for p in sorted(q for q in inside.rglob("*") if q.suffix.lower() == SCENE_SUFFIX):
+        try:
+            doc = json.loads(p.read_bytes().decode("utf-8-sig"))
+        except (ValueError, UnicodeDecodeError, OSError):
+            continue
+        if looks_like_to_base(doc):
+            found.append(p)
+    if not found:
+        return None, ""
+    if len(found) > 1:
+        shown = ", ".join(p.relative_to(inside).as_posix() for p in found[:4])
+        raise SceneError(f"{where} holds {len(found)} registrations ({shown}): keep one")
+    rel = f"{where}: {found[0].relative_to(inside).as_posix()}"
+    T = read_to_base_json(found[0], rel)
+    found[0].unlink()
+    return T, rel
+
+
+def looks_like_to_base(doc: Any) -> bool:
+    """Whether a JSON document is a registration ``{"to_base": 4×4}`` (the CLI's --to-base)."""
+    return isinstance(doc, dict) and set(doc) == {"to_base"}
+
+
+def read_to_base_json(path: Path, where: str) -> tuple[tuple[float, ...], ...]:
+    """The rigid 4×4 of a ``{"to_base": …}`` file, checked as the CLI checks --to-base
+    (SceneError naming the upload)."""
+    from portopt_core.errors import InputError
+    from portopt_core.imaging.registration import read_to_base
+
+    try:
+        T = read_to_base(path)
+    except InputError as err:
+        raise SceneError(str(err).replace(str(path), where)) from None
+    return tuple(tuple(float(v) for v in row) for row in T)
 
 
 @dataclass(frozen=True)
@@ -588,13 +660,25 @@ class CaseUploads:
                 inside = folder / "in" / _zip_stem(name)
                 inside.mkdir(mode=0o700, parents=True)
                 unzip_case(content, name, inside)
+                # The CLI's --ct and --to-base travel in the zip: taken out before the
+                # segmentation is looked for (a CT is no mask, a registration no case).
+                ct, ct_source = _take_ct(inside, folder, _shown(name))
+                to_base, to_base_source = _take_to_base(inside, _shown(name))
                 source = segmentation_in(inside, _shown(name))
                 if source is None:
+                    if ct is not None or to_base is not None:
+                        raise SceneError(
+                            f"{_shown(name)} holds a CT or a registration but no "
+                            "segmentation to import"
+                        )
                     scene_file = find_scene_file(inside, _shown(name))
                     return self._load(inside, scene_file, _shown(name))
                 table, table_source = self._zip_table(source, inside, _shown(name))
                 staged = True
-                job = ImportJob(source, folder, _shown(name), table, table_source, inside)
+                job = ImportJob(
+                    source, folder, _shown(name), table, table_source, inside,
+                    to_base=to_base, to_base_source=to_base_source, ct=ct, ct_source=ct_source,
+                )  # fmt: skip
                 return Outcome(job=job, source=_shown(name))
             finally:
                 if not staged:
@@ -632,22 +716,54 @@ class CaseUploads:
     def _volume_file(self, name: str, content: bytes) -> Outcome:
         """A ``.seg.nrrd`` or NIfTI file: staged for import, with the pending label table
         (uploaded just before it) for a NIfTI."""
+        if is_ct_name(name):
+            return self._ct_file(name, content)
         pend = self.pending
         table, table_source = None, ""
         if pend is not None and not name.lower().endswith(".nrrd"):
             table, table_source = pend.label_table, pend.table_source
-        self._drop_pending()  # a segmentation is a whole case
         folder = self._new_folder()
+        ct, ct_source = None, ""
         try:
             inside = folder / "in"
             inside.mkdir(mode=0o700)
             staged = inside / _staged_name(name)
             _write_new(staged, [content], MAX_VOLUME_BYTES, _shown(name))
+            if pend is not None and pend.ct is not None:  # the CT sent before it
+                (folder / "ct").mkdir(mode=0o700)
+                ct = folder / "ct" / pend.ct.name
+                os.replace(pend.ct, ct)
+                ct_source = pend.ct_source
         except BaseException:
             shutil.rmtree(folder, ignore_errors=True)
             raise
-        job = ImportJob(staged, folder, _shown(name), table, table_source)
+        to_base = pend.to_base if pend is not None else None
+        to_base_source = pend.to_base_source if pend is not None else ""
+        self._drop_pending()  # a segmentation is a whole case
+        job = ImportJob(
+            staged, folder, _shown(name), table, table_source, to_base=to_base,
+            to_base_source=to_base_source, ct=ct, ct_source=ct_source,
+        )  # fmt: skip
         return Outcome(job=job, source=_shown(name))
+
+    def _ct_file(self, name: str, content: bytes) -> Outcome:
+        """A CT (by its name, :func:`is_ct_name`): held until the segmentation comes."""
+        pend = self.pending
+        if pend is None:
+            pend = self.pending = Pending(self._new_folder())
+        if pend.ct is not None:
+            pend.ct.unlink(missing_ok=True)
+        spot = pend.folder / ".held" / f"{secrets.token_hex(8)}_{_staged_name(name)}"
+        _write_new(spot, [content], MAX_VOLUME_BYTES, _shown(name))
+        pend.ct, pend.ct_source = spot, _shown(name)
+        return Outcome(
+            held=tuple(sorted(pend.files)),
+            source=_shown(name),
+            note=(
+                f"{_shown(name)} received: the CT (the command line's --ct). Now upload the "
+                "segmentation made from it; its skin is built from this CT."
+            ),
+        )
 
     def _label_table(self, pend: Pending, name: str, content: bytes) -> Outcome:
         """A label table: checked, then held until the multi-label NIfTI comes."""
@@ -693,6 +809,22 @@ class CaseUploads:
             doc = None
         if looks_like_label_table(doc):
             return self._label_table(pend, name, content)
+        if looks_like_to_base(doc):
+            spot = pend.folder / ".held" / secrets.token_hex(8)
+            _write_new(spot, [content], MAX_SCENE_BYTES, _shown(name))
+            try:
+                pend.to_base = read_to_base_json(spot, _shown(name))
+            finally:
+                spot.unlink(missing_ok=True)
+            pend.to_base_source = _shown(name)
+            return Outcome(
+                held=tuple(sorted(pend.files)),
+                source=_shown(name),
+                note=(
+                    f"{_shown(name)} received: a registration (the command line's --to-base). "
+                    "Now upload the segmentation; it is placed with this frame."
+                ),
+            )
         if not scene_meshes(doc):
             # No mesh files (a /1 scene, or not JSON at all): read it as it is, with the
             # command line's reader; the case needs no folder.

@@ -651,3 +651,55 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
     finally:
         app.case_view.set_skin_opacity(app.skin.value)
         page.context.close()
+
+
+def test_a_zip_with_its_ct_and_a_registration_is_imported_as_the_cli_would(fresh, tmp_path):
+    """The page's import takes what the CLI takes (issue 18 §2): a zipped TotalSegmentator
+    folder with the CT it was made from (``ct.nii.gz``: --ct) and a ``{"to_base": …}``
+    JSON (--to-base) gives the case ``portopt import segmentation … --ct … --to-base …``
+    writes; a CT or a registration sent alone before the segmentation is held for it."""
+    from test_imaging_ct import _grid as ct_grid
+    from test_imaging_ct import _save_ct, _seg_folder
+
+    from portopt_core.cli import main
+
+    app = fresh
+    seg = _seg_folder(tmp_path / "ts", *ct_grid(8.0))
+    ct = _save_ct(tmp_path / "ct.nii.gz", *ct_grid(6.0))
+    T = [[0.0, -1.0, 0.0, 0.40], [1.0, 0.0, 0.0, -0.20], [0.0, 0.0, 1.0, 0.05], [0, 0, 0, 1.0]]
+    reg = tmp_path / "registration.json"
+    reg.write_text(json.dumps({"to_base": T}))
+    entries = {f"ts/{p.name}": p.read_bytes() for p in sorted(seg.iterdir())}
+    entries["ct.nii.gz"] = ct.read_bytes()
+    entries["registration.json"] = reg.read_bytes()
+    out = app.case.receive("ts_output.zip", zipped(entries))
+    assert out.job is not None and out.job.ct is not None and out.job.to_base is not None
+    wait_imported(app, "import of ts_output.zip")
+    msg = app.case.message.content
+    assert "Skin and table from the CT ts_output.zip: ct.nii.gz" in msg, msg
+    assert "placed by the registration ts_output.zip: registration.json" in msg, msg
+    page_doc = json.loads((app.scene.base_dir / "scene.json").read_text())
+    cli_out = tmp_path / "cli"
+    code = main(["import", "segmentation", str(seg), "--tumor", "tumour", "--ct", str(ct),
+                 "--to-base", str(reg), "--out", str(cli_out)])  # fmt: skip
+    assert code == 0
+    cli_doc = json.loads((cli_out / "scene.json").read_text())
+    # The description names the inputs as each saw them (the zip's folder, the file).
+    for doc in (page_doc, cli_doc):
+        doc.pop("description", None)
+        doc.pop("name", None)
+    assert page_doc == cli_doc
+    assert "table" in page_doc and page_doc["frame"]["to_base"] == T
+    # Sent one by one (the uploads' own staging, no import started): the CT and the
+    # registration wait for the segmentation, which takes them.
+    up = app.uploads
+    out = up.receive("ct.nii.gz", ct.read_bytes())
+    assert out.job is None and "the CT (the command line's --ct)" in out.note
+    out = up.receive("registration.json", reg.read_bytes())
+    assert out.job is None and "a registration (the command line's --to-base)" in out.note
+    out = up.receive("patient.seg.nrrd", seg_nrrd_bytes(tmp_path))
+    assert out.job is not None and out.job.ct is not None and out.job.ct.is_file()
+    assert out.job.ct_source == "ct.nii.gz" and out.job.to_base_source == "registration.json"
+    assert np.allclose(out.job.to_base, T)
+    up.drop_job(out.job)
+    assert pending_folders(app) == []
