@@ -247,6 +247,7 @@ class CaseView:
                     np.asarray(data.faces[ext], dtype=np.int32),
                     color=EXTRAPOLATED_RGB,
                     wireframe=True,
+                    opacity=0.45,
                     cast_shadow=False,
                     receive_shadow=False,
                 )
