@@ -476,25 +476,34 @@ def _take_ct(inside: Path, folder: Path, where: str) -> tuple[Path | None, str]:
     return dest, f"{where}: {cts[0].relative_to(inside).as_posix()}"
 
 
-def _take_to_base(inside: Path, where: str) -> tuple[tuple[tuple[float, ...], ...] | None, str]:
-    """The ``{"to_base": …}`` JSON of an extracted zip, read and removed from it; (None, "")
-    without one; SceneError if there are several or it is not rigid."""
+def _one_json(inside: Path, where: str, test: Any, what: str) -> tuple[Path, str] | None:
+    """The one JSON file of an extracted zip whose document passes ``test`` (its path
+    and its name in the zip), None without one; SceneError if there are several."""
     found = []
     for p in sorted(q for q in inside.rglob("*") if q.suffix.lower() == SCENE_SUFFIX):
         try:
             doc = json.loads(p.read_bytes().decode("utf-8-sig"))
         except (ValueError, UnicodeDecodeError, OSError):
             continue
-        if looks_like_to_base(doc):
+        if test(doc):
             found.append(p)
     if not found:
-        return None, ""
+        return None
     if len(found) > 1:
         shown = ", ".join(p.relative_to(inside).as_posix() for p in found[:4])
-        raise SceneError(f"{where} holds {len(found)} registrations ({shown}): keep one")
-    rel = f"{where}: {found[0].relative_to(inside).as_posix()}"
-    T = read_to_base_json(found[0], rel)
-    found[0].unlink()
+        raise SceneError(f"{where} holds {len(found)} {what} ({shown}): keep one")
+    return found[0], f"{where}: {found[0].relative_to(inside).as_posix()}"
+
+
+def _take_to_base(inside: Path, where: str) -> tuple[tuple[tuple[float, ...], ...] | None, str]:
+    """The ``{"to_base": …}`` JSON of an extracted zip, read and removed from it; (None, "")
+    without one; SceneError if there are several or it is not rigid."""
+    got = _one_json(inside, where, looks_like_to_base, "registrations")
+    if got is None:
+        return None, ""
+    path, rel = got
+    T = read_to_base_json(path, rel)
+    path.unlink()
     return T, rel
 
 
@@ -697,21 +706,11 @@ class CaseUploads:
         like one), and its name in the zip; (None, "") without one."""
         if not source.is_file() or source.name.lower().endswith(".nrrd"):
             return None, ""
-        tables = []
-        for p in sorted(q for q in inside.rglob("*") if q.suffix.lower() == SCENE_SUFFIX):
-            try:
-                doc = json.loads(p.read_bytes().decode("utf-8-sig"))
-            except (ValueError, UnicodeDecodeError, OSError):
-                continue
-            if looks_like_label_table(doc):
-                tables.append(p)
-        if not tables:
+        got = _one_json(inside, where, looks_like_label_table, "label tables")
+        if got is None:
             return None, ""
-        if len(tables) > 1:
-            shown = ", ".join(p.relative_to(inside).as_posix() for p in tables[:4])
-            raise SceneError(f"{where} holds {len(tables)} label tables ({shown}): keep one")
-        rel = f"{where}: {tables[0].relative_to(inside).as_posix()}"
-        return read_table(tables[0], rel), rel
+        path, rel = got
+        return read_table(path, rel), rel
 
     def _volume_file(self, name: str, content: bytes) -> Outcome:
         """A ``.seg.nrrd`` or NIfTI file: staged for import, with the pending label table

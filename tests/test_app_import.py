@@ -401,6 +401,17 @@ def test_a_second_import_while_one_runs_is_refused_and_the_first_completes(fresh
 
 
 # ========================================================================== browser
+def choose_file(page, path: Path) -> None:
+    """Upload ``path`` through the Case panel's own button and the browser's file chooser."""
+    upload = button(page, "Load scene JSON")
+    if not upload.is_visible():
+        page.get_by_text("Case", exact=True).first.click()
+    upload.wait_for(timeout=10_000)
+    with page.expect_file_chooser() as chooser:
+        upload.click()
+    chooser.value.set_files(str(path))
+
+
 @pytest.fixture
 def watched():
     yield
@@ -417,13 +428,7 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
     try:
         path = tmp_path / "patient.seg.nrrd"
         path.write_bytes(seg_nrrd_bytes(tmp_path))
-        upload = button(page, "Load scene JSON")
-        if not upload.is_visible():
-            page.get_by_text("Case", exact=True).first.click()
-        upload.wait_for(timeout=10_000)
-        with page.expect_file_chooser() as chooser:
-            upload.click()
-        chooser.value.set_files(str(path))
+        choose_file(page, path)
         wait_imported(app, "import of patient.seg.nrrd")
         page.get_by_text("Imported patient.seg.nrrd (a 3D Slicer segmentation)").first.wait_for(
             timeout=30_000
@@ -493,13 +498,7 @@ def test_a_png_named_nii_gz_chosen_in_the_page_is_refused_in_the_cli_words(
     cli = _cli_import_error(path, tmp_path, capsys)
     page = open_ready_tab(browser, app, ERRORS, clients=1, width=1280, height=800)
     try:
-        upload = button(page, "Load scene JSON")
-        if not upload.is_visible():
-            page.get_by_text("Case", exact=True).first.click()
-        upload.wait_for(timeout=10_000)
-        with page.expect_file_chooser() as chooser:
-            upload.click()
-        chooser.value.set_files(str(path))
+        choose_file(page, path)
         wait_refused(app, "x.nii.gz")
         page.get_by_text(cli, exact=False).first.wait_for(timeout=30_000)
         body = page.locator("body").text_content()
@@ -605,13 +604,7 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
     try:
         path = tmp_path / "ts_plain.seg.nrrd"
         path.write_bytes(seg_nrrd_bytes(tmp_path, tumour=None))
-        upload = button(page, "Load scene JSON")
-        if not upload.is_visible():
-            page.get_by_text("Case", exact=True).first.click()
-        upload.wait_for(timeout=10_000)
-        with page.expect_file_chooser() as chooser:
-            upload.click()
-        chooser.value.set_files(str(path))
+        choose_file(page, path)
         page.get_by_text("Place the tumour", exact=True).first.wait_for(timeout=120_000)
         for label in (LABEL_ORGAN, LABEL_R, LABEL_A, LABEL_S, LABEL_RADIUS):
             page.get_by_label(label, exact=True).first.wait_for(timeout=10_000)

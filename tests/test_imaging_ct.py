@@ -26,20 +26,15 @@ import nibabel as nib  # noqa: E402
 import trimesh  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
+# The phantom of tests/test_imaging.py: the same structures at the same places.
+from test_imaging import BLOBS, BODY_SEMI_MM  # noqa: E402
+
 from portopt_core.cli import main  # noqa: E402
 from portopt_core.errors import SceneError  # noqa: E402
 from portopt_core.imaging import ImportOptions, import_segmentation  # noqa: E402
 from portopt_core.imaging.ct_body import HU_BODY_MIN  # noqa: E402
 from portopt_core.scene import default_scene, load_scene, scene_from_dict  # noqa: E402
 
-# The phantom of tests/test_imaging.py (copied: the same structures at the same places).
-BLOBS = {
-    "kidney_right": ((55.0, -30.0, 0.0), (25.0, 20.0, 50.0)),
-    "kidney_left": ((-55.0, -30.0, 15.0), (25.0, 20.0, 50.0)),
-    "liver": ((75.0, 10.0, 110.0), (60.0, 55.0, 50.0)),
-    "tumour": ((55.0, -2.0, 25.0), (14.0, 7.0, 14.0)),
-}
-BODY_SEMI_MM = (160.0, 110.0, 200.0)  # R-L, A-P semi-axes; half length along S
 COUCH_GAP_MM, COUCH_MM = 5.0, 10.0  # the couch's top 5 mm below the back, 10 mm thick
 PADS = ((-60.0, -40.0), (50.0, 70.0))  # S ranges [mm] where a pad (|R| ≤ 5) joins them
 CT_MM, SEG_MM = 3.0, 4.0
