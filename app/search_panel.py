@@ -72,6 +72,20 @@ class SearchRunner:
         #: Tests hold a real search at a known point with it (``tests/browser_util.py:
         #: held_search``) instead of racing a search that may end first under load.
         self.after_result: Callable[[int, int, threading.Event], None] | None = None
+        #: The last case's Simulator builds in the workers (:meth:`prepare`).
+        self.prepared: list = []
+
+    def prepare(self, scene: Scene) -> list:
+        """Build ``scene``'s Simulators in the workers now (:meth:`WorkerPool.prepare`):
+        a case just opened is searched without the set-up wait. Returns the tasks'
+        futures (benchmarks wait on them; the app does not)."""
+        from portopt_core.simulate import ControllerConfig
+
+        pool = self.pool
+        if pool is None:
+            return []
+        self.prepared = pool.prepare(scene.to_dict(), ControllerConfig().to_dict())
+        return self.prepared
 
     @property
     def running(self) -> bool:

@@ -742,6 +742,10 @@ class App:
             self.curves.figure = empty_figure("Select a port to see c, δ, s per step.")
             self._request_reach()
             self._touch(map_too=True)
+            if not keep_results and scene != old:
+                # A case opened (not an edit, which streams while an organ is dragged):
+                # the workers build its Simulators now, so Run search starts at once.
+                self.runner.prepare(scene)
         note = " The running search was cancelled." if was_running else ""
         title = "Case " + why
         if keep_results:

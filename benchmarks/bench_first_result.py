@@ -60,10 +60,11 @@ def _first_scored(app) -> bool:
 
 
 def bench_app(
-    runs: int, workers: int | None, resilience: bool, tmp: Path
+    runs: int, workers: int | None, resilience: bool, tmp: Path, scene_path: Path | None = None
 ) -> tuple[list[float], list[float]]:
+    """The app with the case open (the default case, or the scene at ``scene_path``)."""
     from app.server import serve
-    from portopt_core.scene import default_scene
+    from portopt_core.scene import default_scene, load_scene
 
     t0 = time.monotonic()
     app = serve(
@@ -78,6 +79,14 @@ def bench_app(
         if not app.runner.wait_warm(300):
             raise SystemExit("the app's worker pool did not get warm in 300 s")
         print(f"app: started and warm in {time.monotonic() - t0:.2f} s", flush=True)
+        if scene_path is not None:
+            # The surgeon opens the case (an upload, a stored case): the workers build its
+            # Simulators while the page shows it (App.set_case → SearchRunner.prepare).
+            t = time.monotonic()
+            app.set_case(load_scene(scene_path), "opened for the benchmark")
+            for f in getattr(app.runner, "prepared", []):
+                f.result(timeout=300)
+            print(f"app: case opened, workers ready in {time.monotonic() - t:.2f} s", flush=True)
         times, scored = [], []
         for i in range(runs):
             app.runner.store_path = tmp / f"run{i}.db"  # empty: nothing to reuse
@@ -219,7 +228,8 @@ def cold_first_result(scene: Path | None, tmp: Path, tag: str, env: dict) -> tup
     return float(st["first_result_s"]), wall
 
 
-def bench_cold(runs: int, tmp: Path) -> None:
+def bench_cold(runs: int, tmp: Path) -> Path:
+    """The cold-process figures; returns the imported case's scene file."""
     from portopt_core.controller_cache import controller_compiled
 
     env = dict(os.environ, PORTOPT_CACHE_DIR=str(tmp / "grid-cache"))
@@ -245,6 +255,7 @@ def bench_cold(runs: int, tmp: Path) -> None:
             f"start median {statistics.median(walls):.2f} s",
             flush=True,
         )
+    return imported
 
 
 def main() -> None:
@@ -254,6 +265,10 @@ def main() -> None:
     ap.add_argument("--no-resilience", action="store_true")
     ap.add_argument("--cold-runs", type=int, default=3)
     ap.add_argument("--cold-only", action="store_true", help="only the cold-process part")
+    ap.add_argument(
+        "--imported-app", action="store_true",
+        help="only the cold part and the app with the imported case open (goal <= 3 s)",
+    )  # fmt: skip
     args = ap.parse_args()
     resilience = not args.no_resilience
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -261,8 +276,17 @@ def main() -> None:
     print(f"load average (1 min) at start: {load:.2f} on {os.cpu_count()} cores", flush=True)
     with tempfile.TemporaryDirectory(prefix="portopt-bench-") as d:
         tmp = Path(d)
-        bench_cold(args.cold_runs, tmp)
+        imported = bench_cold(args.cold_runs, tmp)
         if args.cold_only:
+            return
+        if args.imported_app:
+            times, _ = bench_app(args.runs, args.workers, resilience, tmp, imported)
+            med = statistics.median(times)
+            print(
+                f"app, imported case open, warm pool: first port result median {med:.2f} s "
+                f"(min {min(times):.2f}, max {max(times):.2f}, {len(times)} runs); goal <= 3 s: "
+                f"{'met' if med <= 3.0 else 'NOT met'}"
+            )
             return
         times, scored = bench_app(args.runs, args.workers, resilience, tmp)
         for what, ts in (("first port result", times), ("first feasible port", scored)):

@@ -168,6 +168,16 @@ def _simulate_task(
     return out
 
 
+def _prepare_task(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> bool:
+    """Worker entry point: build (or find) this worker's Simulator of a case now, so that
+    its first search does not (:meth:`WorkerPool.prepare`). Returns whether it could."""
+    try:
+        _simulator_for(scene_doc, config_doc)
+    except Exception:  # noqa: BLE001 - the search itself reports a case that cannot run
+        return False
+    return True
+
+
 class WorkerPool:
     """A reusable pool of spawned worker processes for :func:`run_search`.
 
@@ -255,6 +265,19 @@ class WorkerPool:
             if self._executor is None:
                 raise RuntimeError("the worker pool is shut down")
             return self._executor.submit(_simulate_task, scene_doc, config_doc, task_id, batch)
+
+    def prepare(self, scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> list[Future]:
+        """Have the workers build a case's Simulator now (its distance grids, from the disk
+        cache when another process built them, and its collision model: 2–20 s for an
+        imported case), while the surgeon looks at it: one task per worker, so that the
+        first Run search of a case just opened starts simulating at once."""
+        with self._lock:
+            if self._executor is None:
+                return []
+            return [
+                self._executor.submit(_prepare_task, scene_doc, config_doc)
+                for _ in range(self.workers)
+            ]
 
     def restart(self) -> dict[int, int | None]:
         """Replace a broken executor by a fresh one.
