@@ -414,7 +414,10 @@ class CaseView:
         for h in [*self.organ_handles, *self.tumour_handles]:
             if id(h) not in kept and getattr(h, "name", None) not in replaced:
                 h.remove()  # mesh nodes are reused or removed below
-        self.organ_handles = []
+        # Built aside and swapped in whole: a reader (the organ list's visibility, a test
+        # waiting on a moved organ) never sees a half-built list (a fresh-clone CI read
+        # organ_handles[2] of an empty list mid-redraw).
+        handles: list = []
         colours = organ_colours(scene)
         meshes = any(isinstance(o, MeshOrgan) for o in scene.organs)
         for i, (o, rgb) in enumerate(zip(scene.organs, colours, strict=True)):
@@ -445,8 +448,8 @@ class CaseView:
                 anchor = o.center_m - np.array([0.0, 0.0, o.radius_m])
                 name = pretty_name(o.name) if meshes else o.name.replace("_", " ")
                 text = f"{name} (δ {o.radius_m * 100:.1f} cm)"
-            self.organ_handles.append(node)
-            self.organ_handles.append(
+            handles.append(node)
+            handles.append(
                 s.add_label(
                     f"/case/organ_labels/{i}",
                     text,
@@ -456,6 +459,7 @@ class CaseView:
                     visible=visible,
                 )
             )
+        self.organ_handles = handles
         for i in [j for j in self._organ_nodes if j >= len(scene.organs)]:
             self._organ_nodes.pop(i)[1].remove()
         tu = scene.tumor

@@ -62,6 +62,7 @@ from browser_util import (  # noqa: E402
     button,
     launch,
     open_ready_tab,
+    paced_search,
     run_then_cancel,
     set_region_in_page,
     wait_for,
@@ -154,8 +155,9 @@ def small_search(app: App, page):
     set_resilience(page, True)
     n_ports = len(app.scene.region.ports())
     assert len(app.markers.keys) == n_ports == 2
-    button(page, "Run search").click()
-    wait_for(lambda: app.state.running or app.state.document is not None, 10, "the search start")
+    # Paced (each result reaches the page >= 0.25 s after the one before): the sampler
+    # below must see the search while it runs, and a fast or loaded machine once ended
+    # the whole search between two of its looks (a fresh-clone CI run: no partial state).
     from app.measures import PENDING_RGB
 
     seen_partial = []  # (done, coloured markers) seen while the search was still running
@@ -167,7 +169,12 @@ def small_search(app: App, page):
             seen_partial.append((snap["done"], int(np.sum(np.any(colours != PENDING_RGB, axis=1)))))
         return app.state.document is not None and not app.state.running
 
-    wait_for(done, 120, "the search to finish")
+    with paced_search(app, 0.25):
+        button(page, "Run search").click()
+        wait_for(
+            lambda: app.state.running or app.state.document is not None, 10, "the search start"
+        )
+        wait_for(done, 120, "the search to finish")
     doc = app.state.document
     assert not doc["cancelled"]
     return {"doc": doc, "partial": seen_partial}
