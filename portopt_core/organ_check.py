@@ -277,13 +277,16 @@ def mesh_boxes(scene: Scene) -> np.ndarray:
     return out
 
 
-def _values(fields: OrganFields, k: int, box: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _values(fields: OrganFields, k: int, points: np.ndarray) -> np.ndarray:
     """Organ k's signed distance [m] at points (n, 3) (centre-line values, as the march)."""
     if fields.kind[k] == KIND_SPHERE:
         return np.linalg.norm(points - fields.center[k], axis=1) - fields.delta[k]
-    sd = np.empty(4)
-    meta, data = fields.grid_meta, fields.grid_data
-    return np.array([_mesh_value(meta, data, k, box, *p, sd) for p in points])
+    # The grid's own vectorised sampler (SdfGrid.sample, the kernel's numpy twin): inside
+    # its box the march's values; beyond it (>= 6 cm from the organ) both are positive,
+    # so the length inside the organ is the same.
+    grid = fields.grids[k]
+    assert grid is not None
+    return grid.sample(points)[0]
 
 
 def _inside_polyline(tool: np.ndarray, rcm: np.ndarray, seg: int) -> np.ndarray:
@@ -301,7 +304,7 @@ def through_length(
         L = float(np.linalg.norm(b - a))
         n = max(1, int(np.ceil(L / THROUGH_STEP_M)))
         mids = a + (b - a) * ((np.arange(n) + 0.5) / n)[:, None]
-        total += L / n * int(np.count_nonzero(_values(fields, k, box, mids) < radius_m))
+        total += L / n * int(np.count_nonzero(_values(fields, k, mids) < radius_m))
     return total
 
 
