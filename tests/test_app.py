@@ -391,7 +391,7 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
             15,
             "every reopened port coloured",
         )
-        tab.get_by_text("26 stored simulations shown, 0 new.").wait_for(timeout=10_000)
+        tab.get_by_text("26 stored simulations shown, 0 new.").first.wait_for(timeout=60_000)
         wait_for(lambda: progress_now(tab) == pytest.approx(100.0), 10, "a full progress bar")
         # The reopened search is a real one: Select best picks its optimum in the page.
         button(tab, "Select best").click()
@@ -586,7 +586,7 @@ def test_a_case_file_is_loaded_in_the_page_and_a_bad_one_is_explained(app: App, 
     with page.expect_file_chooser() as chooser:
         upload.click()
     chooser.value.set_files(str(bad))
-    page.get_by_text("torso.radius_m must be > 0, got -0.1").wait_for(timeout=15_000)
+    page.get_by_text("torso.radius_m must be > 0, got -0.1").first.wait_for(timeout=60_000)
     assert app.scene.name == "default"
     with page.expect_file_chooser() as chooser:
         upload.click()

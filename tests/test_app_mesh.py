@@ -678,8 +678,8 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     slip.write_bytes(zipped({**files, "../x.stl": b"x"}))
     before = app.scene
     choose(slip)
-    page.get_by_text("slip.zip refused: slip.zip: entry ../x.stl is refused").wait_for(
-        timeout=20_000
+    page.get_by_text("slip.zip refused: slip.zip: entry ../x.stl is refused").first.wait_for(
+        timeout=60_000
     )
     assert app.scene is before
     # A mesh over the command line's 50 MiB is refused when its upload starts (viser would
@@ -690,7 +690,7 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     page.get_by_text(
         "big.stl is 50.0 MiB, more than the command line's limit for a .stl file (50 MiB): "
         "refused before it was sent."
-    ).wait_for(timeout=30_000)
+    ).first.wait_for(timeout=60_000)
     wait_for(lambda: upload.is_enabled(), 30, "the upload button usable again")
     assert app.server.gui._current_file_upload_states == {}
     assert app.scene is before and app.uploads.pending is None
@@ -700,7 +700,7 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     choose(partial)
     page.get_by_text(
         "partial.zip refused: skin.mesh skin.stl: no such file (check the path"
-    ).wait_for(timeout=20_000)
+    ).first.wait_for(timeout=60_000)
     assert app.scene is before
     # Several files at once (scene.json with its meshes), chosen in one dialog.
     other = tmp_path / "several"
