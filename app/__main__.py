@@ -1,4 +1,5 @@
-"""``python -m app [serve flags]``: exactly ``portopt serve`` (same flags, errors, exit codes)."""
+"""``python -m portopt_app [serve flags]``: exactly ``portopt serve`` (same flags, errors and
+exit codes)."""
 
 from __future__ import annotations
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from portopt_core.anatomy.meshes import MeshData
-from portopt_core.scene import Scene
-from portopt_core.scene_anatomy import MeshOrgan
+from portopt_core.case.anatomy import MeshOrgan
+from portopt_core.case.meshes import MeshData
+from portopt_core.case.scene import Scene
 
 from .messages import pretty_name
 

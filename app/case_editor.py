@@ -3,9 +3,9 @@ save it.
 
 An uploaded file goes through the engine's own reader, exactly as ``portopt --scene FILE``
 reads one: a scene JSON without meshes through
-:func:`portopt_core.scene.scene_from_json` (size and depth limits, strict JSON, then the
+:func:`portopt_core.case.io.scene_from_json` (size and depth limits, strict JSON, then the
 scene's validation), a case with mesh files through :mod:`app.upload` (its files laid
-out in a private case folder, then :func:`portopt_core.scene.load_scene`). Every edit
+out in a private case folder, then :func:`portopt_core.case.io.load_scene`). Every edit
 builds a new scene from the case in effect (its permitted region included: an edit
 never resets the region) and passes it through the engine's own validation
 (:func:`edited_scene`). Nothing is clamped: the number boxes
@@ -34,12 +34,13 @@ from typing import Any
 import numpy as np
 import viser
 
-from portopt_core.anatomy.meshes import MESH_SUFFIXES
+from portopt_core.case.anatomy import MeshOrgan
+from portopt_core.case.io import scene_from_json
+from portopt_core.case.meshes import MESH_SUFFIXES
+from portopt_core.case.scene import Organ, Scene, Tumor, scene_from_dict
+from portopt_core.case.values import as_positive, as_vector
 from portopt_core.errors import SceneError
 from portopt_core.files import safe_filename
-from portopt_core.scene import Organ, Scene, Tumor, scene_from_dict, scene_from_json
-from portopt_core.scene_anatomy import MeshOrgan
-from portopt_core.scene_values import _positive, _vector
 
 from .messages import case_changes, plain, pretty_name
 from .page import allow_multiple_files, file_received, refuse_before_upload
@@ -110,7 +111,7 @@ def edited_scene(scene: Scene, path: tuple, value: Any) -> Scene:
         node[path[-1]] = value
         if tuple(path) == ("tumor", "center_m") and scene.tumor.contour_m is not None:
             # A polyline margin moves with its tumour (as in _edited_parts).
-            shift = _vector(value, "tumor.center_m") - scene.tumor.center_m
+            shift = as_vector(value, "tumor.center_m") - scene.tumor.center_m
             doc["tumor"]["contour_m"] = (scene.tumor.contour_m + shift).tolist()
         return scene_from_dict(doc, scene.base_dir)
     return _edited_parts(scene, path, value)
@@ -126,9 +127,9 @@ def _edited_parts(scene: Scene, path: tuple, value: Any) -> Scene:
         where = f"organs[{i}]"
         if isinstance(o, MeshOrgan):
             if what == "offset_m":
-                organs[i] = o.moved(_vector(value, f"{where}.offset_m"))
+                organs[i] = o.moved(as_vector(value, f"{where}.offset_m"))
             elif what == "field_extent_m":
-                delta = _positive(value, f"{where}.field_extent_m")
+                delta = as_positive(value, f"{where}.field_extent_m")
                 organs[i] = dataclasses.replace(o, field_extent_m=delta)
             else:
                 raise SceneError(f"{where}.{what} cannot be edited for a mesh organ")
@@ -141,7 +142,7 @@ def _edited_parts(scene: Scene, path: tuple, value: Any) -> Scene:
     elif path[0] == "tumor" and len(path) == 2:
         what = path[1]
         if what == "center_m":
-            c = _vector(value, "tumor.center_m")
+            c = as_vector(value, "tumor.center_m")
             # A polyline margin moves with its tumour.
             contour = None if tumor.contour_m is None else tumor.contour_m + (c - tumor.center_m)
             tumor = Tumor(c, tumor.contour_radius_m, tumor.plane_normal, contour)
@@ -396,7 +397,7 @@ class CaseEditor:
         """Show the organs of a segmentation with no tumour and the step's inputs."""
         import trimesh
 
-        from portopt_core.scene import load_scene
+        from portopt_core.case.io import load_scene
 
         self._close_tumour_step(drop=True)  # an older step's staged files
         try:

@@ -4,7 +4,7 @@ Pure helpers (no viser): which ports the robot's clearance made infeasible, the
 clearance numbers of a port in the page's words, the colour of a clearance against
 its margin, and the poses of the collision capsules drawn in the replay.
 
-The engine (``portopt_core.clearance_check``, issue 11) checks every link capsule of the
+The engine (``portopt_core.clearance.check``, issue 11) checks every link capsule of the
 arm and the tool against the table and the body over the whole run and writes, per port,
 ``metrics.clearance_m`` (the "binding" link's smallest signed distance [m]: the link that
 comes closest to its own margin; < 0 = inside the obstacle by that depth),
@@ -23,7 +23,7 @@ import numpy as np
 
 # Moved to the engine (the case report colours its maps with them too); the page's
 # modules and tests keep importing them from here.
-from portopt_core.port_clearance import (  # noqa: F401
+from portopt_core.clearance.summary import (  # noqa: F401
     DEFAULT_MARGIN_M,
     binding_margin,
     collision_infeasible,

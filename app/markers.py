@@ -31,10 +31,10 @@ import numpy as np
 import trimesh
 import viser
 
-from portopt_core.scene import Scene
+from portopt_core.case.scene import Scene
+from portopt_core.outputs.colours import PENDING_RGB
 from portopt_core.search import Key
 
-from .measures import PENDING_RGB
 from .scene_view import wxyz_from_z
 from .skin_surface import port_points, skin_picker
 

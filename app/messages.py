@@ -1,6 +1,6 @@
 """The engine's messages said in the page's terms, and what changed between two cases.
 
-The engine (``portopt_core.scene``) names fields by their document path and speaks in
+The engine (``portopt_core.case.scene``) names fields by their document path and speaks in
 metres, as the command line must. A surgeon reading the page wants the organ's name,
 what is wrong, and the units on screen (the region is in cm and degrees). :func:`plain`
 rewrites the messages it knows and always keeps the engine's field path after the
@@ -15,8 +15,8 @@ import re
 
 import numpy as np
 
-from portopt_core.scene import Organ, Scene
-from portopt_core.scene_anatomy import MeshOrgan
+from portopt_core.case.anatomy import MeshOrgan
+from portopt_core.case.scene import Organ, Scene
 
 #: Region fields: (what the page calls it, unit on screen, factor from the document's unit).
 REGION_FIELDS = {

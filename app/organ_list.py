@@ -14,10 +14,10 @@ from typing import Any
 
 import viser
 
-from portopt_core.scene import Scene
+from portopt_core.case.scene import Scene
+from portopt_core.outputs.colours import hex_rgb
 
 from .anatomy_view import OrganInfo, organ_infos
-from .measures import hex_rgb
 
 
 def organ_label(info: OrganInfo) -> str:

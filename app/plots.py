@@ -1,23 +1,11 @@
 """Plotly figures for the page: the Fig. 6-style map over the (z, α) grid, and the
 per-step cost / dexterity / field curves of the selected port with its phases.
 
-The pure figure builders moved to :mod:`portopt_core.figures` (the case report draws the
-same figures); they are re-exported here. What stays is the page's plotly guard.
+The figure builders are :mod:`portopt_core.outputs.figures` (the case report draws the same
+figures); what is here is the page's plotly guard.
 """
 
 from __future__ import annotations
-
-from portopt_core.figures import (  # noqa: F401
-    _FONT,
-    _VIRIDIS,
-    CLEARANCE_LABEL,
-    HELD_LABEL,
-    _clearance_row,
-    _layout,
-    empty_figure,
-    grid_map,
-    step_curves,
-)
 
 #: Run on every page once plotly.js is there (see :func:`guard_plotly`).
 PLOTLY_GUARD_JS = r"""

@@ -6,10 +6,10 @@ import html
 import math
 from typing import Any
 
+from portopt_core.outputs.colours import fmt
 from portopt_core.search import Key
 
 from .clearance import clearance_info, clearance_text, cm
-from .measures import fmt
 
 _DELTA_NAMES = ("c̄", "c<sub>M</sub>", "δ̄", "δ<sub>m</sub>", "s̄", "s<sub>M</sub>")
 

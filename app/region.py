@@ -21,8 +21,8 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from portopt_core.case.scene import Scene
 from portopt_core.errors import SceneError
-from portopt_core.scene import Scene
 
 from .messages import plain
 from .scene_view import cylinder_patch

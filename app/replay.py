@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 import viser
 
-from portopt_core.figures import PHASE_RGB
+from portopt_core.outputs.colours import hex_rgb
+from portopt_core.outputs.figures import PHASE_RGB
 
 from .clearance import (
     CLEAR_RGB,
@@ -32,7 +33,6 @@ from .clearance import (
     step_margins,
 )
 from .clearance_view import CAPSULE_RGB, ClearanceOverlay
-from .measures import hex_rgb
 from .port_panel import fmt_mm_s
 
 RCM_RGB = (230, 30, 30)

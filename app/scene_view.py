@@ -4,7 +4,7 @@ Everything is in the world frame (the KUKA base frame, z up), metres. The robot'
 meshes are posed by pinocchio forward kinematics of the engine's own model. The body is
 the scene's skin mesh when it has one (a /2 case: the patient's own surface, on which
 the ports lie), else example-robot-data's human posed by
-:func:`portopt_core.human.patient_body` around the torso cylinder.
+:func:`portopt_core.case.body.patient_body` around the torso cylinder.
 
 Mesh organs and the skin are sent to the page once per geometry: a node shows a mesh's
 triangles as read (base frame) and its ``position`` is the organ's ``offset_m``, so
@@ -21,7 +21,8 @@ import trimesh
 import viser
 import viser.transforms as tf
 
-from portopt_core.human import (
+from portopt_core.case.anatomy import MeshOrgan
+from portopt_core.case.body import (
     BODY_COLOR,
     TABLE_COLOR,
     TORSO_PARTS,
@@ -29,9 +30,8 @@ from portopt_core.human import (
     patient_body,
     table_mesh,
 )
-from portopt_core.robot import URDF_PATH, Robot
-from portopt_core.scene import Scene
-from portopt_core.scene_anatomy import MeshOrgan
+from portopt_core.case.scene import Scene
+from portopt_core.robot.model import URDF_PATH, Robot
 
 # KIDNEY_RGB is re-exported: the legend and the tests take the colours from this module.
 from .anatomy_view import KIDNEY_RGB, mesh_key, organ_colours  # noqa: F401

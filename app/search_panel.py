@@ -20,11 +20,11 @@ from pathlib import Path
 
 import viser
 
-from portopt_core.controller_cache import COMPILING, controller_compiled
+from portopt_core.case.scene import Scene
 from portopt_core.errors import PortOptError
-from portopt_core.scene import Scene
 from portopt_core.search import WorkerPool, run_search
 from portopt_core.search.ranking import document_no_resilient_reason
+from portopt_core.sim.controller_cache import COMPILING, controller_compiled
 
 from .messages import case_changes
 from .state import SearchState, search_size
@@ -45,7 +45,7 @@ class SearchRunner:
         on_event: called with "started", "result", "finished" (from the search thread).
         store_path: SQLite result store every finished port is written to and reused
             from (None: no store). The app passes its store (by default
-            :func:`portopt_core.store.default_store_path`).
+            :func:`portopt_core.search.store.default_store_path`).
         warm: the scene the workers warm up with (True: the default scene).
     """
 
@@ -79,7 +79,7 @@ class SearchRunner:
         """Build ``scene``'s Simulators in the workers now (:meth:`WorkerPool.prepare`):
         a case just opened is searched without the set-up wait. Returns the tasks'
         futures (benchmarks wait on them; the app does not)."""
-        from portopt_core.simulate import ControllerConfig
+        from portopt_core.sim.simulate import ControllerConfig
 
         pool = self.pool
         if pool is None:

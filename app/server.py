@@ -34,16 +34,30 @@ import numpy as np
 import viser
 
 from portopt_core import __version__
+from portopt_core.case.body import BODY_COLOR
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import Scene, scene_from_dict
 from portopt_core.errors import InputError, PortOptError
-from portopt_core.export import find_port, port_document, search_summary
 from portopt_core.files import safe_filename
-from portopt_core.human import BODY_COLOR
-from portopt_core.resilience import neighbours
-from portopt_core.scene import Scene, default_scene, scene_from_dict
+from portopt_core.outputs.colours import (
+    BY_LABEL,
+    COLLISION_RGB,
+    INFEASIBLE_RGB,
+    MEASURES,
+    NO_VALUE_RGB,
+    ORGAN_RGB,
+    PENDING_RGB,
+    colour_bar_html,
+    hex_rgb,
+    port_colours,
+)
+from portopt_core.outputs.export import find_port, port_document, search_summary
+from portopt_core.outputs.figures import empty_figure, grid_map, step_curves
+from portopt_core.outputs.slicer import slicer_markups
 from portopt_core.search import Key, key, process_executor, run_search, stop_executor
+from portopt_core.search.resilience import neighbours
+from portopt_core.search.store import ResultStore, default_store_path, open_case
 from portopt_core.signals import StopRequest, exit_now, signal_name
-from portopt_core.slicer_export import slicer_markups
-from portopt_core.store import ResultStore, default_store_path, open_case
 
 from . import serve_log, worker
 from .anatomy_view import has_meshes, organ_infos
@@ -59,23 +73,11 @@ from .clearance import (
 from .clearance_view import CAPSULE_RGB
 from .import_case import CaseImporter
 from .markers import BEST_PLAIN_RGB, BEST_RGB, SELECTED_RGB, PortMarkers
-from .measures import (
-    BY_LABEL,
-    COLLISION_RGB,
-    INFEASIBLE_RGB,
-    MEASURES,
-    NO_VALUE_RGB,
-    ORGAN_RGB,
-    PENDING_RGB,
-    colour_bar_html,
-    hex_rgb,
-    port_colours,
-)
 from .messages import case_changes
 from .messages import plain as plain_words
 from .organ_list import OrganList
 from .page import set_page_title, skip_idle_frames
-from .plots import empty_figure, grid_map, guard_plotly, step_curves
+from .plots import guard_plotly
 from .port_panel import port_html
 from .region import PATCH_RGB, RegionEditor
 from .replay import NEAREST_RGB, PHASE_RGB, RCM_RGB, Replay
@@ -1172,7 +1174,7 @@ class App:
             self.map.figure = empty_figure("Run a search to see the map.")
             return
         best, plain = st.best()
-        from .measures import make_scale, raw_value
+        from portopt_core.outputs.colours import make_scale, raw_value
 
         scale = make_scale(measure, [raw_value(p, measure) for p in ports.values()])
         fig = grid_map(
@@ -1303,7 +1305,7 @@ def serve(
 
     Binds to 127.0.0.1 unless ``host`` says otherwise; a host that is not loopback gets
     a one-line warning on stderr (the page has no login). ``store_path`` is the result
-    store (default: :func:`portopt_core.store.default_store_path`). ``port=0`` picks a
+    store (default: :func:`portopt_core.search.store.default_store_path`). ``port=0`` picks a
     free port. Raises :class:`~portopt_core.errors.InputError` for a host this machine
     cannot listen on.
 

@@ -1,7 +1,7 @@
 """Where the page draws things on the body: the skin mesh of a /2 scene, else the cylinder.
 
 The engine puts a port (z, α) where the ray from the torso axis at z along n(α) leaves
-the skin (:func:`portopt_core.task_plan.port_geometry`); everything the page draws on the
+the skin (:func:`portopt_core.sim.task_plan.port_geometry`); everything the page draws on the
 body (the port discs and rings, the permitted region's patch and its handles) is placed
 with the same rays, so a marker sits on the very point the search simulates. Without a
 skin the torso cylinder is the body, as before.
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from portopt_core.scene import Scene
-from portopt_core.task_plan import port_geometry
+from portopt_core.case.scene import Scene
+from portopt_core.sim.task_plan import port_geometry
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class BodyPoints:
 def port_points(scene: Scene, keys: list[tuple[float, float]]) -> BodyPoints:
     """The engine's port geometry (position, normal) of each (z [m], α [deg]) in ``keys``.
 
-    Without a skin: :func:`portopt_core.task_plan.port_geometry` itself. With one, the
+    Without a skin: :func:`portopt_core.sim.task_plan.port_geometry` itself. With one, the
     same rays (origin on the torso axis at z, direction n(α)) through the same caster
     (``scene.skin.surface().cast``), all in one batch: port_geometry casts one ray per
     call (~1.4 ms each, 2.7 s for a 1,891-port region), the batch takes milliseconds.

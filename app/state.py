@@ -13,8 +13,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from portopt_core.resilience import neighbours
-from portopt_core.scene import Scene
+from portopt_core.case.scene import Scene
 from portopt_core.search import (
     Key,
     SearchResult,
@@ -23,6 +22,7 @@ from portopt_core.search import (
     rank_key_plain,
     rank_key_resilient,
 )
+from portopt_core.search.resilience import neighbours
 
 #: The engine's ranking rules (one definition, shared with the search).
 rank_plain = rank_key_plain
@@ -200,7 +200,7 @@ class SearchState:
 
     def completeness(self) -> dict[str, Any]:
         """``{"complete", "ports_scored", "ports_total"}`` of the current search (as
-        :func:`portopt_core.export.search_summary` says it of a search document)."""
+        :func:`portopt_core.outputs.export.search_summary` says it of a search document)."""
         with self.lock:
             n, total = self.scored(), len(self.grid)
             return {

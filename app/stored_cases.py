@@ -1,6 +1,6 @@
 """The ``Stored cases`` folder: where the result store is, which cases it holds, reopen one.
 
-The store (:class:`portopt_core.store.ResultStore`, SQLite) is opened per read and
+The store (:class:`portopt_core.search.store.ResultStore`, SQLite) is opened per read and
 closed again: SQLite connections must not cross threads, and the list is read from
 callbacks and from the UI loop. Reading the list is a few milliseconds; opening a case
 (all its summaries) is done by the app under its run lock (see ``App.open_stored_case``).
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import viser
 
+from portopt_core.case.scene import Region
 from portopt_core.errors import PortOptError
-from portopt_core.scene import Region
-from portopt_core.store import CaseInfo, ResultStore
+from portopt_core.search.store import CaseInfo, ResultStore
 
 #: The dropdown's only option when the store holds no case.
 NO_CASE = "(no stored case yet)"

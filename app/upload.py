@@ -2,7 +2,7 @@
 
 The files go into a private case folder next to the result store (``<store>-cases/``,
 mode 0700, never a shared name in /tmp), then the scene is read with the command line's
-own reader (:func:`portopt_core.scene.load_scene`: the same limits and the same one-line
+own reader (:func:`portopt_core.case.io.load_scene`: the same limits and the same one-line
 errors, mesh paths relative to the scene file). Nothing already loaded is touched until
 that read succeeds; a refused upload leaves no folder behind.
 
@@ -57,10 +57,11 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from portopt_core.anatomy.meshes import MAX_MESH_BYTES, MESH_SUFFIXES
+from portopt_core.case.io import load_scene, scene_from_json
+from portopt_core.case.meshes import MAX_MESH_BYTES, MESH_SUFFIXES
+from portopt_core.case.scene import Scene
+from portopt_core.case.values import MAX_ORGANS_V2, MAX_SCENE_BYTES
 from portopt_core.errors import InputError, SceneError
-from portopt_core.scene import Scene, load_scene, scene_from_json
-from portopt_core.scene_values import MAX_ORGANS_V2, MAX_SCENE_BYTES
 
 from .import_case import ImportJob
 

@@ -20,7 +20,7 @@ def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
     shipped scene), so that the first real request does not pay the one-off costs
     (imports, the compiled control step's load)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from portopt_core.scene import default_scene
+    from portopt_core.case.io import default_scene
 
     sim = _simulator(scene_doc if scene_doc is not None else default_scene().to_dict())
     ports = list(sim.scene.region.ports())
@@ -34,8 +34,8 @@ def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
 
 
 def _simulator(scene_doc: dict[str, Any]):
-    from portopt_core.scene import scene_from_dict
-    from portopt_core.simulate import Simulator
+    from portopt_core.case.scene import scene_from_dict
+    from portopt_core.sim.simulate import Simulator
 
     scene = scene_from_dict(scene_doc)
     h = scene.hash()
@@ -95,8 +95,8 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
 def render_report(search_doc: dict[str, Any], port: tuple[float, float] | None) -> str:
     """The case report (HTML) of a search for ``port`` (z [m], α [deg]; None: the
     search's best), exactly what ``portopt report`` writes from the same search."""
-    from portopt_core import case_report
-    from portopt_core.scene import scene_from_dict
+    from portopt_core.case.scene import scene_from_dict
+    from portopt_core.outputs import case_report
 
     scene = scene_from_dict(search_doc["scene"])
     return case_report.render_report(search_doc, scene, port=port)
@@ -115,7 +115,7 @@ def binding_track(sim, tr, port_m) -> dict[str, Any]:
     shaft judged by contact (margin 0) that is often the shaft a centimetre off the skin
     while an arm link is inside its 2 cm margin, the very step a port fails on. The
     replay shows the part that decides instead, with the engine's own margins
-    (:func:`portopt_core.clearance_check.link_margins` at the scene's
+    (:func:`portopt_core.clearance.check.link_margins` at the scene's
     ``safety.clearance_m``). Returns ``link_clearance`` (n, n_links) [m], ``link_margin``
     (n_links,) [m], ``binding_link`` (n,) the index of the part with the smallest
     clearance − margin, ``binding_pair`` (n, 2, 3) its [robot point, obstacle point] [m]
@@ -123,7 +123,7 @@ def binding_track(sim, tr, port_m) -> dict[str, Any]:
     """
     cm = getattr(sim, "collision", None)
     try:
-        from portopt_core.clearance_check import link_margins
+        from portopt_core.clearance.check import link_margins
     except ImportError:  # an engine without the clearance check
         return {}
     if cm is None or not hasattr(cm, "contacts"):
@@ -198,9 +198,9 @@ def check_reach(
     the line port → tumour (the same tolerances as the search), else the reason (the
     engine's ``off_skin`` when the port's ray misses the skin mesh).
     """
-    from portopt_core.reach import solve_reach
-    from portopt_core.simulate import ControllerConfig
-    from portopt_core.task_plan import port_geometry
+    from portopt_core.sim.reach import solve_reach
+    from portopt_core.sim.simulate import ControllerConfig
+    from portopt_core.sim.task_plan import port_geometry
 
     sim = _simulator(scene_doc)
     cfg = ControllerConfig()

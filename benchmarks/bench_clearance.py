@@ -46,8 +46,8 @@ def bench_case(name: str, scene, n_ports: int, repeats: int) -> None:
     import coal
     import pinocchio as pin
 
-    from portopt_core.collision import PORT_EXCLUSION_M, CollisionModel
-    from portopt_core.simulate import Simulator
+    from portopt_core.clearance.collision import PORT_EXCLUSION_M, CollisionModel
+    from portopt_core.sim.simulate import Simulator
 
     sim = Simulator(scene)
     t0 = time.perf_counter()
@@ -160,8 +160,7 @@ def main() -> None:
 
     from portopt_core.assets import path as asset_path
 
-    from portopt_core.scene import default_scene
-    from portopt_core.scene_io import load_scene
+    from portopt_core.case.io import default_scene, load_scene
 
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores)")
     bench_case("default (cylinder + body)", default_scene(), args.ports, args.repeats)

@@ -26,9 +26,8 @@ def main() -> None:
     ap.add_argument("--scene", default=None, help="scene JSON (default: the shipped case)")
     args = ap.parse_args()
 
-    from portopt_core.scene import default_scene
-    from portopt_core.scene_io import load_scene
-    from portopt_core.simulate import ControllerConfig, Simulator
+    from portopt_core.case.io import default_scene, load_scene
+    from portopt_core.sim.simulate import ControllerConfig, Simulator
 
     scene = load_scene(args.scene) if args.scene else default_scene()
     on = Simulator(scene)
@@ -65,7 +64,7 @@ def measure(name, ports, on, off, scene, repeats: int) -> None:
     """Median ms with and without the check over ports, alternated; the pieces alone."""
     import numpy as np
 
-    from portopt_core.clearance_check import check_clearance, link_margins
+    from portopt_core.clearance.check import check_clearance, link_margins
 
     def timed(sim, z: float, a: float) -> float:
         t = time.perf_counter()

@@ -63,8 +63,9 @@ def bench_app(
     runs: int, workers: int | None, resilience: bool, tmp: Path, scene_path: Path | None = None
 ) -> tuple[list[float], list[float]]:
     """The app with the case open (the default case, or the scene at ``scene_path``)."""
-    from app.server import serve
-    from portopt_core.scene import default_scene, load_scene
+    from portopt_app.server import serve
+
+    from portopt_core.case.io import default_scene, load_scene
 
     t0 = time.monotonic()
     app = serve(
@@ -137,7 +138,7 @@ def bench_cli(resilience: bool, tmp: Path) -> float:
 
 
 def bench_cold_run_search(resilience: bool) -> float:
-    from portopt_core.scene import default_scene
+    from portopt_core.case.io import default_scene
     from portopt_core.search import run_search
 
     t = time.monotonic()
@@ -230,7 +231,7 @@ def cold_first_result(scene: Path | None, tmp: Path, tag: str, env: dict) -> tup
 
 def bench_cold(runs: int, tmp: Path) -> Path:
     """The cold-process figures; returns the imported case's scene file."""
-    from portopt_core.controller_cache import controller_compiled
+    from portopt_core.sim.controller_cache import controller_compiled
 
     env = dict(os.environ, PORTOPT_CACHE_DIR=str(tmp / "grid-cache"))
     print(f"controller compiled (numba cache warm): {controller_compiled()}", flush=True)

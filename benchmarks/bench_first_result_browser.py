@@ -50,9 +50,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=None)
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
+    from portopt_app.server import serve
 
-    from app.server import serve
-    from portopt_core.scene import default_scene
+    from portopt_core.case.io import default_scene
 
     tmp = Path(tempfile.mkdtemp(prefix="portopt-bench-browser-"))
     app = serve(default_scene(), port=0, block=False, test_mode=True, workers=args.workers,

@@ -42,7 +42,7 @@ def bean(center: np.ndarray, subdivisions: int = 5, bend: float = 0.35) -> trime
 
 
 def mesh_scene(folder: Path):
-    from portopt_core.scene import default_scene, load_scene
+    from portopt_core.case.io import default_scene, load_scene
 
     base = default_scene()
     doc = base.to_dict()
@@ -69,7 +69,7 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["PORTOPT_CACHE_DIR"] = str(Path(tmp) / "cache")
-        from portopt_core.simulate import Simulator
+        from portopt_core.sim.simulate import Simulator
 
         sphere, mesh = mesh_scene(Path(tmp))
         faces = [len(o.faces) for o in mesh.organs]
@@ -88,7 +88,7 @@ def main() -> None:
             print(f"  {k:8s} median {v:6.1f} µs/step  (runs: {runs})")
         print(f"  ratio meshes/spheres {med['meshes'] / med['spheres']:.3f}  (target ≤ 1.3)")
 
-        from portopt_core.anatomy.sdf import build_sdf_grid
+        from portopt_core.case.sdf import build_sdf_grid
 
         # An organ above the 50k-face target: the bean at subdivision 6 (81,920 faces).
         big = bean(np.zeros(3), subdivisions=6)

@@ -5,7 +5,7 @@
 Runs the same ports of the default case and of the mesh phantom (written to a temporary
 folder) with ``ControllerConfig(organ_check=True)`` and ``False``, interleaved, and prints
 the median wall time of a simulation of each, their ratio, and the median time of the
-check itself (:func:`portopt_core.organ_check.check_organs` on the recorded run).
+check itself (:func:`portopt_core.sim.organ_check.check_organs` on the recorded run).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from portopt_core.case.io import default_scene, load_scene
 from portopt_core.cli import main as cli_main  # noqa: E402
-from portopt_core.scene import default_scene, load_scene  # noqa: E402
-from portopt_core.simulate import ControllerConfig, Simulator  # noqa: E402
+from portopt_core.sim.simulate import ControllerConfig, Simulator  # noqa: E402
 
 
 def ports(scene, n: int) -> list[tuple[float, float]]:

@@ -7,7 +7,7 @@ inner side) of ~10k and ~50k faces:
 
 * per step: the 34 tool points × 2 organs of the controller's level 3 (nearest point and
   v_rep), compiled, with (a) the two spheres' closed form, (b) the signed-distance grids
-  (:func:`portopt_core.anatomy.sdf.sample_packed`), (c) coal (pinocchio's collision
+  (:func:`portopt_core.case.sdf.sample_packed`), (c) coal (pinocchio's collision
   library): the distance from a point (``coal.Sphere(1e-6)``) to a ``BVHModelOBBRSS`` of
   the mesh, one query per point (68 a step) — unsigned, and from Python, as coal offers
   no compiled entry for a numba kernel;
@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 from numba import njit
 
-from portopt_core.anatomy import sdf
+from portopt_core.case import sdf
 
 #: Per-step time of the whole compiled control step with two sphere organs [µs]
 #: (docs/performance.md, bench_simulation.py), to put the extra cost in proportion.

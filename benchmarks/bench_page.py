@@ -48,7 +48,7 @@ from browser_util import PageErrors, button, launch, open_page  # noqa: E402
 SERVER_CODE = (
     "import sys\n"
     "from app.server import serve\n"
-    "from portopt_core.scene import default_scene\n"
+    "from portopt_core.case.io import default_scene\n"
     "serve(default_scene(), host='127.0.0.1', port=0, workers=int(sys.argv[2]),"
     " store_path=sys.argv[1])\n"
 )

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from portopt_core.scene import default_scene, load_scene
-from portopt_core.scene_checks import check_anatomy
+from portopt_core.case.checks import check_anatomy
+from portopt_core.case.io import default_scene, load_scene
 
 TORSO_CENTRE = np.array([0.55, 0.0, 0.10])  # [m], base frame; axis +y
 TORSO_RADIUS, TORSO_LENGTH = 0.11, 0.5  # [m]

@@ -33,9 +33,10 @@ import statistics
 import time
 from typing import Any
 
-from portopt_core.scene import Scene, default_scene, scene_from_dict
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import Scene, scene_from_dict
 from portopt_core.search import WorkerPool, default_workers, run_search
-from portopt_core.simulate import ControllerConfig
+from portopt_core.sim.simulate import ControllerConfig
 
 NAIVE = ControllerConfig(implementation="reference", qp_backend="qpsolvers-proxqp")
 REFERENCE = ControllerConfig(implementation="reference")

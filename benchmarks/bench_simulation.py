@@ -21,8 +21,8 @@ import platform
 import statistics
 import time
 
-from portopt_core.scene import default_scene
-from portopt_core.simulate import ControllerConfig, Simulator
+from portopt_core.case.io import default_scene
+from portopt_core.sim.simulate import ControllerConfig, Simulator
 
 PORTS = ((0.10, 100.0), (0.0, 95.0), (-0.15, 165.0), (0.10, 120.0), (-0.05, 155.0))
 CONFIGS = {

@@ -68,8 +68,8 @@ def _warm(src: Path, cache: Path) -> None:
     costs ~50 s of CPU in each worker's first port, inside the search's 120 s watchdog
     (on a loaded machine a port then times out and the results differ)."""
     code = (
-        "from portopt_core.scene import default_scene;"
-        "from portopt_core.simulate import Simulator;"
+        "from portopt_core.case.io import default_scene;"
+        "from portopt_core.sim.simulate import Simulator;"
         "Simulator(default_scene()).run(0.0, 100.0)"
     )
     env = dict(os.environ, PYTHONPATH=str(src), NUMBA_CACHE_DIR=str(cache))

@@ -88,8 +88,8 @@ def _exact(obj: Any) -> Any:
 def worker(n_ports: int, repeats: int) -> dict[str, Any]:
     """Measure the tree on sys.path (run in a subprocess): per-sample µs and the summaries."""
     import portopt_core
-    from portopt_core.scene import default_scene
-    from portopt_core.simulate import ControllerConfig, Simulator
+    from portopt_core.case.io import default_scene
+    from portopt_core.sim.simulate import ControllerConfig, Simulator
 
     sim = Simulator(default_scene(), ControllerConfig())
     track = sim._track_fast

@@ -29,9 +29,8 @@ import numpy as np
 def dump(path: str) -> None:
     from portopt_core.assets import path as asset_path
 
-    from portopt_core.scene import default_scene
-    from portopt_core.scene_io import load_scene
-    from portopt_core.simulate import Simulator
+    from portopt_core.case.io import default_scene, load_scene
+    from portopt_core.sim.simulate import Simulator
 
     cases = {
         "default": default_scene(),

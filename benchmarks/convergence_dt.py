@@ -17,8 +17,9 @@ import time
 
 import numpy as np
 
-from portopt_core.scene import default_scene, scene_from_dict
-from portopt_core.simulate import Simulator
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import scene_from_dict
+from portopt_core.sim.simulate import Simulator
 
 MEASURES = ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max", "F")
 

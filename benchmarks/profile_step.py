@@ -7,7 +7,7 @@ The default case's 5 ports of bench_step.py, tracked ``--repeats`` times in one 
 (clearance off: only the tracking is timed). Printed: the tracking's median per step
 without instrumentation, then its parts.
 
-Default (this tree's one-call step, :func:`portopt_core.step_kernel.step`): the parts
+Default (this tree's one-call step, :func:`portopt_core.sim.step_kernel.step`): the parts
 inside the compiled call are timed by a copy of ``step`` that reads a monotonic clock
 (clock_gettime, through ctypes) between its stages, substituted for it; the copy's
 results are checked equal to the real step's before it is trusted. pinocchio's
@@ -39,10 +39,10 @@ PORTS = ((0.10, 100.0), (0.0, 95.0), (-0.15, 165.0), (0.10, 120.0), (-0.05, 155.
 
 def jobs() -> tuple[Any, list[tuple[Any, Any]]]:
     """A Simulator of the default case (clearance off) and each port's (plan, reach)."""
-    from portopt_core.reach import solve_reach
-    from portopt_core.scene import default_scene
-    from portopt_core.simulate import ControllerConfig, Simulator
-    from portopt_core.task_plan import build_plan, port_geometry
+    from portopt_core.case.io import default_scene
+    from portopt_core.sim.reach import solve_reach
+    from portopt_core.sim.simulate import ControllerConfig, Simulator
+    from portopt_core.sim.task_plan import build_plan, port_geometry
 
     sim = Simulator(default_scene(), ControllerConfig(clearance=False))
     sim.run(*PORTS[0])  # warm-up
@@ -72,7 +72,7 @@ def stagewise(repeats: int) -> None:
     import daqp
     import pinocchio as pin
 
-    from portopt_core import step_kernel as sk
+    from portopt_core.sim import step_kernel as sk
 
     sim, work = jobs()
     acc: dict[str, float] = {}
@@ -151,8 +151,8 @@ def one_call(repeats: int) -> None:
     import pinocchio as pin
     from numba import njit
 
-    from portopt_core import daqp_c
-    from portopt_core import step_kernel as sk
+    from portopt_core.sim import daqp_c
+    from portopt_core.sim import step_kernel as sk
 
     libc = ctypes.CDLL(None)
     clock = libc.clock_gettime

@@ -13,6 +13,7 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -252,7 +253,7 @@ def _add_import(sub: Any) -> None:
 
 # ------------------------------------------------------------------ helpers
 def _scene(path: str | None):
-    from .scene import default_scene, load_scene
+    from .case.io import default_scene, load_scene
 
     scene = default_scene() if path is None else load_scene(path)
     for line in scene.warnings():  # meshes repaired while reading: said once, not hidden
@@ -296,7 +297,7 @@ def _write_json(out: Path, doc: Any) -> None:
 
 
 def _read_json(path: str, flag: str) -> Any:
-    from .scene import json_error_text
+    from .case.scene import json_error_text
 
     p = Path(path)
     if not p.is_file():
@@ -321,7 +322,7 @@ def _read_json(path: str, flag: str) -> Any:
 
 
 def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
-    from .scene import check_alpha_deg
+    from .case.scene import check_alpha_deg
 
     for flag, value in (("--alpha-min", args.alpha_min), ("--alpha-max", args.alpha_max)):
         if value is not None:
@@ -391,7 +392,7 @@ def _write_example(name: str, out: str | None) -> int:
     twice is harmless); if any file of the case exists with other content nothing is
     written and the error names it: an edited case is never overwritten.
     """
-    from .files import _atomic
+    from .files import atomic_open
 
     files = _example_files(name)
     if out is None:
@@ -414,7 +415,7 @@ def _write_example(name: str, out: str | None) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         for f in new:
             # bytes as shipped (binary: no newline translation), each file atomically
-            with _atomic(folder / f, "wb", None) as stream:
+            with atomic_open(folder / f, "wb", None) as stream:
                 stream.write(files[f])
     except OSError as err:
         raise InputError(f"--out: cannot write to {out}: {err.strerror or err}") from None
@@ -429,7 +430,7 @@ def _write_example(name: str, out: str | None) -> int:
 def cmd_search(args: argparse.Namespace) -> int:
     # First, before the slow imports: a signal during them would otherwise kill the
     # command without a word, or be lost (a KeyboardInterrupt raised while the app's
-    # libraries import is swallowed: seen with `import app.server`). Until the search
+    # libraries import is swallowed: seen with the app's server module). Until the search
     # starts nothing runs: a signal then ends the command at once.
     before = leave_now(130, 2, "error: interrupted ({signal}) before the search started\n")
     with StopRequest(on_first=_search_interrupted, on_again=_abort, before_start=before) as stop:
@@ -471,7 +472,7 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         raise _flagged(err) from None
 
     if args.quiet and not args.dask:
-        from .controller_cache import COMPILING_LONG, controller_compiled
+        from .sim.controller_cache import COMPILING_LONG, controller_compiled
 
         if controller_compiled() is False:  # the bar says it with the time; quiet: once
             sys.stderr.write(f"{COMPILING_LONG}\n")
@@ -533,9 +534,9 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .export import trajectory_document
-    from .scene import check_alpha_deg
-    from .simulate import Simulator
+    from .case.scene import check_alpha_deg
+    from .outputs.export import trajectory_document
+    from .sim.simulate import Simulator
 
     out = _check_out(args.out)
     check_alpha_deg(args.alpha, "--alpha")
@@ -564,8 +565,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .export import find_port, port_document, search_summary
-    from .scene import check_alpha_deg, scene_from_dict
+    from .case.scene import check_alpha_deg, scene_from_dict
+    from .outputs.export import find_port, port_document, search_summary
 
     out = _check_out(args.out)
     if args.alpha is not None:
@@ -581,7 +582,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     try:
         port, is_best = find_port(doc, args.z, args.alpha)
         if args.format == "slicer":
-            from .slicer_export import slicer_markups
+            from .outputs.slicer import slicer_markups
 
             port_doc = slicer_markups(port, scene, is_best)
         else:
@@ -597,9 +598,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """``portopt report``: the case report of a search's port (its best by default)."""
-    from .case_report import check_search_document, render_report
+    from .case.scene import check_alpha_deg, scene_from_dict
     from .files import write_text_atomic
-    from .scene import check_alpha_deg, scene_from_dict
+    from .outputs.case_report import check_search_document, render_report
 
     out = _check_out(args.out)
     if (args.z is None) != (args.alpha is None):
@@ -662,7 +663,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_table(args: argparse.Namespace) -> int:
-    from .report import table_one_markdown
+    from .outputs.table import table_one_markdown
 
     doc = _read_json(args.run, "--run")
     if not isinstance(doc, dict) or doc.get("schema") != "portopt.search/1":
@@ -674,7 +675,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 def _check_store(path: str | None) -> Path:
     """Fail before any work if ``--store`` is not a usable portopt store (None: the
     default store, whose directory is created)."""
-    from .store import ResultStore, StoreError, default_store_path
+    from .search.store import ResultStore, StoreError, default_store_path
 
     p = Path(path) if path is not None else default_store_path()
     if path is None:
@@ -691,14 +692,31 @@ def _check_store(path: str | None) -> Path:
     return p
 
 
+#: The entry-point group through which the browser app registers its ``serve`` (the
+#: engine never imports the app: pyproject.toml's ``[project.entry-points."portopt.app"]``).
+APP_ENTRY_GROUP = "portopt.app"
+
+
+def _app_entry() -> Callable[..., object]:
+    """The app's ``serve`` function, found through its registered entry point."""
+    from importlib.metadata import entry_points
+
+    found = entry_points(group=APP_ENTRY_GROUP, name="serve")
+    if not found:
+        raise InputError(
+            "portopt serve needs the browser app (portopt_app), which is not installed: "
+            "pip install -e . from the repository"
+        )
+    return next(iter(found)).load()
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     """``portopt serve``: SIGINT, SIGTERM and SIGHUP, at any moment, stop it cleanly
     (exit 0); a second one while stopping exits at once (128 + its number)."""
     # Before importing the app (seconds): see cmd_search.
     before = leave_now(0, 1, "portopt app: stopped before it started ({signal})\n")
     with StopRequest(on_again=exit_now, before_start=before) as stop:
-        from app.server import serve
-
+        serve = _app_entry()
         scene = _scene(args.scene)
         store = _check_store(args.store)
         stop.started()  # from here serve() builds the app: a signal stops it cleanly

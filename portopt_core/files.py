@@ -48,7 +48,7 @@ def _replaced_mode(path: Path) -> int | None:
 
 
 @contextlib.contextmanager
-def _atomic(path: str | os.PathLike[str], mode: str, encoding: str | None) -> Iterator[IO[Any]]:
+def atomic_open(path: str | os.PathLike[str], mode: str, encoding: str | None) -> Iterator[IO[Any]]:
     """Yield a file open on a temporary sibling of ``path``; rename it over ``path`` on success.
 
     On any exception the temporary file is removed and the destination left untouched.
@@ -101,7 +101,7 @@ def write_text_atomic(path: str | os.PathLike[str], text: str, encoding: str = "
     Raises:
         OSError: the directory is not writable, the disk is full, ...; ``path`` is unchanged.
     """
-    with _atomic(path, "w", encoding) as f:
+    with atomic_open(path, "w", encoding) as f:
         f.write(text)
 
 
@@ -116,7 +116,7 @@ def write_json_atomic(path: str | os.PathLike[str], doc: Any, indent: int | None
         TypeError, ValueError: ``doc`` is not strict JSON; OSError: as for
         :func:`write_text_atomic`. In every case ``path`` keeps its old content.
     """
-    with _atomic(path, "w", "utf-8") as f:
+    with atomic_open(path, "w", "utf-8") as f:
         json.dump(doc, f, indent=indent, allow_nan=False)
         f.write("\n")
 

@@ -1,7 +1,7 @@
 """A writable numba cache before any ``@njit(cache=True)`` of portopt is decorated.
 
 Import this module first in every module that compiles with ``cache=True``
-(:mod:`.step_kernel`, :mod:`.anatomy.sdf`).
+(:mod:`portopt_core.sim.step_kernel`, :mod:`portopt_core.case.sdf`).
 """
 
 from __future__ import annotations

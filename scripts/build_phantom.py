@@ -11,7 +11,7 @@ robot base frame (the world frame of the default scene); no ``frame`` is needed.
 Body frame. The patient lies supine on the table (back at z ≈ −0.01 m), head towards +y;
 anterior is +z and the patient's right is −x, the side facing the robot (docs/scene.md,
 "Which kidney is which"). The skin is example-robot-data's human torso and abdomen
-posed exactly as :func:`portopt_core.human.body_pose` poses them for the default scene;
+posed exactly as :func:`portopt_core.case.body.body_pose` poses them for the default scene;
 the vertebral levels come from the same model: its lumbar joint (L5/S1) and thoracic
 joint (T12/L1) mapped through that pose. The organs are analytic shapes sized for this
 body (its trunk is round, 19–21 cm wide and 21–23 cm deep, narrower than an adult's
@@ -98,9 +98,9 @@ _T12L1_MODEL_Y = 0.223
 
 
 def _pose():
-    """The default scene's world ← model pose of the human (portopt_core.human)."""
-    from portopt_core.human import body_pose
-    from portopt_core.scene import default_scene
+    """The default scene's world ← model pose of the human (portopt_core.case.body)."""
+    from portopt_core.case.body import body_pose
+    from portopt_core.case.io import default_scene
 
     return body_pose(default_scene())
 
@@ -592,7 +592,7 @@ def skin_mesh() -> trimesh.Trimesh:
 
     The two meshes of example-robot-data's human overlap (the abdomen's sphere bulges
     out of the torso's barrel); their boolean union (manifold3d, exact on closed
-    inputs) is the skin. Posed by :func:`portopt_core.human.body_pose` for the default
+    inputs) is the skin. Posed by :func:`portopt_core.case.body.body_pose` for the default
     scene, as the app draws the body.
     """
     try:
@@ -601,7 +601,7 @@ def skin_mesh() -> trimesh.Trimesh:
         raise SystemExit(
             "build_phantom.py needs manifold3d for the skin (pip install manifold3d)"
         ) from None
-    from portopt_core.human import TORSO_PARTS, _model_meshes
+    from portopt_core.case.body import TORSO_PARTS, _model_meshes
 
     pose = _pose()
     union = None
@@ -901,7 +901,7 @@ def check_case(skin: trimesh.Trimesh, organs: dict, tumor: dict, doc: dict) -> d
     ± 1.5 cm; the tumour centre on the right kidney's surface in its upper third, its
     contour within 1 mm of the surface, its plane within 10° of the surface normal.
     """
-    from portopt_core.human import points_inside
+    from portopt_core.case.body import points_inside
 
     problems: list[str] = []
     fig: dict = {}

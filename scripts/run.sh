@@ -11,5 +11,5 @@ python -m pip install -q -e ".[imaging]"  # imaging: the app imports segmentatio
 # Compile the controller now (numba's on-disk cache; says "compiling the controller (first
 # run only, ~1 min)…" only the first time, ~4 s after), so the first search is as fast as
 # the later ones.
-python -m portopt_core.controller_cache
+python -m portopt_core.sim.controller_cache
 exec portopt serve "$@"

@@ -39,9 +39,9 @@ def main() -> int:
 
     from browser_util import PageErrors, launch, open_page
     from playwright.sync_api import sync_playwright
+    from portopt_app.server import serve
 
-    from app.server import serve
-    from portopt_core.scene import default_scene
+    from portopt_core.case.io import default_scene
 
     scene = default_scene().with_region(**REGION)
     with tempfile.TemporaryDirectory() as tmp:

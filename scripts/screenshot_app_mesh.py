@@ -123,9 +123,9 @@ def main() -> int:
 
     from browser_util import PageErrors, launch, open_page
     from playwright.sync_api import sync_playwright
+    from portopt_app.server import serve
 
-    from app.server import serve
-    from portopt_core.scene import load_scene
+    from portopt_core.case.io import load_scene
 
     with tempfile.TemporaryDirectory() as tmp:
         t_load = time.perf_counter()

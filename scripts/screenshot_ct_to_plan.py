@@ -153,11 +153,11 @@ def main() -> int:
 
     from browser_util import PageErrors, launch, open_page
     from playwright.sync_api import sync_playwright
+    from portopt_app.server import serve
 
-    from app.server import serve
-    from portopt_core.scene import default_scene, load_scene
+    from portopt_core.case.io import default_scene, load_scene
+    from portopt_core.outputs.slicer import lps_mm_to_base
     from portopt_core.search import key
-    from portopt_core.slicer_export import lps_mm_to_base
 
     out = args.out
     with tempfile.TemporaryDirectory() as tmp_s:

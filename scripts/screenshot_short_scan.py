@@ -25,8 +25,8 @@ from browser_util import PageErrors, launch, open_ready_tab, start_app  # noqa: 
 from playwright.sync_api import sync_playwright  # noqa: E402
 from test_imaging import _grid, _phantom  # noqa: E402
 
+from portopt_core.case.io import load_scene  # noqa: E402
 from portopt_core.imaging import ImportOptions, import_segmentation  # noqa: E402
-from portopt_core.scene import load_scene  # noqa: E402
 
 
 def short_case(root: Path) -> Path:

@@ -117,8 +117,9 @@ def button(page, name: str):
 def start_app(store_path, workers: int = 2, scene=None):
     """A real app on the default case (or ``scene``) on a free loopback port, in test mode
     (no environment map), with its own result store; the caller stops it."""
-    from app.server import serve
-    from portopt_core.scene import default_scene
+    from portopt_app.server import serve
+
+    from portopt_core.case.io import default_scene
 
     return serve(
         scene if scene is not None else default_scene(),

@@ -1,6 +1,6 @@
 """Test-wide isolation: no test reads or writes the user's real result store.
 
-The app and ``portopt serve`` default to :func:`portopt_core.store.default_store_path`
+The app and ``portopt serve`` default to :func:`portopt_core.search.store.default_store_path`
 (the user's data directory). A test run that wrote there would reuse its earlier runs
 on the next one (a search that should take seconds would finish at once) and would mix
 test cases into the user's stored cases. ``PORTOPT_STORE`` points every test, and every
@@ -53,8 +53,8 @@ def _compiled_step(_session_grid_cache):
     compiling it inside a test's timeout or a port's 120 s watchdog (seen on a loaded
     machine: a timed-out port, a search fixture past its wait).
     """
-    from portopt_core.scene import default_scene
-    from portopt_core.simulate import Simulator
+    from portopt_core.case.io import default_scene
+    from portopt_core.sim.simulate import Simulator
 
     Simulator(default_scene()).run(0.0, 100.0)
 

@@ -75,9 +75,11 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App, serve  # noqa: E402
-from portopt_core.export import find_port, port_document, search_summary  # noqa: E402
-from portopt_core.scene import default_scene, scene_from_dict  # noqa: E402
+from portopt_app.server import App, serve  # noqa: E402
+
+from portopt_core.case.io import default_scene  # noqa: E402
+from portopt_core.case.scene import scene_from_dict  # noqa: E402
+from portopt_core.outputs.export import find_port, port_document, search_summary  # noqa: E402
 from portopt_core.search import key  # noqa: E402
 
 
@@ -158,7 +160,7 @@ def small_search(app: App, page):
     # Paced (each result reaches the page >= 0.25 s after the one before): the sampler
     # below must see the search while it runs, and a fast or loaded machine once ended
     # the whole search between two of its looks (a fresh-clone CI run: no partial state).
-    from app.measures import PENDING_RGB
+    from portopt_core.outputs.colours import PENDING_RGB
 
     seen_partial = []  # (done, coloured markers) seen while the search was still running
 
@@ -220,7 +222,7 @@ def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, sma
     wait_for(lambda: progress_now(page) == pytest.approx(100.0), 10, "a full progress bar")
     page.get_by_text(f"{total} / {total}").first.wait_for(timeout=10_000)
     # Every grid port got a colour that is not the pending white.
-    from app.measures import PENDING_RGB
+    from portopt_core.outputs.colours import PENDING_RGB
 
     wait_for(
         lambda: (
@@ -304,7 +306,7 @@ def test_export_to_slicer_downloads_what_portopt_export_format_slicer_writes(
     app: App, page, small_search, tmp_path: Path
 ):
     """The export format dropdown: 3D Slicer markups, the command line's own document."""
-    from app.server import EXPORT_FORMATS
+    from portopt_app.server import EXPORT_FORMATS
 
     doc = small_search["doc"]
     target = doc["best"] or doc["best_plain"]
@@ -344,7 +346,7 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
 ):
     """A second server on the same store (as after a restart): Open case in its page shows
     the small search's ports, coloured, from the store alone."""
-    from app.measures import PENDING_RGB
+    from portopt_core.outputs.colours import PENDING_RGB
 
     doc = small_search["doc"]
     searched = scene_from_dict(doc["scene"])

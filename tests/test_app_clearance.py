@@ -23,8 +23,7 @@ import numpy as np
 import pytest
 import viser
 import viser.transforms as tf
-
-from app.clearance import (
+from portopt_app.clearance import (
     CLEAR_RGB,
     INSIDE_RGB,
     NEAR_RGB,
@@ -39,9 +38,13 @@ from app.clearance import (
     scene_margin,
     step_margins,
 )
-from app.clearance_view import CAPSULE_RGB, UNIT_CYLINDER, UNIT_SPHERE
-from app.markers import project
-from app.measures import (
+from portopt_app.clearance_view import CAPSULE_RGB, UNIT_CYLINDER, UNIT_SPHERE
+from portopt_app.markers import project
+from portopt_app.port_panel import port_html
+from portopt_app.replay import Replay
+
+from portopt_core.case.io import default_scene
+from portopt_core.outputs.colours import (
     BY_KEY,
     COLLISION_RGB,
     INFEASIBLE_RGB,
@@ -51,10 +54,7 @@ from app.measures import (
     colour_bar_html,
     port_colours,
 )
-from app.plots import CLEARANCE_LABEL, HELD_LABEL, grid_map, step_curves
-from app.port_panel import port_html
-from app.replay import Replay
-from portopt_core.scene import default_scene
+from portopt_core.outputs.figures import CLEARANCE_LABEL, HELD_LABEL, grid_map, step_curves
 from portopt_core.search import key
 
 # ------------------------------------------------------------------ engine-shaped ports
@@ -173,7 +173,7 @@ def test_collision_ports_have_their_own_colour_in_the_markers_the_map_and_the_ba
         assert np.linalg.norm(np.subtract(other, c)) > 100, other
     html = colour_bar_html(None, BY_KEY["F"])  # no values yet: no legend line needed
     assert "no values yet" in html
-    from app.measures import make_scale
+    from portopt_core.outputs.colours import make_scale
 
     bar = colour_bar_html(make_scale(BY_KEY["F"], [-5.0]), BY_KEY["F"])
     assert "robot collides" in bar
@@ -185,7 +185,7 @@ def test_collision_ports_have_their_own_colour_in_the_markers_the_map_and_the_ba
 
 
 def test_the_legend_names_the_collision_colour_and_the_replays_clearance_marks():
-    from app.server import legend_html
+    from portopt_app.server import legend_html
 
     html = legend_html(2, default_scene())
     assert "robot collides" in html and "collision capsules" in html
@@ -703,8 +703,8 @@ ORGAN_REGION = (-0.1, -0.1, 0.05, 125.0, 130.0, 5.0)
 @pytest.mark.browser
 def test_a_port_whose_tool_crosses_an_organ_has_its_own_colour_and_says_which(app, page, searched):
     """Last in this module: it replaces the module's 4-port search with its own."""
-    from app.measures import ORGAN_RGB
-    from portopt_core.port_clearance import organ_infeasible
+    from portopt_core.clearance.summary import organ_infeasible
+    from portopt_core.outputs.colours import ORGAN_RGB
 
     assert app.region.set_region(*ORGAN_REGION)
     app.run_search(resilience=False)

@@ -37,7 +37,7 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App  # noqa: E402
+from portopt_app.server import App  # noqa: E402
 
 #: 20 ports (178 simulations with resilience, 6.5 s here), paced so that the map (redrawn
 #: at most every 1.5 s) is replaced several times while it runs (paced_search).

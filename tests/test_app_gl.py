@@ -27,9 +27,9 @@ import time
 import numpy as np
 import pytest
 import viser
+from portopt_app.markers import PortMarkers
 
-from app.markers import PortMarkers
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 from portopt_core.search import key
 
 #: (z_min, z_max, z_step [m], α_min, α_max, α_step [deg]): port counts and disc radii

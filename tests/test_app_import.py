@@ -38,10 +38,10 @@ from browser_util import (  # noqa: E402
     start_app,
     zipped,
 )
+from portopt_app.upload import MAX_SEGMENTATION_FILES, MAX_VOLUME_BYTES, upload_refusal  # noqa: E402
 from test_imaging import BLOBS, _grid, _phantom, _write_seg_nrrd  # noqa: E402
 
-from app.upload import MAX_SEGMENTATION_FILES, MAX_VOLUME_BYTES, upload_refusal  # noqa: E402
-from portopt_core.scene import default_scene  # noqa: E402
+from portopt_core.case.io import default_scene
 
 needs_chromium = pytest.mark.skipif(not HAVE_CHROMIUM, reason="needs /usr/bin/chromium")
 ERRORS = PageErrors()
@@ -349,7 +349,8 @@ def test_a_png_named_nii_gz_is_described_as_the_cli_describes_it(tmp_path, capsy
     """The helper's import of a staged PNG renamed .nii.gz (no app): the CLI's words,
     never TotalSegmentator's class list (the page once said "adrenal_gland_left, ...
     (117 in all)"); also a TotalSegmentator zip holding such a file."""
-    from app.import_case import ImportJob, run_import, structure_names
+    from portopt_app.import_case import ImportJob, run_import, structure_names
+
     from portopt_core.errors import InputError
 
     path = tmp_path / "x.nii.gz"
@@ -446,10 +447,9 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         assert page.get_by_label("right kidney · mesh", exact=True).count() == 1
         # The imported kidneys are drawn where they are (a sphere case's organ replaced by
         # a mesh under the same name once kept the sphere's position in the page).
+        from portopt_app.anatomy_view import organ_colours
+        from portopt_app.markers import project
         from test_app_mesh import canvas_image, chroma, look_at
-
-        from app.anatomy_view import organ_colours
-        from app.markers import project
 
         app.case_view.set_skin_opacity(0.0)
         try:
@@ -473,7 +473,7 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         finally:
             app.case_view.set_skin_opacity(app.skin.value)
         # The markers sent to the page stand on the imported region's ports.
-        from portopt_core.task_plan import port_geometry
+        from portopt_core.sim.task_plan import port_geometry
 
         s = app.scene
         pos = np.asarray(app.markers.handle.batched_positions, dtype=float)
@@ -529,7 +529,7 @@ def test_an_upload_with_no_tumour_places_it_in_the_page_as_the_cli_would(fresh, 
     """TotalSegmentator gives no tumour: the upload opens "Place the tumour" (organs drawn,
     the inputs in RAS mm), a refusal changes nothing, and the case placed equals the CLI's
     ``--tumor-center … --tumor-radius …`` import of the same file."""
-    from app.tumour_step import ras_mm_to_base
+    from portopt_app.tumour_step import ras_mm_to_base
 
     app = fresh
     before = app.scene
@@ -594,10 +594,9 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
     """The whole path in the page: a segmentation with no tumour chosen in the file
     chooser, the step's inputs by their labels, a click on the liver in the 3D view fills
     the centre, the radius typed, Place tumour, and the case imported."""
+    from portopt_app.markers import project
+    from portopt_app.tumour_step import LABEL_A, LABEL_ORGAN, LABEL_R, LABEL_RADIUS, LABEL_S
     from test_app_mesh import look_at
-
-    from app.markers import project
-    from app.tumour_step import LABEL_A, LABEL_ORGAN, LABEL_R, LABEL_RADIUS, LABEL_S
 
     app = fresh
     page = open_ready_tab(browser, app, ERRORS, clients=1, width=1280, height=800)
@@ -611,7 +610,7 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
         # Click the liver's top in the canvas, seen from above.
         step = app.case.tumour
         (cr, ca, cs), (_sr, sa, _ss) = BLOBS["liver"]
-        from app.tumour_step import ras_mm_to_base
+        from portopt_app.tumour_step import ras_mm_to_base
 
         top = ras_mm_to_base([cr, ca + sa, cs], step.preview.to_base)
         app.case_view.set_skin_opacity(0.0)

@@ -11,9 +11,13 @@ import threading
 import numpy as np
 import pytest
 from browser_util import held_search
+from portopt_app.case_editor import edited_scene, parse_scene_upload
+from portopt_app.region import project_to_torso
+from portopt_app.state import SearchState
 
-from app.case_editor import edited_scene, parse_scene_upload
-from app.measures import (
+from portopt_core.case.io import default_scene
+from portopt_core.errors import SceneError
+from portopt_core.outputs.colours import (
     BY_KEY,
     BY_LABEL,
     INFEASIBLE_RGB,
@@ -26,12 +30,8 @@ from app.measures import (
     make_scale,
     port_colours,
 )
-from app.region import project_to_torso
-from app.state import SearchState
-from portopt_core.errors import SceneError
-from portopt_core.resilience import neighbours
-from portopt_core.scene import default_scene
 from portopt_core.search import assemble_port, key
+from portopt_core.search.resilience import neighbours
 
 
 def _summary(z, a, F=-1.0, feasible=True):
@@ -190,7 +190,7 @@ def store_path(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def app(store_path):
-    from app.server import serve
+    from portopt_app.server import serve
 
     a = serve(
         default_scene(), port=0, block=False, test_mode=True, workers=1, store_path=store_path
@@ -202,7 +202,7 @@ def app(store_path):
 def test_dragging_a_region_handle_moves_the_region_and_its_ports(app):
     scene = app.scene
     h = app.region.handles[1]  # the (z_max, α_max) corner's handle
-    from app.region import HANDLE_OFFSET
+    from portopt_app.region import HANDLE_OFFSET
 
     target = (0.10, 170.0)
     where = scene.torso.port(target[0] + HANDLE_OFFSET[0], target[1] + HANDLE_OFFSET[1])
@@ -257,7 +257,7 @@ def test_loading_a_case_with_another_organ_rebuilds_the_editor_and_clears_result
 
 
 def test_step_curves_shade_each_phase_over_its_own_time_span():
-    from app.plots import step_curves
+    from portopt_core.outputs.figures import step_curves
 
     phases = [("reach", 0, 250), ("insert", 250, 450), ("orient", 450, 600), ("cut", 600, 900)]
     n = 901
@@ -278,7 +278,7 @@ def test_step_curves_shade_each_phase_over_its_own_time_span():
 
 
 def test_the_grid_map_puts_each_port_in_its_cell_and_greys_infeasible_ones():
-    from app.plots import grid_map
+    from portopt_core.outputs.figures import grid_map
 
     F = BY_KEY["F"]
     ports = {
@@ -297,7 +297,7 @@ def test_stopping_the_app_during_a_search_cancels_it_and_leaves_no_worker_proces
     import multiprocessing as mp
     import time
 
-    from app.server import serve
+    from portopt_app.server import serve
 
     before = {p.pid for p in mp.active_children()}
     a = serve(
@@ -427,15 +427,16 @@ def test_run_search_in_one_tab_while_another_tabs_search_runs_replaces_it_cleanl
 
 
 def _case_of(scene) -> str:
-    from portopt_core.simulate import ControllerConfig
-    from portopt_core.store import case_key
+    from portopt_core.search.store import case_key
+    from portopt_core.sim.simulate import ControllerConfig
 
     return case_key(scene.to_dict(), ControllerConfig().to_dict())
 
 
 def test_a_stored_case_reopens_with_its_region_and_results_and_no_simulation(app, store_path):
-    from app.stored_cases import NO_CASE
-    from portopt_core.store import ResultStore
+    from portopt_app.stored_cases import NO_CASE
+
+    from portopt_core.search.store import ResultStore
 
     app.set_case(default_scene(), "reset")
     assert app.region.set_region(0.10, 0.10, 0.05, 115.0, 120.0, 5.0)
@@ -520,7 +521,7 @@ def _wait_status(app, text: str, timeout: float = 5.0) -> str:
 
 
 def test_surgeon_messages_name_the_organ_the_problem_and_units_then_the_field():
-    from app.messages import plain
+    from portopt_app.messages import plain
 
     scene = default_scene()
     cases = [

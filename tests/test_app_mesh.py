@@ -37,13 +37,13 @@ from browser_util import (  # noqa: E402
     wait_for,
     zipped,
 )
+from portopt_app.anatomy_view import MIN_COLOUR_DISTANCE, PALETTE, organ_colours
+from portopt_app.markers import LIFT_M
+from portopt_app.region import PATCH_LIFT_M
+from portopt_app.upload import MAX_UPLOAD_FILES
 
-from app.anatomy_view import MIN_COLOUR_DISTANCE, PALETTE, organ_colours
-from app.markers import LIFT_M
-from app.region import PATCH_LIFT_M
-from app.upload import MAX_UPLOAD_FILES
-from portopt_core.anatomy.meshes import MAX_MESH_BYTES
-from portopt_core.scene import default_scene, load_scene
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.case.meshes import MAX_MESH_BYTES
 
 ROOT = Path(__file__).resolve().parent.parent
 needs_chromium = pytest.mark.skipif(not HAVE_CHROMIUM, reason="needs /usr/bin/chromium")
@@ -181,7 +181,7 @@ def test_mesh_organs_and_the_skin_are_sent_with_their_triangles(fresh, case_dir)
     # The generic human is not drawn around a patient's own skin; the legend and the
     # organ list name every organ.
     assert view.body_handles == []
-    from app.server import legend_html
+    from portopt_app.server import legend_html
 
     text = legend_html(2, scene)
     for label in ("right kidney", "left kidney", "gallbladder (sphere δ)"):
@@ -202,7 +202,7 @@ def test_markers_and_the_region_lie_on_the_skin(fresh):
     # normal lies on the skin (< 1 mm), and the port is the engine's own.
     foot = pos - LIFT_M * normals
     assert distance_to(mesh, foot).max() < 1e-3, distance_to(mesh, foot).max()
-    from portopt_core.task_plan import port_geometry
+    from portopt_core.sim.task_plan import port_geometry
 
     for k, p, n in zip(app.markers.keys, foot, normals, strict=True):
         g = port_geometry(scene, *k)
@@ -421,7 +421,7 @@ def test_several_files_make_one_case_in_any_order(fresh, case_dir):
 
 
 def test_a_saved_mesh_case_is_a_zip_the_upload_takes_back(fresh):
-    from app.case_editor import case_zip
+    from portopt_app.case_editor import case_zip
 
     app = fresh
     assert app.case._try(("organs", 1, "offset_m"), [0.0, 0.004, 0.0], "test")
@@ -556,7 +556,7 @@ def chroma(rgb) -> np.ndarray:
 def organ_share(page, app, i: int, colours) -> float:
     """Share of the pixels round organ i's projected centre whose hue is nearest its own
     colour among every organ's (the lights shade a colour; they do not change its hue)."""
-    from app.markers import project
+    from portopt_app.markers import project
 
     img = canvas_image(page)
     cam = next(iter(app.server.get_clients().values())).camera
@@ -612,7 +612,7 @@ def test_the_page_draws_each_mesh_organ_in_its_colour_and_hides_one(fresh, page,
 @needs_chromium
 @pytest.mark.browser
 def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, page, watched):
-    from app.markers import project
+    from portopt_app.markers import project
 
     app = fresh
     o = app.scene.organs[1]

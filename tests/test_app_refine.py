@@ -31,7 +31,8 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App  # noqa: E402
+from portopt_app.server import App  # noqa: E402
+
 from portopt_core.search import key  # noqa: E402
 
 #: 6 grid ports whose best, (0, 100°), refines to a lattice port between the grid's

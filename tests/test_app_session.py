@@ -36,7 +36,7 @@ if not HAVE_CHROMIUM:
     )
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from app.server import App  # noqa: E402
+from portopt_app.server import App  # noqa: E402
 
 SHOTS = Path("/tmp")
 ERRORS = PageErrors()

@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 import viser
 import viser.transforms as tf
+from portopt_app.markers import PortMarkers, project, ray_cylinder
+from portopt_app.port_panel import fmt_mm_s, ordinal, percentile, port_html
+from portopt_app.replay import Replay
+from portopt_app.scene_view import KIDNEY_RGB, CaseView
 
-from app.markers import PortMarkers, project, ray_cylinder
-from app.measures import BY_KEY, colour_bar_html, make_scale
-from app.port_panel import fmt_mm_s, ordinal, percentile, port_html
-from app.replay import Replay
-from app.scene_view import KIDNEY_RGB, CaseView
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
+from portopt_core.outputs.colours import BY_KEY, colour_bar_html, make_scale
 from portopt_core.search import key
 
 

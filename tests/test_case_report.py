@@ -19,10 +19,11 @@ from pathlib import Path
 import pytest
 
 from portopt_core import __version__
-from portopt_core.case_report import curves_input, render_report, simulate_trajectory
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import scene_from_dict
 from portopt_core.errors import InputError
-from portopt_core.report import _g
-from portopt_core.scene import default_scene, scene_from_dict
+from portopt_core.outputs.case_report import curves_input, render_report, simulate_trajectory
+from portopt_core.outputs.table import _g
 from portopt_core.search import run_search
 
 REGION = dict(z_min_m=0.0, z_max_m=0.0, z_step_m=0.05, alpha_min_deg=95.0,
@@ -128,8 +129,8 @@ def test_a_given_port_and_trajectory_are_reported_and_a_stale_case_is_said(searc
 
 
 def test_curves_take_a_trajectory_document_as_portopt_simulate_writes_it(search):
-    from portopt_core.export import trajectory_document
-    from portopt_core.simulate import Simulator
+    from portopt_core.outputs.export import trajectory_document
+    from portopt_core.sim.simulate import Simulator
 
     scene = search["scene"]
     sim = Simulator(scene)

@@ -10,14 +10,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from portopt_core.clearance_check import SAFE_READY, SWEEP_TOL_M, collides, link_margins
-from portopt_core.collision import OBSTACLE_TABLE, CollisionModel
-from portopt_core.collision_geometry import table_box
-from portopt_core.reach import READY_POSTURES
-from portopt_core.robot import N_ARM
-from portopt_core.scene import default_scene, scene_from_dict
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import scene_from_dict
+from portopt_core.clearance.check import SWEEP_TOL_M, collides, link_margins
+from portopt_core.clearance.collision import OBSTACLE_TABLE, CollisionModel
+from portopt_core.clearance.geometry import table_box
+from portopt_core.robot.model import N_ARM
 from portopt_core.search import run_search
-from portopt_core.simulate import ControllerConfig, Simulator
+from portopt_core.sim.reach import READY_POSTURES
+from portopt_core.sim.reach_replay import SAFE_READY
+from portopt_core.sim.simulate import ControllerConfig, Simulator
 
 #: Ports of the default case: clear ones, and ones whose tool or arm is in the table.
 CLEAR = ((0.1, 100.0), (0.0, 120.0))

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 
 PORTOPT = [sys.executable, "-m", "portopt_core.cli"]
 

@@ -1,4 +1,4 @@
-"""Whole-robot clearance (portopt_core.collision, .collision_geometry), against independent
+"""Whole-robot clearance (portopt_core.clearance.collision, .geometry), against independent
 computations: exact mesh distances (libigl's, checked against trimesh's), finite
 differences, analytic depths."""
 
@@ -11,8 +11,10 @@ import pytest
 import trimesh
 from portopt_core.assets import path as asset_path
 
-from portopt_core import collision_geometry as cg
-from portopt_core.collision import (
+from portopt_core.case.body import patient_body
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.clearance import geometry as cg
+from portopt_core.clearance.collision import (
     DISTANCE_TOL_M,
     OBSTACLE_BODY,
     OBSTACLE_SKIN,
@@ -20,13 +22,10 @@ from portopt_core.collision import (
     PORT_EXCLUSION_M,
     CollisionModel,
 )
-from portopt_core.human import patient_body
-from portopt_core.reach import READY_POSTURES, solve_reach
-from portopt_core.robot import Robot
-from portopt_core.scene import default_scene
-from portopt_core.scene_io import load_scene
-from portopt_core.simulate import Simulator
-from portopt_core.task_plan import port_geometry
+from portopt_core.robot.model import Robot
+from portopt_core.sim.reach import READY_POSTURES, solve_reach
+from portopt_core.sim.simulate import Simulator
+from portopt_core.sim.task_plan import port_geometry
 
 #: Each capsule's overshoot over its own link mesh [mm] (largest distance from the
 #: capsule's surface to the mesh; docs/method.md, "Whole-robot clearance"), measured at
@@ -152,7 +151,7 @@ def _real_obstacles(cm: CollisionModel, scene) -> dict:
     outside it at most [m]: the table box and the torso cylinder (exact distances, no
     excess), each body part's mesh (its hull's measured gap); the torso parts beyond the
     cylinder's ends as their faces there (the cylinder stands for the rest of them)."""
-    from portopt_core.human import TORSO_PARTS
+    from portopt_core.case.body import TORSO_PARTS
 
     extents, T = cg.table_box(scene)
     t = scene.torso
@@ -634,7 +633,7 @@ def test_nearest_bound_first_gives_the_distance_and_pair_of_every_pair_computed(
 def test_segment_distance_kernel_matches_dense_sampling() -> None:
     """The compiled segment–segment distance (broad phase) against the two segments
     sampled 2001 × 2001 (seed 5), parallel and degenerate segments included."""
-    from portopt_core.collision import _segment_segment
+    from portopt_core.clearance.collision import _segment_segment
 
     rng = np.random.default_rng(5)
     print("seed 5")

@@ -86,7 +86,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path: Path) -> None:
 def test_a_port_that_raises_on_a_dask_worker_is_marked_and_the_rest_is_unaffected(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from portopt_core.scene import default_scene
+    from portopt_core.case.io import default_scene
     from portopt_core.search import FAULT_ENV, run_search, simulate_many
 
     scene = default_scene().with_region(

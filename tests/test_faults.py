@@ -13,7 +13,7 @@ import re
 
 import pytest
 
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 from portopt_core.search import (
     FAULT_ENV,
     FAULT_EXIT_CODE,
@@ -22,7 +22,7 @@ from portopt_core.search import (
     parse_faults,
     run_search,
 )
-from portopt_core.store import ResultStore
+from portopt_core.search.store import ResultStore
 
 #: 8 ports at z = 5 cm, α = 95..130°. With 2 workers the batches are
 #: [95] [100] [105, 110] [115, 120] [125, 130]: single ports first, then pairs.

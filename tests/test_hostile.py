@@ -31,17 +31,16 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from portopt_core.cli import main
-from portopt_core.errors import SceneError
-from portopt_core.scene import (
+from portopt_core.case.io import default_scene, scene_from_json
+from portopt_core.case.scene import (
     MAX_JSON_DEPTH,
     MAX_PORTS,
     MAX_SCENE_BYTES,
     Scene,
-    default_scene,
     scene_from_dict,
-    scene_from_json,
 )
+from portopt_core.cli import main
+from portopt_core.errors import SceneError
 
 SCALE = float(os.environ.get("PORTOPT_HOSTILE_SCALE", "1"))
 DEFAULT_DOC: dict[str, Any] = default_scene().to_dict()
@@ -437,7 +436,7 @@ def test_simulate_with_a_bad_scene_fails_at_validation_before_any_simulation(
     out_file = scene_file.with_name("trajectory.json")
     out_file.unlink(missing_ok=True)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("portopt_core.simulate.Simulator", _NoSimulation)
+        mp.setattr("portopt_core.sim.simulate.Simulator", _NoSimulation)
         argv = ["simulate", "--z", "0", "--alpha", "120", "--scene", str(scene_file)]
         rc, out, err = run_cli([*argv, "--out", str(out_file)], capsys)
     assert_contract(rc, out, err)

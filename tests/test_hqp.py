@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from portopt_core.hqp import HQPSolver, Level, null_space
-from portopt_core.metrics import pinv
+from portopt_core.sim.hqp import HQPSolver, Level, null_space
+from portopt_core.sim.scores import pinv
 
 SEED = 7
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.human import (
+from portopt_core.case.body import (
     MAX_FACES,
     RENAL_LEVEL_M,
     TORSO_PARTS,
@@ -27,7 +27,8 @@ from portopt_core.human import (
     table_mesh,
     table_top_m,
 )
-from portopt_core.scene import Scene, Torso, default_scene
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import Scene, Torso
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +218,7 @@ def test_points_inside_uses_the_winding_number() -> None:
 def test_the_torso_fit_from_the_disk_cache_is_the_computed_one_bit_for_bit(tmp_path, monkeypatch):
     """The fit is cached across processes (it costs ~2 s a worker); a corrupt cache file
     is recomputed, not trusted."""
-    from portopt_core import human
+    from portopt_core.case import body as human
 
     monkeypatch.setenv("PORTOPT_CACHE_DIR", str(tmp_path))
     human._model_fit.cache_clear()

@@ -27,11 +27,11 @@ import nibabel as nib  # noqa: E402
 import nrrd  # noqa: E402
 import trimesh  # noqa: E402
 
+from portopt_core.case.io import default_scene, load_scene
 from portopt_core.cli import main  # noqa: E402
 from portopt_core.imaging import ImportOptions, import_segmentation  # noqa: E402
 from portopt_core.imaging.labels import TOTAL_CLASSES  # noqa: E402
 from portopt_core.imaging.surfaces import MAX_FACES  # noqa: E402
-from portopt_core.scene import default_scene, load_scene  # noqa: E402
 
 #: Known RAS [mm] centres of the phantom's structures, and their semi-axes [mm].
 BLOBS = {
@@ -404,8 +404,8 @@ def test_cli_import_writes_a_scene_that_scene_check_accepts(tmp_path, small_fold
 def test_round_trip_import_search_export_slicer_maps_back_to_the_port(supine_case, tmp_path):
     """Import → a 1-port search → ``portopt export --format slicer`` → LPS mm back through
     to_base (lps_mm_to_base) equals the search's port within 1e-6 m."""
+    from portopt_core.outputs.slicer import lps_mm_to_base
     from portopt_core.search import run_search
-    from portopt_core.slicer_export import lps_mm_to_base
 
     scene = load_scene(supine_case.scene_path).with_region(
         z_min_m=0.0, z_max_m=0.0, alpha_min_deg=110.0, alpha_max_deg=110.0
@@ -486,7 +486,7 @@ def test_a_short_scan_is_extended_and_its_ports_are_extrapolated(tmp_path):
     swept along S, at most 15 cm), the region is the paper's whole z range, the scene says
     where the skin is the scan's own, and ports beyond it are extrapolated."""
     from portopt_core.imaging.importer import MAX_EXTENSION_M
-    from portopt_core.task_plan import port_geometry
+    from portopt_core.sim.task_plan import port_geometry
 
     A, shape = _grid(6.0)
     masks = _phantom(A, shape)
@@ -523,9 +523,10 @@ def test_a_short_scan_is_extended_and_its_ports_are_extrapolated(tmp_path):
     far = port_geometry(scene, 0.20, 150.0)
     assert far.extrapolated and "no skin there" in far.off_skin
     # The search output and the page say so.
-    from app.scene_view import extrapolated_faces
+    from portopt_app.scene_view import extrapolated_faces
+
     from portopt_core.search.summary import summarise
-    from portopt_core.simulate import Simulator
+    from portopt_core.sim.simulate import Simulator
 
     sim = Simulator(scene)
     assert summarise(sim.run(0.15, 150.0)).get("extrapolated") is True

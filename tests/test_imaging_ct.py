@@ -29,11 +29,12 @@ from scipy.spatial import cKDTree  # noqa: E402
 # The phantom of tests/test_imaging.py: the same structures at the same places.
 from test_imaging import BLOBS, BODY_SEMI_MM  # noqa: E402
 
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.case.scene import scene_from_dict
 from portopt_core.cli import main  # noqa: E402
 from portopt_core.errors import SceneError  # noqa: E402
 from portopt_core.imaging import ImportOptions, import_segmentation  # noqa: E402
 from portopt_core.imaging.ct_body import HU_BODY_MIN  # noqa: E402
-from portopt_core.scene import default_scene, load_scene, scene_from_dict  # noqa: E402
 
 COUCH_GAP_MM, COUCH_MM = 5.0, 10.0  # the couch's top 5 mm below the back, 10 mm thick
 PADS = ((-60.0, -40.0), (50.0, 70.0))  # S ranges [mm] where a pad (|R| ≤ 5) joins them
@@ -148,7 +149,7 @@ def test_the_skin_is_the_ct_body_within_one_voxel_and_not_the_couch(ct_case):
 
 
 def test_ports_lie_on_the_ct_body_surface(ct_case):
-    from portopt_core.task_plan import skin_port
+    from portopt_core.sim.task_plan import skin_port
 
     res, _, _ = ct_case
     scene = load_scene(res.scene_path)
@@ -165,8 +166,8 @@ def test_ports_lie_on_the_ct_body_surface(ct_case):
 
 
 def test_the_table_top_is_at_the_body_back(ct_case):
-    from portopt_core.collision_geometry import table_box
-    from portopt_core.human import anterior_direction, table_top_m
+    from portopt_core.case.body import anterior_direction, table_top_m
+    from portopt_core.clearance.geometry import table_box
 
     res, _, _ = ct_case
     doc = json.loads(res.scene_path.read_text())

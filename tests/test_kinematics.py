@@ -6,10 +6,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from portopt_core.motor_map import TendonCouplingMap
-from portopt_core.reach import _perp_basis
-from portopt_core.robot import N_ARM, Robot
-from portopt_core.simulate import closest_on_polyline
+from portopt_core.robot.model import N_ARM, Robot
+from portopt_core.robot.motor_map import TendonCouplingMap
+from portopt_core.sim.reach import _perp_basis
+from portopt_core.sim.simulate import closest_on_polyline
 
 SEED = 1234
 H = 1e-6

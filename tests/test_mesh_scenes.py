@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.scene import Scene, default_scene, load_scene
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.case.scene import Scene
 from portopt_core.search import run_search
-from portopt_core.simulate import ControllerConfig, Simulator
-from portopt_core.task_plan import port_geometry
+from portopt_core.sim.simulate import ControllerConfig, Simulator
+from portopt_core.sim.task_plan import port_geometry
 
 #: 3 × 12 = 36 ports round the paper's optimum region.
 REGION = {"z_min_m": -0.05, "z_max_m": 0.05, "z_step_m": 0.05,

@@ -1,4 +1,4 @@
-"""portopt_core.anatomy.meshes: organ and skin mesh files read, checked, repaired or refused.
+"""portopt_core.case.meshes: organ and skin mesh files read, checked, repaired or refused.
 
 Every file is a real one written to tmp_path, in the format's own bytes.
 """
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.anatomy.meshes import (
+from portopt_core.case.meshes import (
     MAX_MESH_BYTES,
     MAX_MESH_FACES,
     MeshData,

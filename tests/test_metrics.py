@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from portopt_core.metrics import (
+from portopt_core.robot.model import Robot
+from portopt_core.search.resilience import deltas, neighbours, resilient_fitness
+from portopt_core.sim.scores import (
     Aggregates,
     fitness,
     multitask_dexterity,
@@ -13,8 +15,6 @@ from portopt_core.metrics import (
     repulsive_velocity,
     step_cost,
 )
-from portopt_core.resilience import deltas, neighbours, resilient_fitness
-from portopt_core.robot import Robot
 
 SEED = 11
 

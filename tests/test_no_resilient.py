@@ -17,19 +17,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-
-from app.search_panel import (
+from portopt_app.search_panel import (
     ETA_MIN_RESULTS,
     colour_bar_note,
     eta_s,
     no_resilient_text,
     progress_text,
 )
-from portopt_core.controller_cache import COMPILING
-from portopt_core.measures import BY_KEY, NO_VALUES_YET, colour_bar_html
-from portopt_core.resilience import neighbours
-from portopt_core.scene import default_scene, load_scene
+
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.outputs.colours import BY_KEY, NO_VALUES_YET, colour_bar_html
 from portopt_core.search.ranking import no_resilient_reason
+from portopt_core.search.resilience import neighbours
+from portopt_core.sim.controller_cache import COMPILING
 
 REASON = "no resilient port: 3 of 3 have a neighbour off the skin"
 OFF = "skin: the ray from the torso axis … does not leave the skin mesh (no skin there)"
@@ -138,11 +138,11 @@ def test_while_the_controller_compiles_the_line_says_so_with_the_time():
 
 
 def test_a_cold_numba_cache_is_told_apart_from_a_warm_one(tmp_path):
-    from portopt_core.controller_cache import controller_compiled
+    from portopt_core.sim.controller_cache import controller_compiled
 
     # The session compiled the step (conftest): this process's cache is warm.
     assert controller_compiled() is True
-    code = "from portopt_core.controller_cache import controller_compiled as c; print(c())"
+    code = "from portopt_core.sim.controller_cache import controller_compiled as c; print(c())"
     env = {**__import__("os").environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -210,7 +210,7 @@ def test_first_result_s_is_the_time_to_the_first_port(short_search):
 
 
 def test_the_case_report_says_why_there_is_no_resilient_port(short_search):
-    from portopt_core.case_report import render_report
+    from portopt_core.outputs.case_report import render_report
 
     _, doc, scene = short_search
     html = render_report(doc, load_scene(scene))
@@ -219,7 +219,8 @@ def test_the_case_report_says_why_there_is_no_resilient_port(short_search):
 
 
 def test_the_page_after_the_search_says_why_and_ranks_by_f(short_search, tmp_path):
-    from app.server import serve
+    from portopt_app.server import serve
+
     from portopt_core.search import key
 
     _, doc, scene_path = short_search

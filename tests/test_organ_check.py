@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.anatomy.fields import KIND_MESH, KIND_SPHERE
-from portopt_core.anatomy.sdf import build_sdf_grid, pack_grids
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import Organ, Safety, scene_from_dict
+from portopt_core.case.sdf import build_sdf_grid, pack_grids
 from portopt_core.errors import SceneError
-from portopt_core.organ_check import STEP_M, TOOL_RADIUS_M, organ_minima
-from portopt_core.robot import Robot
-from portopt_core.scene import Organ, Safety, default_scene, scene_from_dict
+from portopt_core.robot.model import Robot
 from portopt_core.search.summary import summarise
-from portopt_core.simulate import ControllerConfig, Simulator
+from portopt_core.sim.organ_check import STEP_M, TOOL_RADIUS_M, organ_minima
+from portopt_core.sim.organ_fields import KIND_MESH, KIND_SPHERE
+from portopt_core.sim.simulate import ControllerConfig, Simulator
 
 #: Default-case ports: the tool tip dips into kidney_right's sphere during the cut (the
 #: check found it), and the paper's optimum, which crosses nothing.
@@ -256,11 +257,18 @@ def _organ_port(feasible: bool, clearance: float, displaceable: bool = False) ->
 def test_organ_crossing_ports_have_their_own_colour_map_value_and_panel_row():
     import re
 
-    from app.measures import COLLISION_RGB, NO_VALUE_RGB, ORGAN_RGB, colormap, port_colours
-    from app.plots import grid_map
-    from app.port_panel import port_html
-    from portopt_core.measures import BY_KEY
-    from portopt_core.port_clearance import organ_infeasible
+    from portopt_app.port_panel import port_html
+
+    from portopt_core.clearance.summary import organ_infeasible
+    from portopt_core.outputs.colours import (
+        BY_KEY,
+        COLLISION_RGB,
+        NO_VALUE_RGB,
+        ORGAN_RGB,
+        colormap,
+        port_colours,
+    )
+    from portopt_core.outputs.figures import grid_map
     from portopt_core.search import key
 
     crossing, clear = _organ_port(False, -0.022), _organ_port(True, 0.015)

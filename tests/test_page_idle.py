@@ -19,10 +19,9 @@ from io import BytesIO
 import numpy as np
 import pytest
 from browser_util import HAVE_CHROMIUM, PageErrors, open_ready_tab, start_app, wait_for
+from portopt_app.page import FRAMES_GLOBAL, SAFETY_FRAME_MS
+from portopt_app.server import PORTS_PERIOD_S
 from viser.infra import _infra
-
-from app.page import FRAMES_GLOBAL, SAFETY_FRAME_MS
-from app.server import PORTS_PERIOD_S
 
 pytestmark = pytest.mark.skipif(not HAVE_CHROMIUM, reason="needs /usr/bin/chromium")
 
@@ -172,7 +171,7 @@ def test_a_search_sends_the_ports_as_one_batch_at_most_every_period(app, page, s
     gaps = np.diff(running) if len(running) > 1 else np.array([PORTS_PERIOD_S])
     assert gaps.min() >= PORTS_PERIOD_S - 0.3, gaps
     # The last colours are the finished search's: every port scored, none pending.
-    from app.measures import BY_LABEL, port_colours
+    from portopt_core.outputs.colours import BY_LABEL, port_colours
 
     measure = BY_LABEL[app.colour_by.value]
     keys = app.markers.keys

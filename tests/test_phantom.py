@@ -20,9 +20,9 @@ import pytest
 import trimesh
 from portopt_core.assets import path as asset_path
 
+from portopt_core.case.body import points_inside
 from portopt_core.cli import main
 from portopt_core.errors import SceneError
-from portopt_core.human import points_inside
 
 REPO = Path(__file__).resolve().parents[1]
 CASE = asset_path("scenes", "mesh-phantom")
@@ -244,7 +244,7 @@ def test_the_case_is_small(doc):
 
 
 def test_the_scene_loads_with_load_scene(doc):
-    from portopt_core.scene import load_scene
+    from portopt_core.case.io import load_scene
 
     try:
         scene = load_scene(CASE / "scene.json")

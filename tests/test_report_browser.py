@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 from browser_util import CHROMIUM, HAVE_CHROMIUM, PageErrors
 
-from portopt_core.case_report import render_report
-from portopt_core.scene import default_scene, scene_from_dict
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import scene_from_dict
+from portopt_core.outputs.case_report import render_report
 from portopt_core.search import run_search
 
 pytestmark = [

@@ -5,7 +5,7 @@ of 255 neighbours or more made ``Convex::fillNeighbors`` throw "Too many neighbo
 a skin whose slab hull had one (a cylinder with fan caps, as trimesh writes one: qhull
 fans the flat cap out from one corner) had every port reported infeasible with
 "simulation error: RuntimeError: From file: .../convex.hxx". The pieces are now made so
-that coal takes them (:func:`portopt_core.collision_geometry.coal_pieces`): flat facets
+that coal takes them (:func:`portopt_core.clearance.geometry.coal_pieces`): flat facets
 re-triangulated, a true apex (a cone's) cut through; pieces that coal took before are
 left as they were (bit for bit: benchmarks/clearance_identity.py).
 """
@@ -20,17 +20,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.collision import _convex
-from portopt_core.collision_geometry import (
+from portopt_core.case.io import default_scene, load_scene
+from portopt_core.clearance.collision import _convex
+from portopt_core.clearance.geometry import (
     MAX_NEIGHBOURS,
     ConvexPiece,
     coal_pieces,
     skin_slabs,
     vertex_neighbours,
 )
-from portopt_core.scene import default_scene, load_scene
 from portopt_core.search import run_search
-from portopt_core.simulate import Simulator
+from portopt_core.sim.simulate import Simulator
 
 #: More sections than coal's 254 neighbours: the cap's fan corner has 300.
 SECTIONS = 300

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from portopt_core.errors import SceneError
-from portopt_core.scene import (
+from portopt_core.case.io import default_scene, default_scene_path, load_scene, scene_from_json
+from portopt_core.case.scene import (
     MAX_JSON_DEPTH,
     MAX_PORTS,
     MAX_SCENE_BYTES,
@@ -27,12 +27,9 @@ from portopt_core.scene import (
     TaskTiming,
     Torso,
     Tumor,
-    default_scene,
-    default_scene_path,
-    load_scene,
     scene_from_dict,
-    scene_from_json,
 )
+from portopt_core.errors import SceneError
 
 Doc = dict[str, Any]
 
@@ -609,8 +606,8 @@ def test_dataclasses_validate_on_construction() -> None:
 
 
 def test_angles_within_one_turn_are_taken_as_given_and_beyond_it_refused() -> None:
+    from portopt_core.case.scene import ALPHA_LIMIT_DEG, check_alpha_deg
     from portopt_core.errors import InputError
-    from portopt_core.scene import ALPHA_LIMIT_DEG, check_alpha_deg
 
     for a in (-360.0, -90.0, 0.0, 280.0, 360.0):
         assert check_alpha_deg(a, "--alpha") == a
@@ -618,7 +615,7 @@ def test_angles_within_one_turn_are_taken_as_given_and_beyond_it_refused() -> No
         with pytest.raises(InputError, match=r"^--alpha must be within -360\.\.360 degrees"):
             check_alpha_deg(a, "--alpha")
     # The scene's own schema uses the same limit.
-    from portopt_core.scene import SCHEMA_JSON
+    from portopt_core.case.scene import SCHEMA_JSON
 
     reg = SCHEMA_JSON["properties"]["region"]["properties"]
     assert reg["alpha_min_deg"]["minimum"] == -ALPHA_LIMIT_DEG

@@ -19,10 +19,9 @@ from typing import Any
 
 import pytest
 
-import portopt_core.scene as scene_module
-from portopt_core.cli import main
-from portopt_core.errors import SceneError
-from portopt_core.scene import (
+import portopt_core.case.scene as scene_module
+from portopt_core.case.io import default_scene, load_scene, scene_from_json
+from portopt_core.case.scene import (
     CLEARANCE_DEFAULT_M,
     CLEARANCE_MAX_M,
     SCHEMA,
@@ -31,12 +30,11 @@ from portopt_core.scene import (
     SCHEMA_V2,
     Safety,
     Scene,
-    default_scene,
-    load_scene,
     scene_from_dict,
-    scene_from_json,
 )
-from portopt_core.store import case_key
+from portopt_core.cli import main
+from portopt_core.errors import SceneError
+from portopt_core.search.store import case_key
 
 PORTOPT = [sys.executable, "-m", "portopt_core.cli"]
 #: The default scene's hash before the margin existed (tests/test_mesh_scenes.py too).

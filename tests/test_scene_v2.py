@@ -41,20 +41,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_hostile import HOSTILE, assert_contract, examples, hang_guard, json_values, numbers
 
-from portopt_core.anatomy.meshes import MeshData
-from portopt_core.anatomy.skin import SkinSurface
+from portopt_core.case.checks import inside_mesh, organ_sdf, surface_clearance
+from portopt_core.case.io import default_scene, load_scene, scene_from_json
+from portopt_core.case.meshes import MeshData
+from portopt_core.case.scene import MeshOrgan, Scene, scene_from_dict
+from portopt_core.case.skin import SkinSurface
 from portopt_core.cli import main
 from portopt_core.errors import SceneError
-from portopt_core.scene import (
-    MeshOrgan,
-    Scene,
-    default_scene,
-    load_scene,
-    scene_from_dict,
-    scene_from_json,
-)
-from portopt_core.scene_checks import inside_mesh, organ_sdf, surface_clearance
-from portopt_core.store import ResultStore, case_key, open_case
+from portopt_core.search.store import ResultStore, case_key, open_case
 
 V2 = "portopt.scene/2"
 TORSO_CENTRE = np.array([0.55, 0.0, 0.10])  # [m], base frame

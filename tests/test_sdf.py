@@ -1,4 +1,4 @@
-"""Signed-distance grids of mesh organs (portopt_core.anatomy.sdf) against exact distances.
+"""Signed-distance grids of mesh organs (portopt_core.case.sdf) against exact distances.
 
 References, each independent of the grid's own construction: the analytic sphere, the
 analytic torus' medial axis, trimesh's exact signed distance (ray-test sign, its own
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.anatomy import sdf
+from portopt_core.case import sdf
 from portopt_core.errors import SceneError
 
 SEED = 20260

@@ -17,7 +17,7 @@ import re
 import numpy as np
 import trimesh
 
-from portopt_core.scene import default_scene, load_scene
+from portopt_core.case.io import default_scene, load_scene
 from portopt_core.search import run_search
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 from portopt_core.search import key, run_search
 from portopt_core.search.refine import WINDOW, lattice, seeds, window
 

@@ -15,11 +15,11 @@ from typing import Any
 
 import pytest
 
-from portopt_core.resilience import neighbours
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 from portopt_core.search import assemble_port, key, run_search
 from portopt_core.search.compare import shortcut_differences
 from portopt_core.search.needed import next_round, open_ports, upper_bound
+from portopt_core.search.resilience import neighbours
 
 METRICS = {
     "c_mean": 0.2,

@@ -22,7 +22,8 @@ import pytest
 
 psutil = pytest.importorskip("psutil")
 
-from app.server import exposure_warning, is_loopback_host, listen_addresses  # noqa: E402
+from portopt_app.server import exposure_warning, is_loopback_host, listen_addresses  # noqa: E402
+
 from portopt_core.errors import InputError  # noqa: E402
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from portopt_core.store import ResultStore
+from portopt_core.search.store import ResultStore
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs /proc")
 
@@ -249,7 +249,7 @@ APP_SCRIPT = textwrap.dedent(
     from portopt_core.signals import StopRequest
     with StopRequest() as stop:  # what `portopt serve` installs before anything starts
         from app.server import run_until_stopped, serve
-        from portopt_core.scene import default_scene
+        from portopt_core.case.io import default_scene
         from portopt_core.search import key
         # The default case: the workers are warm for it, and its full resilient search
         # (8706 simulations) is certainly still running when the signal comes.

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from portopt_core.scene import default_scene
-from portopt_core.simulate import Simulator
+from portopt_core.case.io import default_scene
+from portopt_core.sim.simulate import Simulator
 
 
 @pytest.fixture(scope="module")
@@ -68,10 +68,10 @@ def test_ports_near_a_kidney_have_a_stronger_field(sim: Simulator) -> None:
 
 def test_obstacle_level_leaves_rcm_and_tip_residuals_unchanged(sim: Simulator, top_run) -> None:
     """On the real robot, mid-cut: adding level 3 does not change levels 1 and 2."""
-    from portopt_core.hqp import Level
-    from portopt_core.metrics import repulsive_velocity
-    from portopt_core.reach import _perp_basis
-    from portopt_core.simulate import closest_on_polyline
+    from portopt_core.sim.hqp import Level
+    from portopt_core.sim.reach import _perp_basis
+    from portopt_core.sim.scores import repulsive_velocity
+    from portopt_core.sim.simulate import closest_on_polyline
 
     tr = top_run.trajectory
     a, b = next((a, b) for n, a, b in tr.phases if n == "cut")

@@ -1,4 +1,4 @@
-"""portopt_core.anatomy.skin: outermost ray hits on a skin mesh, their normals, inside tests.
+"""portopt_core.case.skin: outermost ray hits on a skin mesh, their normals, inside tests.
 
 Skins are real files (STL) read with read_mesh, or MeshData built from trimesh shapes;
 hits are checked against closed forms and against an independent float64 brute-force
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from portopt_core.anatomy.meshes import MeshData, read_mesh
-from portopt_core.anatomy.skin import SkinSurface
+from portopt_core.case.meshes import MeshData, read_mesh
+from portopt_core.case.skin import SkinSurface
 
 RADIUS = 0.11  # [m]
 LENGTH = 0.5  # [m]

@@ -14,9 +14,10 @@ import jsonschema
 import numpy as np
 import pytest
 
-from portopt_core.scene import default_scene, scene_from_dict
+from portopt_core.case.io import default_scene
+from portopt_core.case.scene import scene_from_dict
+from portopt_core.outputs.slicer import CURVE_POINTS, slicer_markups
 from portopt_core.search import run_search
-from portopt_core.slicer_export import CURVE_POINTS, slicer_markups
 
 _POINT3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 _RGB = {

@@ -6,11 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from portopt_core import step_kernel as sk
-from portopt_core.metrics import multitask_dexterity
-from portopt_core.motor_map import TendonCouplingMap
-from portopt_core.scene import default_scene
-from portopt_core.simulate import ControllerConfig, Simulator
+from portopt_core.case.io import default_scene
+from portopt_core.robot.motor_map import TendonCouplingMap
+from portopt_core.sim import step_kernel as sk
+from portopt_core.sim.scores import multitask_dexterity
+from portopt_core.sim.simulate import ControllerConfig, Simulator
 
 RNG = np.random.default_rng(7)
 

@@ -1,7 +1,7 @@
 """The one-call compiled step (issue 13 §2) gives the same bits as the glue it replaced.
 
 :func:`.step_kernel.step` runs the stages and calls daqp's C entry directly
-(:mod:`portopt_core.daqp_c`). Each mechanism is checked on its own: the direct C call
+(:mod:`portopt_core.sim.daqp_c`). Each mechanism is checked on its own: the direct C call
 against ``daqp.solve``; the whole step against the per-stage loop with ``daqp.solve``
 that the fast path ran before (written out here); pinocchio's arrays read in place;
 the status bits' accounting in :meth:`.Simulator._track_fast`.
@@ -14,14 +14,14 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from portopt_core import daqp_c
-from portopt_core import step_kernel as sk
+from portopt_core.case.io import default_scene
 from portopt_core.errors import SolverError
-from portopt_core.motor_map import TendonCouplingMap
-from portopt_core.reach import solve_reach
-from portopt_core.scene import default_scene
-from portopt_core.simulate import Simulator
-from portopt_core.task_plan import build_plan, port_geometry
+from portopt_core.robot.motor_map import TendonCouplingMap
+from portopt_core.sim import daqp_c
+from portopt_core.sim import step_kernel as sk
+from portopt_core.sim.reach import solve_reach
+from portopt_core.sim.simulate import Simulator
+from portopt_core.sim.task_plan import build_plan, port_geometry
 
 RNG = np.random.default_rng(13)
 N = sk.N

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from portopt_core import __version__
-from portopt_core.scene import default_scene
-from portopt_core.store import (
+from portopt_core.case.io import default_scene
+from portopt_core.search.store import (
     APPLICATION_ID,
     SCHEMA_VERSION,
     ResultStore,
@@ -136,7 +136,7 @@ def test_default_store_is_in_the_user_data_dir_unless_the_environment_says(
 
 _WRITER = """
 import sys
-from portopt_core.store import ResultStore
+from portopt_core.search.store import ResultStore
 st = ResultStore(sys.argv[1])
 tag = int(sys.argv[2])
 for i in range(200):
@@ -163,7 +163,7 @@ def test_two_processes_write_one_store_at_once_without_losing_a_run(tmp_path: Pa
 
 _PUT_THEN_REPORT = """
 import sys
-from portopt_core.store import ResultStore
+from portopt_core.search.store import ResultStore
 st = ResultStore(sys.argv[1])
 i = 0
 while True:

@@ -16,8 +16,7 @@ import threading
 
 import pytest
 from browser_util import HAVE_CHROMIUM, PageErrors, button, open_page, wait_for
-
-from app.upload import UploadToasts
+from portopt_app.upload import UploadToasts
 
 pytestmark = [
     pytest.mark.browser,

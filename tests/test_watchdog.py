@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from portopt_core.scene import default_scene
+from portopt_core.case.io import default_scene
 from portopt_core.search import FAULT_ENV, key, run_search
 
 #: 4 ports at z = 5 cm, α = 95..110°; with 2 workers the batches are [95] [100] [105, 110].
@@ -123,8 +123,8 @@ def test_a_workers_first_simulator_loads_the_compiled_step_before_any_port_is_ti
     code = (
         "import json, sys\n"
         "from portopt_core.search import pool\n"
-        "from portopt_core import step_kernel\n"
-        "from portopt_core.scene import default_scene\n"
+        "from portopt_core.sim import step_kernel\n"
+        "from portopt_core.case.io import default_scene\n"
         "doc = default_scene().with_region(z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95,"
         " alpha_max_deg=110, alpha_step_deg=5).to_dict()\n"
         "before = len(step_kernel.step.signatures)\n"

@@ -146,8 +146,10 @@ def installed(tmp_path_factory) -> dict:
 def test_the_wheel_is_what_runs(installed):
     """Guard for the tests below: they exercise the wheel, not the checkout."""
     code = (
-        "import json, importlib.resources as r, portopt_core, app, portopt_core.scene as s\n"
-        "print(json.dumps([portopt_core.__file__, app.__file__, str(s.default_scene_path()),"
+        "import json, importlib.resources as r, portopt_core, portopt_app\n"
+        "import portopt_core.case.io as s\n"
+        "print(json.dumps([portopt_core.__file__, portopt_app.__file__,"
+        " str(s.default_scene_path()),"
         " str(r.files('portopt_core'))]))"
     )
     r = _run([str(installed["bin"] / "python"), "-c", code], installed["cwd"], installed["env"])
@@ -159,6 +161,8 @@ def test_the_wheel_is_what_runs(installed):
     # The assets ship inside portopt's package: a top-level `assets` package in
     # site-packages would clash with any other distribution's.
     assert not (site / "assets").exists()
+    # Likewise the app installs as portopt_app: nothing named `app` at the top.
+    assert not (site / "app").exists() and (site / "portopt_app" / "server.py").is_file()
 
     # Every data file of the checkout's assets/ is in the wheel (a new kind of file that
     # the package-data globs miss would otherwise only show up as a user's crash).
@@ -277,7 +281,7 @@ def test_the_compiled_step_runs_from_a_read_only_install(installed, tmp_path):
     code = (
         "import numpy as np\n"
         "from numba.core import config\n"
-        "from portopt_core import step_kernel as k\n"
+        "from portopt_core.sim import step_kernel as k\n"
         "assert k._dot3(np.ones(3), np.ones(3)) == 3.0\n"
         "print(config.CACHE_DIR)\n"
     )

@@ -8,7 +8,7 @@ the scene's ``frame.to_base`` taking them to the base frame. The JSON's own numb
 (torso, tumour, contour) are in the base frame, as every scene's are.
 
 Nothing half-written: the files go to a temporary folder beside ``DIR``, the scene is
-loaded back with :func:`~portopt_core.scene.load_scene` (every check a scene gets), and
+loaded back with :func:`~portopt_core.case.io.load_scene` (every check a scene gets), and
 only then is the folder renamed to ``DIR``. ``DIR`` must not exist or be empty.
 """
 
@@ -59,7 +59,7 @@ from .volumes import (
 )
 
 if TYPE_CHECKING:
-    from ..scene import Scene
+    from ..case.scene import Scene
 
 __all__ = ["ImportOptions", "ImportResult", "StructureInfo", "import_segmentation", "input_kind"]
 
@@ -549,7 +549,7 @@ def _region(axis_extent: tuple[float, float], notes: list[str]) -> dict[str, flo
 def _middle_port(torso: dict, region: dict) -> np.ndarray:
     """The region's middle port (z = 0 clipped to the region, the middle α) on the
     torso cylinder [m, base]: the side the tool comes from."""
-    from ..scene import Torso
+    from ..case.scene import Torso
 
     t = Torso(torso["center_m"], torso["axis"], torso["alpha_zero_direction"],
               torso["radius_m"], torso["length_m"])  # fmt: skip
@@ -726,7 +726,7 @@ def _write_case(
 ) -> tuple[Path, Scene]:
     """Write the files in a temporary sibling folder, load the scene back (its checks),
     then rename the folder to ``out_dir``."""
-    from ..scene import load_scene
+    from ..case.io import load_scene
 
     parent = out_dir.parent if str(out_dir.parent) else Path(".")
     tmp = Path(tempfile.mkdtemp(prefix=".portopt-import-", dir=parent))
@@ -764,8 +764,8 @@ def _organ_surfaces(src: _Source, organs: list[tuple[str, list[str]]]) -> dict[s
 def _skin_back_m(body: Surface, to_base: np.ndarray, torso: dict) -> float:
     """The skin's most posterior point's height [m] along the body's anterior direction
     (``human.anterior_direction`` of the scene's torso): the scene's ``table.top_m``."""
-    from ..human import anterior_direction
-    from ..scene import Torso
+    from ..case.body import anterior_direction
+    from ..case.scene import Torso
 
     t = Torso(torso["center_m"], torso["axis"], torso["alpha_zero_direction"],
               torso["radius_m"], torso["length_m"])  # fmt: skip
@@ -777,7 +777,7 @@ def _table_gap(scene: Scene, body: Surface, to_base: np.ndarray, notes: list[str
     """Warn when the clearance check's table (posed from the torso cylinder,
     ``human.table_top_m``; an import without ``--ct``) is more than 1 cm from the
     imported body's back."""
-    from ..human import table_top_m
+    from ..case.body import table_top_m
 
     up = np.array([0.0, 0.0, 1.0])
     low = float(((body.vertices @ to_base[:3, :3].T + to_base[:3, 3]) @ up).min())

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..anatomy.meshes import read_mesh
+from ..case.meshes import read_mesh
 from ..errors import InputError, SceneError
 from .labels import canonical
 from .surfaces import MAX_FACES, Surface, decimate
@@ -65,7 +65,7 @@ def space_tag(path: Path) -> str | None:
 
 def read_model(path: Path, mesh_space: str | None) -> tuple[Surface, list[str]]:
     """One Slicer model file → a closed surface in RAS [m] (read and checked by
-    :func:`~portopt_core.anatomy.meshes.read_mesh`, in mm, then LPS → RAS if need be)."""
+    :func:`~portopt_core.case.meshes.read_mesh`, in mm, then LPS → RAS if need be)."""
     notes: list[str] = []
     tag = space_tag(path)
     if mesh_space is not None:

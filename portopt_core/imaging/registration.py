@@ -4,7 +4,7 @@ Frames: the patient (image) frame is **RAS+ in metres** (the NIfTI/Slicer frame,
 divided by 1000). ``to_base`` (4×4, rigid) takes it to the robot base frame:
 p_base = R · p_RAS + t. It is either read from ``--to-base FILE.json``
 (:func:`read_to_base`) or made by :func:`supine_to_base`, which lays the patient on the
-table as the default case does (docs/scene.md, ``portopt_core/human.py``):
+table as the default case does (docs/scene.md, ``portopt_core/case/body.py``):
 
 * **orientation** — the patient's superior (RAS +S) along the default torso axis (head
   towards +axis), anterior (+A) along the world's up direction, right (+R) = A × S (−x
@@ -23,7 +23,7 @@ table as the default case does (docs/scene.md, ``portopt_core/human.py``):
 
 The torso cylinder of the scene (:func:`torso_entry`): axis along the patient's S, through
 the centre of the circle fitted to the body's lateral skin (area-weighted least squares,
-caps left out, :func:`portopt_core.human.fit_torso_cylinder`) over the region's slab
+caps left out, :func:`portopt_core.case.body.fit_torso_cylinder`) over the region's slab
 (renal level ± 15 cm, within the body), centred at the renal level; ``alpha_zero_direction``
 is the patient's left (S × A), so α = 90° is anterior and α = 180° the patient's right,
 as in the default scene.
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..anatomy.meshes import check_rigid
+from ..case.meshes import check_rigid
 from ..errors import InputError, SceneError
 from .surfaces import Surface
 
@@ -121,7 +121,7 @@ def renal_level(centroids_m: dict[str, np.ndarray], body: Surface) -> tuple[np.n
 
 def fit_body_axis(body: Surface, renal_m: np.ndarray) -> BodyAxis:
     """The body's axis along S through the centre of the circle fitted to its skin."""
-    from ..human import fit_torso_cylinder
+    from ..case.body import fit_torso_cylinder
 
     v, f = body.vertices, body.faces
     s = v @ RAS_S
@@ -143,8 +143,8 @@ def fit_body_axis(body: Surface, renal_m: np.ndarray) -> BodyAxis:
 def _default_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """The default case's torso: (centre, axis, up, right) in the base frame and the
     table top's height along ``up`` [m]."""
-    from ..human import table_top_m
-    from ..scene import default_scene
+    from ..case.body import table_top_m
+    from ..case.io import default_scene
 
     scene = default_scene()
     axis = scene.torso.axis

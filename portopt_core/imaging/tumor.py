@@ -184,6 +184,6 @@ def host_organ(center_ras_m: np.ndarray, organs: dict[str, Surface]) -> tuple[st
 
 
 def _winding_inside(mesh: trimesh.Trimesh, p: np.ndarray) -> bool:
-    from ..anatomy.skin import inside_triangles
+    from ..case.skin import inside_triangles
 
     return bool(inside_triangles(np.asarray(mesh.triangles), p.reshape(1, 3))[0])

@@ -3,7 +3,7 @@
 Every distinct location (grid ports, then their neighbours) is simulated once:
 a neighbour that coincides with a grid port (±5 cm / ±5° on the default grid) or
 with another port's neighbour reuses that run. Runs go to worker processes (one
-:class:`~portopt_core.simulate.Simulator` each, created once per worker); results
+:class:`~portopt_core.sim.simulate.Simulator` each, created once per worker); results
 stream back in completion order through ``on_result`` for live displays.
 
 The package's modules, one concern each:

@@ -16,9 +16,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
-from ..scene import Scene
-from ..simulate import Simulator
-from ..store import case_key
+from ..case.scene import Scene
+from ..sim.simulate import Simulator
 from .faults import (
     FAULT_ENV,
     _run_port,
@@ -26,6 +25,7 @@ from .faults import (
     parse_faults,
 )
 from .pool import WorkerPool, _new_simulator
+from .store import case_key
 from .summary import Key
 
 _DASK_SIMS: dict[str, Simulator] = {}

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from ..scene import Scene
-from ..simulate import PortRun, Simulator
+from ..case.scene import Scene
+from ..sim.simulate import PortRun, Simulator
 from .summary import Key, key, summarise
 
 #: Test hook (off unless set): ``PORTOPT_FAULT="raise@0.05,100;exit@0,95"`` makes the
@@ -74,7 +74,7 @@ class _EmptyBoxQP:
 def _run_with_failing_qp(sim: Simulator, z_m: float, alpha_deg: float) -> PortRun:
     """``sim.run`` with :class:`_EmptyBoxQP` in place of ``daqp.solve`` (3 QPs a step),
     on the reference path: the compiled path calls daqp's C function from inside its
-    compiled step (portopt_core/daqp_c.py), where no Python hook can stand in for it,
+    compiled step (portopt_core/sim/daqp_c.py), where no Python hook can stand in for it,
     while the reference path reaches daqp through ``daqp.solve`` (via qpsolvers)."""
     import dataclasses
 
@@ -102,7 +102,7 @@ def fault_summary(scene: Scene, z_m: float, alpha_deg: float, reason: str, kind:
     """The summary of a port whose simulation could not finish: infeasible, with its
     reason; ``fault`` names the kind (such summaries are never stored, so a rerun retries)."""
     try:
-        from ..task_plan import port_geometry
+        from ..sim.task_plan import port_geometry
 
         g = port_geometry(scene, z_m, alpha_deg)
         pos: list[float] | None = [float(v) for v in g.position_m]

@@ -16,9 +16,8 @@ from collections import OrderedDict
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
-from ..scene import Scene, scene_from_dict
-from ..simulate import ControllerConfig, Simulator
-from ..store import case_key
+from ..case.scene import Scene, scene_from_dict
+from ..sim.simulate import ControllerConfig, Simulator
 from .faults import (
     FAULT_ENV,
     _run_port,
@@ -29,6 +28,7 @@ from .processes import (
     process_executor,
     stop_executor,
 )
+from .store import case_key
 from .summary import Key
 
 #: Watchdog: a port whose simulation has not returned after this long [s] is stopped
@@ -215,7 +215,7 @@ class WorkerPool:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         self._dir = tempfile.mkdtemp(prefix="portopt-pool-")
         if warm is True:
-            from ..scene import default_scene
+            from ..case.io import default_scene
 
             warm = default_scene()
         self._warm = (

@@ -6,8 +6,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from ..metrics import Aggregates
-from ..resilience import deltas, neighbours, resilient_fitness
+from ..sim.scores import Aggregates
+from .resilience import deltas, neighbours, resilient_fitness
 from .summary import _finite
 
 
@@ -30,7 +30,7 @@ def assemble_port(
     center: dict[str, Any], neigh: list[dict[str, Any] | None] | None
 ) -> dict[str, Any]:
     """A port's entry of the search JSON, with its resilience block from its 12 neighbours
-    (in :func:`~portopt_core.resilience.neighbours` order).
+    (in :func:`~.resilience.neighbours` order).
 
     ``neigh`` None: no resilience block (``resilience`` null). An entry None is a
     neighbour not simulated (skipped because no answer depends on it, or not reached

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from ..scene import Region
+from ..case.scene import Region
 from .ranking import rank_key_resilient
 from .summary import Key, key
 

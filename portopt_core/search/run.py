@@ -15,11 +15,9 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..controller_cache import COMPILING, controller_compiled
-from ..resilience import neighbours
-from ..scene import Scene
-from ..simulate import ControllerConfig, Simulator
-from ..store import ResultStore, case_key
+from ..case.scene import Scene
+from ..sim.controller_cache import COMPILING, controller_compiled
+from ..sim.simulate import ControllerConfig, Simulator
 from .backends import _batches, _run_dask, _run_local
 from .needed import next_round, upper_bound
 from .pool import PORT_TIMEOUT_S, WorkerPool, default_workers
@@ -34,6 +32,8 @@ from .ranking import (
 from .refine import FINE_ALPHA_STEP_DEG, FINE_Z_STEP_M, MAX_CLIMBS
 from .refine import seeds as refine_seeds
 from .refine import window as refine_window
+from .resilience import neighbours
+from .store import ResultStore, case_key
 from .summary import SCHEMA, Key, key, summarise
 
 #: When a search that made its own pool ends, how long a batch still running may take
@@ -102,7 +102,7 @@ def run_search(
     infeasible with the reason (``fault`` in its summary) and the search goes on.
 
     Args:
-        store_path: SQLite store (:class:`~portopt_core.store.ResultStore`): the case is
+        store_path: SQLite store (:class:`~.store.ResultStore`): the case is
             recorded at the start, every finished simulation is committed as it arrives,
             and stored runs of the same case and software version are reused
             (``stats.reused``). Fault-marked ports are not stored (a rerun retries them).

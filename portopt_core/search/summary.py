@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from ..simulate import PortRun
+from ..sim.simulate import PortRun
 
 SCHEMA = "portopt.search/1"
 

@@ -1,1 +1,0 @@
-"""The patient's anatomy from files: organ and skin meshes, and what is computed on them."""

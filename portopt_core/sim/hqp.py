@@ -1,0 +1,251 @@
+"""Hierarchical quadratic programming (HQP) over joint/motor velocities.
+
+For levels n = 1..N (highest priority first) solve
+
+    min_q̇  ½‖ṽ_n − J_n q̇‖² + ½‖Λ q̇‖² (+ ½ w‖ṽ_extra − J_extra q̇‖²)
+    s.t.   J_k q̇ = J_k q̇_k              for every higher level k < n
+           lb ≤ q̇ ≤ ub
+
+The equalities are imposed exactly by writing q̇ = q̇_{n−1} + Z w, Z an orthonormal
+basis of the null space of the stacked higher-level Jacobians (from an SVD): the
+feasible set is the same as the paper's stacked equalities, but the QP has no
+redundant equality rows (stacking 2 + 6 + 6 rows on 12 unknowns makes them
+linearly dependent, which active-set and ALM solvers handle poorly).
+
+Building a level (:func:`build_level`) is kept apart from solving it
+(:meth:`HQPSolver.solve`): a built level can be inspected and tested.
+
+This is the readable reference implementation of the controller's QPs; the default,
+compiled path (:mod:`.step_kernel`, driven by :mod:`.simulate`) solves the same
+reduced problems with daqp called directly, and tests hold the two equal.
+
+Backends (``BACKENDS``): "daqp" through qpsolvers (the default); "proxsuite", dense
+ProxQP with one persistent object per problem size, warm started from the previous
+call's solution; "qpsolvers-proxqp", a fresh ProxQP problem per call through
+qpsolvers (the naive baseline of the benchmarks). Fallback when a level fails (status
+not solved, NaN, or — for proxsuite — the box violated by more than 1e-7): the same QP
+with daqp; if that fails too, the level keeps the higher level's solution, which
+satisfies every constraint and every higher level exactly. Fallbacks are counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import proxsuite
+
+from ..errors import SolverError
+
+_RANK_TOL = 1e-10
+#: "daqp" and "qpsolvers-proxqp" go through qpsolvers' generic solve_qp (a fresh problem
+#: every call; the latter is the naive baseline the benchmarks compare with); "proxsuite"
+#: keeps one warm-started dense QP per level and size.
+BACKENDS = ("daqp", "proxsuite", "qpsolvers-proxqp")
+_BOX_TOL = 1e-7
+
+
+class Level(NamedTuple):
+    """One priority level: rows J (m×n) should produce the velocity v (m,).
+
+    ``extra`` optionally adds a weighted secondary term (J_e, v_e, w) to this
+    level's objective (used for the IGES posture term on the last level).
+    """
+
+    J: np.ndarray
+    v: np.ndarray
+    extra: tuple[np.ndarray, np.ndarray, float] | None = None
+
+
+class Objective(NamedTuple):
+    """A QP objective ½ xᵀ H x + gᵀ x."""
+
+    H: np.ndarray
+    g: np.ndarray
+
+
+def build_level(level: Level, damping: np.ndarray) -> Objective:
+    """Objective of a level in q̇ (before the null-space reduction)."""
+    J, v = level.J, level.v
+    H = J.T @ J + np.diag(damping**2)
+    g = -J.T @ v
+    if level.extra is not None:
+        Je, ve, w = level.extra
+        H = H + w * Je.T @ Je
+        g = g - w * Je.T @ ve
+    return Objective(H, g)
+
+
+def null_space(A: np.ndarray, tol: float = _RANK_TOL) -> np.ndarray:
+    """Orthonormal basis (n×m) of the null space of A; rank from singular values > tol."""
+    n = A.shape[1]
+    if A.shape[0] == 0:
+        return np.eye(n)
+    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    rank = int(np.sum(s > tol))
+    return Vt[rank:].T.copy()
+
+
+@dataclass
+class HQPResult:
+    """Solution of one HQP call.
+
+    Attributes:
+        qdot: final velocity q̇* [rad/s] (the last level's solution).
+        per_level: q̇_n after each level n.
+        fallbacks: levels (1-based) where proxsuite failed and a fallback was used.
+        failed: levels where every solver failed (the higher level's solution was kept).
+    """
+
+    qdot: np.ndarray
+    per_level: list[np.ndarray]
+    fallbacks: list[int] = field(default_factory=list)
+    failed: list[int] = field(default_factory=list)
+
+
+class HQPSolver:
+    """Solves a stack of levels with persistent, warm-started proxsuite QPs.
+
+    Args:
+        damping: Λ's diagonal (n,) [dimensionless weights on q̇].
+    """
+
+    def __init__(self, damping: np.ndarray, eps_abs: float = 1e-9, backend: str = "daqp") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self.backend = backend
+        self.damping = np.asarray(damping, dtype=float)
+        self.n = self.damping.size
+        self.eps_abs = eps_abs
+        self._qps: dict[tuple[int, int, bool], proxsuite.proxqp.dense.QP] = {}
+        self.calls = 0
+
+    def _qp(self, level: int, m: int, boxed: bool) -> tuple[proxsuite.proxqp.dense.QP, bool]:
+        key = (level, m, boxed)
+        qp = self._qps.get(key)
+        fresh = qp is None
+        if fresh:
+            if boxed:
+                qp = proxsuite.proxqp.dense.QP(m, 0, 0, box_constraints=True)
+            else:
+                qp = proxsuite.proxqp.dense.QP(m, 0, self.n)
+            qp.settings.eps_abs = self.eps_abs
+            qp.settings.eps_rel = 0.0
+            # Bounded effort: proxsuite has been seen to spin without end on degenerate
+            # levels (many active bounds); a capped solve falls back to daqp instead.
+            qp.settings.max_iter = 300
+            qp.settings.max_iter_in = 300
+            qp.settings.verbose = False
+            self._qps[key] = qp
+        return qp, fresh
+
+    def _solve_reduced(
+        self, level: int, H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray | None, bool]:
+        """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u. Returns (w or None, used_fallback)."""
+        m = H.shape[0]
+        identity = m == self.n and np.array_equal(Z, np.eye(self.n))
+        if self.backend == "qpsolvers-proxqp":
+            w = self._qpsolvers(H, g, Z, l, u, "proxqp")
+            if w is not None:
+                return w, False
+            return self._daqp(H, g, Z, l, u), True
+        if self.backend == "daqp":
+            w = self._daqp(H, g, Z, l, u)
+            if w is not None:
+                return w, False
+            return None, True
+        qp, fresh = self._qp(level, m, identity)
+        try:
+            if identity:
+                if fresh:
+                    qp.init(H, g, None, None, None, None, None, l, u)
+                else:
+                    qp.settings.initial_guess = (
+                        proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                    )
+                    qp.update(H, g, None, None, None, None, None, l, u)
+            else:
+                if fresh:
+                    qp.init(H, g, None, None, Z, l, u)
+                else:
+                    qp.settings.initial_guess = (
+                        proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                    )
+                    qp.update(H, g, None, None, Z, l, u)
+            qp.solve()
+            w = np.array(qp.results.x)
+            ok = qp.results.info.status == proxsuite.proxqp.PROXQP_SOLVED
+        except Exception:  # proxsuite raises on malformed updates; treat as a failed level
+            ok, w = False, None
+        if ok and w is not None and np.all(np.isfinite(w)):
+            zw = Z @ w
+            if np.all(zw >= l - _BOX_TOL) and np.all(zw <= u + _BOX_TOL):
+                return w, False
+        # Fallback: daqp (dual active set), which handles many active bounds well.
+        return self._daqp(H, g, Z, l, u), True
+
+    @classmethod
+    def _daqp(
+        cls, H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> np.ndarray | None:
+        return cls._qpsolvers(H, g, Z, l, u, "daqp")
+
+    @staticmethod
+    def _qpsolvers(
+        H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray, solver: str
+    ) -> np.ndarray | None:
+        import qpsolvers  # here: it pulls in scipy.sparse (~0.1 s) for the reference paths only
+
+        try:
+            G = np.vstack([Z, -Z])
+            h = np.concatenate([u, -l])
+            w = qpsolvers.solve_qp(H, g, G, h, solver=solver)
+        except Exception:
+            return None
+        if w is None or not np.all(np.isfinite(w)):
+            return None
+        return np.asarray(w)
+
+    def solve(
+        self,
+        levels: list[Level | Callable[[np.ndarray], Level]],
+        lb: np.ndarray,
+        ub: np.ndarray,
+    ) -> HQPResult:
+        """Solve the stack; lb ≤ q̇ ≤ ub [rad/s] must be a non-empty box.
+
+        A level may be a callable that builds the Level from the higher levels'
+        solution q̇_{n−1} (the obstacle level needs it for the direction of motion).
+        """
+        self.calls += 1
+        n = self.n
+        qdot = np.clip(np.zeros(n), lb, ub)
+        per_level: list[np.ndarray] = []
+        fallbacks: list[int] = []
+        failed: list[int] = []
+        higher: list[np.ndarray] = []
+        for k, spec in enumerate(levels, start=1):
+            level = spec(qdot) if callable(spec) else spec
+            obj = build_level(level, self.damping)
+            Z = null_space(np.vstack(higher)) if higher else np.eye(n)
+            if Z.shape[1] == 0:
+                per_level.append(qdot.copy())
+                higher.append(level.J)
+                continue
+            Hr = Z.T @ obj.H @ Z
+            gr = Z.T @ (obj.H @ qdot + obj.g)
+            w, fb = self._solve_reduced(k, Hr, gr, Z, lb - qdot, ub - qdot)
+            if fb:
+                fallbacks.append(k)
+            if w is None:
+                failed.append(k)
+            else:
+                qdot = qdot + Z @ w
+            per_level.append(qdot.copy())
+            higher.append(level.J)
+        if not np.all(np.isfinite(qdot)):
+            raise SolverError("HQP produced a non-finite velocity")
+        return HQPResult(qdot, per_level, fallbacks, failed)
