@@ -1,22 +1,14 @@
 """Case files in the page: load a scene (with its meshes), edit the organs and the tumour,
 save it.
 
-An uploaded file goes through the engine's own reader, exactly as ``portopt --scene FILE``
-reads one: a scene JSON without meshes through
-:func:`portopt_core.case.io.scene_from_json` (size and depth limits, strict JSON, then the
-scene's validation), a case with mesh files through :mod:`app.upload` (its files laid
-out in a private case folder, then :func:`portopt_core.case.io.load_scene`). Every edit
-builds a new scene from the case in effect (its permitted region included: an edit
-never resets the region) and passes it through the engine's own validation
-(:func:`edited_scene`). Nothing is clamped: the number boxes
-have no min/max (the browser would clamp a typed value on blur), so a refused value
-reaches that validation and is refused with the engine's message said in the page's
-words (:func:`app.messages.plain`), the value still in effect beside it; the box keeps
-what was typed (a box that jumped back while typing "0.5" would turn it into "5.5"),
-and :attr:`CaseEditor.invalid` holds the message, which keeps ``Run search`` off until
-the value is fixed. Organs and the tumour can also be dragged in 3D (transform
-handles; a mesh organ is translated whole, ``MeshOrgan.moved``); a drag is validated
-when it ends and snaps back if refused.
+An upload goes through the engine's own reader, as ``portopt --scene FILE`` does (a JSON
+through :func:`portopt_core.case.io.scene_from_json`, a case with meshes through
+:mod:`app.upload`). Every edit builds a new scene from the case in effect (region included)
+and passes the engine's validation (:func:`edited_scene`); nothing is clamped: a refused
+value is refused in the page's words, the box keeps what was typed and
+:attr:`CaseEditor.invalid` keeps ``Run search`` off. Organs and the tumour can be dragged
+in 3D (a mesh organ translated whole), validated when the drag ends. Why the boxes are not
+clamped: docs/method.md, ``app/case_editor.py``.
 """
 
 from __future__ import annotations

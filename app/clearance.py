@@ -21,14 +21,15 @@ from typing import Any
 
 import numpy as np
 
-# Moved to the engine (the case report colours its maps with them too); the page's
-# modules and tests keep importing them from here.
+from portopt_core.case.values import CLEARANCE_DEFAULT_M
+
+# The engine's rules (the case report and the maps use them too), for the page's modules.
 from portopt_core.clearance.summary import (  # noqa: F401
-    DEFAULT_MARGIN_M,
     binding_margin,
     collision_infeasible,
-    link_margins,
+    port_link_margins,
 )
+from portopt_core.search.document import PortEntry
 
 #: Colours (RGB 0-255) of a clearance: inside the obstacle, closer than the margin, clear.
 INSIDE_RGB = (230, 20, 20)
@@ -38,12 +39,12 @@ CLEAR_RGB = (40, 190, 70)
 
 def scene_margin(scene: Any) -> float:
     """The scene's whole-robot clearance margin [m] (``safety.clearance_m``, default 2 cm)."""
-    v = getattr(getattr(scene, "safety", None), "clearance_m", DEFAULT_MARGIN_M)
+    v = getattr(getattr(scene, "safety", None), "clearance_m", CLEARANCE_DEFAULT_M)
     try:
         v = float(v)
     except (TypeError, ValueError):
-        return DEFAULT_MARGIN_M
-    return v if math.isfinite(v) else DEFAULT_MARGIN_M
+        return CLEARANCE_DEFAULT_M
+    return v if math.isfinite(v) else CLEARANCE_DEFAULT_M
 
 
 def clearance_info(port: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -52,24 +53,26 @@ def clearance_info(port: dict[str, Any] | None) -> dict[str, Any] | None:
     port has none (keys missing in the port are None)."""
     if not port:
         return None
-    block = port.get("clearance") if isinstance(port.get("clearance"), dict) else {}
-    m = port.get("metrics") or {}
-    err = port.get("errors") or {}
-    d = block.get("min_m", m.get("clearance_m"))
+    p = PortEntry.from_dict(port)
+    block = p.clearance
+    if block is not None and block.has("min_m"):
+        d = block.min_m
+    else:
+        d = None if p.metrics is None else p.metrics.clearance_m
     if d is None:
         return None
     d = float(d)
     if not math.isfinite(d):
         return None
-    link = block.get("link") or err.get("clearance_link")
-    margin = link_margins(port).get(str(link)) if block else None
+    link = (block.link if block else None) or (p.errors.clearance_link if p.errors else None)
+    margin = port_link_margins(port).get(str(link)) if block else None
     return {
         "min_m": d,
         "link": link,
-        "obstacle": block.get("obstacle"),
+        "obstacle": None if block is None else block.obstacle,
         "margin_m": margin,
-        "t_s": block.get("t_s"),
-        "phase": block.get("phase"),
+        "t_s": None if block is None else block.t_s,
+        "phase": None if block is None else block.phase,
         "violated": margin is not None and d < margin,
     }
 

@@ -1,18 +1,11 @@
 """The robot's clearance in the replay: the deciding robot–obstacle pair and the capsules.
 
-At each replay step the pair between the robot and the operating table or the patient's
-body (robot point, obstacle point [m], world frame) of the robot part nearest its own
-margin (the part that decides the port; the engine's nearest part when the run lacks
-every part's clearance) is a line between two small spheres, coloured by its clearance
-against that margin (:func:`app.clearance.clearance_rgb`: red inside, orange closer than
-the margin, green clear). With *Show collision capsules* on, the capsules the check uses
-are drawn semi-transparent, each part closer than its margin in the clearance colour.
-
-Cheap to update: every node is made once (on the first replay that needs it) and then
-only moved: the capsules are two batched meshes whose geometry never changes (a unit
-cylinder for the bodies, a unit sphere for the end caps, posed and scaled per instance),
-so a step changes their instance poses only; nothing is removed and added again as the
-replay moves (see app/markers.py on why a batched node's geometry must not change).
+At each replay step the pair (robot point, obstacle point [m], world frame) of the robot
+part nearest its own margin is a line between two small spheres, coloured by its clearance
+against that margin (:func:`app.clearance.clearance_rgb`: red inside, orange closer than the
+margin, green clear); *Show collision capsules* draws the check's capsules. Every node is
+made once and then only moved (the capsules: two batched meshes whose geometry never
+changes). Details: docs/method.md, ``app/clearance_view.py``.
 """
 
 from __future__ import annotations

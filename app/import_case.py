@@ -1,29 +1,13 @@
-"""A segmentation uploaded in the page, imported into a case (issue 12 §1, from the app).
+"""A segmentation uploaded in the page, imported into a case from the app.
 
-What the upload button takes besides a case (:mod:`app.upload`):
-
-* a 3D Slicer segmentation (``.seg.nrrd``) or a multi-label NIfTI (``.nii``/``.nii.gz``,
-  labels numbered as TotalSegmentator's task "total", or by a label-table JSON
-  ``{"1": "kidney_left", ...}`` uploaded with it: the page sends JSON files first, so
-  the table waits as a pending file and the NIfTI that follows uses it);
-* a ``.zip`` without ``scene.json`` holding a TotalSegmentator output folder (one mask
-  per structure), a folder of Slicer STL/OBJ/PLY models, or one ``.seg.nrrd`` / one
-  multi-label NIfTI (with its label table, if any, beside it).
-
-:mod:`app.upload` stages the files in a private pending folder with the same safety
-checks as a case (sizes, the zip's entries) and hands back an :class:`ImportJob`.
-:class:`CaseImporter` runs :func:`run_import` in the app's helper process (an import
-takes seconds: marching cubes, smoothing, decimation; never in a server thread), then
-:meth:`app.upload.CaseUploads.finish_import` moves the written case into its
-content-named private folder and reads it with the command line's reader; only then is
-it loaded as the current case. A refusal is the importer's own one-line ``error:`` text
-(the staged paths replaced by the uploaded file's name) and nothing is loaded.
-
-The import uses the importer's defaults (docs/imaging.md): the default organs to avoid,
-the supine placement on the table, the paper's region. The one choice the command line
-asks for is the tumour (``--tumor LABEL``): the app takes the one structure whose name
-says it is the tumour (:data:`TUMOR_NAME`: ``tumor``, ``tumour``, ``lesion``, ``mass``,
-...), and refuses a segmentation without one, or with several, saying so.
+Takes a ``.seg.nrrd``, a multi-label NIfTI (with an optional label-table JSON sent first),
+or a ``.zip`` without ``scene.json`` holding a TotalSegmentator folder, Slicer models or one
+such file. :mod:`app.upload` stages it (same checks as a case) as an :class:`ImportJob`;
+:class:`CaseImporter` runs :func:`run_import` in the helper process (never a server thread);
+:meth:`app.upload.CaseUploads.finish_import` moves and reads the case, then it is loaded. A
+refusal is the importer's one-line ``error:`` text (staged paths replaced by the upload's
+name), nothing loaded. The importer's defaults, the tumour the one structure
+:data:`TUMOR_NAME` matches. The flow in full: docs/method.md, ``app/import_case.py``.
 """
 
 from __future__ import annotations
@@ -70,17 +54,15 @@ class ImportJob:
     """A segmentation staged for import.
 
     Attributes:
-        source: the staged file or folder the importer reads.
-        work: the job's private pending folder (it holds ``source``; the importer writes
-            the case into ``work/out``); removed when the job ends.
+        source: the staged file or folder the importer reads; work: the job's private pending
+            folder (holds ``source``; the case is written to ``work/out``), removed at the end.
         upload: the uploaded file's name (how the page names the import).
-        label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's).
-        table_source: the label table's upload name ("" without one).
-        inside: the extracted zip's folder (its files are named ``upload.zip: path``
-            relative to it); None for a file uploaded alone.
-        tumor_center_ras_mm, tumor_radius_mm: the tumour placed in the page ("Place the
-            tumour", :mod:`app.tumour_step`): the CLI's ``--tumor-center R A S
-            --tumor-radius R`` (RAS mm); None: the structure named as the tumour.
+        label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's);
+            table_source: its upload name ("" without one).
+        inside: the zip's extraction folder (files named ``upload.zip: <path in it>``);
+            None: a file uploaded alone.
+        tumor_center_ras_mm, tumor_radius_mm: the tumour placed in the page (RAS mm, as the
+            CLI's ``--tumor-center``/``--tumor-radius``); None: the structure named as the tumour.
     """
 
     source: Path
@@ -118,7 +100,7 @@ def structure_names(path: Path, kind: str, label_table: dict[int, str] | None) -
     A NIfTI file's header is read first (:func:`~portopt_core.imaging.volumes.
     read_nifti_header`, no voxels): a file that is not a readable NIfTI is refused in the
     importer's own words, as the command line refuses it, before any name is listed (a
-    PNG renamed ``.nii.gz`` was once said to hold TotalSegmentator's 117 classes)."""
+    PNG renamed ``.nii.gz`` is not taken for a file of TotalSegmentator's 117 classes)."""
     from portopt_core.imaging import labels as lb
     from portopt_core.imaging.models import MODEL_SUFFIXES
     from portopt_core.imaging.volumes import (

@@ -1,26 +1,13 @@
 """Candidate ports as small discs on the skin, one batched mesh for all of them.
 
-Rings mark the resilient optimum (gold), the plain optimum (silver) and the selected
-port (cyan); labels on short pins name the two optima.
-
-Picking is done here, from the click's ray and the clicking tab's camera (one
-scene-level click callback), not by the discs' own hit test: a disc is only a few
-pixels wide, and a label (which WebGL cannot hit) used to let the click fall through
-to a neighbouring disc. In order: a click on an optimum's label selects that optimum;
-a click on a disc selects it; on a ring's band, the ring's port; any other click on
-the torso surface selects the port whose grid cell it falls in (the whole cell is the
-hit target, not only the disc).
-
-The discs are one ``add_batched_meshes_simple`` node that is created once and then
-updated in place: a new port set or disc radius changes its instance arrays and scales,
-never its geometry, and the node is never removed and re-added. viser's client (1.1.1,
-``mesh/BatchedMeshBase.tsx``) rebuilds its InstancedMesh2 in a React effect when a
-node's geometry changes (a re-add under the same name keeps the component and brings new
-vertices): it disposes the old mesh, deleting its ``uint instanceIndex`` attribute, while
-the old mesh stays in the three.js scene until React commits the new one. A frame drawn
-in that window (likely in a tab that is still loading) drew the disposed mesh and Chromium
-logged "GL_INVALID_OPERATION: glDrawElementsInstanced: Vertex shader input type does not
-match the type of the bound vertex attribute" (issue 9, 6.12; tests/test_app_gl.py).
+Rings mark the resilient optimum (gold), the plain optimum (silver) and the selected port
+(cyan); labels on short pins name the two optima. Picking is done here from the click's ray
+and the clicking tab's camera (a disc is only a few pixels wide): an optimum's label, then a
+disc, a ring's band, else the port whose grid cell the click falls in. The discs are one
+``add_batched_meshes_simple`` node created once and updated in place (instance arrays and
+scales, never its geometry; never removed and re-added): a geometry change makes viser
+1.1.1's client draw a disposed mesh (GL_INVALID_OPERATION, tests/test_app_gl.py). Why:
+docs/method.md, ``app/markers.py``.
 """
 
 from __future__ import annotations

@@ -224,19 +224,12 @@ IDLE_FRAMES_JS = r"""
 def skip_idle_frames(server: viser.ViserServer) -> None:
     """Let every page's 3D view stop redrawing when nothing changes.
 
-    viser 1.1.1's client renders on demand (its pull request #776), but keeps a safety
-    net: a heartbeat that redraws the whole scene once a second, and a 250 ms window of
-    frames after every change. With software WebGL (SwiftShader: headless Chromium,
-    machines without a GPU) one frame of this scene costs Chromium's GPU process about
-    0.3–0.8 s of CPU, so an idle page cost 0.6–0.8 of a core (docs/performance.md, "The
-    page's cost"). The client has no setting for the heartbeat; this script leaves the
-    render loop as it is and lets a frame's GL draws through only when something may
-    have changed: the frame was asked for during an event (a server message, input) or
-    by a frame before it (the loop continuing a change), or it comes within QUIET_MS
-    of such a sign. Any other frame (the heartbeat on an idle page) runs its JavaScript
-    but draws nothing, so the canvas keeps its last picture and the GPU process has no
-    work; one such frame is still drawn every SAFETY_FRAME_MS. Frames are counted in
-    ``window.__portoptFrames`` (drawn, skipped, suppressed GL calls).
+    viser 1.1.1's client redraws the whole scene once a second (a heartbeat) and for 250 ms
+    after every change; with software WebGL one frame costs 0.3–0.8 s of CPU. This script lets
+    a frame's GL draws through only when something may have changed (a frame asked for during
+    an event or by the frame before, or within QUIET_MS of one); other frames draw nothing, one
+    every SAFETY_FRAME_MS excepted. Counts in ``window.__portoptFrames`` (drawn, skipped,
+    suppressed GL calls). Measurements: docs/method.md, ``app/page.py``.
     """
     source = IDLE_FRAMES_JS % {
         "quiet": QUIET_MS,

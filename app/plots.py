@@ -48,18 +48,12 @@ PLOTLY_GUARD_JS = r"""
 def guard_plotly(server) -> None:
     """Make every page's plots survive being unmounted while they draw.
 
-    viser's plot component calls ``Plotly.react`` (a promise: every draw finishes
-    asynchronously, 25–170 ms in software rendering here) and, when the component
-    unmounts, ``Plotly.purge`` without waiting for it and without handling the
-    promise. The draw in flight then rejects with ``Cannot read properties of
-    undefined (reading '_redrawFromAutoMarginCount')`` (its ``emitAfterPlot`` reads
-    the purged ``_fullLayout``): an uncaught page error. It happens on every page load
-    (``main_panel.dock_right()`` remounts the control panel's content just after the
-    plots first draw: once per plot), and whenever a plot unmounts mid-draw (its
-    expanded view closed, the panel re-docked). The guard handles that rejection, and
-    only that one. Call it before the first ``gui.add_plotly`` (which sends plotly.js):
-    a page then wraps ``Plotly.react`` as soon as plotly.js defines it, before any plot
-    draws.
+    viser's plot component purges a plot without awaiting its ``Plotly.react`` promise, whose
+    rejection (``reading '_redrawFromAutoMarginCount'``) is then an uncaught page error, on
+    every page load and whenever a plot unmounts mid-draw. The guard handles that rejection,
+    and only that one. Call it before the first ``gui.add_plotly`` (which sends plotly.js): a
+    page then wraps ``Plotly.react`` as soon as plotly.js defines it. The failure in full:
+    docs/method.md, ``app/plots.py``.
     """
     from .page import run_on_every_page
 

@@ -8,6 +8,7 @@ from typing import Any
 
 from portopt_core.outputs.colours import fmt
 from portopt_core.search import Key
+from portopt_core.search.document import ErrorsBlock, MetricsBlock, PortEntry, ResilienceBlock
 
 from .clearance import clearance_info, clearance_text, cm
 
@@ -122,9 +123,10 @@ def port_html(
             )
         body = "".join(head) + "".join(where) + _row("status", msg)
         return _wrap(badges, body, source)
+    p = PortEntry.from_dict(port)
     head: list[str] = []
     r, n = rank
-    feasible = bool(port.get("feasible"))
+    feasible = bool(p.feasible)
     if r is not None and source != "single run" and feasible:
         by = "F*" if resilience else "F"
         pct = percentile(r, n)
@@ -147,7 +149,7 @@ def port_html(
     if feasible:
         head.append(_row("feasible", "<span style='color:#2b8a3e'>yes</span>"))
     else:
-        reason = html.escape(str(port.get("reason") or "—"))
+        reason = html.escape(str(p.reason or "—"))
         head.append(
             _row("feasible", f"<span style='color:#c92a2a'>no</span> — {reason} (not ranked)")
         )
@@ -157,32 +159,31 @@ def port_html(
     organ = organ_row(port)
     if organ:
         head.append(organ)
-    if (port or {}).get("extrapolated"):
+    if p.extrapolated:
         head.append(
             _row("skin", "<span class='portopt-extrapolated' style='color:#b35c00'>⚠ "
                  "extrapolated: this port lies on skin swept beyond the short scan's end; "
                  "the body there is a guess and organs beyond the scan are unknown</span>")
         )  # fmt: skip
-    res_n = ((port or {}).get("resilience") or {}).get("neighbours") or []
-    n_ext = sum(1 for n in res_n if n.get("extrapolated"))
+    res = p.resilience or ResilienceBlock()
+    n_ext = sum(1 for nb in res.neighbours or () if nb.extrapolated)
     if n_ext:
         head.append(_row("skin", f"⚠ {n_ext} of its 12 neighbours lie on extrapolated skin"))
-    for w in (port or {}).get("warnings") or []:
+    for w in p.warnings or ():
         head.append(
             _row("warning", f"<span class='portopt-warning' style='color:#b35c00'>⚠ "
                  f"{html.escape(str(w))}</span>")
         )  # fmt: skip
-    err = port.get("errors") or {}
-    if err.get("rcm_max_m") is not None:
-        tip = err.get("tip_max_m")
-        tip_s = f" · tip {err['tip_max_m'] * 1e3:.2f} mm" if tip is not None else ""
-        head.append(_row("worst error", f"RCM {err['rcm_max_m'] * 1e3:.2f} mm{tip_s}"))
-    res = port.get("resilience") or {}
-    inf = res.get("infeasible_neighbours") if res else None
-    unknown = int(res.get("unknown_neighbours") or 0) if res else 0
+    err = p.errors or ErrorsBlock()
+    if err.rcm_max_m is not None:
+        tip = err.tip_max_m
+        tip_s = f" · tip {tip * 1e3:.2f} mm" if tip is not None else ""
+        head.append(_row("worst error", f"RCM {err.rcm_max_m * 1e3:.2f} mm{tip_s}"))
+    inf = res.infeasible_neighbours
+    unknown = int(res.unknown_neighbours or 0)
     if inf is not None and unknown:
         # The search skipped the rest (no F* whatever they give): say what is known.
-        if not port.get("feasible"):
+        if not feasible:
             text = f"{unknown} of 12 not simulated (not needed: this port is infeasible)"
         else:
             text = f"{inf} of 12 infeasible, {unknown} not simulated (not needed) — no F*"
@@ -191,32 +192,28 @@ def port_html(
         head.append(
             _row("neighbours", f"{12 - inf} of 12 feasible" + ("" if inf == 0 else " — no F*"))
         )
-    where.append(_row("position", _vec(port.get("position_m"), 100.0), "cm (world)"))
-    where.append(_row("direction", _vec(port.get("direction"), 1.0, 3), "(port → tumour)"))
-    m = port.get("metrics") or {}
+    where.append(_row("position", _vec(p.position_m, 100.0), "cm (world)"))
+    where.append(_row("direction", _vec(p.direction, 1.0, 3), "(port → tumour)"))
+    m = p.metrics or MetricsBlock()
     raw = [
         _section("Raw values (the engine's scores)"),
-        _row("F", f"{fmt(m.get('F'))}", "fitness, more negative is better"),
+        _row("F", f"{fmt(m.F)}", "fitness, more negative is better"),
     ]
     if res:
-        raw.append(_row("F*", f"{fmt(res.get('F_star'))}", "resilient fitness"))
+        raw.append(_row("F*", f"{fmt(res.F_star)}", "resilient fitness"))
     elif resilience and source != "single run":
         raw.append(_row("F*", "— (neighbours not all simulated)"))
     raw += [
-        _row("c̄ / c<sub>M</sub>", f"{fmt(m.get('c_mean'))} / {fmt(m.get('c_max'))}", "cost"),
+        _row("c̄ / c<sub>M</sub>", f"{fmt(m.c_mean)} / {fmt(m.c_max)}", "cost"),
+        _row("δ̄ / δ<sub>m</sub>", f"{fmt(m.dex_mean)} / {fmt(m.dex_min)}", "dexterity"),
         _row(
-            "δ̄ / δ<sub>m</sub>", f"{fmt(m.get('dex_mean'))} / {fmt(m.get('dex_min'))}", "dexterity"
-        ),
-        _row(
-            "s̄ / s<sub>M</sub>",
-            f"{fmt_mm_s(m.get('s_mean'))} / {fmt_mm_s(m.get('s_max'))}",
-            "mm/s organ field",
+            "s̄ / s<sub>M</sub>", f"{fmt_mm_s(m.s_mean)} / {fmt_mm_s(m.s_max)}", "mm/s organ field"
         ),
     ]
     per_link = clearance_links_row(port)
     if per_link:
         raw.append(per_link)
-    d = res.get("deltas") if res else None
+    d = res.deltas
     if d:
         raw.append(
             _row(
@@ -257,21 +254,19 @@ def organ_row(port: dict[str, Any] | None) -> str:
     """The panel's "Organ clearance" row: the tool's closest approach to the organs it must
     not cross ("1.5 cm (tool tip to the kidney_right)"; negative: inside by that depth),
     red when it crosses one beyond the tolerance. "" when the port was not checked."""
-    block = (port or {}).get("organs")
-    if not isinstance(block, dict) or block.get("min_m") is None:
+    block = PortEntry.from_dict(port).organs if port else None
+    if block is None or block.min_m is None:
         return ""
-    d = float(block["min_m"])
-    tol = float(block.get("tolerance_m") or 0.0)
-    nearest = next(
-        (o for o in block.get("organs") or [] if o.get("name") == block.get("organ")), {}
-    )
-    part = str(nearest.get("part") or "tool")
-    name = html.escape(str(block.get("organ")))
+    d = float(block.min_m)
+    tol = float(block.tolerance_m or 0.0)
+    nearest = block.binding()
+    part = str((nearest.part if nearest else None) or "tool")
+    name = html.escape(str(block.organ))
     where = f"{part} inside the {name}" if d < 0 else f"{part} to the {name}"
     colour = "#c92a2a" if d < -tol else "#2b8a3e"
     tail = f" <span style='color:#555'>· tolerance {tol * 1e3:g} mm"
-    if nearest.get("phase"):
-        tail += f", {html.escape(str(nearest['phase']))}"
+    if nearest and nearest.phase:
+        tail += f", {html.escape(str(nearest.phase))}"
     tail += "</span>"
     return _row(
         "organs",
@@ -282,16 +277,17 @@ def organ_row(port: dict[str, Any] | None) -> str:
 
 def clearance_links_row(port: dict[str, Any] | None) -> str:
     """Each robot part's smallest clearance [cm] over the run (Raw values), "" without."""
-    links = ((port or {}).get("clearance") or {}).get("links") or []
+    block = PortEntry.from_dict(port).clearance if port else None
     cells = []
-    for lc in links:
-        d, m = lc.get("min_m"), lc.get("margin_m")
+    for lc in (block.links if block else None) or ():
+        d, m = lc.min_m, lc.margin_m
         if d is None:
             continue
         bad = m is not None and float(d) < float(m)
         v = f"{cm(float(d))}"
         v = f"<b style='color:#c92a2a'>{v}</b>" if bad else v
-        cells.append(f"{html.escape(str(lc.get('label', lc.get('link', '?'))))} {v}")
+        name = lc.label if lc.label is not None else lc.link if lc.link is not None else "?"
+        cells.append(f"{html.escape(str(name))} {v}")
     if not cells:
         return ""
     return _row("clearance per part", " · ".join(cells), "cm")

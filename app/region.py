@@ -50,7 +50,7 @@ def region_patch(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Vertices [m] and faces of the region z ∈ [z0, z1] [m], α ∈ [a0, a1] [deg] on the body.
 
-    On the torso cylinder as before; on a skin mesh it is sampled with the ports' own
+    On the torso cylinder directly; on a skin mesh it is sampled with the ports' own
     rays (every ~1 cm in z, every 2° in α), so the patch covers exactly the ports it
     holds; cells where a ray misses the skin stay open.
     """

@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 import viser
 
+from portopt_core.case.values import CLEARANCE_DEFAULT_M
 from portopt_core.outputs.colours import hex_rgb
 from portopt_core.outputs.figures import PHASE_RGB
 
 from .clearance import (
     CLEAR_RGB,
-    DEFAULT_MARGIN_M,
     INSIDE_RGB,
     NEAR_RGB,
     clearance_rgb,
@@ -82,7 +82,7 @@ class Replay:
         self.capsules.on_update(lambda _e: self._show_field())
         self.clearance = ClearanceOverlay(server)
         #: Margin [m] of the scene, and of each robot part by label (the port's block).
-        self.margin_m = DEFAULT_MARGIN_M
+        self.margin_m = CLEARANCE_DEFAULT_M
         self.link_margins: dict[str, float] = {}
         self._margins = np.zeros(0)
         self.traj: dict[str, Any] | None = None
@@ -101,7 +101,7 @@ class Replay:
         self,
         traj: dict[str, Any] | None,
         organ_centres: np.ndarray,
-        margin_m: float = DEFAULT_MARGIN_M,
+        margin_m: float = CLEARANCE_DEFAULT_M,
         link_margins: dict[str, float] | None = None,
     ) -> None:
         """Show trajectory ``traj`` (from :func:`app.worker.simulate_port`), or clear.

@@ -437,8 +437,8 @@ class CaseView:
                     color=rgb,
                     # Opaque on purpose: WebGL draws opaque meshes before translucent
                     # ones, so the translucent skin and torso blend over the kidneys.
-                    # At opacity 0.6 they were sorted among the translucent meshes and
-                    # the skin or torso drawn first hid them (issue 9, 6.6).
+                    # Translucent (e.g. opacity 0.6), they would be sorted among the
+                    # translucent meshes and the skin or torso drawn first would hide them.
                     opacity=None,
                     subdivisions=3,
                     position=o.center_m,

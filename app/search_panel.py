@@ -20,6 +20,7 @@ from pathlib import Path
 
 import viser
 
+from portopt_core import testing
 from portopt_core.case.scene import Scene
 from portopt_core.errors import PortOptError
 from portopt_core.search import WorkerPool, run_search
@@ -67,11 +68,6 @@ class SearchRunner:
         self._cancel = threading.Event()
         self._warm = warm
         self.pool: WorkerPool | None = WorkerPool(workers, warm=warm)
-        #: A testing seam, None in the product: called in the search thread after each
-        #: result the state took, with (run id, results so far, the run's cancel event).
-        #: Tests hold a real search at a known point with it (``tests/browser_util.py:
-        #: held_search``) instead of racing a search that may end first under load.
-        self.after_result: Callable[[int, int, threading.Event], None] | None = None
         #: The last case's Simulator builds in the workers (:meth:`prepare`).
         self.prepared: list = []
 
@@ -152,9 +148,7 @@ class SearchRunner:
             # Checked per result: a result that arrives after Cancel is dropped.
             if not cancel.is_set() and self.state.add(run_id, summary, done, total):
                 self._on_event("result")
-                hook = self.after_result
-                if hook is not None:
-                    hook(run_id, done, cancel)
+                testing.call_hooks("search.after_result", self, run_id, done, cancel)
 
         try:
             result = run_search(

@@ -1,21 +1,12 @@
 """The server log: a connection that never spoke HTTP is not an error.
 
-A health check, a port probe or a load balancer opens a TCP connection to the page's
-port and closes it (or sends something that is not HTTP). websockets, under viser,
-then logs ``opening handshake failed`` with three chained tracebacks (EOFError,
-InvalidMessage, ...), about 30 lines for nothing. viser hides *every* ``opening
-handshake failed`` record, but only from the first HTTP request on, so a probe before
-the first page load is loud, and afterwards a request the server itself fails on (an
-exception while answering it) is silent.
-
-:func:`install` puts one filter on websockets' server logger that decides for both:
-
-- the peer did not speak HTTP / WebSocket (no request, not HTTP, a bad upgrade, the
-  connection dropped): one quiet line the first time, nothing afterwards;
-- the server failed while handling a request: logged with its traceback, as an error
-  of ``portopt.app`` (so viser's blanket filter cannot hide it).
-
-``PORTOPT_DEBUG=1`` logs every failed handshake with its traceback.
+A health check or port probe that opens a TCP connection and closes it makes websockets
+log ``opening handshake failed`` with three chained tracebacks; viser's own filter hides
+every such record, but only from the first HTTP request on. :func:`install` puts one
+filter on websockets' server logger: a peer that did not speak HTTP / WebSocket is one quiet
+line the first time, nothing afterwards; a server failure while handling a request is
+logged with its traceback as an error of ``portopt.app``. ``PORTOPT_DEBUG=1`` logs every
+failed handshake with its traceback. Details: docs/method.md, ``app/serve_log.py``.
 """
 
 from __future__ import annotations

@@ -1,16 +1,12 @@
 """The portopt browser app: plan a case in the page.
 
-``serve(scene)`` starts a viser server (bound to 127.0.0.1 unless asked otherwise)
-and returns an :class:`App`. The page shows the case in 3D, lets the surgeon set the
-permitted region on the skin, runs the grid + resilience search in worker processes
-(never in the server's own threads), colours the ports as results arrive, replays
-a selected port's motion and exports it as ``portopt.port/1``.
-
-Threads: viser's callbacks (a pool) only record intent under ``App.lock``; the
-search runs in ``run_search``'s worker processes, waited for by one thread; single
-recorded simulations and reach checks go to one helper process; a UI loop redraws
-what changed (dirty flag + version counter) at most a few times a second; the
-replay has its own playback thread.
+``serve(scene)`` starts a viser server (127.0.0.1 unless asked otherwise) and returns an
+:class:`App`: the case in 3D, the permitted region on the skin, the grid + resilience search
+in worker processes, ports coloured as results arrive, a port's replay and its export as
+``portopt.port/1``. Threads: viser's callbacks only record intent under ``App.lock``; one
+thread waits for the search's workers; recorded simulations and reach checks go to one
+helper process; a UI loop redraws what changed a few times a second; the replay has its
+own thread. docs/method.md, ``app/server.py``.
 """
 
 from __future__ import annotations
@@ -67,7 +63,7 @@ from .clearance import (
     INSIDE_RGB,
     NEAR_RGB,
     collision_infeasible,
-    link_margins,
+    port_link_margins,
     scene_margin,
 )
 from .clearance_view import CAPSULE_RGB
@@ -844,7 +840,7 @@ class App:
         centres = np.array([o.center_m for o in scene.organs])
         traj = data.get("trajectory")
         margin = scene_margin(scene)
-        self.replay.load(traj, centres, margin, link_margins(data.get("summary")))
+        self.replay.load(traj, centres, margin, port_link_margins(data.get("summary")))
         if traj is not None:
             title = f"Per step at z {k[0] * 100:+.1f} cm, α {k[1]:g}°"
             self.curves.figure = step_curves(traj, title, margin)
@@ -1303,20 +1299,14 @@ def serve(
 ) -> App:
     """Start the app for ``scene`` (default: the shipped default scene) and print its URL.
 
-    Binds to 127.0.0.1 unless ``host`` says otherwise; a host that is not loopback gets
-    a one-line warning on stderr (the page has no login). ``store_path`` is the result
-    store (default: :func:`portopt_core.search.store.default_store_path`). ``port=0`` picks a
-    free port. Raises :class:`~portopt_core.errors.InputError` for a host this machine
-    cannot listen on.
-
-    With ``block`` it serves until SIGINT (Ctrl-C), SIGTERM or SIGHUP, then stops
-    cleanly (:func:`run_until_stopped`) and returns the stopped app. The handlers are
-    in place before any process is started, so a signal during start-up stops the app
-    as soon as it is built, never half of it; a second signal while stopping exits at
-    once (the worker processes follow their parent on their own). ``stop``: a
-    :class:`~portopt_core.signals.StopRequest` the caller has already installed (the
-    CLI does, before the app's slow imports); by default ``serve`` installs one (main
-    thread only) and puts the old handlers back when it returns.
+    Binds to 127.0.0.1 unless ``host`` says otherwise (not loopback: a warning, the page has no
+    login); ``port=0`` picks a free port; ``store_path``: the result store (default
+    :func:`portopt_core.search.store.default_store_path`). Raises
+    :class:`~portopt_core.errors.InputError` for a host this machine cannot listen on. With
+    ``block`` it serves until SIGINT, SIGTERM or SIGHUP, stops cleanly
+    (:func:`run_until_stopped`) and returns the stopped app; ``stop``: a
+    :class:`~portopt_core.signals.StopRequest` the caller installed (default: ``serve``
+    installs one, main thread only). Signal handling in full: docs/method.md, ``app/server.py``.
     """
     own = None
     if block and stop is None:

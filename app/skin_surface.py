@@ -1,17 +1,12 @@
 """Where the page draws things on the body: the skin mesh of a /2 scene, else the cylinder.
 
-The engine puts a port (z, α) where the ray from the torso axis at z along n(α) leaves
-the skin (:func:`portopt_core.sim.task_plan.port_geometry`); everything the page draws on the
-body (the port discs and rings, the permitted region's patch and its handles) is placed
-with the same rays, so a marker sits on the very point the search simulates. Without a
-skin the torso cylinder is the body, as before.
-
-A click is different: its ray comes from the camera and the port under it is where that
-ray FIRST meets the skin (the engine's cast returns the outermost hit, the far side of
-the body for a ray from outside). :class:`SkinPicker` answers that with trimesh's ray
-intersector (Embree through embreex when installed), built once per skin.
-
-All coordinates are the world frame (robot base frame) [m].
+Everything the page draws on the body (port discs and rings, the region's patch and handles)
+is placed with the engine's rays (:func:`portopt_core.sim.task_plan.port_geometry`: the
+outermost hit from the torso axis), so a marker sits on the point the search simulates;
+without a skin the torso cylinder is the body. A click's camera ray is answered by
+:class:`SkinPicker` with its FIRST hit (trimesh's ray intersector, Embree when installed),
+built once per skin. All coordinates are the world frame (robot base frame) [m].
+Why the first hit for a click: docs/method.md, ``app/skin_surface.py``.
 """
 
 from __future__ import annotations

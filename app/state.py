@@ -22,6 +22,7 @@ from portopt_core.search import (
     rank_key_plain,
     rank_key_resilient,
 )
+from portopt_core.search.document import SearchDocument
 from portopt_core.search.resilience import neighbours
 
 #: The engine's ranking rules (one definition, shared with the search).
@@ -65,7 +66,9 @@ class SearchState:
         self.summaries: dict[Key, dict[str, Any]] = {}
         self.ports: dict[Key, dict[str, Any]] = {}
         self.result: SearchResult | None = None
+        #: The finished search's ``portopt.search/1`` document, as JSON and typed.
         self.document: dict[str, Any] | None = None
+        self.search: SearchDocument | None = None
         self.version = 0  # bumped on every change (the UI loop redraws when it moves)
 
     # ------------------------------------------------------------ writing
@@ -85,6 +88,7 @@ class SearchState:
             self.ports = {}
             self.result = None
             self.document = None
+            self.search = None
             self.version += 1
             return self.run_id
 
@@ -114,6 +118,7 @@ class SearchState:
             if result is not None:
                 self.result = result
                 self.document = result.to_dict()
+                self.search = SearchDocument.from_dict(self.document)
                 self.cancelled = result.cancelled
                 self.ports = {key(p["z_m"], p["alpha_deg"]): p for p in self.document["ports"]}
                 # The counters follow the search's own result: simulations that finished
@@ -138,6 +143,7 @@ class SearchState:
             self.ports = {}
             self.result = None
             self.document = None
+            self.search = None
             self.done = self.total = self.unique = 0
             self.grid = []
             self.error = ""
@@ -159,16 +165,18 @@ class SearchState:
     def refined(self) -> dict[str, Any] | None:
         """The finished search's refined optimum (``best_refined``, with Refine), or None."""
         with self.lock:
-            return (self.document or {}).get("best_refined")
+            if self.search is None or self.search.best_refined is None:
+                return None
+            return self.document["best_refined"]
 
     def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         """(resilient optimum, plain optimum) — the search's own once it has ended."""
         with self.lock:
-            if self.document is not None:
-                b, bp = self.document["best"], self.document["best_plain"]
+            if self.search is not None:
+                b, bp = self.search.best, self.search.best_plain
                 return (
-                    self.ports.get(key(b["z_m"], b["alpha_deg"])) if b else None,
-                    self.ports.get(key(bp["z_m"], bp["alpha_deg"])) if bp else None,
+                    self.ports.get(b.key) if b else None,
+                    self.ports.get(bp.key) if bp else None,
                 )
             ports = list(self.ports.values())
             plain = [p for p in ports if rank_plain(p)[0] == 0]
@@ -223,7 +231,7 @@ class SearchState:
                 "error": self.error,
                 "finished": self.document is not None,
                 # Simulations that raised (stats.faults): never a quiet "infeasible".
-                "faults": int(((self.document or {}).get("stats") or {}).get("faults") or 0),
+                "faults": int(self.search.stats.faults or 0) if self.search else 0,
                 "version": self.version,
                 "ports": len(self.ports),
                 "grid": len(self.grid),

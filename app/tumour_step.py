@@ -1,25 +1,12 @@
-"""The Case panel's "Place the tumour" step (issue 18 §2): an upload with no tumour.
+"""The Case panel's "Place the tumour" step: an upload with no tumour.
 
-TotalSegmentator never outputs a tumour, so a segmentation uploaded as it comes has
-none. Instead of a refusal, the import stops at this step: the segmentation's organs
-are drawn in 3D (from a preview import, :func:`app.import_case.run_import`), and the
-surgeon gives the tumour as the command line takes it (``--tumor-center R A S
---tumor-radius R``, RAS mm in the scan's own frame):
-
-* a dropdown "tumour on organ" (choosing one puts the centre at its centroid),
-* number inputs "tumour centre R [mm]", "tumour centre A [mm]", "tumour centre S [mm]",
-  "tumour radius [mm]",
-* a click on an organ's surface in 3D, which fills in the centre (the point clicked)
-  and the organ,
-* a button "Place tumour", which imports the segmentation again with that tumour: the
-  case is what ``portopt import segmentation … --tumor-center … --tumor-radius …``
-  writes (the same function, the same options).
-
-**Frames.** The inputs are patient RAS millimetres, as the CLI's. The preview's meshes
-are in the robot base frame (metres, the scene's ``frame.to_base`` applied); a click's
-point p_base becomes RAS mm as ``1000 · to_base⁻¹ · p_base`` (:func:`base_to_ras_mm`),
-and an organ's centroid comes from the preview scene the same way. Tested with a point
-at a known place (tests/test_tumour_step.py).
+A segmentation with no tumour (TotalSegmentator never outputs one) stops at this step: its
+organs are drawn from a preview import, and the surgeon gives the tumour as the command line
+takes it (``--tumor-center R A S --tumor-radius R``): an organ dropdown (its centroid), the
+centre R, A, S and radius [mm], or a click on an organ's surface; "Place tumour" imports
+again with that tumour (the same function and options as the CLI). Frames: inputs in patient
+RAS mm; the preview in the robot base frame [m]; p_base → RAS mm as ``1000 · to_base⁻¹ ·
+p_base`` (:func:`base_to_ras_mm`). The controls in full: docs/method.md, ``app/tumour_step.py``.
 """
 
 from __future__ import annotations

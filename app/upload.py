@@ -1,40 +1,14 @@
 """A case uploaded in the page: a scene JSON with its mesh files, or one ``.zip`` of them.
 
-The files go into a private case folder next to the result store (``<store>-cases/``,
-mode 0700, never a shared name in /tmp), then the scene is read with the command line's
-own reader (:func:`portopt_core.case.io.load_scene`: the same limits and the same one-line
-errors, mesh paths relative to the scene file). Nothing already loaded is touched until
-that read succeeds; a refused upload leaves no folder behind.
-
-Two ways in, because viser's upload button sends one file per upload (its file input
-takes ``files[0]``; :func:`app.page.allow_multiple_files` lets the file chooser pick
-several and sends them one after the other):
-
-* several files: ``scene.json`` and its meshes, in any order and as many uploads as
-  needed; the case waits (a *pending* case) until every mesh the scene names has come,
-  matched by file name (a browser sends names, not folders);
-* one ``.zip`` holding ``scene.json`` (at any depth: a zipped folder works) and the mesh
-  files at the paths the scene names.
-
-Safety: a name in a zip or a scene must be a relative path inside the case (no absolute
-path, drive, ``..``, backslash, control character); symbolic links, encrypted entries
-and other file types are refused; sizes are the command line's limits
-(``MAX_SCENE_BYTES`` for the JSON, ``MAX_MESH_BYTES`` per mesh) counted on the bytes
-actually decompressed (a zip's declared sizes may lie), with a cap on the whole upload
-(:data:`MAX_UPLOAD_BYTES`) and on the number of files (:data:`MAX_UPLOAD_FILES`). Files
-are created exclusively (``O_EXCL | O_NOFOLLOW``, 0600). A loaded case's folder is named
-by the hash of its content, so the same case uploaded twice is one folder, and it is
-kept: the result store names its mesh files by absolute path and sha256.
-
-A segmentation is taken too (:mod:`app.import_case`): a ``.seg.nrrd`` or a multi-label
-NIfTI file (with a label-table JSON sent before it, held as a pending file), or a zip
-without ``scene.json`` holding NIfTI masks, Slicer models or one such file. It is staged
-in a pending folder under the same checks (a volume file at most
-:data:`MAX_VOLUME_BYTES`; a segmentation zip at most :data:`MAX_SEGMENTATION_FILES`
-files: TotalSegmentator writes one mask per class, 117 for its task "total"), and
-:meth:`CaseUploads.receive` returns it as an :class:`~app.import_case.ImportJob` for the
-helper process; :meth:`CaseUploads.finish_import` then moves the imported case into its
-content-named folder and reads it, as an uploaded case is read.
+The files go into a private case folder (``<store>-cases/``, 0700), then the command line's
+reader (:func:`portopt_core.case.io.load_scene`) reads the scene; nothing loaded is touched
+until it succeeds, and a refused upload leaves no folder. Several uploads (``scene.json``
+and its meshes, a *pending* case until all have come) or one zip. Names must be relative
+paths inside the case; sizes are the command line's limits counted on decompressed bytes,
+plus :data:`MAX_UPLOAD_BYTES` and :data:`MAX_UPLOAD_FILES`; files are created ``O_EXCL |
+O_NOFOLLOW``, 0600; a case's folder is named by its content's hash. Segmentations are
+staged for :mod:`app.import_case` (:data:`MAX_VOLUME_BYTES`, :data:`MAX_SEGMENTATION_FILES`).
+The rules in full: docs/method.md, ``app/upload.py``.
 """
 
 from __future__ import annotations
@@ -531,17 +505,14 @@ class Outcome:
     """What one uploaded file did.
 
     Attributes:
-        scene: the loaded case (None while waiting, or when refused).
-        error: the one-line refusal ("" when not refused).
-        waiting: mesh files the pending scene still needs (by name).
+        scene: the loaded case (None while waiting, or when refused); error: the one-line
+            refusal ("" when not refused); warnings: the reader's repair notes (one line each).
+        waiting: mesh files the pending scene still needs; held: the pending files (by name).
         source: how the page names the upload (the zip's or the scene's file name).
-        warnings: the reader's repair notes (one line each).
-        held: the pending files (by name).
         job: a segmentation staged for import (:mod:`app.import_case`), for the helper.
         note: what the page says of a file that waits for another ("" otherwise).
-        preview: a segmentation with no tumour: its preview case (``scene.json``, a
-            provisional tumour), for the tumour step; ``job`` is then kept for the
-            import that follows once the tumour is placed (:mod:`app.tumour_step`).
+        preview: a segmentation with no tumour: its preview case (provisional tumour) for the
+            tumour step, ``job`` kept for the import once the tumour is placed.
     """
 
     scene: Scene | None = None

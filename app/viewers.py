@@ -1,11 +1,11 @@
 """Who is looking: the tabs connected to the one shared session, and who changed what last.
 
 Every tab sees and controls the same session (docs/app.md, "One shared planning
-session"), so a change made in one tab used to be invisible as such in the others.
-Each tab gets its own line at the top of the panel (a per-client GUI element): how
-many tabs are connected, which one it is, and what the last change was and which tab
-made it ("you" or "tab 2"). Starting or cancelling a search, or changing the case, in
-one tab also shows a notification in the others.
+session"), so a change made in one tab would not show as such in the others without
+this module. Each tab gets its own line at the top of the panel (a per-client GUI
+element): how many tabs are connected, which one it is, and what the last change was
+and which tab made it ("you" or "tab 2"). Starting or cancelling a search, or changing
+the case, in one tab also shows a notification in the others.
 """
 
 from __future__ import annotations

@@ -114,44 +114,27 @@ def binding_track(sim, tr, port_m) -> dict[str, Any]:
     The engine records the robot's nearest part at each step (``closest``); with the tool
     shaft judged by contact (margin 0) that is often the shaft a centimetre off the skin
     while an arm link is inside its 2 cm margin, the very step a port fails on. The
-    replay shows the part that decides instead, with the engine's own margins
-    (:func:`portopt_core.clearance.check.link_margins` at the scene's
-    ``safety.clearance_m``). Returns ``link_clearance`` (n, n_links) [m], ``link_margin``
-    (n_links,) [m], ``binding_link`` (n,) the index of the part with the smallest
-    clearance − margin, ``binding_pair`` (n, 2, 3) its [robot point, obstacle point] [m]
-    ``binding_obstacle`` (n names) and ``link_labels``; {} without the engine's collision model.
+    replay shows the part that decides instead (:func:`portopt_core.clearance.check.
+    step_clearance` at the scene's ``safety.clearance_m``). Returns ``link_clearance``
+    (n, n_links) [m], ``link_margin`` (n_links,) [m], ``binding_link`` (n,) the index of
+    the part with the smallest clearance − margin, ``binding_pair`` (n, 2, 3) its [robot
+    point, obstacle point] [m], ``binding_obstacle`` (n names) and ``link_labels``; {}
+    without the engine's collision model.
     """
     cm = getattr(sim, "collision", None)
-    try:
-        from portopt_core.clearance.check import link_margins
-    except ImportError:  # an engine without the clearance check
-        return {}
     if cm is None or not hasattr(cm, "contacts"):
         return {}
+    from portopt_core.clearance.check import step_clearance
+
     from .clearance import scene_margin
 
-    margins = np.asarray(link_margins(cm, scene_margin(sim.scene)), dtype=float)
-    q = np.asarray(tr.q, dtype=float)
-    n_free = _n_free(tr)
-    port = np.asarray(port_m, dtype=float)
-    n, L = len(q), len(margins)
-    dist = np.empty((n, L))
-    pair = np.empty((n, 2, 3))
-    link = np.empty(n, dtype=np.int16)
-    obstacle = []
-    for i, qi in enumerate(q):
-        cs = cm.contacts(qi, None if i < n_free else port)
-        d = np.array([c.distance_m for c in cs])
-        b = int(np.argmin(d - margins))
-        dist[i], link[i] = d, b
-        pair[i, 0], pair[i, 1] = cs[b].robot_point_m, cs[b].obstacle_point_m
-        obstacle.append(str(cs[b].obstacle))
+    sc = step_clearance(cm, tr.q, port_m, _n_free(tr), scene_margin(sim.scene))
     return {
-        "link_clearance": dist.astype(np.float32),
-        "link_margin": margins,
-        "binding_link": link,
-        "binding_pair": pair,
-        "binding_obstacle": obstacle,
+        "link_clearance": sc.distance_m.astype(np.float32),
+        "link_margin": sc.margin_m,
+        "binding_link": sc.binding,
+        "binding_pair": sc.pair_m,
+        "binding_obstacle": list(sc.obstacle),
         "link_labels": [str(v) for v in cm.labels],
     }
 

@@ -13,7 +13,7 @@ import platformdirs
 from numba.core import config as _numba_config
 
 #: Folders whose modules compile with cache=True (numba caches next to the source).
-_COMPILED_DIRS = (Path(__file__).parent, Path(__file__).parent / "anatomy")
+_COMPILED_DIRS = tuple(Path(__file__).parent / d for d in ("case", "clearance", "sim"))
 
 
 def _writable(d: Path) -> bool:
@@ -52,18 +52,18 @@ def _drop_stale_step_cache() -> None:
     """Delete the compiled step's cache files when a module it inlines has changed.
 
     numba invalidates a cached function only when its *own* source file changes; the
-    step (``step_kernel.stage_tasks``) inlines ``anatomy/sdf.py``'s ``sample_packed``, so an
-    edit there would silently leave the old compiled step in ``__pycache__`` (seen while
-    developing: the old interpolation kept running). The sources' hash is recorded next to
+    step (``step_kernel.stage_tasks``) inlines ``case/sdf.py``'s ``sample_packed``, so an
+    edit there would silently leave the stale compiled step in ``__pycache__`` (running
+    the old interpolation). The sources' hash is recorded next to
     the cache; when it differs, step_kernel's cache files go. Installed copies never
     change, so this only matters in a working tree.
     """
     import hashlib
 
     here = Path(__file__).parent
-    cache = here / "__pycache__"
+    cache = here / "sim" / "__pycache__"
     digest = hashlib.sha256()
-    for src in (here / "step_kernel.py", here / "anatomy" / "sdf.py"):
+    for src in (here / "sim" / "step_kernel.py", here / "case" / "sdf.py"):
         try:
             digest.update(src.read_bytes())
         except OSError:

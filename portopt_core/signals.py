@@ -28,20 +28,13 @@ STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signa
 class StopRequest:
     """A flag set by the first SIGINT, SIGTERM or SIGHUP (while installed).
 
-    Args:
-        on_first: called (in the main thread, inside the handler) with the signal
-            number when the first stop signal arrives; keep it short (a message).
-        on_again: called with the signal number for every later one (e.g. abort at
-            once on a second Ctrl-C). Default: nothing, the stop already under way
-            goes on.
-        before_start: called instead of ``on_first`` while :meth:`started` has not
-            been called (e.g. :func:`leave_now`: a command still importing its modules
-            has started nothing, and waiting seconds for the imports to finish only to
-            stop could outlast what a service manager grants).
-
-    Use as a context manager, or :meth:`install` / :meth:`restore`. Handlers can only
-    be set from the main thread; elsewhere :meth:`install` does nothing and
-    :attr:`installed` stays False.
+    ``on_first(signum)`` runs in the main thread, inside the handler, at the first stop signal
+    (keep it short: a message); ``on_again(signum)`` at every later one (default: nothing, the
+    stop under way goes on); ``before_start(signum)`` instead of ``on_first`` until
+    :meth:`started` is called (e.g. :func:`leave_now`: a command still importing has started
+    nothing to wait for). Use as a context manager, or :meth:`install` / :meth:`restore`; only
+    the main thread can set handlers (elsewhere :meth:`install` does nothing and
+    :attr:`installed` stays False). Why ``before_start``: docs/method.md, ``signals.py``.
     """
 
     def __init__(

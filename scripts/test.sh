@@ -16,4 +16,11 @@ PY=${PYTHON:-python3}
 python -m pip install -q --upgrade pip
 python -m pip install -q -e ".[test]"
 ruff check .
-python -m pytest "$@"
+# --fast: the inner loop, everything but the browser tests and the tests that start
+# processes of their own (tests/conftest.py marks them). Two xdist workers by default
+# (PORTOPT_TEST_WORKERS); a test module stays on one worker (its fixtures are per module).
+args=()
+for a in "$@"; do
+  if [ "$a" = --fast ]; then args+=(-m "not browser and not processes"); else args+=("$a"); fi
+done
+python -m pytest -n "${PORTOPT_TEST_WORKERS:-2}" --dist loadfile ${args[@]+"${args[@]}"}

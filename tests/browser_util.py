@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from portopt_core import testing
+
 CHROMIUM = "/usr/bin/chromium"
 LAUNCH_ARGS = [
     "--no-sandbox",
@@ -144,7 +146,9 @@ def held_search(app, after: int) -> Iterator[None]:
     release = threading.Event()
     held: list[int] = []  # the run held (the first that reached the hook)
 
-    def hold(run_id: int, done: int, cancel: threading.Event) -> None:
+    def hold(runner, run_id: int, done: int, cancel: threading.Event) -> None:
+        if runner is not app.runner:
+            return
         if not held:
             held.append(run_id)
         if run_id != held[0] or done < after:
@@ -152,12 +156,12 @@ def held_search(app, after: int) -> Iterator[None]:
         while not (cancel.is_set() or release.is_set()):
             cancel.wait(0.05)
 
-    app.runner.after_result = hold
+    testing.add_hook("search.after_result", hold)
     try:
         yield
     finally:
         release.set()
-        app.runner.after_result = None
+        testing.remove_hook("search.after_result", hold)
 
 
 def run_then_cancel(page, app, after: int, cancel_in=None) -> int:
@@ -187,14 +191,12 @@ def paced_search(app, per_result_s: float) -> Iterator[None]:
     search that lasts at least (results × per_result_s), however fast the machine, for
     tests that watch the page while results arrive. A Cancel ends the wait at once."""
 
-    def pace(run_id: int, done: int, cancel: threading.Event) -> None:
-        cancel.wait(per_result_s)
+    def pace(runner, run_id: int, done: int, cancel: threading.Event) -> None:
+        if runner is app.runner:
+            cancel.wait(per_result_s)
 
-    app.runner.after_result = pace
-    try:
+    with testing.hook("search.after_result", pace):
         yield
-    finally:
-        app.runner.after_result = None
 
 
 def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, height=700):

@@ -32,7 +32,7 @@ from portopt_app.clearance import (
     clearance_rgb,
     clearance_text,
     collision_infeasible,
-    link_margins,
+    port_link_margins,
     quat_from_z,
     rotate,
     scene_margin,
@@ -226,7 +226,7 @@ def test_clearance_words_colours_and_margins():
     assert clearance_rgb(0.02, 0.02) == CLEAR_RGB and clearance_rgb(0.0, 0.0) == CLEAR_RGB
     assert clearance_rgb(float("nan"), 0.02) == INSIDE_RGB
     assert len({INSIDE_RGB, NEAR_RGB, CLEAR_RGB}) == 3
-    lm = link_margins(COLLIDES)
+    lm = port_link_margins(COLLIDES)
     assert lm["tool shaft"] == 0.0 and lm["arm link 4"] == 0.02
     assert step_margins(["tool shaft", "arm base", "arm link 4"], lm, 0.03).tolist() == [
         0.0,

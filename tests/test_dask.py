@@ -87,7 +87,8 @@ def test_a_port_that_raises_on_a_dask_worker_is_marked_and_the_rest_is_unaffecte
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from portopt_core.case.io import default_scene
-    from portopt_core.search import FAULT_ENV, run_search, simulate_many
+    from portopt_core.search import run_search, simulate_many
+    from portopt_core.testing import FAULT_ENV
 
     scene = default_scene().with_region(
         z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95, alpha_max_deg=100, alpha_step_deg=5

@@ -14,15 +14,9 @@ import re
 import pytest
 
 from portopt_core.case.io import default_scene
-from portopt_core.search import (
-    FAULT_ENV,
-    FAULT_EXIT_CODE,
-    WorkerPool,
-    key,
-    parse_faults,
-    run_search,
-)
+from portopt_core.search import WorkerPool, key, run_search
 from portopt_core.search.store import ResultStore
+from portopt_core.testing import FAULT_ENV, FAULT_EXIT_CODE, parse_faults
 
 #: 8 ports at z = 5 cm, α = 95..130°. With 2 workers the batches are
 #: [95] [100] [105, 110] [115, 120] [125, 130]: single ports first, then pairs.

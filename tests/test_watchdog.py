@@ -12,7 +12,8 @@ import time
 import pytest
 
 from portopt_core.case.io import default_scene
-from portopt_core.search import FAULT_ENV, key, run_search
+from portopt_core.search import key, run_search
+from portopt_core.testing import FAULT_ENV
 
 #: 4 ports at z = 5 cm, α = 95..110°; with 2 workers the batches are [95] [100] [105, 110].
 SCENE = default_scene().with_region(

@@ -1,27 +1,12 @@
 """The patient's body for display, and the cylinder fitted to its torso.
 
-The body is example-robot-data's human model (``robots/human_description``: URDF and
-STL meshes, BSD-2-Clause, by the Gepetto team), at its neutral configuration (standing
-straight, arms along the body), posed lying supine on an operating table so that its
-torso and abdomen fit the scene's torso cylinder. The search never sees this body — it
-uses the cylinder — the body is what a surgeon recognises on the screen.
-
-The model's own frame follows the ISB convention: x anterior, y superior (towards the
-head), z to the subject's right; its origin is the pelvis joint (L5/S1). Posing it:
-
-* orientation — superior along the torso axis (the head towards +axis, so the ports' z
-  grows towards the head); anterior along the world's up direction projected
-  perpendicular to the axis (the patient lies on the back, whatever the α convention);
-  the patient's right is then anterior × superior (−x in the default scene, the side
-  facing the robot);
-* scale — uniform, the scene's torso radius over the radius fitted to the model's torso
-  and abdomen (:func:`fit_torso_cylinder`);
-* position — the fitted axis onto the scene's axis, and along it the model's renal
-  level (:data:`RENAL_LEVEL_M`, where kidney centres sit in this body) onto the torso
-  centre, so that the scene's kidneys lie where kidneys are. ``align="torso"`` puts the
-  middle of the fitted torso+abdomen there instead.
-
-All lengths are metres; returned meshes are in the world frame (the KUKA base frame).
+example-robot-data's human model (``robots/human_description``, BSD-2-Clause, Gepetto) at
+its neutral configuration, posed supine on the table so that its torso and abdomen fit
+the scene's torso cylinder: what a surgeon recognises (the search uses the cylinder).
+Model frame (ISB): x anterior, y superior, z the subject's right, origin the pelvis joint
+(L5/S1). Posed head towards +axis, back on the table, scaled uniformly to the torso
+radius, its renal level (:data:`RENAL_LEVEL_M`) at the torso centre. Lengths in metres;
+meshes in the world (KUKA base) frame. The posing: docs/method.md, ``case/body.py``.
 """
 
 from __future__ import annotations
@@ -265,19 +250,16 @@ def _fit_circle(xy: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
 def fit_torso_cylinder(
     meshes: Sequence[trimesh.Trimesh] | None = None, axis: np.ndarray | None = None
 ) -> CylinderFit:
-    """Fit a cylinder to the torso and abdomen (or to any closed meshes).
+    """Fit a cylinder to the torso and abdomen (or to any closed meshes) [m].
 
-    The skin of the union is fitted: the faces of each mesh that lie outside the
-    others, leaving out end caps (normal within 60° of the axis). The radius and the
-    axis' position are the area-weighted geometric least squares of (distance to axis −
-    radius) over those faces' centroids; the axis direction is given (the body's long
-    axis) or, if None, the meshes' principal axis. The length is the meshes' extent
-    along the axis and the centre the axis point at its middle.
+    Area-weighted least squares of (distance to axis − radius) over the centroids of the
+    union's outer faces, end caps (normal within 60° of the axis) left out; length and centre
+    from the extent along the axis (docs/method.md, ``case/body.py``).
 
     Args:
         meshes: closed meshes [m]; default the model's torso and abdomen at neutral, in
             the model frame, with ``axis`` = +y (the long axis, towards the head).
-        axis: direction of the axis; default as above.
+        axis: direction of the axis; default as above (None otherwise: the principal axis).
     """
     if meshes is None:
         meshes = [m for _, m in _model_meshes(TORSO_PARTS)]

@@ -1,17 +1,11 @@
 """Checks of a /2 scene's anatomy that need its meshes: where organs, tumour and skin are.
 
 Run by :class:`~.scene.Scene` once its parts are built, only when the scene
-uses a /2 field (a /1 scene is checked exactly as before). Every refusal is one
-:class:`~portopt_core.errors.SceneError` line naming the field.
-
-Cost. Inside-the-skin is decided by the generalised winding number, exact but
-O(points × triangles) (~2.3 ms a point on a 50k-face skin), and a check asks it about
-~80 points (axis samples, the tumour, 64 contour points, the organs' centres). Most of
-them are certified instead: a ball round a point that no triangle reaches lies wholly on
-one side of the skin, so two points whose such balls overlap are on the same side, and
-one winding number decides a whole cluster (:func:`inside_mesh`). A tumour's depth in an
-organ is computed exactly (every triangle, float64), and only for organs whose bounds hold
-the tumour centre: outside its bounds a point is outside the organ.
+uses a /2 field (a /1 scene gets only the /1 checks). Every refusal is one
+:class:`~portopt_core.errors.SceneError` line naming the field. Inside-the-skin is the
+generalised winding number, most points certified in clusters (:func:`inside_mesh`);
+a tumour's depth in an organ is exact (float64), for organs whose bounds hold it.
+Cost and the certificate: docs/method.md, ``case/checks.py``.
 """
 
 from __future__ import annotations

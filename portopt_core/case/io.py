@@ -78,16 +78,12 @@ def scene_from_json(
 ) -> Scene:
     """Parse and validate a scene document given as JSON text or UTF-8 bytes.
 
-    What the command line (:func:`load_scene`) and the app's upload both use. Before
-    parsing: at most :data:`MAX_SCENE_BYTES` of UTF-8 (a leading byte-order mark is
-    allowed), nesting at most :data:`MAX_JSON_DEPTH` deep. While parsing: duplicate
-    keys, ``NaN``/``Infinity`` literals and numbers that overflow a float are refused.
-    Then :func:`scene_from_dict`.
-
-    Args:
-        text: the document.
-        source: how messages name it, e.g. ``scene file case.json`` or an upload's name.
-        base_dir: the folder a /2 scene's relative mesh paths are read from.
+    What :func:`load_scene` and the app's upload both use. At most :data:`MAX_SCENE_BYTES`
+    of UTF-8 (a leading byte-order mark allowed), nesting at most :data:`MAX_JSON_DEPTH`;
+    duplicate keys, ``NaN``/``Infinity`` and numbers that overflow a float are refused; then
+    :func:`scene_from_dict`. ``source`` names the document in messages (``scene file
+    case.json``, an upload's name); ``base_dir`` is where a /2 scene's relative mesh paths
+    are read from.
 
     Raises:
         SceneError: one line naming the source or the field.

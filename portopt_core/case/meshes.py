@@ -2,29 +2,12 @@
 
 :func:`read_mesh` reads one STL, OBJ, PLY or GLB file and returns a :class:`MeshData`: a
 closed, outward-oriented triangle mesh in metres in the base frame, the sha256 of the
-file's bytes, and one warning line for each repair it made. Anything that is not such a
-mesh is refused with a one-line :class:`~portopt_core.errors.SceneError`
-``"<where> <file name>: <what is wrong> (<what to do>)"``.
-
-Frames: a file's coordinates are multiplied by ``UNITS[units]`` (the scene's frame, in
-metres), then moved by the rigid ``to_base`` (4x4, row-major): ``p_base = R p + t``.
-
-Choices:
-
-* A file over :data:`MAX_MESH_FACES` triangles is refused, not decimated: the mesh that
-  is scored must be the one the surgeon exported, and the message says how to decimate.
-* An open mesh is closed with trimesh (merge vertices, fill each hole with a fan, fix the
-  winding) and accepted only if that makes it watertight and no hole was larger than
-  :data:`MAX_HOLE_FRACTION` of the mesh: a fan across a large opening (an open sheet, a
-  skin cut open at the scan's ends) is a guess, not a repair. The warning says how many
-  holes and how much surface was added.
-* Triangles whose vertices coincide after merging, and exact duplicates, are dropped
-  (they carry no surface and would break the edge count); zero-area triangles with three
-  distinct vertices are kept, since removing them would open the mesh.
-* A mesh more than :data:`MAX_EXTENT_M` across is refused: no body part is, and it is
-  what a file in millimetres read as metres looks like.
-* The loader gets no file resolver, so an OBJ's ``mtllib`` or a GLB's external buffer
-  ``uri`` is never opened: only the named file is read.
+file's bytes, and one warning line for each repair it made. Anything else is refused with
+one :class:`~portopt_core.errors.SceneError` line ``"<where> <file name>: <what is wrong>
+(<what to do>)"``. Frames: coordinates × ``UNITS[units]`` (the scene's frame, metres),
+then the rigid ``to_base`` (4x4, row-major): ``p_base = R p + t``. Limits:
+:data:`MAX_MESH_FACES`, :data:`MAX_HOLE_FRACTION`, :data:`MAX_EXTENT_M`; only the named
+file is read. The choices (refuse, repair, drop): docs/method.md, ``case/meshes.py``.
 """
 
 from __future__ import annotations
@@ -218,16 +201,14 @@ def read_mesh(
     """Read, check and repair one mesh file; its triangles in the base frame [m].
 
     Args:
-        path: the STL, OBJ, PLY or GLB file. Several geometries in it (GLB nodes, OBJ
-            objects) are joined, each moved by its scene-graph transform.
+        path: STL, OBJ, PLY or GLB; several geometries (GLB nodes, OBJ objects) are joined,
+            each moved by its scene-graph transform.
         units: the file's length unit, a key of :data:`UNITS`.
-        to_base: rigid 4x4 transform from the scene's frame to the base frame (None:
-            identity); checked with :func:`check_rigid` as ``frame.to_base``.
+        to_base: rigid 4x4, scene frame → base frame (None: identity; checked as ``frame.to_base``).
         where: the field naming the file in messages, e.g. ``organs[2].mesh``.
 
-    Raises:
-        SceneError: one line naming ``where`` and the file, for any file that is not a
-            closed, non-flat triangle mesh within the size limits.
+    Raises ``SceneError`` (one line naming ``where`` and the file) for a file that is not a
+    closed, non-flat triangle mesh within the size limits.
     """
     name = _printable(Path(path).name or str(path))
 

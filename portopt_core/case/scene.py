@@ -270,19 +270,16 @@ class Organ(_ValueEq):
 class Tumor(_ValueEq):
     """The tumour: a target point and the contour to cut round it.
 
-    The contour is either a circle (``contour_radius_m``, the paper's) in the plane of
-    ``plane_normal``, or a closed polyline (``contour_m``, /2: an irregular resection
-    margin). For a polyline the plane is the least-squares plane of its points and
-    ``plane_normal`` only chooses its side: the fitted normal is flipped to agree with it
-    (the effective normal is stored, so a written scene reads back the same).
+    The contour is a circle (``contour_radius_m``, the paper's) in the plane of
+    ``plane_normal``, or a closed polyline (``contour_m``, /2) in its least-squares plane,
+    whose fitted normal is flipped to agree with ``plane_normal`` and stored so
+    (docs/method.md, ``case/scene.py``).
 
     Attributes:
         center_m: target point [m], world frame; where the insertion ends.
         contour_radius_m: radius of a circular contour [m]; None for a polyline.
-        plane_normal: unit normal of the contour's plane; the cutting orientation is
-            perpendicular to the plane (the tool points along −normal).
-        contour_m: (n, 3) points [m] of a closed polyline (the last joins the first), or
-            None for a circle.
+        plane_normal: unit normal of the contour's plane; the tool points along −normal.
+        contour_m: (n, 3) points [m] of a closed polyline (last joins first); None: a circle.
     """
 
     center_m: np.ndarray
@@ -710,17 +707,16 @@ class TaskTiming(_ValueEq):
 class Scene(_ValueEq):
     """A complete, validated scene. Build one with :func:`scene_from_dict` or :func:`load_scene`.
 
-    The controller uses one nearest tool point per organ, so each organ adds one row
-    block to the obstacle-avoidance level; at least one organ is required.
+    At least one organ; each adds one row block (its nearest tool point) to the obstacle level.
 
     Attributes beyond the /1 document's (all optional, /2):
         skin: the body surface; ports lie on it (else on the torso cylinder).
         frame_to_base: rigid 4×4 taking mesh-file coordinates (after units) to the base.
         base_dir: the scene file's folder (relative mesh paths); not part of equality.
 
-    ``safety`` (optional, /1 and /2: the whole-robot clearance margin) is written only when
-    it is not the default, so a scene without it keeps its document and hash; ``table``
-    (optional, /2: the operating table's top, :class:`Table`) only when given.
+    ``safety`` (/1 and /2: the whole-robot clearance margin) is written only when not the
+    default, so a scene without it keeps its hash; ``table`` (/2: the table's top,
+    :class:`Table`) only when given.
     """
 
     name: str
@@ -807,14 +803,14 @@ class Scene(_ValueEq):
                 )
             seen[organ.name] = i
             if isinstance(organ, MeshOrgan):
-                continue  # its place is checked against the body in scene_checks
+                continue  # its place is checked against the body in case.checks
             if not torso.contains(organ.center_m):
                 raise SceneError(
                     f"organs[{i}].center_m {_fmt_vec(organ.center_m)} must lie inside the "
                     f"torso cylinder{self._outside_detail(organ.center_m)}"
                 )
         c = self.tumor.center_m
-        # With a skin the tumour is checked against the skin (scene_checks): a real body
+        # With a skin the tumour is checked against the skin (case.checks): a real body
         # is not its fitted cylinder.
         if self.skin is None and not torso.contains(c):
             raise SceneError(

@@ -1,40 +1,12 @@
 """Signed-distance grids of mesh organs: built once per mesh (disk-cached), sampled per step.
 
-A mesh organ's repulsive field needs sdf(p) (signed distance [m] to its surface, negative
-inside) and the unit outward gradient ∇sdf(p) at the 34 tool points, every control step,
-inside the compiled step. A closest-point query on a 50k-face mesh costs 1–20 µs per point
-(libigl, fcpw: measured in ``benchmarks/bench_organ_distance.py``), far too much for 34
-points per organ and step, so the field is tabulated once on a regular grid and sampled by
-trilinear interpolation (a few tens of ns per point).
-
-Building the grid (:func:`build_sdf_grid`) — a closest-point transform:
-
-1. *Band*: every triangle is tried against the nodes in its bounding box grown by
-   ``BAND_CELLS`` spacings, so every node within that distance of the surface gets its
-   exact closest triangle.
-2. *Sweeps*: two passes over the grid, (+, +, +) then (−, −, −) (the sweeping order of
-   Zhao's fast sweeping and Bridson's ``makelevelset3``), carry closest-triangle
-   candidates to every other node: a node tries its up-sweep axis neighbours' triangles,
-   then *walks* from the best over vertex-sharing triangles to a local minimum of the
-   distance to the surface.
-3. *Medial axis*: a local minimum can be the wrong one where closest points jump, near
-   the medial axis; nodes whose closest point lies more than ``MEDIAL_JUMP_CELLS``
-   spacings from an axis neighbour's (~1 % of the nodes) take libigl's exact query.
-   Against libigl's exact query at every node the result is exact to rounding (≤ 2e-14 m
-   on the test meshes, tests/test_sdf.py; kidneys in docs/performance.md).
-4. *Sign*: the generalised winding number (libigl's fast winding number, Barill et al.
-   2018): inside where it exceeds 1/2, robust to small defects of the surface.
-5. *Gradient*: sign · (p − c)/‖p − c‖ from the exact closest point c (within 1 nm of the
-   surface, where that direction is rounding noise: the closest face's normal).
-
-Why not a library's exact query at every node: with the default 6 cm margin most nodes
-are far from the surface, where a bounding-volume query visits many near-equidistant
-triangles. For the ~400k nodes of a 50k-face kidney libigl took 8.3 s and fcpw 2.5 s (on
-both cores, unsigned) on the project's 2-core machine, this transform 0.8 s, all signs
-and gradients included (docs/performance.md, "Mesh organs: distance field").
-
-All arrays are float64 and in the robot's base frame; :meth:`SdfGrid.translated` is the
-only frame change (a pure translation, the organ dragged in the app).
+A mesh organ's field needs sdf(p) (signed distance [m] to its surface, negative inside)
+and the unit outward gradient ∇sdf(p) at the 34 tool points every control step, inside
+the compiled step: both are tabulated once on a regular grid (:func:`build_sdf_grid`, a
+closest-point transform, exact to rounding at the nodes) and sampled by trilinear
+interpolation (:func:`sample_packed`, tens of ns a point). All arrays are float64 in the
+robot's base frame; :meth:`SdfGrid.translated` is the only frame change (a translation).
+The transform's steps, its accuracy and cost: docs/method.md, ``case/sdf.py``.
 """
 
 from __future__ import annotations
@@ -218,28 +190,13 @@ class SdfGrid:
 def sample_packed(meta, data, k, px, py, pz, out):
     """sdf [m] and unit gradient of packed grid ``k`` at base-frame point (px, py, pz) [m].
 
-    Args:
-        meta (K, 8), data (total, 4): from :func:`pack_grids`.
-        out (4,): written: sdf [m], gx, gy, gz.
-
-    Inside the grid box: trilinear interpolation of the 4 node channels, sdf plus the
-    gradient correction (see GRADIENT_CORRECTION; 0 at the nodes and continuous across
-    cells), the gradient normalised afterwards (0 where the interpolated gradient
-    vanishes, e.g. on a medial point between opposite faces: no preferred direction, so
-    no push). Outside the box
-    (a tool point far from the organ), with q the point clamped into the box and
-    e = p − q:
-
-    * sdf(p) = sdf(q) + |e|. sdf is 1-Lipschitz, so this is an upper bound of the true
-      distance, equal to it on the box and continuous across it; it grows with |e|, so
-      the nearest-point choice among tool points still prefers the closer one.
-    * ∇ = normalise(s·g(q) + e), s = max(sdf(q), spacing): the direction from q's
-      estimated closest surface point, q − sdf(q)·g(q), to p. It equals g(q) on the box
-      (continuous), turns smoothly to e/|e| once |e| ≫ sdf(q) (≥ the grid margin), and is
-      the exact gradient when the nearest surface point stays put (a sphere seen from the
-      box's face centres). s ≥ spacing keeps it defined if a grid ever had no margin.
-
-    A grid row with nx = 0 (no grid: not a mesh organ) gives sdf = +inf, gradient 0.
+    ``meta`` (K, 8) and ``data`` (total, 4) come from :func:`pack_grids`; ``out`` (4,) is
+    written: sdf [m], gx, gy, gz. Inside the grid box: trilinear interpolation plus the
+    gradient correction (:data:`GRADIENT_CORRECTION`), the gradient normalised (0 where it
+    vanishes). Outside, q the point clamped into the box, e = p − q: sdf(p) = sdf(q) + |e|
+    (an upper bound, continuous) and ∇ = normalise(s·g(q) + e), s = max(sdf(q), spacing).
+    A grid row with nx = 0 (not a mesh organ) gives sdf = +inf, gradient 0.
+    Why these extensions: docs/method.md, ``case/sdf.py``.
     """
     nx = int(meta[k, 4])
     if nx == 0:
@@ -745,16 +702,13 @@ def build_sdf_grid(
     min_spacing_m: float = 0.0015,
     cache: bool = True,
 ) -> SdfGrid:
-    """The signed-distance grid of a closed, outward-oriented triangle mesh.
+    """The signed-distance grid of a closed, outward-oriented triangle mesh (base frame, [m]).
 
-    Args:
-        vertices: (n, 3) [m], already in the robot's base frame (the grid is in it too).
-        faces: (m, 3) vertex indices; an inside-out (negative-volume) mesh is reoriented.
-        margin_m: the grid box is the mesh bounds grown by this on every side [m].
-        max_nodes: most nodes of the grid (its spacing grows until they fit).
-        min_spacing_m: smallest node spacing [m] (small meshes do not get finer grids).
-        cache: read / write the result in :func:`cache_dir`, keyed by the sha256 of the
-            mesh arrays, the parameters and FORMAT_VERSION.
+    ``vertices`` (n, 3) [m] are in the robot's base frame (so is the grid); ``faces`` (m, 3)
+    (an inside-out mesh is reoriented). The box is the mesh bounds grown by ``margin_m`` [m]
+    on every side; the spacing grows until at most ``max_nodes`` nodes fit, never below
+    ``min_spacing_m`` [m]. ``cache``: read / write the result in :func:`cache_dir`, keyed by
+    the sha256 of the mesh arrays, the parameters and FORMAT_VERSION.
 
     Raises:
         SceneError: not a closed triangle mesh, or parameters out of range.

@@ -1,28 +1,12 @@
 """Ports on a skin mesh: where a ray from inside the body last leaves the skin.
 
-With a skin mesh the port for (z, α) is the OUTERMOST intersection of the ray from the
-torso axis point at z along n(α) (the largest ray parameter t > 0: where the ray leaves
-the body for good, past folds it may cross first), and the hole frame's normal is the
-skin's outward normal there.
-
-How: Embree (the ``embreex`` binding, float32) finds, for each ray, the FIRST hit of the
-reversed ray cast from beyond the mesh's bounding sphere back towards the origin, with
-its length capped at the origin — which is the last hit of the forward ray. The hit
-point is then recomputed in float64 on the triangle Embree named (ray-plane
-intersection), so float32 costs no precision; only the choice of triangle near an edge
-is float32's, and either triangle there holds the same point to ~1e-7 m.
-Measured once (2 shared cores, a 51,712-face skin, medians): 47 ms to build, a cast of
-175 rays 0.6 ms and of 3,751 rays 7.4 ms (Embree itself ~0.5 ms of it, float64 refinement
-and normals the rest); trimesh's float64 numpy ``ray_triangle`` (which needs rtree) took
-250 ms to build its index and 37 ms / 950 ms for the hits of 175 / 3,731 rays.
-
-Normals: barycentric interpolation of the triangle's three corner normals, each the
-area-weighted mean of the normals of the triangles around that vertex — of those whose
-normal is within :data:`CREASE_DEG` of the hit triangle's (so a tessellated cylinder's
-side gets the radial normal, not one pulled towards its flat caps). Where no edge is
-sharper than that this is the usual area-weighted vertex normal.
-
-All coordinates are in the frame of the :class:`MeshData` (the robot base frame) [m].
+The port for (z, α) is the OUTERMOST intersection of the ray from the torso axis point at
+z along n(α) (the largest t > 0: where it leaves the body for good, past folds), found by
+Embree (float32) on the reversed ray and recomputed in float64 on the triangle it names;
+its normal is the skin's outward normal there, interpolated from crease-limited
+(:data:`CREASE_DEG`) area-weighted vertex normals. All coordinates are in the frame of the
+:class:`MeshData` (the robot base frame) [m]. How, its precision and timings:
+docs/method.md, ``case/skin.py``.
 """
 
 from __future__ import annotations

@@ -22,8 +22,8 @@ SCHEMA = "portopt.scene/1"
 #: Version tag of a scene that uses any patient-anatomy field (mesh organs, skin, frame,
 #: a contour polyline, ``hosts_tumor``); a /1 document still loads and means what it did.
 SCHEMA_V2 = "portopt.scene/2"
-#: Largest number of organs of a /2 scene (the /1 limit, MAX_ORGANS, stays as it was so
-#: that every old file still loads).
+#: Largest number of organs of a /2 scene (a /1 scene keeps the /1 limit, MAX_ORGANS, so
+#: that every /1 file loads).
 MAX_ORGANS_V2 = 16
 #: Fewest and most points of a tumour contour polyline (``tumor.contour_m``).
 MIN_CONTOUR_POINTS = 8

@@ -1,13 +1,8 @@
 """Whole-robot clearance of one simulated port: the replayed reach and every tracked phase.
 
-:func:`reach_replay` is the reach motion as it is replayed (and checked): home → the
-safe ready posture → above the patient at the port's z → round the torso, the tool
-pointing at the torso axis :data:`~ControllerConfig.approach_standoff_m` outside the
-port's circle → straight in along the insertion axis to the port. The paper's reach is
-not scored; it used to be a joint-space blend home → the IK seed → the port, and three of
-the four IK seeds park the tool tip inside the torso, so that blend swept the shaft
-through the body for every port. The tracked phases (insert, orient, cut) are the
-controller's own states.
+The reach is judged as :mod:`portopt_core.sim.reach_replay` replays it (home → the safe
+ready posture → round the torso → in along the insertion axis); the tracked phases
+(insert, orient, cut) are the controller's own states.
 
 :func:`check_clearance` sweeps the whole run (:meth:`.CollisionModel.sweep`, every
 ``clearance_every``-th step with the swept-capsule bound between checks) and returns
@@ -16,7 +11,8 @@ each link's smallest signed distance, its step and its phase. Margins
 IGES motor pack; the tool shaft is judged by contact (margin 0): it is thin, it runs
 into the port by design (its last :data:`~.collision.PORT_EXCLUSION_M` before the port
 are left out) and at flat ports it lies along the skin a few cm off it, which no margin
-of the arm's size can allow.
+of the arm's size can allow. :func:`step_clearance` gives every link's clearance at every
+step of a recorded run (the replay's and the case report's curves).
 
 Frames: everything is in the scene's world frame (the robot base frame), metres.
 """
@@ -24,14 +20,10 @@ Frames: everything is in the scene's world frame (the robot base frame), metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .collision import CollisionModel, Contact
-
-if TYPE_CHECKING:
-    pass
 
 #: The links judged by contact only (margin 0), see the module docstring.
 CONTACT_ONLY_LINKS = ("iges_shaft",)
@@ -46,10 +38,53 @@ SWEEP_TOL_M = 0.005
 SWEEP_REL_TOL = 0.5
 
 
-
 def link_margins(cm: CollisionModel, margin_m: float) -> np.ndarray:
     """(n_links,) margin [m] of each link: ``margin_m``, 0 for CONTACT_ONLY_LINKS."""
     return np.array([0.0 if n in CONTACT_ONLY_LINKS else margin_m for n in cm.links])
+
+
+@dataclass(frozen=True)
+class StepClearance:
+    """Every link's clearance at every step of a run, and the link nearest its margin.
+
+    Attributes:
+        distance_m: (n, n_links) signed distance [m] of each link to the table or the body
+            (< 0: inside by that depth); margin_m: (n_links,) each link's margin [m].
+        binding: (n,) the link with the smallest distance − margin at each step.
+        pair_m: (n, 2, 3) that link's [robot point, obstacle point] [m], world frame;
+        obstacle: (n) the obstacle it is nearest.
+    """
+
+    distance_m: np.ndarray
+    margin_m: np.ndarray
+    binding: np.ndarray
+    pair_m: np.ndarray
+    obstacle: tuple[str, ...]
+
+
+def step_clearance(
+    cm: CollisionModel, q: np.ndarray, port_m: np.ndarray, n_free: int, margin_m: float
+) -> StepClearance:
+    """Each link's clearance at each of the states q (n, ≥7) [rad] of a recorded run: the
+    first ``n_free`` (the reach) without the port, the rest with the port at ``port_m``
+    (3,) [m]; margins from ``margin_m`` [m] (:func:`link_margins`). Exact at every step
+    (no sweep): for a replay or a report, not for the search."""
+    margins = np.asarray(link_margins(cm, margin_m), dtype=float)
+    q = np.asarray(q, dtype=float)
+    port = np.asarray(port_m, dtype=float)
+    n, n_links = len(q), len(margins)
+    dist = np.empty((n, n_links))
+    pair = np.empty((n, 2, 3))
+    binding = np.empty(n, dtype=np.int16)
+    obstacle = []
+    for i, qi in enumerate(q):
+        cs = cm.contacts(qi, None if i < n_free else port)
+        d = np.array([c.distance_m for c in cs])
+        b = int(np.argmin(d - margins))
+        dist[i], binding[i] = d, b
+        pair[i, 0], pair[i, 1] = cs[b].robot_point_m, cs[b].obstacle_point_m
+        obstacle.append(str(cs[b].obstacle))
+    return StepClearance(dist, margins, binding, pair, tuple(obstacle))
 
 
 @dataclass(frozen=True)

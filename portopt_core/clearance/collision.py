@@ -1,47 +1,12 @@
 """Whole-robot clearance: how far each robot link is from the operating table and the patient.
 
-:class:`CollisionModel` holds a pinocchio ``GeometryModel`` (coal geometry) of one capsule
-per robot link (:mod:`.geometry`: fitted to the link meshes, attached to the
-links' joints) and of the obstacles of a scene (world frame = the scene's base frame, in
-which the robot's pinocchio model also works: its joint 1 carries the base transform):
-the operating table (a box), and the patient's body — the skin's convex slabs when the
-scene has a skin, else the torso cylinder and convex hulls of the posed body's other
-parts. Every capsule is paired with every obstacle; coal gives each pair's signed
-distance (GJK, and EPA's penetration depth when they overlap).
-
-* **The shaft passes through the port by design.** Its capsule runs from the IGES base
-  end of the shaft (the flange) to :data:`PORT_EXCLUSION_M` before the port along the
-  shaft, so the part inside the body and the last 3 cm outside are left out; its length
-  is set at each evaluation from the port's position along the tool axis. Without a port
-  (the reach: the tool has not entered), or when the port is more than
-  :data:`PORT_AXIS_TOL_M` off the tool's axis, the whole shaft counts.
-* **Skin penetration depth.** The skin's slabs are convex hulls, which hold the skin but
-  stand up to a few mm outside it where it is concave, and a capsule deep inside the
-  skin meets several slabs, each giving only its own depth. So when a capsule overlaps a
-  slab, its signed distance to the skin is taken from the skin's signed-distance grid
-  instead (:func:`portopt_core.case.sdf.build_sdf_grid`): the smallest grid value
-  along the capsule's axis (sampled every :data:`SKIN_AXIS_STEP_M`) minus the radius and
-  minus half the sampling step (the distance is 1-Lipschitz: a sampled minimum exceeds
-  the true one by at most half a step), i.e. how far the capsule reaches inside the
-  skin; 0 while that is positive (the capsule is in a slab's gap outside the skin: 0 is
-  what the slab's own distance tends to as the capsule reaches it, so the value stays
-  continuous, and it is below the true clearance).
-* **Broad phase.** For each moving capsule only the obstacles that can be its closest
-  are computed (:meth:`CollisionModel._candidates`, compiled): coal's distance of a far
-  pair costs ~0.4 µs, and there are ~200 pairs.
-* **Between checked steps.** A distance to fixed obstacles changes by at most the
-  Hausdorff distance between the capsule's two positions, and that is at most the larger
-  displacement of its two segment ends (pair the segments' points linearly; the radius
-  is the same). :meth:`CollisionModel.capsule_path` gives every capsule's ends at every
-  step of a trajectory (forward kinematics compiled, ~1 µs a step), so
-  :meth:`CollisionModel.sweep` bounds each link's distance between checks exactly by
-  the sum of its ends' displacements. :meth:`CollisionModel.speed_bound` (at a
-  configuration) and :meth:`CollisionModel.link_speed_bounds_any_q` (valid at every
-  configuration) bound the speed of any capsule point for a joint velocity, for checks
-  without the trajectory's poses.
-
-One :class:`CollisionModel` holds its own pinocchio ``Data`` (the Robot's is left
-untouched): not thread-safe; make one per worker.
+:class:`CollisionModel` holds a pinocchio ``GeometryModel`` (coal geometry): one capsule per
+robot link (:mod:`.geometry`) and the scene's obstacles — the table, and the skin's convex
+slabs or (no skin) the torso cylinder and the posed body's hulls. World frame = the scene's
+base frame (the robot's joint 1 carries the base transform); signed distances [m] (< 0: the
+penetration depth). The shaft's last :data:`PORT_EXCLUSION_M` before the port, and all of it
+inside the body, are left out. Not thread-safe (its own pinocchio ``Data``): one per worker.
+Method, bounds and why: docs/method.md, ``clearance/collision.py``.
 """
 
 from __future__ import annotations
@@ -123,15 +88,13 @@ class Contact:
     """The closest pair between the robot and an obstacle.
 
     Attributes:
-        distance_m: signed distance [m]: > 0 clearance, < 0 penetration depth (how far
-            the capsule is inside the obstacle).
+        distance_m: signed distance [m]: > 0 clearance, < 0 penetration depth.
         link: the robot part (``iiwa_link_4``, ``iges_motor_pack``, ``iges_shaft``, ...).
         label: its name for a surgeon ("arm link 4", "IGES motor pack", "tool shaft").
         obstacle: "operating table", "patient's body" or "skin".
-        robot_point_m: (3,) closest (or deepest) point on the robot's capsule [m], world.
-        obstacle_point_m: (3,) closest point on the obstacle [m], world.
-        part: which piece of the obstacle ("table", "torso cylinder",
-            "right_upperarm_1", "skin slab 3", "skin (distance grid)").
+        robot_point_m, obstacle_point_m: (3,) the closest (or deepest) points [m], world.
+        part: the obstacle's piece ("table", "torso cylinder", "right_upperarm_1",
+            "skin slab 3", "skin (distance grid)").
     """
 
     distance_m: float
@@ -1002,30 +965,15 @@ class CollisionModel:
         tolerance_m: float = 0.005,
         rel_tolerance: float = 0.1,
     ) -> SweepResult:
-        """Clearance of every link along a trajectory, checked every ``every`` steps.
+        """Clearance of every link along a trajectory ``qs`` ((n, 12) [rad], one per step).
 
-        The clearance is evaluated at the first and last steps, and at every ``every``-th
-        step for each link whose bound (below) from its last evaluation has fallen below
-        the threshold (below); between two evaluated steps t_c < t,
-        d_i(t) ≥ d_i(t_c) − Σ_{s=t_c}^{t−1} V_i(s) with V_i(s) the
-        larger displacement of capsule i's two ends from step s to s+1
-        (:meth:`capsule_path`: the Hausdorff distance between its two positions is at
-        most that, and a distance to fixed obstacles changes by at most it; this holds
-        across the port's coming in too, where the shaft's end jumps); likewise backwards
-        from the next evaluated step. Each link is then evaluated at every step where
-        that bound is below ``max(m_i, min_i − tol_i)`` (m_i its ``refine_below_m``, min_i
-        its smallest evaluated distance, tol_i = ``tolerance_m + rel_tolerance·max(min_i −
-        m_i, 0)``: the minimum of a link far from its margin matters less), or, once
-        min_i < m_i (the link is too close somewhere), below ``min_i − tol_i``, until there
-        is none. So a link closer than its margin anywhere is found so, and each link's
-        minimum is that of evaluating every step, to tol_i.
-
-        Args:
-            qs: (n, 12) joint configurations [rad], one per step.
-            port_m: the port (3,) [m]; used from step ``n_free`` on (before it, the reach:
-                the whole shaft counts).
-            n_free: number of leading steps without the port (the reach).
-            refine_below_m: the margin [m], one for all links or (n_links,).
+        ``port_m`` (3,) [m] is used from step ``n_free`` on (before it, the reach: the whole shaft
+        counts); ``refine_below_m`` is the margin m_i [m], one for all links or (n_links,).
+        Evaluated at the first and last steps, every ``every``-th step for links whose swept bound
+        fell below the threshold, then wherever the bound is below ``max(m_i, min_i − tol_i)``,
+        tol_i = ``tolerance_m + rel_tolerance·max(min_i − m_i, 0)`` [m]: a link closer than its
+        margin anywhere is found so, and each link's minimum is that of every step, to tol_i.
+        The bound and the refinement rule: docs/method.md, ``clearance/collision.py``.
         """
         qs = np.asarray(qs, dtype=float)
         n = len(qs)

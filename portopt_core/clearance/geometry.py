@@ -1,43 +1,13 @@
 """Collision geometry: capsules fitted to the robot's links, convex pieces of the obstacles.
 
-Robot. Every link that can touch the patient or the table gets one capsule (a segment
-a–b and a radius) that encloses its mesh (``assets/robot/meshes``): the iiwa base and
-links 1–7, the media flange, the IGES motor pack (with the shaft's clamp hub) and the
-rigid tool shaft. The articulated tip (roll … jaws, the last 5 cm) is left out: it is
-inside the body whenever the tool is at work, and at the end of the reach it touches
-the port by design. A capsule is fitted to a link's vertices in the link's own URDF
-frame (:func:`fit_capsule`): for each of the vertices' three principal axes, the line
-along it through the centre of the smallest circle enclosing the vertices projected
-across it; the radius is that circle's radius (the largest distance of a vertex to the
-line) and the segment the shortest one whose capsule of that radius holds every vertex
-(so the radius is also the largest distance of any vertex to the segment). Of the three,
-the capsule of least volume is kept: for a flat disc (the base, link 7, the flange) the
-largest-variance axis lies in the disc's plane, which gives the fatter capsule. Since a
-capsule is convex and holds the vertices, it holds the mesh; how much it adds is
-:func:`capsule_overshoot_m` (the largest distance from the capsule's surface to the mesh,
-measured with libigl's exact point–triangle distance: it bounds how much a capsule's
-clearance can fall short of the mesh's).
-
-Obstacles (world frame = the scene's base frame, metres; the robot's pinocchio model
-carries the scene's base transform, so its world is the same frame):
-
-* the operating table: the box of :func:`portopt_core.case.body.table_mesh` (its top, the
-  patient's length plus margins, its width) extended downwards to
-  :data:`TABLE_DEPTH_M` below the top: with its rails, column and the drapes that hang
-  from it, nothing under the top is room for the arm (the display's top is 6 cm thick,
-  an arm link 20 cm below it would not be inside it);
-* the patient's body without a skin mesh (``portopt.scene/1``): the scene's torso
-  cylinder (the body the ports lie on), the posed body's other parts (pelvis, arms,
-  legs, head: :func:`portopt_core.case.body.patient_body`) and the torso and abdomen meshes'
-  parts beyond the cylinder's ends, as convex pieces (:func:`body_pieces`). The torso and
-  abdomen themselves are the cylinder: their meshes stand outside it by at most ~13 mm,
-  and their hulls would put every port's shaft against them;
-* the skin (``portopt.scene/2``): convex pieces of the skin mesh (:func:`skin_slabs`).
-
-A convex piece is the hull of a slab of a closed mesh (:func:`convex_slabs`): the slab is
-split across an axis until its hull stands at most a tolerance outside the mesh (or it
-is thin); a hull holds its slab, so the pieces' union holds the mesh, and the gap each
-adds is measured (libigl's exact signed distance) and kept with it.
+Robot: one capsule (segment a–b, radius) per link that can touch the patient or the table
+(iiwa base, links 1–7, flange, IGES motor pack, tool shaft; not the articulated tip),
+fitted in the link's URDF frame to hold its mesh (:func:`fit_capsule`; its excess:
+:func:`capsule_overshoot_m`). Obstacles, in the world frame (= the scene's base frame,
+metres): the table box down to :data:`TABLE_DEPTH_M` below its top; without a skin (/1)
+the torso cylinder and convex pieces of the posed body (:func:`body_pieces`); with a skin
+(/2) convex slabs of it (:func:`skin_slabs`). Each piece's gap outside its mesh is kept.
+The fits, the obstacles' choices and the measured gaps: docs/method.md, ``clearance/geometry.py``.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """Which ports of a search the robot's clearance made infeasible (search JSON in, bool out).
 
-Pure helpers on a port's ``portopt.search/1`` entry, shared by the app's colours and the
-case report (moved here from ``app/clearance.py``, which re-exports them). The engine
-(``.check``, issue 11) writes per port a ``clearance`` block
-(``min_m``, ``link``, ``links``: each link's ``min_m`` and ``margin_m`` [m]).
+Pure helpers on a port's ``portopt.search/1`` entry (a JSON mapping: this package lies
+below ``search``, whose :mod:`~portopt_core.search.document` types it), shared by the
+page's colours, the maps and the case report. The engine (``.check``, issue 11) writes per
+port a ``clearance`` block (``min_m``, ``link``, ``links``: each link's ``min_m`` and
+``margin_m`` [m]).
 """
 
 from __future__ import annotations
@@ -11,12 +12,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
-#: The engine's default margin [m] (``portopt_core.case.scene.CLEARANCE_DEFAULT_M``), used when
-#: a scene has no ``safety`` block (an older engine) and a port gives no link margin.
-DEFAULT_MARGIN_M = 0.02
+from ..case.values import CLEARANCE_DEFAULT_M
 
 
-def link_margins(port: dict[str, Any] | None) -> dict[str, float]:
+def port_link_margins(port: dict[str, Any] | None) -> dict[str, float]:
     """Margin [m] of each robot part of a port's clearance block, by its label
     ("arm link 6" → 0.02, "tool shaft" → 0.0); {} without a block."""
     block = (port or {}).get("clearance") or {}
@@ -28,15 +27,15 @@ def link_margins(port: dict[str, Any] | None) -> dict[str, float]:
     return out
 
 
-def binding_margin(port: dict[str, Any] | None, default: float = DEFAULT_MARGIN_M) -> float:
+def binding_margin(port: dict[str, Any] | None, default: float = CLEARANCE_DEFAULT_M) -> float:
     """The margin [m] of the port's binding link (the ``clearance.links`` entry whose label
-    is ``clearance.link``), else ``default``."""
+    is ``clearance.link``), else ``default`` (the scene's default margin)."""
     block = (port or {}).get("clearance") or {}
-    return link_margins(port).get(str(block.get("link")), default)
+    return port_link_margins(port).get(str(block.get("link")), default)
 
 
 def collision_infeasible(
-    port: dict[str, Any] | None, default_margin: float = DEFAULT_MARGIN_M
+    port: dict[str, Any] | None, default_margin: float = CLEARANCE_DEFAULT_M
 ) -> bool:
     """Whether the robot's clearance makes this port infeasible ("infeasible by collision").
 

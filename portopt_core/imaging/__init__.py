@@ -1,17 +1,13 @@
 """Import segmentations (TotalSegmentator, 3D Slicer) into portopt scenes.
 
-Public API (what the CLI's ``portopt import segmentation`` and the app call):
-:func:`import_segmentation`, :class:`ImportOptions`, :class:`ImportResult`,
-:func:`check_dependencies`. See docs/imaging.md.
-
-The imaging libraries (nibabel, scikit-image, slicerio, pynrrd, fast-simplification) are
-the optional extra ``portopt[imaging]``; they are imported only when an import runs, so
-the rest of portopt works without them.
-
-Modules: :mod:`.labels` (names, TotalSegmentator's class map, defaults), :mod:`.volumes`
-(NIfTI / seg.nrrd → masks + voxel → RAS mm), :mod:`.surfaces` (masks → meshes),
-:mod:`.models` (Slicer model files), :mod:`.registration` (RAS → base, the torso),
-:mod:`.tumor`, :mod:`.importer` (the whole import).
+Public API (what ``portopt import segmentation`` and the app call): :func:`import_segmentation`,
+:class:`ImportOptions`, :class:`ImportResult`, :func:`check_dependencies`; docs/imaging.md.
+The imaging libraries (nibabel, scikit-image, slicerio, pynrrd, fast-simplification) are the
+optional extra ``portopt[imaging]``, imported only when an import runs. Modules:
+:mod:`.labels` (names, class map, defaults), :mod:`.volumes` (files → masks, voxel → RAS mm),
+:mod:`.surfaces` (masks → meshes), :mod:`.models` (Slicer model files), :mod:`.registration`
+(RAS → base, the torso), :mod:`.tumor`, :mod:`.ct_body` (the skin from a CT),
+:mod:`.importer` (the whole import).
 """
 
 from __future__ import annotations

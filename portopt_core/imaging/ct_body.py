@@ -1,33 +1,13 @@
 """The body (the skin) from the CT itself: ``portopt import segmentation … --ct CT.nii.gz``.
 
-The rule (docs/imaging.md, "The skin from the CT: --ct"), on the CT's own voxel grid:
-
-1. **threshold** — the body is the voxels above :data:`HU_BODY_MIN` (−300 HU): fat
-   (about −100 HU) and every tissue denser are in, air (−1000) and lung (−800…−500) out
-   (the lungs come back as holes filled in step 5);
-2. **opening** — in every axial slice (across the voxel axis nearest to S), by distance
-   transforms in millimetres whatever the voxel size: the centres of the disks of radius
-   :data:`OPENING_RADIUS_MM` (10 mm) that fit in the body (an erosion); what is thinner
-   than 20 mm has none — the couch's top (a 5–10 mm shell), a bridge where the couch, a
-   strap or a cable touches the body, a blanket;
-3. **largest component** — the largest 3-D connected part (faces shared) of those
-   centres: the trunk; the couch, what lay on it and the air outside are dropped;
-4. **reconstruction** — the thresholded voxels within 10 mm + :data:`RESTORE_MM` (2 mm)
-   of that part (its disks: the opening, and what the voxel grid rounded off the skin);
-5. **the couch** — the largest removed part (≥ 10 cm³) lying behind the body; where it
-   touched the back, the disks fit partly into the contact, so the body's voxels within
-   :data:`COUCH_MARGIN_MM` (4 mm) of it are the couch's. Measured on the synthetic CT of
-   tests/test_imaging_ct.py (3 mm voxels, 10 × 20 mm pads joining couch and back): the
-   skin keeps one voxel of a pad (4.0 mm from the true back; elsewhere ≤ 2.5 mm). A couch
-   the back lies flat on over several centimetres is not separated (the disks fit);
-6. **holes** filled slice by slice (lungs, bowel gas: the skin is one outer surface), and
-   the largest part kept.
-
-The CT must be a 3-D NIfTI in Hounsfield units on a rigid grid (the checks of
-:func:`~.volumes.read_nifti_header`, the messages naming ``--ct``); its grid may differ
-from the segmentation's — both affines are RAS mm, so the skin built on the CT's grid lies
-in the segmentation's frame — but it must cover every structure imported
-(:func:`check_covers`).
+On the CT's own voxel grid: threshold at :data:`HU_BODY_MIN` (−300 HU), an axial opening
+by :data:`OPENING_RADIUS_MM` (10 mm disks, in millimetres whatever the voxel size), the
+largest 3-D component, reconstruction within 10 mm + :data:`RESTORE_MM`, the couch removed
+with :data:`COUCH_MARGIN_MM`, holes filled (docs/imaging.md, "The skin from the CT: --ct").
+The CT must be a 3-D NIfTI in Hounsfield units on a rigid grid (``--ct`` named in the
+messages); its grid may differ from the segmentation's (both RAS mm) but must cover every
+structure imported (:func:`check_covers`). Each step, and what it was measured to keep:
+docs/method.md, ``imaging/ct_body.py``.
 """
 
 from __future__ import annotations

@@ -76,36 +76,34 @@ FIELD_EXTENT_M = 0.05
 
 @dataclass(frozen=True)
 class ImportOptions:
-    """What to import and how (every length in the units its name says).
+    """What to import and how (every length in the units its name says; each field's
+    meaning in its comment)."""
 
-    Attributes:
-        organs: structures to avoid (canonical names or groups, e.g. "vertebrae"); None:
-            :data:`~.labels.DEFAULT_ORGANS` (missing ones are warnings).
-        tumor_label: the structure that is the tumour (then not also an organ).
-        tumor_center_ras_mm, tumor_radius_mm, tumor_normal_ras: the tumour as a circle
-            (RAS mm, mm, RAS direction), instead of ``tumor_label``.
-        tumor_margin_m: resection margin round a tumour structure [m].
-        to_base: RAS [m] → base 4×4 (None: the supine default placement).
-        to_base_file: where ``to_base`` came from (for the scene's description).
-        label_table: label value → name for a multi-label NIfTI (None: TotalSegmentator's).
-        mesh_space: "RAS"/"LPS" for model files (None: their SPACE tag, else LPS).
-        name: the scene's name (None: from the input's file name).
-        ct: the CT (NIfTI, HU) the segmentation was made from: the skin is its body
-            when the segmentation has no body mask (:mod:`.ct_body`), and the scene's
-            ``table.top_m`` is the skin's most posterior point (None: neither).
-    """
-
+    #: Structures to avoid (canonical names or groups, e.g. "vertebrae"); None:
+    #: :data:`~.labels.DEFAULT_ORGANS` (missing ones are warnings).
     organs: Sequence[str] | None = None
+    #: The structure that is the tumour (then not also an organ).
     tumor_label: str | None = None
+    #: The tumour as a circle instead of ``tumor_label``: centre (RAS mm), radius (mm),
+    #: normal (a RAS direction).
     tumor_center_ras_mm: Sequence[float] | None = None
     tumor_radius_mm: float | None = None
     tumor_normal_ras: Sequence[float] | None = None
+    #: Resection margin round a tumour structure [m].
     tumor_margin_m: float = RESECTION_MARGIN_M
+    #: RAS [m] → base 4×4 (None: the supine default placement).
     to_base: np.ndarray | None = None
+    #: Where ``to_base`` came from (for the scene's description).
     to_base_file: str | None = None
+    #: Label value → name for a multi-label NIfTI (None: TotalSegmentator's).
     label_table: dict[int, str] | None = None
+    #: "RAS"/"LPS" for model files (None: their SPACE tag, else LPS).
     mesh_space: str | None = None
+    #: The scene's name (None: from the input's file name).
     name: str | None = None
+    #: The CT (NIfTI, HU) the segmentation was made from: the skin is its body when the
+    #: segmentation has no body mask (:mod:`.ct_body`), and the scene's ``table.top_m`` is
+    #: the skin's most posterior point (None: neither).
     ct: Path | None = None
 
     def __post_init__(self) -> None:

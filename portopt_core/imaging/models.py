@@ -1,19 +1,12 @@
 """Surface models exported from 3D Slicer (STL, OBJ, PLY): their coordinate system.
 
-What 3D Slicer writes (read in its source, ``Libs/MRML/Core/vtkMRMLModelStorageNode.cxx``,
-repository Slicer/Slicer): models are saved in **LPS** by default (the storage node's
-default coordinate system since Slicer 4.11, 2020), in **millimetres**, with the
-coordinate system named in the file: ``"3D Slicer output. SPACE=LPS"`` (or ``SPACE=RAS``)
-as the STL header, an OBJ comment line, or a PLY ``comment``. On reading, Slicer looks
-for the substrings ``SPACE=RAS`` / ``SPACE=LPS`` in that header and, when neither is
-there, uses LPS (with a warning); files from Slicer before 4.11 have no tag and are RAS.
-
-portopt does the same: the tag decides; without one the file is taken as
-``mesh_space`` (``--mesh-space``, default LPS, Slicer's own default), with a warning.
-``--mesh-space`` given explicitly overrides the tag (a warning says so when they
-disagree). Units are millimetres (Slicer has no other for models). LPS → RAS negates x
-and y, a reflection's determinant −1·−1 = +1: a rotation by 180° about S, so triangles
-keep their orientation.
+Slicer writes models in millimetres, in **LPS** by default (since 4.11), naming the system
+in the file (``"3D Slicer output. SPACE=LPS"`` or ``SPACE=RAS``: STL header, OBJ comment,
+PLY ``comment``); untagged files from before 4.11 are RAS. portopt reads the tag; without
+one the file is taken as ``mesh_space`` (``--mesh-space``, default LPS), with a warning;
+``--mesh-space`` given explicitly overrides the tag (warning when they disagree). LPS → RAS
+negates x and y (a rotation by 180° about S: triangles keep their orientation).
+What Slicer does, from its source: docs/method.md, ``imaging/models.py``.
 """
 
 from __future__ import annotations

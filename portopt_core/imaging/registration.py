@@ -1,32 +1,13 @@
 """Where the imaged patient lies in the robot base frame, and the torso fitted to the body.
 
-Frames: the patient (image) frame is **RAS+ in metres** (the NIfTI/Slicer frame, mm
-divided by 1000). ``to_base`` (4×4, rigid) takes it to the robot base frame:
-p_base = R · p_RAS + t. It is either read from ``--to-base FILE.json``
-(:func:`read_to_base`) or made by :func:`supine_to_base`, which lays the patient on the
-table as the default case does (docs/scene.md, ``portopt_core/case/body.py``):
-
-* **orientation** — the patient's superior (RAS +S) along the default torso axis (head
-  towards +axis), anterior (+A) along the world's up direction, right (+R) = A × S (−x
-  in the default scene, the side facing the robot). The long axis is the image's S axis,
-  not the body mask's principal axis: RAS is a *patient* frame (the scanner's
-  patient-position tag makes +S the head whatever the table did), while the principal
-  axis of an abdominal scan, often shorter (30–40 cm) than the body is wide (35–45 cm),
-  is left-right. A patient lying tilted in the scanner is not corrected (a few degrees).
-* **along the axis** — the renal level (:func:`renal_level`: the mean of the kidneys'
-  centroids, else one kidney's, else vertebrae L1/L2, else the middle of the body mask)
-  onto the default torso centre;
-* **sideways** — the body's fitted axis (:func:`fit_body_axis`) into the vertical plane
-  of the default torso axis;
-* **height** — the body's most posterior point onto the default table top
-  (``human.table_top_m`` of the default scene, z = −0.019 m).
-
-The torso cylinder of the scene (:func:`torso_entry`): axis along the patient's S, through
-the centre of the circle fitted to the body's lateral skin (area-weighted least squares,
-caps left out, :func:`portopt_core.case.body.fit_torso_cylinder`) over the region's slab
-(renal level ± 15 cm, within the body), centred at the renal level; ``alpha_zero_direction``
-is the patient's left (S × A), so α = 90° is anterior and α = 180° the patient's right,
-as in the default scene.
+The patient (image) frame is **RAS+ in metres** (NIfTI/Slicer mm / 1000). ``to_base``
+(4×4, rigid): p_base = R · p_RAS + t, read from ``--to-base FILE.json``
+(:func:`read_to_base`) or made by :func:`supine_to_base` (the default case's lying: +S
+along the torso axis towards +axis, +A up, the renal level onto the torso centre, the
+back on the table top z = −0.019 m). :func:`torso_entry`: the torso cylinder along S,
+fitted over renal level ± 15 cm, ``alpha_zero_direction`` the patient's left (S × A: α =
+90° anterior, 180° the patient's right). The rules and why S, not the principal axis:
+docs/method.md, ``imaging/registration.py``.
 """
 
 from __future__ import annotations

@@ -1,26 +1,12 @@
 """Masks → closed surfaces in patient RAS metres: marching cubes, smoothing, decimation.
 
-:func:`mask_surface`, step by step:
-
-1. The mask (cropped to its box) is padded with one empty voxel on every side, so the
-   surface closes where a structure touches the edge of the scan (the body at its top
-   and bottom slices).
-2. scikit-image's ``marching_cubes`` at level 0.5 runs in **voxel index space**
-   (spacing 1): vertices are fractional (i, j, k) indices of the padded box.
-3. Index → RAS mm: add the box's offset (minus the pad), then the grid's affine
-   (:class:`~.volumes.Grid`, which holds the spacing, flips and obliques); mm → m.
-   Doing it in that order (not marching cubes with ``spacing=``) is what keeps a flipped
-   or oblique grid right.
-4. Triangles are turned outwards if the affine flipped them (det < 0) — decided by the
-   sign of the enclosed volume.
-5. Light smoothing: trimesh's Taubin filter (λ = 0.5, ν = 0.53, :data:`SMOOTH_ITERATIONS`
-   iterations), which removes the voxel staircase without the shrinking of a plain
-   Laplacian (measured on a 10 mm ball at 2 mm voxels on a flipped, oblique grid: volume
-   −1.5 % against its voxels, +0.65 % from the smoothing, centre 0.12 mm off; see
-   tests/test_imaging.py).
-6. Decimation to at most :data:`MAX_FACES` triangles (trimesh's
-   ``simplify_quadric_decimation``, backed by fast-simplification), only when there are
-   more.
+:func:`mask_surface`: the cropped mask padded by one empty voxel (the surface closes at the
+scan's edges); scikit-image's ``marching_cubes`` at level 0.5 in voxel index space; index →
+RAS mm through the box offset and the grid's affine (:class:`~.volumes.Grid`: spacing,
+flips, obliques), mm → m; triangles turned outwards (enclosed volume's sign); Taubin
+smoothing (λ = 0.5, ν = 0.53, :data:`SMOOTH_ITERATIONS`); decimation to at most
+:data:`MAX_FACES` triangles only when there are more. Why that order, and the measured
+volume and centre errors: docs/method.md, ``imaging/surfaces.py``.
 """
 
 from __future__ import annotations

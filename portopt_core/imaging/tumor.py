@@ -1,29 +1,13 @@
 """The scene's tumour from an imported structure, or from a centre and a radius.
 
-**From a structure** (``--tumor LABEL``, :func:`tumor_from_surface`):
-
-* centre: the centroid of the structure's volume (its closed surface);
-* cutting plane: through the centre, perpendicular to the axis of the structure's
-  *largest* moment of inertia — its thinnest direction — so the plane holds its largest
-  cross-section. If the three moments are within :data:`ROUND_TOL` of each other (a
-  nearly round tumour has no such plane) the plane faces the region's middle port (z = 0,
-  the middle α, on the torso cylinder) instead. The normal's side is always the one
-  facing that port, where the tool comes from (a rule of "away from the torso axis" fails
-  for a plane that holds the radial direction);
-* contour (``tumor.contour_m``, the resection margin): the structure's outline in that
-  plane, taken as its outer radius along :data:`CONTOUR_POINTS` rays from the centre,
-  each pushed out by the margin (:data:`RESECTION_MARGIN_M` = 5 mm, ``--tumor-margin``).
-  A radial offset, not a normal one: exact for a round outline, and within the margin's
-  few percent for the convex outlines of renal tumours.
-
-**From a centre and radius** (``--tumor-center X Y Z --tumor-radius R [--tumor-normal]``,
-RAS mm, :func:`tumor_from_sphere`): a circle of radius R in the plane of the given normal
-(RAS, rotated into the base frame; its sign is kept), or, without one, facing the
-region's middle port.
-
-The organ that hosts the tumour (:func:`host_organ`) is the organ whose surface is
-nearest the tumour centre (negative inside), if within ``HOST_REACH_M`` (3 cm): its
-field then fades near the cut (docs/method.md).
+From a structure (``--tumor LABEL``, :func:`tumor_from_surface`): centre its volume's
+centroid; cutting plane perpendicular to its largest moment of inertia's axis (or, within
+:data:`ROUND_TOL`, facing the region's middle port), its normal on that port's side;
+contour its outline along :data:`CONTOUR_POINTS` rays pushed out by
+:data:`RESECTION_MARGIN_M` (5 mm). From a centre and radius (RAS mm,
+:func:`tumor_from_sphere`): a circle in the given normal's plane, else facing that port.
+The host (:func:`host_organ`): the organ whose surface is nearest the centre, within
+:data:`HOST_REACH_M` (3 cm). The rules and their accuracy: docs/method.md, ``imaging/tumor.py``.
 """
 
 from __future__ import annotations
@@ -52,7 +36,7 @@ ROUND_TOL = 0.10
 #: Largest distance [m] from the tumour centre to its host organ's surface.
 HOST_REACH_M = 0.03
 #: Largest ``--tumor-radius`` [mm]: the resection contour of a keyhole partial resection;
-#: a circle 10 cm across is not one (was 200 mm; issue 18 lists > 5 cm as bad input).
+#: a circle 10 cm across is not one (a radius over 5 cm is bad input).
 MAX_RADIUS_MM = 50.0
 
 

@@ -1,29 +1,13 @@
 """Label volumes read from NIfTI and 3D Slicer ``.seg.nrrd`` files: masks and their frame.
 
-Every volume comes with a :class:`Grid`: its shape and the 4×4 affine taking a voxel's
-index (i, j, k) — the voxel's centre — to patient coordinates, **RAS+ in millimetres**:
-+x towards the patient's right, +y anterior, +z superior (NIfTI's and 3D Slicer's
-convention; DICOM and ITK use LPS+, the same axes with x and y negated).
-
-Where each frame change happens:
-
-* NIfTI: the affine is nibabel's best one (``img.affine``: the sform when its code is set,
-  else the qform, else the voxel spacing alone, with a warning); it is already voxel →
-  RAS+ mm (:func:`read_nifti_header`).
-* ``.seg.nrrd``: slicerio gives ``ijkToLPS`` from ``space``, ``space directions`` and
-  ``space origin`` (a ``right-anterior-superior`` file is converted by slicerio);
-  RAS = diag(−1, −1, 1) · LPS (:func:`read_seg_nrrd`).
-
-**Rigid grids only.** The affine's 3×3 part M may scale each voxel axis (the spacing)
-and flip or rotate them (obliques), but its columns must be perpendicular: with
-s_j = ‖M e_j‖ the spacing and D = M · diag(1/s), every |(DᵀD − I)_ij| ≤
-:data:`SHEAR_TOL` (the cosine between two voxel axes; 1e-4 is 0.006°, far above the
-float32 rounding of a stored sform). A sheared grid is refused: its voxels are not boxes,
-and nothing downstream expects that. Spacings must lie in [:data:`MIN_SPACING_MM`,
-:data:`MAX_SPACING_MM`].
-
-**Size limits**, checked from the header before any voxel is read:
-:data:`MAX_VOXELS` voxels and :data:`MAX_DATA_BYTES` of uncompressed data.
+Every volume has a :class:`Grid`: its shape and the 4×4 affine from a voxel's index (i, j,
+k), its centre, to patient **RAS+ millimetres** (+x the patient's right, +y anterior, +z
+superior; DICOM/ITK's LPS+ negates x and y). NIfTI: nibabel's ``img.affine`` (sform, else
+qform, else the spacing, warned); ``.seg.nrrd``: slicerio's ``ijkToLPS``, RAS = diag(−1, −1,
+1) · LPS. Rigid grids only (perpendicular voxel axes to :data:`SHEAR_TOL`, spacings in
+[:data:`MIN_SPACING_MM`, :data:`MAX_SPACING_MM`]); at most :data:`MAX_VOXELS` voxels and
+:data:`MAX_DATA_BYTES` of data, checked from the header. Details: docs/method.md,
+``imaging/volumes.py``.
 """
 
 from __future__ import annotations

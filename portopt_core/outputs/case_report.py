@@ -27,11 +27,20 @@ import numpy as np
 from .. import __version__
 from ..case.scene import Organ, Scene
 from ..errors import InputError
+from ..search import SCHEMA as SEARCH_SCHEMA
 from ..search import Key, key
+from ..search.document import (
+    ErrorsBlock,
+    MetricsBlock,
+    OrgansBlock,
+    PortEntry,
+    ResilienceBlock,
+    SearchDocument,
+    StatsBlock,
+    as_port_entry,
+)
 from ..search.ranking import document_no_resilient_reason
-from .export import search_entry
 
-SEARCH_SCHEMA = "portopt.search/1"
 #: Width [px] of one Fig. 6 map (two per row) and of the full-width figures: an A4 page at
 #: 12 mm margins is ~700 CSS px wide.
 MAP_WIDTH_PX = 340
@@ -79,6 +88,11 @@ def _vec(v: Any, scale: float = 1.0, digits: int = 1) -> str:
     return "(" + ", ".join(f"{float(x) * scale:.{digits}f}" for x in v) + ")"
 
 
+def _or(v: Any, absent: Any = "—") -> Any:
+    """``v``, or ``absent`` for a value the search did not record."""
+    return absent if v is None else v
+
+
 # ------------------------------------------------------------------ checks
 def check_search_document(doc: Any, where: str = "--run") -> dict[str, Any]:
     """``doc`` if it is a ``portopt.search/1`` document with a scene and ports, else
@@ -93,25 +107,23 @@ def check_search_document(doc: Any, where: str = "--run") -> dict[str, Any]:
     return doc
 
 
-def choose_port(
-    search_doc: dict[str, Any], scene: Scene, port: tuple[float, float] | None
-) -> dict[str, Any]:
+def choose_port(doc: SearchDocument, scene: Scene, port: tuple[float, float] | None) -> PortEntry:
     """The search's entry of ``port`` (z [m], α [deg]); None: its ``best`` (the resilient
     optimum), else ``best_plain``. InputError when the port is not one of the search's
     region, was not simulated (a cancelled search), or has no result (metrics None)."""
     if port is None:
-        best = search_doc.get("best") or search_doc.get("best_plain")
+        best = doc.best or doc.best_plain
         if best is None:
             raise InputError("--run: the search has no feasible port to report on")
-        port = (float(best["z_m"]), float(best["alpha_deg"]))
+        port = (float(best.z_m), float(best.alpha_deg))
     z, a = float(port[0]), float(port[1])
     k = key(z, a)
-    p = search_entry(search_doc, z, a)  # a grid port, or the refined optimum
+    p = doc.entry(z, a)  # a grid port, or the refined optimum
     if p is not None:
-        if not p.get("metrics"):
+        if not p.metrics:
             raise InputError(
                 f"--z/--alpha: the port at z={z:g} m, alpha={a:g} deg has no result "
-                f"({p.get('reason') or 'not scored'}); choose a port with metrics"
+                f"({p.reason or 'not scored'}); choose a port with metrics"
             )
         return p
     in_region = k in {key(zz, aa) for zz, aa in scene.region.ports()}
@@ -156,34 +168,25 @@ def curves_input(trajectory: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _held_clearance(cm, q: np.ndarray, port_m: np.ndarray, n_free: int, margin_m: float):
-    """Every robot part's clearance at every step (n, n_links) [m] and its margins [m]
-    (the engine's :func:`~portopt_core.clearance.check.link_margins`), as the app's replay
-    computes them: the curve of the parts held to the margin (arm, motor pack)."""
-    from ..clearance.check import link_margins
-
-    margins = np.asarray(link_margins(cm, margin_m), dtype=float)
-    dist = np.empty((len(q), len(margins)))
-    for i, qi in enumerate(q):
-        dist[i] = [c.distance_m for c in cm.contacts(qi, None if i < n_free else port_m)]
-    return dist, margins
-
-
-def simulate_trajectory(scene: Scene, port: dict[str, Any]) -> tuple[dict[str, Any], Any, Any]:
+def simulate_trajectory(
+    scene: Scene, port: PortEntry | dict[str, Any]
+) -> tuple[dict[str, Any], Any, Any]:
     """Simulate ``port`` (its z [m], α [deg]) with the trajectory recorded.
 
     Returns (trajectory for the curves, the run's summary as in a search, the robot's
     collision capsules at the start of the cut [(label, a, b, radius) m] or None).
     """
+    from ..clearance.check import step_clearance
     from ..search import summarise
     from ..sim.simulate import Simulator
 
+    p = as_port_entry(port)
     sim = Simulator(scene)
-    run = sim.run(float(port["z_m"]), float(port["alpha_deg"]), record=True)
+    run = sim.run(float(p.z_m), float(p.alpha_deg), record=True)
     tr = run.trajectory
     if tr is None:
         raise InputError(
-            f"--z/--alpha: the port at z={port['z_m']:g} m, alpha={port['alpha_deg']:g} deg "
+            f"--z/--alpha: the port at z={p.z_m:g} m, alpha={p.alpha_deg:g} deg "
             f"gives no trajectory ({run.reason})"
         )
     traj: dict[str, Any] = {
@@ -200,11 +203,12 @@ def simulate_trajectory(scene: Scene, port: dict[str, Any]) -> tuple[dict[str, A
         traj["clearance"] = np.asarray(tr.clearance, dtype=float)
         traj["closest_link"] = [str(v) for v in (tr.closest_link or [])]
         n_free = tr.phases[0][2] if tr.phases and tr.phases[0][0] == "reach" else 0
-        dist, margins = _held_clearance(
+        # The curve of the parts held to the margin (arm, motor pack), as the replay's.
+        held = step_clearance(
             sim.collision, traj["q"], port_m, min(int(n_free), len(traj["q"])),
             scene.safety.clearance_m,
         )  # fmt: skip
-        traj["link_clearance"], traj["link_margin"] = dist, margins
+        traj["link_clearance"], traj["link_margin"] = held.distance_m, held.margin_m
     capsules = robot_capsules(scene, traj, port_m, sim.collision)
     return traj, summarise(run), capsules
 
@@ -254,17 +258,17 @@ def _organ_text(o: Any) -> str:
     )
 
 
-def _case_section(doc: dict[str, Any], scene: Scene, now: str) -> str:
+def _case_section(doc: SearchDocument, scene: Scene, now: str) -> str:
     t = scene.torso
     tu = scene.tumor
-    st = doc.get("stats") or {}
-    ctrl = doc.get("controller") or {}
+    st = doc.stats or StatsBlock()
+    ctrl = doc.controller or {}
     contour = (
         f"circle of radius {_cm(tu.contour_radius_m)} cm"
         if tu.contour_radius_m is not None
         else f"polyline of {len(tu.contour_m)} points"
     )
-    recorded = doc.get("scene_hash")
+    recorded = doc.scene_hash
     rows = [
         ("Case", f"<b>{_e(scene.name)}</b>"
                  + (f"<br>{_e(scene.description)}" if scene.description else "")),
@@ -283,36 +287,39 @@ def _case_section(doc: dict[str, Any], scene: Scene, now: str) -> str:
         ("Task timing", f"dt {scene.task.dt_s * 1000:g} ms; insertion {scene.task.insert_s:g} s, "
                         f"orientation {scene.task.orient_s:g} s, cut {scene.task.cut_s:g} s"),
         ("Controller", f"QP {_e(ctrl.get('qp_backend', '—'))}, damping "
-                       f"{_e(st.get('damping', '—'))}, k₁ {_e(ctrl.get('k1', '—'))}, "
-                       f"k₂ {_e(ctrl.get('k2', '—'))}"),
-        ("Software", f"portopt {_e(doc.get('software', '—'))} (search), "
+                       f"{_e(_or(None if st.damping is None else list(st.damping)))}, "
+                       f"k₁ {_e(ctrl.get('k1', '—'))}, k₂ {_e(ctrl.get('k2', '—'))}"),
+        ("Software", f"portopt {_e(_or(doc.software))} (search), "
                      f"portopt {_e(__version__)} (this report)"),
-        ("Search run", f"{_e(st.get('simulations', '—'))} simulations, "
-                       f"{_e(st.get('steps', '—'))} control steps, "
-                       f"{float(st.get('wall_s') or 0):.1f} s on {_e(st.get('workers', '—'))} "
-                       f"{_e(st.get('backend', ''))} workers, {_e(st.get('reused', 0))} reused"),
-        ("Search date", _e(doc.get("created") or "not recorded in the search file")),
+        ("Search run", f"{_e(_or(st.simulations))} simulations, "
+                       f"{_e(_or(st.steps))} control steps, "
+                       f"{float(st.wall_s or 0):.1f} s on {_e(_or(st.workers))} "
+                       f"{_e(_or(st.backend, ''))} workers, {_e(_or(st.reused, 0))} reused"),
+        ("Search date", _e(doc.created or "not recorded in the search file")),
         ("Report date", _e(now)),
     ]  # fmt: skip
     return "<section id='case'><h2>1. The case</h2>" + _kv_table(rows) + "</section>"
 
 
-def _counts(ports: Sequence[dict[str, Any]]) -> dict[str, int]:
+def _counts(ports: Sequence[PortEntry], raw: Sequence[dict[str, Any]]) -> dict[str, int]:
+    """Feasible, colliding, organ-crossing, warned and other ports (``raw``: the same
+    ports as JSON, for the clearance rules of :mod:`portopt_core.clearance.summary`)."""
     from ..clearance.summary import collision_infeasible, organ_infeasible
 
-    feas = sum(1 for p in ports if p.get("feasible"))
-    coll = sum(1 for p in ports if collision_infeasible(p))
-    organ = sum(1 for p in ports if organ_infeasible(p))
-    warned = sum(1 for p in ports if p.get("feasible") and p.get("warnings"))
+    feas = sum(1 for p in ports if p.feasible)
+    coll = sum(1 for p in raw if collision_infeasible(p))
+    organ = sum(1 for p in raw if organ_infeasible(p))
+    warned = sum(1 for p in ports if p.feasible and p.warnings)
     return {
         "feasible": feas, "collides": coll, "crosses": organ, "warned": warned,
         "other": len(ports) - feas - coll - organ,
     }  # fmt: skip
 
 
-def _region_section(doc: dict[str, Any], scene: Scene) -> str:
+def _region_section(doc: SearchDocument, raw: dict[str, Any], scene: Scene) -> str:
     r = scene.region
-    c = _counts(doc.get("ports") or [])
+    ports = doc.ports or ()
+    c = _counts(ports, raw["ports"])
     rows = [
         ("z (along the torso axis)",
          f"{_cm(r.z_min_m)} … {_cm(r.z_max_m)} cm, step {_cm(r.z_step_m)} cm ({r.n_z} values)"),
@@ -320,29 +327,30 @@ def _region_section(doc: dict[str, Any], scene: Scene) -> str:
          f"{r.alpha_min_deg:g} … {r.alpha_max_deg:g}°, step {r.alpha_step_deg:g}° "
          f"({r.n_alpha} values)"),
         ("Candidate ports", f"{r.size} ({r.n_z} × {r.n_alpha})"),
-        ("Simulated", f"{len(doc.get('ports') or [])}: {c['feasible']} feasible "
+        ("Simulated", f"{len(ports)}: {c['feasible']} feasible "
                       f"({c['warned']} with a warning), "
                       f"{c['collides']} infeasible because the robot collides, "
                       f"{c['crosses']} because the tool crosses an organ, "
                       f"{c['other']} infeasible otherwise"),
         ("Resilience (Algorithm 1)",
-         "on: 12 neighbours per port at ±1, ±3, ±5 cm / °" if doc.get("resilience_enabled")
+         "on: 12 neighbours per port at ±1, ±3, ±5 cm / °" if doc.resilience_enabled
          else "off: no F*, the best port is the plain optimum"),
     ]  # fmt: skip
-    why = document_no_resilient_reason(doc)
+    why = document_no_resilient_reason(raw)
     if why:
         rows.append(("No F*", _e(why[:1].upper() + why[1:])))
     return "<section id='region'><h2>2. The permitted region</h2>" + _kv_table(rows) + "</section>"
 
 
-def _maps_section(doc: dict[str, Any], scene: Scene, chosen: Key) -> str:
+def _maps_section(doc: SearchDocument, raw: dict[str, Any], scene: Scene, chosen: Key) -> str:
     from .colours import BY_KEY, make_scale, raw_value
     from .figures import grid_map
 
-    ports = {key(p["z_m"], p["alpha_deg"]): p for p in doc.get("ports") or []}
-    best = doc.get("best")
-    plain = doc.get("best_plain")
-    res = bool(doc.get("resilience_enabled"))
+    # The maps colour the ports' JSON entries (the page's own colours and figures).
+    ports = {p.key: q for p, q in zip(doc.ports or (), raw["ports"], strict=True)}
+    best = doc.best
+    plain = doc.best_plain
+    res = bool(doc.resilience_enabled)
     figs = []
     for i, mk in enumerate(_MEASURE_ORDER):
         m = BY_KEY[mk]
@@ -353,8 +361,8 @@ def _maps_section(doc: dict[str, Any], scene: Scene, chosen: Key) -> str:
             ports,
             m,
             scale,
-            key(best["z_m"], best["alpha_deg"]) if best and res else None,
-            key(plain["z_m"], plain["alpha_deg"]) if plain else None,
+            best.key if best and res else None,
+            plain.key if plain else None,
             chosen,
         )
         fig.update_layout(title={"text": m.label}, height=260, margin={"t": 34})
@@ -380,8 +388,8 @@ def _maps_section(doc: dict[str, Any], scene: Scene, chosen: Key) -> str:
     )
 
 
-def _table_section(doc: dict[str, Any], chosen: Key) -> str:
-    rows = doc.get("table") or []
+def _table_section(doc: SearchDocument, chosen: Key) -> str:
+    rows = doc.table or ()
     head = (
         "<tr><th>Name</th><th>z [cm]</th><th>α [°]</th><th>c̄</th><th>c<sub>M</sub></th>"
         "<th>δ̄</th><th>δ<sub>m</sub></th><th>s̄</th><th>s<sub>M</sub></th><th>|F|</th>"
@@ -389,15 +397,15 @@ def _table_section(doc: dict[str, Any], chosen: Key) -> str:
     )
     body = []
     for r in rows:
-        m = r.get("metrics") or {}
-        F, Fs = m.get("F"), m.get("F_star")
-        mine = " class='chosen'" if key(r["z_m"], r["alpha_deg"]) == chosen else ""
+        m = r.metrics or MetricsBlock()
+        F, Fs = m.F, m.F_star
+        mine = " class='chosen'" if key(r.z_m, r.alpha_deg) == chosen else ""
         body.append(
-            f"<tr{mine}><td>{_e(r['name'])}</td><td>{float(r['z_m']) * 100:.0f}</td>"
-            f"<td>{float(r['alpha_deg']):.0f}</td>"
+            f"<tr{mine}><td>{_e(r.name)}</td><td>{float(r.z_m) * 100:.0f}</td>"
+            f"<td>{float(r.alpha_deg):.0f}</td>"
             + "".join(
-                f"<td>{_num(m.get(n))}</td>"
-                for n in ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max")
+                f"<td>{_num(v)}</td>"
+                for v in (m.c_mean, m.c_max, m.dex_mean, m.dex_min, m.s_mean, m.s_max)
             )
             + f"<td>{_num(None if F is None else abs(F), 3)}</td>"
             f"<td>{_num(None if Fs is None else abs(Fs), 3)}</td></tr>"
@@ -408,12 +416,10 @@ def _table_section(doc: dict[str, Any], chosen: Key) -> str:
     hb = "<tr><th>Name</th>" + "".join(f"<th>Δ{i}</th>" for i in range(1, 7)) + "</tr>"
     bb = []
     for r in rows:
-        if r["name"] in ("Optimal Location", "Optimal Location Not Resilient"):
-            d = r.get("deltas") or [None] * 6
+        if r.name in ("Optimal Location", "Optimal Location Not Resilient"):
+            d = r.deltas or [None] * 6
             bb.append(
-                f"<tr><td>{_e(r['name'])}</td>"
-                + "".join(f"<td>{_num(v)}</td>" for v in d)
-                + "</tr>"
+                f"<tr><td>{_e(r.name)}</td>" + "".join(f"<td>{_num(v)}</td>" for v in d) + "</tr>"
             )
     t1b = f"<table class='num' id='table-ib'><caption>Table Ib</caption>{hb}{''.join(bb)}</table>"
     note = (
@@ -430,109 +436,100 @@ def _table_section(doc: dict[str, Any], chosen: Key) -> str:
 
 
 def _port_section(
-    doc: dict[str, Any], port: dict[str, Any], scene: Scene, resim: dict[str, Any] | None
+    doc: SearchDocument, port: PortEntry, scene: Scene, resim: PortEntry | None
 ) -> str:
     from ..clearance.summary import collision_infeasible, organ_infeasible
 
-    m = port.get("metrics") or {}
-    r = port.get("resilience") or {}
-    err = port.get("errors") or {}
+    m = port.metrics or MetricsBlock()
+    r = port.resilience or ResilienceBlock()
+    err = port.errors or ErrorsBlock()
+    entry = port.to_dict()  # the clearance rules read the port's JSON entry
     status = (
         "<span class='ok'>feasible</span>"
-        if port.get("feasible")
+        if port.feasible
         else "<span class='bad'>infeasible"
-        + (" (the robot collides)" if collision_infeasible(port) else "")
-        + (" (the tool crosses an organ)" if organ_infeasible(port) else "")
-        + f": {_e(port.get('reason'))}</span>"
+        + (" (the robot collides)" if collision_infeasible(entry) else "")
+        + (" (the tool crosses an organ)" if organ_infeasible(entry) else "")
+        + f": {_e(port.reason)}</span>"
     )
-    best = doc.get("best")
-    is_best = best is not None and key(best["z_m"], best["alpha_deg"]) == key(
-        port["z_m"], port["alpha_deg"]
-    )
-    refined = doc.get("best_refined")
-    is_refined = refined is not None and key(refined["z_m"], refined["alpha_deg"]) == key(
-        port["z_m"], port["alpha_deg"]
-    )
+    is_best = doc.best is not None and doc.best.key == port.key
+    is_refined = doc.best_refined is not None and doc.best_refined.key == port.key
     rows = [
-        ("Port", f"<b>z = {float(port['z_m']) * 100:.1f} cm, α = {float(port['alpha_deg']):g}°</b>"
-                 + (" — the search's resilient optimum" if is_best and doc.get("resilience_enabled")
+        ("Port", f"<b>z = {float(port.z_m) * 100:.1f} cm, α = {float(port.alpha_deg):g}°</b>"
+                 + (" — the search's resilient optimum" if is_best and doc.resilience_enabled
                     else " — the search's best port" if is_best
                     else " — the refined optimum (--refine: the 1 cm / 1° lattice round the "
                          "grid's best ports)" if is_refined else "")),
         ("Status", status),
-        ("Position", f"{_vec(port.get('position_m'), 100, 2)} cm (robot base frame)"),
-        ("Insertion direction", _vec(port.get("direction"), 1, 4)),
-        ("Rank", _e(port.get("rank", "—"))),
-        ("F", f"{_num(m.get('F'))} (|F| = "
-              f"{_num(abs(m['F']) if m.get('F') is not None else None, 3)})"),
-        ("F*", _num(r.get("F_star")) if r else "— (resilience off)"),
-        ("c̄, c<sub>M</sub> (cost)", f"{_num(m.get('c_mean'))}, {_num(m.get('c_max'))}"),
-        ("δ̄, δ<sub>m</sub> (dexterity)", f"{_num(m.get('dex_mean'))}, {_num(m.get('dex_min'))}"),
-        ("s̄, s<sub>M</sub> (field) [m/s]", f"{_num(m.get('s_mean'))}, {_num(m.get('s_max'))}"),
-        ("Δ1 … Δ6", ", ".join(_num(v) for v in (r.get("deltas") or [])) or "—"),
-        ("RCM error (worst)", f"{_mm(err.get('rcm_max_m'), 3)} mm"),
+        ("Position", f"{_vec(port.position_m, 100, 2)} cm (robot base frame)"),
+        ("Insertion direction", _vec(port.direction, 1, 4)),
+        ("Rank", _e(_or(port.rank))),
+        ("F", f"{_num(m.F)} (|F| = {_num(abs(m.F) if m.F is not None else None, 3)})"),
+        ("F*", _num(r.F_star) if r else "— (resilience off)"),
+        ("c̄, c<sub>M</sub> (cost)", f"{_num(m.c_mean)}, {_num(m.c_max)}"),
+        ("δ̄, δ<sub>m</sub> (dexterity)", f"{_num(m.dex_mean)}, {_num(m.dex_min)}"),
+        ("s̄, s<sub>M</sub> (field) [m/s]", f"{_num(m.s_mean)}, {_num(m.s_max)}"),
+        ("Δ1 … Δ6", ", ".join(_num(v) for v in (r.deltas or ())) or "—"),
+        ("RCM error (worst)", f"{_mm(err.rcm_max_m, 3)} mm"),
         ("Tip tracking error (worst; in the cut)",
-         f"{_mm(err.get('tip_max_m'))} mm; {_mm(err.get('tip_cut_max_m'))} mm"),
-        ("Reach accuracy", f"{_mm(err.get('rcm_reach_m'), 4)} mm"),
+         f"{_mm(err.tip_max_m)} mm; {_mm(err.tip_cut_max_m)} mm"),
+        ("Reach accuracy", f"{_mm(err.rcm_reach_m, 4)} mm"),
     ]  # fmt: skip
-    if r and r.get("unknown_neighbours"):
+    if r.unknown_neighbours:
         rows.append(
             (
                 "Infeasible neighbours",
-                f"{int(r['infeasible_neighbours'])} known of 12, "
-                f"{int(r['unknown_neighbours'])} not simulated (not needed: no F*)",
+                f"{int(r.infeasible_neighbours)} known of 12, "
+                f"{int(r.unknown_neighbours)} not simulated (not needed: no F*)",
             )
         )
-    elif r and r.get("infeasible_neighbours"):
-        rows.append(("Infeasible neighbours", f"{int(r['infeasible_neighbours'])} of 12 (no F*)"))
+    elif r.infeasible_neighbours:
+        rows.append(("Infeasible neighbours", f"{int(r.infeasible_neighbours)} of 12 (no F*)"))
     if resim is not None:
-        rm = resim.get("metrics") or {}
+        rm = resim.metrics or MetricsBlock()
         rows.append(
             ("Re-simulated for this report",
-             f"F = {_num(rm.get('F'))}, RCM "
-             f"{_mm((resim.get('errors') or {}).get('rcm_max_m'), 3)} mm"
-             + (", feasible" if resim.get("feasible")
-                else f", infeasible: {_e(resim.get('reason'))}"))
+             f"F = {_num(rm.F)}, RCM {_mm((resim.errors or ErrorsBlock()).rcm_max_m, 3)} mm"
+             + (", feasible" if resim.feasible else f", infeasible: {_e(resim.reason)}"))
         )  # fmt: skip
-    clear = port.get("clearance") or {}
+    clear = port.clearance
     ctext = "not checked"
     if clear:
         ctext = (
-            f"{_cm(clear.get('min_m'))} cm: {_e(clear.get('link'))} to the "
-            f"{_e(clear.get('obstacle'))} ({_e(clear.get('part', ''))}), at t = "
-            f"{_num(clear.get('t_s'))} s in the {_e(clear.get('phase'))}"
+            f"{_cm(clear.min_m)} cm: {_e(clear.link)} to the {_e(clear.obstacle)} "
+            f"({_e(_or(clear.part, ''))}), at t = {_num(clear.t_s)} s in the {_e(clear.phase)}"
         )
     rows.append(("Robot clearance (binding part)", ctext))
-    organs = port.get("organs") or {}
+    organs = port.organs or OrgansBlock()
     otext = "not checked"
-    if organs.get("min_m") is not None:
-        near = next((o for o in organs.get("organs") or [] if o.get("name") == organs["organ"]), {})
+    if organs.min_m is not None:
+        near = organs.binding()
         otext = (
-            f"{_cm(organs['min_m'])} cm: {_e(near.get('part', 'tool'))} to the "
-            f"{_e(organs['organ'])} in the {_e(near.get('phase'))} (negative: inside by that "
-            f"depth; tolerance {float(organs.get('tolerance_m') or 0) * 1e3:g} mm; every organ "
-            "but the tumour's host)"
+            f"{_cm(organs.min_m)} cm: {_e('tool' if near is None else _or(near.part, 'tool'))} "
+            f"to the {_e(organs.organ)} in the {_e(None if near is None else near.phase)} "
+            f"(negative: inside by that depth; tolerance "
+            f"{float(organs.tolerance_m or 0) * 1e3:g} mm; every organ but the tumour's host)"
         )
     rows.append(("Organ clearance (tool inside the body)", otext))
-    for w in port.get("warnings") or []:
+    for w in port.warnings or ():
         rows.append(("Warning", f"<span class='bad'>{_e(w)}</span>"))
-    n_ext = sum(1 for n in (r.get("neighbours") or []) if n.get("extrapolated"))
-    if port.get("extrapolated") or n_ext:
+    n_ext = sum(1 for n in r.neighbours or () if n.extrapolated)
+    if port.extrapolated or n_ext:
         rows.append((
             "Extrapolated skin",
             "<span class='bad'>"
             + ("this port lies on skin swept beyond the short scan's end; " if
-               port.get("extrapolated") else "")
+               port.extrapolated else "")
             + (f"{n_ext} of its 12 neighbours do; " if n_ext else "")
             + "the body there is a guess and organs beyond the scan are unknown</span>",
         ))  # fmt: skip
-    links = clear.get("links") or []
+    links = (clear.links if clear else None) or ()
     ltab = ""
     if links:
         lrows = "".join(
-            f"<tr{' class=bad' if float(lc['min_m']) < float(lc['margin_m']) else ''}>"
-            f"<td>{_e(lc.get('label'))}</td><td>{_cm(lc['min_m'])}</td>"
-            f"<td>{_cm(lc['margin_m'])}</td><td>{_e(lc.get('phase'))}</td></tr>"
+            f"<tr{' class=bad' if float(lc.min_m) < float(lc.margin_m) else ''}>"
+            f"<td>{_e(lc.label)}</td><td>{_cm(lc.min_m)}</td>"
+            f"<td>{_cm(lc.margin_m)}</td><td>{_e(lc.phase)}</td></tr>"
             for lc in links
         )
         ltab = (
@@ -546,34 +543,27 @@ def _port_section(
     )  # fmt: skip
 
 
-def _neighbours_table(port: dict[str, Any]) -> str:
-    r = port.get("resilience") or {}
-    nb = r.get("neighbours") or []
+def _neighbours_table(port: PortEntry) -> str:
+    nb = (port.resilience.neighbours if port.resilience else None) or ()
     if not nb:
         return "<p class='note'>No neighbours: the search ran without resilience.</p>"
-    z0, a0 = float(port["z_m"]), float(port["alpha_deg"])
+    z0, a0 = float(port.z_m), float(port.alpha_deg)
     rows = []
     for n in nb:
-        m = n.get("metrics") or {}
-        ok = n.get("feasible")
+        m = n.metrics or MetricsBlock()
+        ok = n.feasible
         # A neighbour the search skipped (the port's F* was decided without it).
-        skipped = n.get("simulated") is False
-        said = (
-            "not simulated (not needed)"
-            if skipped
-            else "yes"
-            if ok
-            else "no: " + _e(n.get("reason"))
-        )
+        skipped = n.simulated is False
+        said = "not simulated (not needed)" if skipped else "yes" if ok else "no: " + _e(n.reason)
         rows.append(
             f"<tr{'' if ok or skipped else ' class=bad'}>"
-            f"<td>{(float(n['z_m']) - z0) * 100:+.0f}</td>"
-            f"<td>{float(n['alpha_deg']) - a0:+.0f}</td><td>{float(n['z_m']) * 100:.0f}</td>"
-            f"<td>{float(n['alpha_deg']):g}</td>"
+            f"<td>{(float(n.z_m) - z0) * 100:+.0f}</td>"
+            f"<td>{float(n.alpha_deg) - a0:+.0f}</td><td>{float(n.z_m) * 100:.0f}</td>"
+            f"<td>{float(n.alpha_deg):g}</td>"
             f"<td>{said}</td>"
             + "".join(
-                f"<td>{_num(m.get(k))}</td>"
-                for k in ("c_mean", "c_max", "dex_mean", "dex_min", "s_mean", "s_max", "F")
+                f"<td>{_num(v)}</td>"
+                for v in (m.c_mean, m.c_max, m.dex_mean, m.dex_min, m.s_mean, m.s_max, m.F)
             )
             + "</tr>"
         )
@@ -587,12 +577,12 @@ def _neighbours_table(port: dict[str, Any]) -> str:
     )
 
 
-def _curves_section(traj: dict[str, Any] | None, port: dict[str, Any], scene: Scene) -> str:
+def _curves_section(traj: dict[str, Any] | None, port: PortEntry, scene: Scene) -> str:
     from .figures import step_curves
 
     if traj is None:
         return ""
-    title = f"Per step at z {float(port['z_m']) * 100:+.1f} cm, α {float(port['alpha_deg']):g}°"
+    title = f"Per step at z {float(port.z_m) * 100:+.1f} cm, α {float(port.alpha_deg):g}°"
     fig = step_curves(curves_input(traj), title, scene.safety.clearance_m)
     return (
         "<section id='curves' class='page'><h2>6. The chosen port's run, step by step</h2>"
@@ -605,10 +595,10 @@ def _curves_section(traj: dict[str, Any] | None, port: dict[str, Any], scene: Sc
     )
 
 
-def _views_section(scene: Scene, doc: dict[str, Any], port: dict[str, Any], capsules) -> str:
+def _views_section(scene: Scene, raw: dict[str, Any], port: PortEntry, capsules) -> str:
     from .case_pictures import render_views
 
-    imgs = render_views(scene, doc.get("ports") or [], port, capsules)
+    imgs = render_views(scene, raw["ports"], port.to_dict(), capsules)
     tags = []
     for i, (title, png) in enumerate(imgs):
         uri = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
@@ -629,7 +619,11 @@ def _views_section(scene: Scene, doc: dict[str, Any], port: dict[str, Any], caps
 
 
 def _warnings(
-    doc: dict[str, Any], scene: Scene, port: dict[str, Any], resim: dict[str, Any] | None
+    doc: SearchDocument,
+    raw: dict[str, Any],
+    scene: Scene,
+    port: PortEntry,
+    resim: PortEntry | None,
 ) -> list[str]:
     from .export import search_summary
 
@@ -645,46 +639,42 @@ def _warnings(
             f"The search is <b>incomplete</b>: {summ['ports_scored']} of "
             f"{summ['ports_total']} ports scored. Its best port is only the best so far."
         )
-    recorded = doc.get("scene_hash")
+    recorded = doc.scene_hash
     if recorded and recorded != scene.hash():
         out.append(
             f"<b>Stale</b>: the search was made for scene <code>{_e(recorded)}</code>, this "
             f"case is <code>{_e(scene.hash())}</code>. Re-run the search."
         )
-    if doc.get("software") and doc.get("software") != __version__:
+    if doc.software and doc.software != __version__:
         out.append(
-            f"The search was made with portopt {_e(doc['software'])}; this report with "
+            f"The search was made with portopt {_e(doc.software)}; this report with "
             f"{_e(__version__)}."
         )
-    if not doc.get("resilience_enabled"):
+    if not doc.resilience_enabled:
         out.append("The search ran <b>without resilience</b>: no F*, no neighbours.")
-    why = document_no_resilient_reason(doc)
+    why = document_no_resilient_reason(raw)
     if why:
         # One line with counts (stats.no_resilient_reason), as the CLI and the page say it.
         out.append(
             f"<b>{_e(why[:1].upper() + why[1:])}</b>. The best port is the plain optimum "
             "(min F), not a resilient one."
         )
-    if not port.get("feasible"):
-        out.append(f"The chosen port is <b>infeasible</b>: {_e(port.get('reason'))}.")
-    elif (
-        doc.get("resilience_enabled")
-        and not why
-        and (port.get("resilience") or {}).get("F_star") is None
-    ):
+    if not port.feasible:
+        out.append(f"The chosen port is <b>infeasible</b>: {_e(port.reason)}.")
+    elif doc.resilience_enabled and not why and port.F_star is None:
         out.append("The chosen port is <b>not resilient</b>: a neighbour is infeasible.")
     if resim is not None:
-        f0 = (port.get("metrics") or {}).get("F")
-        f1 = (resim.get("metrics") or {}).get("F")
+        f0 = (port.metrics or MetricsBlock()).F
+        f1 = (resim.metrics or MetricsBlock()).F
         same = (
             f0 is not None
             and f1 is not None
             and abs(f1 - f0) <= STALE_REL_TOL * max(abs(f0), 1e-300)
         )
-        if not same or bool(resim.get("feasible")) != bool(port.get("feasible")):
+        if not same or bool(resim.feasible) != bool(port.feasible):
             out.append(
                 f"<b>Stale</b>: re-simulated for this report the port gives F = {_num(f1)}"
-                f"{'' if resim.get('feasible') else ' (infeasible)'}, the search recorded "
+                f"{'' if resim.feasible else ' (infeasible)'}, the search recorded "
                 f"F = {_num(f0)}: the engine or the case changed since the search."
             )
     return out
@@ -742,7 +732,7 @@ footer { margin-top: 16px; color: var(--muted); font-size: 10.5px;
 
 
 def render_report(
-    search_doc: dict[str, Any],
+    search_doc: SearchDocument | dict[str, Any],
     scene: Scene,
     *,
     port: tuple[float, float] | None = None,
@@ -764,17 +754,20 @@ def render_report(
         InputError: not a search document, a port not in the search or without a result.
     """
     t0 = time.perf_counter()
-    check_search_document(search_doc, "search")
-    chosen = choose_port(search_doc, scene, port)
-    ck = key(chosen["z_m"], chosen["alpha_deg"])
+    raw = search_doc.to_dict() if isinstance(search_doc, SearchDocument) else search_doc
+    check_search_document(raw, "search")
+    doc = SearchDocument.from_dict(raw)
+    chosen = choose_port(doc, scene, port)
+    ck = chosen.key
     resim = None
     capsules = None
     if trajectory is None:
-        trajectory, resim, capsules = simulate_trajectory(scene, chosen)
+        trajectory, summary, capsules = simulate_trajectory(scene, chosen)
+        resim = PortEntry.from_dict(summary)
     else:
-        capsules = robot_capsules(scene, trajectory, np.asarray(chosen["position_m"]))
+        capsules = robot_capsules(scene, trajectory, np.asarray(chosen.position_m))
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    warn = _warnings(search_doc, scene, chosen, resim)
+    warn = _warnings(doc, raw, scene, chosen, resim)
     warn_html = (
         "<div class='warn' id='warnings'><b>Read before use</b><ul>"
         + "".join(f"<li>{w}</li>" for w in warn)
@@ -784,20 +777,20 @@ def render_report(
     )
     title = f"portopt case report — {scene.name}"
     head = (
-        f"<h1>{_e(title)}</h1><p class='sub'>Port z = {float(chosen['z_m']) * 100:.1f} cm, "
-        f"α = {float(chosen['alpha_deg']):g}° · scene {_e(scene.hash())} · "
+        f"<h1>{_e(title)}</h1><p class='sub'>Port z = {float(chosen.z_m) * 100:.1f} cm, "
+        f"α = {float(chosen.alpha_deg):g}° · scene {_e(scene.hash())} · "
         f"portopt {_e(__version__)} · {_e(now)}</p>"
     )
     parts = [
         head,
         warn_html,
-        _case_section(search_doc, scene, now),
-        _region_section(search_doc, scene),
-        _maps_section(search_doc, scene, ck),
-        _table_section(search_doc, ck),
-        _port_section(search_doc, chosen, scene, resim),
+        _case_section(doc, scene, now),
+        _region_section(doc, raw, scene),
+        _maps_section(doc, raw, scene, ck),
+        _table_section(doc, ck),
+        _port_section(doc, chosen, scene, resim),
         _curves_section(trajectory, chosen, scene),
-        _views_section(scene, search_doc, chosen, capsules),
+        _views_section(scene, raw, chosen, capsules),
     ]
     foot = (
         f"<footer>Made by portopt {_e(__version__)} in {time.perf_counter() - t0:.1f} s. "

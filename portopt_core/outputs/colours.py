@@ -62,10 +62,10 @@ INFEASIBLE_RGB = (70, 70, 78)  # the task fails from this port
 NO_VALUE_RGB = (232, 120, 160)
 UNREACHABLE_RGB = INFEASIBLE_RGB
 #: Infeasible because the robot comes closer than its margin to (or into) the operating
-#: table or the patient's body (port_clearance.collision_infeasible): crimson, unlike
+#: table or the patient's body (clearance.summary.collision_infeasible): crimson, unlike
 #: the dark grey of the other infeasible ports and every colour of the scale.
 COLLISION_RGB = (214, 22, 48)
-#: Infeasible because the tool crosses an organ it must not (port_clearance.
+#: Infeasible because the tool crosses an organ it must not (clearance.summary.
 #: organ_infeasible): burnt orange, unlike the collisions' crimson, the no-value pink, the
 #: grey and every colour of the scale.
 ORGAN_RGB = (205, 100, 20)

@@ -14,6 +14,14 @@ from ..clearance.check import collides
 from ..clearance.summary import organ_infeasible
 from ..errors import InputError
 from ..search import key
+from ..search.document import (
+    MetricsBlock,
+    PortEntry,
+    ResilienceBlock,
+    SearchDocument,
+    as_port_entry,
+    as_search_document,
+)
 
 PORT_SCHEMA = "portopt.port/1"
 TRAJECTORY_SCHEMA = "portopt.trajectory/1"
@@ -39,71 +47,69 @@ def _list(a: np.ndarray) -> list:
     return fix(out)
 
 
-def search_entry(search_doc: dict[str, Any], z_m: float, alpha_deg: float) -> dict[str, Any] | None:
-    """The search's whole entry of the port at (z [m], α [deg]): one of its ``ports``, or
-    its refined optimum ``best_refined`` (a 1 cm / 1° lattice port, kept whole only
-    there); None if neither."""
-    k = key(z_m, alpha_deg)
-    for p in search_doc.get("ports") or []:
-        if key(p["z_m"], p["alpha_deg"]) == k:
-            return p
-    r = search_doc.get("best_refined")
-    if r is not None and key(r["z_m"], r["alpha_deg"]) == k:
-        return r
-    return None
+def search_entry(
+    search_doc: SearchDocument | dict[str, Any], z_m: float, alpha_deg: float
+) -> dict[str, Any] | None:
+    """The search's whole entry of the port at (z [m], α [deg]) as JSON
+    (:meth:`.SearchDocument.entry`: a port, or the refined optimum); None if neither."""
+    p = as_search_document(search_doc).entry(z_m, alpha_deg)
+    return None if p is None else p.to_dict()
 
 
-def is_optimum(search_doc: dict[str, Any], port: dict[str, Any]) -> bool:
+def is_optimum(
+    search_doc: SearchDocument | dict[str, Any], port: PortEntry | dict[str, Any]
+) -> bool:
     """Whether ``port`` is the search's resilient optimum: ``best``, or ``best_refined``
     (the optimum of the refined lattice, with ``--refine``)."""
-    k = key(port["z_m"], port["alpha_deg"])
-    return any(
-        b is not None and key(b["z_m"], b["alpha_deg"]) == k
-        for b in (search_doc.get("best"), search_doc.get("best_refined"))
-    )
+    return as_search_document(search_doc).is_optimum(as_port_entry(port))
 
 
 def find_port(
-    search_doc: dict[str, Any], z_m: float | None = None, alpha_deg: float | None = None
+    search_doc: SearchDocument | dict[str, Any],
+    z_m: float | None = None,
+    alpha_deg: float | None = None,
 ) -> tuple[dict[str, Any], bool]:
-    """The port of a search at (z, α) (:func:`search_entry`), or its resilient optimum
-    (``best``) when both are None.
+    """The port of a search at (z [m], α [deg]) (:meth:`.SearchDocument.entry`), or its
+    resilient optimum (``best``) when both are None.
 
-    Returns (port, is_resilient_optimum: :func:`is_optimum`). Raises InputError if absent.
+    Returns (the port's JSON entry, whether it is the resilient optimum). Raises
+    InputError if absent, or if the robot collides or the tool crosses an organ there.
     """
+    doc = as_search_document(search_doc)
     if z_m is None and alpha_deg is None:
-        best = search_doc.get("best")
-        if best is None:
+        if doc.best is None:
             raise InputError("--run: the search has no feasible port to export")
-        z_m, alpha_deg = best["z_m"], best["alpha_deg"]
+        z_m, alpha_deg = doc.best.z_m, doc.best.alpha_deg
     elif z_m is None or alpha_deg is None:
         raise InputError("--z and --alpha must be given together")
-    p = search_entry(search_doc, z_m, alpha_deg)
+    p = doc.entry(z_m, alpha_deg)
     if p is None:
         k = key(z_m, alpha_deg)
-        fine = (search_doc.get("refined") or {}).get("ports") or []
-        if any(key(q["z_m"], q["alpha_deg"]) == k for q in fine):
-            r = search_doc["best_refined"]
+        if any(q.key == k for q in (doc.refined.ports if doc.refined else None) or ()):
+            r = doc.best_refined
             raise InputError(
                 f"--z/--alpha: z={z_m} m, alpha={alpha_deg} deg is a refined lattice port; "
                 "only the refined optimum is kept whole: export it with "
-                f"--z {r['z_m']:g} --alpha {r['alpha_deg']:g}"
+                f"--z {r.z_m:g} --alpha {r.alpha_deg:g}"
             )
         raise InputError(f"--z/--alpha: no port at z={z_m} m, alpha={alpha_deg} deg in this search")
-    if collides(p):
+    entry = p.to_dict()
+    if collides(entry):
         raise InputError(
             f"--z/--alpha: the robot collides at z={z_m} m, alpha={alpha_deg} deg "
-            f"({p['reason']}); such a port is not exported"
+            f"({p.reason}); such a port is not exported"
         )
-    if organ_infeasible(p):
+    if organ_infeasible(entry):
         raise InputError(
             f"--z/--alpha: the tool crosses an organ at z={z_m} m, alpha={alpha_deg} deg "
-            f"({p['reason']}); such a port is not exported"
+            f"({p.reason}); such a port is not exported"
         )
-    return p, is_optimum(search_doc, p)
+    return entry, doc.is_optimum(p)
 
 
-def search_summary(search_doc: dict[str, Any], scene: Scene | None = None) -> dict[str, Any]:
+def search_summary(
+    search_doc: SearchDocument | dict[str, Any], scene: Scene | None = None
+) -> dict[str, Any]:
     """How complete a ``portopt.search/1`` document is: the exported port's ``search``.
 
     ``ports_total`` is the region's candidate ports, ``ports_scored`` those with their
@@ -113,13 +119,13 @@ def search_summary(search_doc: dict[str, Any], scene: Scene | None = None) -> di
     """
     from ..case.scene import scene_from_dict
 
+    doc = as_search_document(search_doc)
     if scene is None:
-        scene = scene_from_dict(search_doc["scene"])
-    ports = search_doc.get("ports") or []
-    resilience = bool(search_doc.get("resilience_enabled"))
-    scored = sum(1 for p in ports if not resilience or p.get("resilience") is not None)
+        scene = scene_from_dict(doc.scene)
+    ports = doc.ports or ()
+    scored = sum(1 for p in ports if not doc.resilience_enabled or p.resilience is not None)
     total = scene.region.size
-    cancelled = bool(search_doc.get("cancelled"))
+    cancelled = bool(doc.cancelled)
     return {
         "complete": not cancelled and scored == total,
         "cancelled": cancelled,
@@ -128,8 +134,12 @@ def search_summary(search_doc: dict[str, Any], scene: Scene | None = None) -> di
     }
 
 
+def _json_list(v: tuple | None) -> list | None:
+    return None if v is None else list(v)
+
+
 def port_document(
-    port: dict[str, Any],
+    port: PortEntry | dict[str, Any],
     scene: Scene,
     resilient: bool,
     created: str | None = None,
@@ -141,36 +151,37 @@ def port_document(
     (:func:`search_summary`) says whether that search was complete, so that the best
     of a cancelled search is not taken for the answer.
     """
-    m = port.get("metrics") or {}
-    r = port.get("resilience") or {}
+    p = as_port_entry(port)
+    m = p.metrics or MetricsBlock()
+    r = p.resilience or ResilienceBlock()
     extra = {"search": dict(search)} if search is not None else {}
     return {
         "schema": PORT_SCHEMA,
         "scene": {"name": scene.name, "hash": scene.hash()},
-        "z_m": port["z_m"],
-        "alpha_deg": port["alpha_deg"],
-        "position_base_m": port["position_m"],
+        "z_m": p.z_m,
+        "alpha_deg": p.alpha_deg,
+        "position_base_m": _json_list(p.position_m),
         # A skin port's outward skin normal (the hole frame's z); absent for cylinder ports.
-        **({"skin_normal": port["normal"]} if "normal" in port else {}),
-        "insertion_direction": port["direction"],
+        **({"skin_normal": _json_list(p.normal)} if p.has("normal") else {}),
+        "insertion_direction": _json_list(p.direction),
         "resilient": bool(resilient),
-        "feasible": port["feasible"],
-        "reason": port["reason"],
+        "feasible": p.feasible,
+        "reason": p.reason,
         "metrics": {
-            "c_mean": m.get("c_mean"),
-            "c_max": m.get("c_max"),
-            "dex_mean": m.get("dex_mean"),
-            "dex_min": m.get("dex_min"),
-            "s_mean": m.get("s_mean"),
-            "s_max": m.get("s_max"),
-            "F": m.get("F"),
-            "F_star": r.get("F_star"),
-            "deltas": r.get("deltas"),
+            "c_mean": m.c_mean,
+            "c_max": m.c_max,
+            "dex_mean": m.dex_mean,
+            "dex_min": m.dex_min,
+            "s_mean": m.s_mean,
+            "s_max": m.s_max,
+            "F": m.F,
+            "F_star": r.F_star,
+            "deltas": _json_list(r.deltas),
             # The tool's least clearance to the organs it must not cross [m] (issue 18).
-            **({"organ_clearance_m": m["organ_clearance_m"]} if "organ_clearance_m" in m else {}),
+            **({"organ_clearance_m": m.organ_clearance_m} if m.has("organ_clearance_m") else {}),
         },
-        **({"warnings": list(port["warnings"])} if port.get("warnings") else {}),
-        "errors": port.get("errors"),
+        **({"warnings": list(p.warnings)} if p.warnings else {}),
+        "errors": None if p.errors is None else p.errors.to_dict(),
         "robot": {
             "name": scene.robot.name,
             "base_pose": {

@@ -1,25 +1,13 @@
 """A port as 3D Slicer markups (``.mrk.json``, Slicer's markups schema v1.0.3).
 
-One file, three markups:
-
-* a point list (``Fiducial``): the port (its label says z and α), the tumour centre and
-  the RCM (the remote centre of motion: the point of the tool that stays on the port;
-  in portopt's controller it is the port itself, so the two points coincide);
-* a ``Line``: the insertion axis, from the port to the tumour centre;
-* a ``Curve``: the planned tool-tip path (insertion, orientation, cut: the task plan's
-  reference, not a simulation's), at most :data:`CURVE_POINTS` points.
-
-**Coordinates** (Slicer's convention: control points in millimetres, ``coordinateSystem``
-LPS):
-
-* A case from an image has ``frame.to_base`` (the rigid 4×4 taking patient coordinates,
-  RAS in metres, to the robot base frame; what ``portopt import segmentation`` writes).
-  Points are then written in the patient (image) frame: p_RAS = to_base⁻¹ · p_base [m],
-  then LPS = (−R, −A, S), × 1000 [mm].
-* Otherwise there is no patient frame: points are written in the robot base frame,
-  with the same axis flip (x, y negated) so that Slicer, which converts LPS to its RAS
-  on reading, shows the base frame's own coordinates. Each markup's description says
-  which frame it is in.
+One file, three markups: a point list (``Fiducial``: the port, labelled with z and α, the
+tumour centre and the RCM, which coincides with the port), a ``Line`` (the insertion axis,
+port → tumour centre) and a ``Curve`` (the task plan's tool-tip path, at most
+:data:`CURVE_POINTS` points). Control points in millimetres, ``coordinateSystem`` LPS:
+with ``frame.to_base`` (a case from an image) in the patient frame, p_RAS = to_base⁻¹ ·
+p_base [m], then LPS = (−R, −A, S) × 1000 [mm]; without one in the robot base frame with
+the same x, y flip. Each markup's description names its frame. Details: docs/method.md,
+``outputs/slicer.py``.
 """
 
 from __future__ import annotations

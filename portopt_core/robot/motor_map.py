@@ -1,24 +1,11 @@
 """Motor-to-joint maps of the Micro-IGES: q_u = f(θ_u) and L = ∂q_u/∂θ_u.
 
-The paper uses the nonlinear map of its reference [8], which we do not have. The
-map is therefore a pluggable piece (:class:`MotorMap`); the controller only ever
-sees motor values θ_u and the motor Jacobian J_u = J_q·L.
-
-The default, :class:`TendonCouplingMap`, is a smooth, invertible tendon model:
-
-* each bending motor drives its joint through a slightly nonlinear capstan,
-  g(θ) = θ + ε·sin θ with |ε| < 1, so g' = 1 + ε·cos θ > 0 (strictly monotone);
-* Elbow 2's tendon runs over Elbow 1, so bending Elbow 1 also rotates Elbow 2 by
-  −κ·g(θ_e1) (coupling κ);
-* Roll and Jaws are direct drives.
-
-    q_roll = θ_roll
-    q_e1   = g(θ_e1)
-    q_e2   = g(θ_e2) − κ·g(θ_e1)
-    q_w    = g(θ_w)
-    q_jaw  = θ_jaw
-
-L is lower triangular with a positive diagonal, so f is invertible everywhere.
+The paper's map (its reference [8]) is not available, so the map is pluggable
+(:class:`MotorMap`); the controller only sees motor values θ_u and J_u = J_q·L. The
+default, :class:`TendonCouplingMap`, is a smooth invertible tendon model: g(θ) = θ +
+ε·sin θ (|ε| < 1) per bending motor, Elbow 2's tendon over Elbow 1 (q_e2 = g(θ_e2) −
+κ·g(θ_e1)), Roll and Jaws direct; L is lower triangular with a positive diagonal, so f is
+invertible everywhere. The model in full: docs/method.md, ``robot/motor_map.py``.
 """
 
 from __future__ import annotations

@@ -1,36 +1,19 @@
 """Grid search over the permitted region, with resilience (Algorithm 1), in parallel.
 
-Every distinct location (grid ports, then their neighbours) is simulated once:
-a neighbour that coincides with a grid port (±5 cm / ±5° on the default grid) or
-with another port's neighbour reuses that run. Runs go to worker processes (one
-:class:`~portopt_core.sim.simulate.Simulator` each, created once per worker); results
-stream back in completion order through ``on_result`` for live displays.
-
-The package's modules, one concern each:
-
-* :mod:`.summary`: one simulation's JSON-ready summary, the location key;
-* :mod:`.faults`: the ``PORTOPT_FAULT`` test hook, one port run so that a failure marks
-  only that port;
-* :mod:`.processes`: process plumbing shared with the app (spawn context, executors);
-* :mod:`.pool`: the local worker pool and its watchdog;
-* :mod:`.ranking`: a port's resilience block, the rankings, Table I;
-* :mod:`.backends`: running batches locally (surviving dying workers) or on Dask;
-* :mod:`.run`: :func:`run_search` itself and its result.
-
-Everything public is importable from ``portopt_core.search`` as before.
+Every distinct location (grid ports, then their neighbours) is simulated once, in worker
+processes (one :class:`~portopt_core.sim.simulate.Simulator` per case each); results stream
+back in completion order through ``on_result``. Modules: :mod:`.summary` (a run's summary,
+the location key), :mod:`.faults` (one port run so that a failure marks only that port),
+:mod:`.processes` (spawn context, executors), :mod:`.pool` (the worker pool, its watchdog),
+:mod:`.ranking` (resilience blocks, rankings, Table I), :mod:`.backends` (local or Dask),
+:mod:`.run` (:func:`run_search`). Everything public is importable from here; the test
+harness's fault injection is :mod:`portopt_core.testing`'s.
 """
 
 from __future__ import annotations
 
 from .backends import MAX_DEATHS, MAX_UNEXPLAINED_BREAKS
-from .faults import (
-    FAULT_ENV,
-    FAULT_EXIT_CODE,
-    FAULT_KINDS,
-    QPFAIL_STEP,
-    fault_summary,
-    parse_faults,
-)
+from .faults import fault_summary
 from .pool import (
     PORT_TIMEOUT_S,
     SIMULATORS_PER_WORKER,
@@ -51,14 +34,10 @@ from .run import OWN_POOL_GRACE_S, SearchResult, as_array, run_search, simulate_
 from .summary import SCHEMA, Key, key, summarise
 
 __all__ = [
-    "FAULT_ENV",
-    "FAULT_EXIT_CODE",
-    "FAULT_KINDS",
     "MAX_DEATHS",
     "MAX_UNEXPLAINED_BREAKS",
     "OWN_POOL_GRACE_S",
     "PORT_TIMEOUT_S",
-    "QPFAIL_STEP",
     "SCHEMA",
     "SIMULATORS_PER_WORKER",
     "TABLE_ROWS",
@@ -74,7 +53,6 @@ __all__ = [
     "fault_summary",
     "init_child",
     "key",
-    "parse_faults",
     "process_executor",
     "rank_key_plain",
     "rank_key_resilient",

@@ -4,7 +4,6 @@ dying workers and hung simulations) or on a dask.distributed cluster."""
 from __future__ import annotations
 
 import itertools
-import os
 import signal
 import sys
 import traceback
@@ -18,12 +17,7 @@ from typing import Any
 
 from ..case.scene import Scene
 from ..sim.simulate import Simulator
-from .faults import (
-    FAULT_ENV,
-    _run_port,
-    fault_summary,
-    parse_faults,
-)
+from .faults import _run_port, fault_summary, injected_faults
 from .pool import WorkerPool, _new_simulator
 from .store import case_key
 from .summary import Key
@@ -39,7 +33,7 @@ def _dask_batch(
     sim = _DASK_SIMS.get(k)
     if sim is None:
         sim = _DASK_SIMS[k] = _new_simulator(scene_doc, config_doc)
-    faults = parse_faults(os.environ.get(FAULT_ENV))
+    faults = injected_faults()
     return [_run_port(sim, z, a, faults) for z, a in batch]
 
 

@@ -1,4 +1,4 @@
-"""Checking the search's shortcut against the exhaustive search (issue 13 §1).
+"""Checking the search's shortcut against the exhaustive search.
 
 :func:`shortcut_differences` lists what differs between a search document made with
 the shortcut (:mod:`.needed`) and one made with ``exhaustive=True`` for the same case,

@@ -1,26 +1,12 @@
-"""Which simulations can still change an answer (issue 13 §1): the search's shortcut.
+"""Which simulations can still change an answer: the search's shortcut.
 
-A grid port's own run decides its F (and the plain ranking, Table I's rows); its F*
-needs all 12 neighbours feasible. So a neighbour matters only while some grid port's
-F* is still open:
-
-* the port itself is simulated and feasible (scored), and
-* none of its neighbours is known to be infeasible, and
-* some neighbour is still unknown.
-
-Once one neighbour of a port is infeasible its F* is null whatever the others give, and
-an infeasible port has no F* at all: their remaining neighbours are skipped unless
-another open port needs them. Every F, every F*, ``best``, ``best_plain``, the ranks
-and Table I are then exactly what simulating everything gives (``exhaustive``; tested
-in tests/test_search_skip.py); what cannot be known without the skipped runs, the
-exact number of infeasible neighbours of a port without F*, is reported as known (a
-lower bound) with the number of neighbours not simulated (docs/method.md).
-
-The neighbours of open ports are simulated in rounds, so that the set simulated, and
-hence every number in the output, does not depend on which worker finished first: in
-round r each open port contributes its next 2^(r-1) unknown neighbours (1, 2, 4, 8: at
-most 4 rounds for 12 neighbours). A witness (an infeasible neighbour) found in one
-round spares the port's remaining neighbours in the next.
+A grid port's own run decides its F; its F* needs all 12 neighbours feasible. So a
+neighbour is simulated only while some grid port's F* is open (the port simulated and
+feasible, no neighbour known infeasible, some unknown), in rounds (each open port's next
+2^(r−1) unknown neighbours: 1, 2, 4, 8) so that what is simulated does not depend on which
+worker finished first. Every F, F*, rank, ``best``, ``best_plain`` and Table I equal the
+``exhaustive`` search's; a port without F* reports its known infeasible neighbours (a lower
+bound) and how many were not simulated. Why it is sound: docs/method.md, ``search/needed.py``.
 """
 
 from __future__ import annotations

@@ -18,11 +18,7 @@ from typing import Any
 
 from ..case.scene import Scene, scene_from_dict
 from ..sim.simulate import ControllerConfig, Simulator
-from .faults import (
-    FAULT_ENV,
-    _run_port,
-    parse_faults,
-)
+from .faults import _run_port, injected_faults
 from .processes import (
     init_child,
     process_executor,
@@ -161,7 +157,7 @@ def _simulate_task(
 ) -> list[dict[str, Any]]:
     """Worker entry point: simulate a batch of ports of a case (faults per port caught)."""
     sim = _simulator_for(scene_doc, config_doc)
-    faults = parse_faults(os.environ.get(FAULT_ENV))
+    faults = injected_faults()
     _announce(task_id, len(batch))
     out = [_run_port(sim, z, a, faults) for z, a in batch]
     _announce(None)
@@ -181,18 +177,13 @@ def _prepare_task(scene_doc: dict[str, Any], config_doc: dict[str, Any]) -> bool
 class WorkerPool:
     """A reusable pool of spawned worker processes for :func:`run_search`.
 
-    Created once (the app makes one at start), it keeps one Simulator per case in each
-    worker, so a search of a case seen before starts simulating at once. With ``warm``
-    (default: the shipped default scene) every worker builds that case's Simulator and
-    runs one port while the user is still looking at the page. A worker that dies (a
-    crash in native code, SIGKILL, ``os._exit``) breaks the executor; :func:`run_search`
-    then calls :meth:`restart` and resubmits what was lost.
-
-    Args:
-        workers: processes (default: all cores).
-        warm: a scene to warm the workers with, ``None`` for none, or ``True`` for the
-            default scene. config: its controller config.
-        port_timeout_s: the watchdog's limit per port [s] (see :meth:`_watch`).
+    Created once (the app makes one at start), it keeps one Simulator per case in each worker
+    (a case seen before starts at once). ``workers``: processes (default: all cores); ``warm``:
+    a scene every worker builds and runs one port of at start (``True``: the default scene,
+    ``None``: none), ``config`` its controller config; ``port_timeout_s``: the watchdog's
+    limit per port [s] (:meth:`_watch`). A worker that dies (a native crash, SIGKILL,
+    ``os._exit``) breaks the executor; :func:`run_search` then calls :meth:`restart` and
+    resubmits what was lost.
     """
 
     def __init__(

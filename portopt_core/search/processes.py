@@ -110,17 +110,11 @@ def init_child() -> None:
 def exit_with_parent() -> bool:
     """In a multiprocessing child: leave (``os._exit(0)``) as soon as the parent is gone.
 
-    A daemon thread waits on the parent's sentinel (a pipe the parent holds open: it
-    closes however the parent ends: a clean exit, SIGTERM before any handler exists,
-    SIGKILL, the OOM killer). Without it a pool worker blocked on its task queue waits
-    for ever: the child holds that queue's pipe open itself, so it never sees EOF, and it
-    also keeps multiprocessing's resource tracker alive. Returns False (and does
-    nothing) outside a multiprocessing child.
-
-    Not ``prctl(PR_SET_PDEATHSIG)``: Linux sends that signal when the *thread* that
-    created the child ends, and a ProcessPoolExecutor creates workers from whichever
-    thread submits (a search thread that finishes, the executor's manager thread), so
-    it would kill healthy workers; the sentinel follows the parent process itself.
+    A daemon thread waits on the parent's sentinel, which closes however the parent ends
+    (clean exit, SIGTERM, SIGKILL, the OOM killer); a pool worker blocked on its task queue
+    would otherwise wait for ever and keep the resource tracker alive. Returns False (and
+    does nothing) outside a multiprocessing child. Why not ``PR_SET_PDEATHSIG``:
+    docs/method.md, ``search/processes.py``.
     """
     parent = mp.parent_process()
     if parent is None:

@@ -1,22 +1,12 @@
-"""Finer answers without the full fine grid (issue 13 §3): ``run_search(refine=True)``.
+"""Finer answers without the full fine grid: ``run_search(refine=True)``.
 
-The paper's 5 cm / 5° grid can miss the optimum between its points. After the grid,
-the search looks at a finer lattice (:data:`FINE_Z_STEP_M`, :data:`FINE_ALPHA_STEP_DEG`:
-1 cm / 1°, anchored at the region's lower corner, clipped to the region) only near the
-best resilient ports, reusing every simulation already made (a 1 cm / 1° lattice holds
-the coarse grid and every neighbour at ±1, ±3, ±5 cm / °):
-
-1. **Seeds**: the :data:`SEEDS` best grid ports by F* (only ports with a full F*).
-2. **Windows**: every fine port within ±:data:`WINDOW` lattice steps of a seed (in z and
-   α), scored like grid ports (the neighbour shortcut of :mod:`.needed` included).
-3. **Climb**: while the best fine port found so far has an unexplored fine port within
-   ±WINDOW steps, a window round it is scored too (at most :data:`MAX_CLIMBS` times).
-
-``best_refined`` is the best by F* of every port scored (grid and fine). When it can
-miss: the fine optimum lies in a basin whose grid ports are not among the SEEDS best
-(F* spans ~27 decades and is rough: a narrow peak between two poor grid ports), or it
-is reached only through a valley the climb does not cross (the climb moves only to a
-better port). benchmarks/bench_refine.py compares it with the full fine search.
+After the grid, the search scores a 1 cm / 1° lattice (:data:`FINE_Z_STEP_M`,
+:data:`FINE_ALPHA_STEP_DEG`, anchored at the region's lower corner, clipped to it) only near
+the best resilient ports, reusing every simulation: windows of ±:data:`WINDOW` lattice steps
+round the :data:`SEEDS` best grid ports by F*, then round the best fine port while it has
+unexplored lattice ports within ±WINDOW (at most :data:`MAX_CLIMBS` times).
+``best_refined`` is the best by F* of every port scored. When it can miss:
+docs/method.md, ``search/refine.py`` (and "Finer answers: --refine").
 """
 
 from __future__ import annotations

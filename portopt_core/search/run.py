@@ -71,7 +71,7 @@ class SearchResult:
             "table": self.table,
             "stats": self.stats,
             # Only what was asked for: `best_refined` and `refined` with refine=True (a
-            # search without them writes the document as before).
+            # search without refine writes neither key).
             **self.extra,
         }
 
@@ -96,35 +96,15 @@ def run_search(
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
-    Work goes best-first: grid ports (plain scores) before neighbours, and the first
-    batches hold one port each so that the first result arrives after one simulation.
-    A port whose simulation raises, or whose worker process dies twice, is marked
-    infeasible with the reason (``fault`` in its summary) and the search goes on.
-
-    Args:
-        store_path: SQLite store (:class:`~.store.ResultStore`): the case is
-            recorded at the start, every finished simulation is committed as it arrives,
-            and stored runs of the same case and software version are reused
-            (``stats.reused``). Fault-marked ports are not stored (a rerun retries them).
-        on_result: called in this process as each simulation arrives with
-            (summary, done, total); summaries of grid ports have ``"grid": True``.
-        should_stop: polled between results; when it returns True the search is
-            cancelled (pending work dropped) and what finished is returned.
-        progress: show a tqdm bar on stderr.
-        dask_address: run the simulations on this dask.distributed scheduler
-            (its workers need portopt installed) instead of local processes.
-        pool: a warm :class:`WorkerPool` to use (kept alive afterwards); by default a
-            pool is created for this search and shut down at its end.
-        compute: False to simulate nothing: only stored runs are used (reopen a case).
-        port_timeout_s: local workers only: a simulation not finished after this long
-            [s] is stopped and its port marked (``None``: wait for ever).
-        exhaustive: simulate every location (every neighbour of every grid port), as
-            before the shortcut of :mod:`.needed`: the check of that shortcut. By
-            default a neighbour is simulated only while some port's F* depends on it;
-            every F, F*, rank, ``best``, ``best_plain`` and Table I are the same either
-            way, and ``stats.skipped`` counts the locations left out.
-        refine: after the grid, score a 1 cm / 1° lattice round the best resilient
-            ports (module .refine) and report ``best_refined`` (needs resilience).
+    Best-first (grid ports before neighbours, one-port first batches). A port whose simulation
+    raises, runs past ``port_timeout_s`` [s] (local workers; None: no limit) or whose worker
+    dies twice is marked infeasible (``fault``) and the search goes on. ``store_path``: SQLite
+    store, reused and written as results arrive (fault-marked ports never); ``on_result(summary,
+    done, total)`` in this process; ``should_stop()`` polled between results (cancels);
+    ``pool``: a warm :class:`WorkerPool` (default: one for this search); ``dask_address``: a
+    dask scheduler instead; ``compute=False``: stored runs only; ``exhaustive``: every
+    neighbour (same answers); ``refine``: also the fine lattice (needs resilience).
+    Every argument in full: docs/method.md, ``search/run.py``.
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
@@ -160,7 +140,7 @@ def run_search(
                 reused += 1
     # The shortcut (module .needed): grid ports first, then only the neighbours whose
     # result can still change an F*, in rounds. Without resilience there is nothing to
-    # skip; exhaustive simulates every location, as before the shortcut.
+    # skip; exhaustive simulates every location.
     shortcut = resilience and not exhaustive
     done = len(results)
     # Every port scored like a grid port: the grid, then (refine) the fine windows.

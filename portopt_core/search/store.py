@@ -1,20 +1,13 @@
 """The case and run store: every finished simulation, kept in SQLite so work survives.
 
-Two tables. ``cases`` holds one row per case (scene without its region + controller
-config, see :func:`case_key`) with the scene document of its latest search (region
-included), the config, the scene hash, the software version and times. ``runs`` holds
-one row per simulated location of a case: the JSON summary that
-:func:`.summarise` writes, with the software version that made it.
-
-Durability: WAL journal, one transaction per :meth:`ResultStore.put`. Once ``put``
-returns, the run survives the process being killed (SIGKILL) at any later moment;
-``synchronous=NORMAL`` means a power cut may lose the last few commits, never the
-file's consistency. ``busy_timeout`` lets two processes (two app tabs, the CLI and the
-app) share one file. The file carries SQLite's ``application_id`` and a schema
-version (``user_version``) so that a random file given as a store is refused clearly.
-
-The region is left out of the case key on purpose: the same port of the same case gives
-the same run whatever region it was searched in, so a wider search reuses a narrower one.
+Two tables: ``cases`` (one row per case: scene without its region + controller config,
+:func:`case_key`, with its latest scene document, config, hash, version and times) and
+``runs`` (one row per simulated location: :func:`.summarise`'s JSON and the version that
+made it). The region is not in the case key: a port's run is the same whatever region it
+was searched in. WAL journal, one transaction per :meth:`ResultStore.put` (a returned put
+survives SIGKILL; ``synchronous=NORMAL``: a power cut may lose the last commits, never
+consistency); ``busy_timeout`` lets processes share the file; ``application_id`` and
+``user_version`` identify it. Details: docs/method.md, ``search/store.py``.
 """
 
 from __future__ import annotations

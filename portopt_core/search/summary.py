@@ -48,14 +48,14 @@ def summarise(run: PortRun) -> dict[str, Any]:
         "qp_fallbacks": run.qp_fallbacks,
     }
     if run.clearance is not None:
-        # The whole robot's clearance to the table and the body (issue 11): the binding
+        # The whole robot's clearance to the table and the body: the binding
         # link's smallest signed distance, which link, and the per-link detail.
         if out["metrics"] is not None:
             out["metrics"]["clearance_m"] = _finite(run.clearance.min_m)
         out["errors"]["clearance_link"] = run.clearance.binding.label
         out["clearance"] = run.clearance.to_dict()
     if run.organs is not None:
-        # The tool against the organs it must not cross (issue 18): the binding organ's
+        # The tool against the organs it must not cross: the binding organ's
         # clearance of the tool's surface [m] (< 0: inside by that depth), which organ,
         # and every organ's closest approach.
         if out["metrics"] is not None:
@@ -67,7 +67,7 @@ def summarise(run: PortRun) -> dict[str, Any]:
     if run.postures_tried > 1:
         out["postures_tried"] = run.postures_tried
     if g.extrapolated:
-        # On skin swept beyond a short scan's end (issue 18 §3): written only when so, so
+        # On skin swept beyond a short scan's end: written only when so, so
         # every other document stays byte-identical.
         out["extrapolated"] = True
     if g.on_skin:

@@ -1,16 +1,12 @@
 """daqp's C entry point ``daqp_quadprog``, called from compiled (numba) code.
 
-The step's three QPs cost ~3–4 µs each in daqp's C code, but ``daqp.solve`` adds
-~4–9 µs a call around it (keyword settings, result arrays and dict, memoryviews). The
-compiled step (:func:`.step_kernel.step`) therefore calls the very function the
-wrapper calls, in the wrapper's own shared library, with the same problem, the same
-settings and buffers: the same arithmetic, so the same bits (tested on recorded QPs,
-``tests/test_step_speed.py``).
-
-The structs below mirror daqp 0.11's ``csrc/include/types.h`` (``DAQPProblem``,
-``DAQPSettings``) and ``api.h`` (``DAQPResult``); another daqp version is refused at
-import (:data:`SUPPORTED`), and :func:`self_check` compares this path with
-``daqp.solve`` bit for bit before a Simulator uses it.
+The compiled step (:func:`.step_kernel.step`) calls the very C function ``daqp.solve``
+wraps, in the wrapper's own shared library, with the same problem, settings and buffers:
+the same bits (tested on recorded QPs, ``tests/test_step_speed.py``), without the wrapper's
+~4–9 µs a call. The structs mirror daqp 0.11's ``types.h`` and ``api.h``; another daqp
+version is refused at import (:data:`SUPPORTED`), and :func:`self_check` compares this
+path with ``daqp.solve`` bit for bit before a Simulator uses it.
+Costs and the structs' sources: docs/method.md, ``sim/daqp_c.py``.
 """
 
 from __future__ import annotations

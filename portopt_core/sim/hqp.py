@@ -1,31 +1,13 @@
-"""Hierarchical quadratic programming (HQP) over joint/motor velocities.
+"""Hierarchical quadratic programming (HQP) over joint/motor velocities: the reference path.
 
-For levels n = 1..N (highest priority first) solve
-
-    min_q̇  ½‖ṽ_n − J_n q̇‖² + ½‖Λ q̇‖² (+ ½ w‖ṽ_extra − J_extra q̇‖²)
-    s.t.   J_k q̇ = J_k q̇_k              for every higher level k < n
-           lb ≤ q̇ ≤ ub
-
-The equalities are imposed exactly by writing q̇ = q̇_{n−1} + Z w, Z an orthonormal
-basis of the null space of the stacked higher-level Jacobians (from an SVD): the
-feasible set is the same as the paper's stacked equalities, but the QP has no
-redundant equality rows (stacking 2 + 6 + 6 rows on 12 unknowns makes them
-linearly dependent, which active-set and ALM solvers handle poorly).
-
-Building a level (:func:`build_level`) is kept apart from solving it
-(:meth:`HQPSolver.solve`): a built level can be inspected and tested.
-
-This is the readable reference implementation of the controller's QPs; the default,
-compiled path (:mod:`.step_kernel`, driven by :mod:`.simulate`) solves the same
-reduced problems with daqp called directly, and tests hold the two equal.
-
-Backends (``BACKENDS``): "daqp" through qpsolvers (the default); "proxsuite", dense
-ProxQP with one persistent object per problem size, warm started from the previous
-call's solution; "qpsolvers-proxqp", a fresh ProxQP problem per call through
-qpsolvers (the naive baseline of the benchmarks). Fallback when a level fails (status
-not solved, NaN, or — for proxsuite — the box violated by more than 1e-7): the same QP
-with daqp; if that fails too, the level keeps the higher level's solution, which
-satisfies every constraint and every higher level exactly. Fallbacks are counted.
+For levels n = 1..N (highest first): min ½‖ṽ_n − J_n q̇‖² + ½‖Λ q̇‖² (+ a weighted extra
+term) s.t. J_k q̇ = J_k q̇_k for every k < n and lb ≤ q̇ ≤ ub, the equalities imposed
+exactly by q̇ = q̇_{n−1} + Z w (Z an orthonormal null-space basis, SVD). :func:`build_level`
+builds a level, :meth:`HQPSolver.solve` solves it. Backends (``BACKENDS``): "daqp" through
+qpsolvers (default), "proxsuite" (persistent, warm-started), "qpsolvers-proxqp" (the
+benchmarks' baseline); a failed level (for proxsuite also the box violated by > 1e-7)
+falls back to daqp, then keeps the higher level's solution (counted). The compiled path
+(:mod:`.step_kernel`) solves the same problems. Why: docs/method.md, ``sim/hqp.py``.
 """
 
 from __future__ import annotations

@@ -1,29 +1,13 @@
 """Does the tool cross an organ? The organ check of every tracked run.
 
-The repulsive field (the paper's level 3) only pushes the tool away from the organs: it
-does not forbid crossing one, and on a real scan a port can send the shaft through the
-liver on its way to the tumour while its scores look fine. So after every tracked run
-(insertion, orientation and cut, every control step) the part of the tool inside the
-body — the shaft from the port on, the four articulated segments and the tip — is
-measured against every organ except the tumour's host (the tool must cut in that one).
-
-Distances are signed distances from the tool's centre line to each organ's surface,
-minus the tool's radius (``TOOL_RADIUS_M``), so a negative value is how deep the tool's
-surface goes into the organ:
-
-* a sphere organ: the closed form (segment to centre, minus the radius); exact;
-* a mesh organ: its signed-distance grid (:mod:`portopt_core.case.sdf`, the same grid as its
-  field), marched along each segment (sphere tracing): at a sample of value v the next
-  sample is ``max(v − m, 0) + max(STEP_M, REL_STEP·v)`` further on, with m the smallest
-  value found so far. The sdf is 1-Lipschitz, so no skipped point is below
-  ``m − max(STEP_M, REL_STEP·v)``: the minimum is found to ``STEP_M`` (0.5 mm) where it
-  is below 5 mm (and inside the organ), to 10 % above, plus the grid's interpolation
-  error (µm, docs/performance.md). Outside the grid's box (≥ 6 cm from the organ) the
-  distance to the mesh's bounding box is used: a lower bound.
-
-A port whose tool goes deeper than ``safety.organ_tolerance_m`` (2 mm) into an organ is
-infeasible, unless the organ is ``displaceable`` (bowel that the surgeon retracts): that
-is a warning on the port. See docs/method.md, "Organs the tool may not cross".
+Every control step of insertion, orientation and cut, the tool inside the body (the shaft
+from the port on, the four articulated segments, the tip) is measured against every organ
+but the tumour's host: signed distance of the centre line minus ``TOOL_RADIUS_M`` [m] (< 0:
+the depth inside). Spheres in closed form (exact); meshes by sphere tracing their distance
+grid, exact to ``STEP_M`` (0.5 mm) below 5 mm, to ``REL_STEP`` (10 %) above, plus the grid's
+error; beyond the grid's box a lower bound. Deeper than ``safety.organ_tolerance_m`` (2 mm)
+makes the port infeasible (a ``displaceable`` organ: a warning). The march and its bound:
+docs/method.md, ``sim/organ_check.py`` (and "Organs the tool may not cross").
 """
 
 from __future__ import annotations
@@ -41,7 +25,7 @@ from .organ_fields import KIND_SPHERE, OrganFields
 if TYPE_CHECKING:
     from ..case.scene import Scene
 
-#: The tool's radius [m]: the shaft of ``iges_base.stl`` (4 mm; collision_geometry).
+#: The tool's radius [m]: the shaft of ``iges_base.stl`` (4 mm; clearance.geometry).
 TOOL_RADIUS_M = 0.004
 #: Smallest step [m] of the march along a segment: the check's accuracy near an organ.
 STEP_M = 0.0005
@@ -76,19 +60,14 @@ def _mesh_value(meta, data, k, box, px, py, pz, sd):
 def organ_minima(tool, rcm, seg, check, kind, centre, radius, meta, data, boxes, out):
     """Per organ, the smallest signed distance of the tool inside the body over a run.
 
-    Args:
-        tool (N, 6, 3): the centre line's vertices per step [m]; rcm (N, 3): the tool
-            point at the port [m], on segment ``seg`` (N,) of the centre line: the part
-            inside the body runs from it to the tip.
-        check (k,): whether organ k is checked; kind (k,): KIND_SPHERE or KIND_MESH;
-            centre (k, 3), radius (k,): a sphere's [m]; meta, data: the packed grids;
-            boxes (k, 6): a mesh's bounds (min xyz, max xyz) [m].
-        out (k, 6): written: min distance [m] (centre line; +inf if not checked), step,
-            segment, and the point [m].
-
-    A mesh organ is marched along the inside part as one path by arc length (a point
-    an arc length r further on is within r in space, so the Lipschitz bound holds across
-    the vertices): an organ far from the whole tool costs 2–3 samples a step.
+    ``tool`` (N, 6, 3): the centre line's vertices per step [m]; ``rcm`` (N, 3): the tool point
+    at the port [m], on segment ``seg`` (N,) (the inside part runs from it to the tip).
+    ``check`` (k,): organ k checked; ``kind`` (k,): KIND_SPHERE or KIND_MESH; ``centre`` (k,
+    3), ``radius`` (k,) [m]: a sphere's; ``meta``, ``data``: the packed grids; ``boxes`` (k,
+    6): a mesh's bounds (min xyz, max xyz) [m]. ``out`` (k, 6) is written: min distance [m]
+    (centre line; +inf if not checked), step, segment, and the point [m]. A mesh organ is
+    marched along the inside part as one path by arc length (docs/method.md,
+    ``sim/organ_check.py``).
     """
     n_steps = tool.shape[0]
     n_org = check.shape[0]

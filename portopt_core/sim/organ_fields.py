@@ -1,17 +1,12 @@
 """The repulsive fields of a scene's organs, as the controller's two paths use them.
 
-The paper's field of a sphere of radius δ is v = k1·exp(−k2·d²/δ²)·d/‖d‖, d from the
-centre. A mesh organ generalises it with its signed distance sdf(p) (negative inside):
-ρ = sdf(p) + δ and v = k1·exp(−k2·ρ²/δ²)·∇sdf(p); for a sphere of radius δ, sdf + δ is the
-distance to the centre and ∇sdf is d/‖d‖, so the sphere is the special case. A sphere
-organ keeps the closed form (its arithmetic is unchanged, bit for bit); a mesh organ's
-sdf and ∇sdf come from a grid sampled once per case (:mod:`.sdf`).
-
-The organ that hosts the tumour (``hosts_tumor``) would push the tool off the very
-contour it must cut: its field is multiplied by a weight that is 0 within
-``size + FADE_INNER_M`` of the tumour centre (size: the contour's largest distance from
-the centre), 1 beyond ``size + FADE_OUTER_M``, a smoothstep between. Within that ball the
-other organs still repel. See docs/method.md.
+A sphere of radius δ: the paper's v = k1·exp(−k2·d²/δ²)·d/‖d‖ (d from the centre), in
+closed form. A mesh organ: ρ = sdf(p) + δ, v = k1·exp(−k2·ρ²/δ²)·∇sdf(p) (sdf negative
+inside, from a grid sampled once per case: :mod:`.sdf`), of which the sphere is the special
+case. The organ that hosts the tumour (``hosts_tumor``) is weighted 0 within ``size +
+FADE_INNER_M`` of the tumour centre (size: the contour's largest distance from it), 1
+beyond ``size + FADE_OUTER_M``, a smoothstep between. docs/method.md, ``sim/organ_fields.py``
+(and "Mesh organs and the skin").
 """
 
 from __future__ import annotations

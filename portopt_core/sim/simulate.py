@@ -1,24 +1,13 @@
 """Simulate the surgical task from one port with the 3-level HQP, and score it.
 
-Levels (highest first), solved every control step by :class:`~.hqp.HQPSolver`:
-
-1. RCM — the tool point nearest the port may not move sideways. Two rows
-   perpendicular to the *current* local tool axis (the shaft, or the articulated
-   segment that is at the port at the start of insertion); ṽ = Nᵀ(v_port − k_rcm·e⊥).
-2. Tip — full 6-D twist: feed-forward plus proportional correction of the pose error,
-   ṽ_P = [v_ref + k_pos·(p_ref − p); ω_ref + k_ori·log(R_ref Rᵀ)].
-3. Obstacles — per organ, the nearest of the 34 tool points; v_rep of Eq. (4),
-   keeping the component perpendicular to that point's velocity under the level-2
-   solution. During insertion a weighted posture term (IGES elbows and wrist to
-   straight) is added to this last level: with 2 organs the obstacle rows already
-   use the 4 DOF left by levels 1–2, so a separate 4th level would have no freedom.
-
-Two implementations of the same controller (``ControllerConfig.implementation``):
-"fast" (default) — pinocchio kinematics, then one compiled call a step
-(:func:`.step_kernel.step`: the arithmetic, and daqp's C solver called directly; 0.40 of
-the ~46 µs a step it took before issue 13, the same bits); "reference" — readable numpy
-over :mod:`.hqp` (~500 µs a step). Tests compare them port by port; a full search
-agrees to 1.6e-10 (docs/performance.md).
+Levels (highest first), every control step: (1) RCM, two rows perpendicular to the current
+local tool axis, ṽ = Nᵀ(v_port − k_rcm·e⊥); (2) the tip's 6-D twist, ṽ_P = [v_ref +
+k_pos·(p_ref − p); ω_ref + k_ori·log(R_ref Rᵀ)]; (3) obstacles, per organ the nearest of the
+34 tool points and v_rep of Eq. (4), with the IGES posture term during insertion.
+``ControllerConfig.implementation``: "fast" (default; pinocchio, then one compiled
+:func:`.step_kernel.step` a step, ~28 µs) or "reference" (numpy over :mod:`.hqp`, ~500 µs);
+a full search agrees to 1.6e-10 (docs/performance.md). The levels in full:
+docs/method.md, ``sim/simulate.py`` (and "Controller").
 """
 
 from __future__ import annotations
@@ -70,56 +59,56 @@ POSTURE_INDICES = np.array([N_ARM + 1, N_ARM + 2, N_ARM + 3])
 class ControllerConfig:
     """Gains and tolerances of a simulation (fixed for a whole search, recorded in its output).
 
-    Attributes:
-        damping_arm, damping_iges: Λ's diagonal for arm joints / IGES motors (dimensionless).
-        k_rcm: RCM drift feedback [1/s]. k_pos, k_ori: tip pose feedback [1/s].
-        k_posture: IGES straightening gain [1/s]; w_posture: its weight in the last level.
-        k1 [m/s], k2 [-]: repulsive field constants (paper: 20, 5); δ is each organ's radius.
-        rcm_tol_m: RCM error beyond which the port is infeasible [m].
-        reach_tol_m, reach_axis_tol_deg: reach accuracy required [m], [deg].
-        home_s, ready_s: durations of the replayed home → ready → port motion [s] (not scored).
-        qp_backend: QP solver of the reference path: "daqp" or "proxsuite" (persistent,
-            warm-started) through :mod:`.hqp`, or "qpsolvers-proxqp" (every level through
-            ``qpsolvers.solve_qp(..., solver="proxqp")``: the naive baseline of the benchmarks).
-        implementation: "fast" (compiled step arithmetic in :mod:`.step_kernel`, daqp called
-            directly) or "reference" (readable numpy, solver chosen by ``qp_backend``).
-            Both compute the same controller; tests compare them.
-        clearance: check the whole robot against the table and the body over the replayed
-            reach and every tracked phase (:mod:`portopt_core.clearance.check`); a robot closer than
-            the scene's ``safety.clearance_m`` makes the port infeasible.
-        clearance_every: the sweep checks every this-many steps, with the swept-capsule
-            bound in between (:meth:`.CollisionModel.sweep`).
-        approach_standoff_m [m], approach_step_deg [deg]: the replayed reach's approach
-            round the torso (:func:`.reach_replay.reach_replay`).
-        table_raise_m: moves the operating table along the body's anterior direction [m]
-            (what-if and test cases: a table raised into the arm's path); 0 in use.
-        organ_check: check the tool inside the body against every organ but the tumour's
-            host over the tracked phases (:mod:`.organ_check`); crossing one deeper than
-            the scene's ``safety.organ_tolerance_m`` makes the port infeasible (a
-            displaceable organ: a warning).
+    Each field's meaning and unit is in its comment; ``implementation`` "fast" and
+    "reference" compute the same controller (tests compare them).
     """
 
+    #: Λ's diagonal for arm joints / IGES motors (dimensionless).
     damping_arm: float = 0.02
     damping_iges: float = 0.02
+    #: RCM drift feedback [1/s].
     k_rcm: float = 10.0
+    #: Tip pose feedback, position and orientation [1/s].
     k_pos: float = 10.0
     k_ori: float = 10.0
+    #: IGES straightening gain [1/s] and its weight in the last level.
     k_posture: float = 5.0
     w_posture: float = 1.0
+    #: Repulsive field constants, k1 [m/s] and k2 [-] (paper: 20, 5); δ is each organ's radius.
     k1: float = 20.0
     k2: float = 5.0
+    #: RCM error beyond which the port is infeasible [m].
     rcm_tol_m: float = 0.005
+    #: Reach accuracy required [m], [deg].
     reach_tol_m: float = 0.001
     reach_axis_tol_deg: float = 1.0
+    #: Durations of the replayed home → ready → port motion [s] (not scored).
     home_s: float = 1.0
     ready_s: float = 1.5
+    #: QP solver of the reference path: "daqp" or "proxsuite" (persistent, warm-started)
+    #: through :mod:`.hqp`, or "qpsolvers-proxqp" (every level through
+    #: ``qpsolvers.solve_qp(..., solver="proxqp")``: the naive baseline of the benchmarks).
     qp_backend: str = "daqp"
+    #: "fast" (compiled step arithmetic in :mod:`.step_kernel`, daqp called directly) or
+    #: "reference" (readable numpy, solver chosen by ``qp_backend``).
     implementation: str = "fast"
+    #: Check the whole robot against the table and the body over the replayed reach and
+    #: every tracked phase (:mod:`portopt_core.clearance.check`); a robot closer than the
+    #: scene's ``safety.clearance_m`` makes the port infeasible.
     clearance: bool = True
+    #: The sweep checks every this-many steps, with the swept-capsule bound in between
+    #: (:meth:`.CollisionModel.sweep`).
     clearance_every: int = 20
+    #: The replayed reach's approach round the torso, standoff [m] and step [deg]
+    #: (:func:`.reach_replay.reach_replay`).
     approach_standoff_m: float = 0.15
     approach_step_deg: float = 30.0
+    #: Moves the operating table along the body's anterior direction [m] (what-if and test
+    #: cases: a table raised into the arm's path); 0 in use.
     table_raise_m: float = 0.0
+    #: Check the tool inside the body against every organ but the tumour's host over the
+    #: tracked phases (:mod:`.organ_check`); crossing one deeper than the scene's
+    #: ``safety.organ_tolerance_m`` makes the port infeasible (a displaceable organ: a warning).
     organ_check: bool = True
 
     def damping(self) -> np.ndarray:
@@ -168,15 +157,12 @@ class PortRun:
     Attributes:
         geometry: where the port is; feasible / reason: whether the task succeeded and why not.
         metrics: the six aggregates (None when the arm could not reach the port).
-        rcm_max_m, tip_max_m, tip_cut_max_m: worst RCM / tip errors over the tracked phases [m].
-        rcm_reach_m: RCM error right after the reach phase [m] (tip-to-port distance).
+        rcm_max_m, tip_max_m, tip_cut_max_m: worst RCM / tip errors, tracked phases [m];
+            rcm_reach_m: RCM error right after the reach (tip-to-port distance) [m].
         steps: control steps simulated; qp_fallbacks / qp_failures: levels that fell back / failed.
-        clearance: the robot's clearance over the run (None: not checked or not tracked).
-        postures_tried: arm postures (IK seeds' solutions) simulated for this port: more
-            than 1 when the first one's arm came too close and another was tried.
-        organs: the tool's approach to each organ over the run (None: not checked or
-            not tracked); warnings: what the surgeon must know of a feasible port (a
-            displaceable organ crossed).
+        clearance, organs: the robot's clearance, the tool's approach to each organ (None: not
+            checked or not tracked); warnings: what the surgeon must know of a feasible port.
+        postures_tried: arm postures simulated (> 1: the first one's arm came too close).
     """
 
     geometry: PortGeometry

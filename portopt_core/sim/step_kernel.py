@@ -1,31 +1,13 @@
 """Compiled (numba) arithmetic of one control step: the fast path of :mod:`.simulate`.
 
-Same mathematics as the readable reference path (``Simulator(...,
-ControllerConfig(implementation="reference"))``), which tests compare it with. Pinocchio
-still evaluates the kinematics each step (joint placements and the WORLD-frame joint
-Jacobian ``data.J``); daqp solves the three QPs. Everything else of a step is one
-compiled call, :func:`step`, which runs in order:
-
-* :func:`stage_tasks` — tool points, tip pose error, RCM rows, the nearest tool
-  point to each organ and its repulsive velocity, the QP box, the scores δ and s,
-  level 1's QP, the null spaces of levels 1 and 1–2 and the reduced Hessians;
-* level 1's QP, by daqp's C entry (:func:`.daqp_c.quadprog`);
-* :func:`stage_level2` — add level 1's solution, build level 2's reduced QP; its QP;
-* :func:`stage_level3` — the obstacle level's targets (perpendicular to the motion
-  under the level-2 solution) and its objective, posture term included; its QP;
-* :func:`stage_finish` — the last level's solution, the step cost c, and the
-  next state.
-
-One call a step, not four plus three ``daqp.solve``: the stages' Python glue (numba
-checking ~30 arguments, daqp's wrapper building its result) cost more than their
-arithmetic (docs/performance.md, "A faster control step").
-
-Units as in the reference: m, rad, s; Jacobians with respect to the state
-x = [q_arm, θ_motors].
-
-Pinocchio joint ids used below (serial chain, id j drives velocity column j − 1):
-7 = iiwa_joint_7 (the shaft rides on it), 8 roll, 9 elbow 1, 10 elbow 2, 11 wrist
-(the tip frame's parent), 12 jaws.
+The reference path's mathematics (``ControllerConfig(implementation="reference")``, which
+tests compare it with). Pinocchio evaluates the kinematics (joint placements, the
+WORLD-frame Jacobian ``data.J``); everything else is one compiled call, :func:`step`:
+:func:`stage_tasks`, level 1's QP (daqp's C entry, :func:`.daqp_c.quadprog`),
+:func:`stage_level2` and its QP, :func:`stage_level3` and its QP, :func:`stage_finish`.
+Units m, rad, s; Jacobians with respect to x = [q_arm, θ_motors]. Pinocchio joint ids (id j
+drives velocity column j − 1): 7 iiwa_joint_7 (the shaft), 8 roll, 9 elbow 1, 10 elbow 2,
+11 wrist (the tip frame's parent), 12 jaws. The stages: docs/method.md, ``sim/step_kernel.py``.
 """
 
 from __future__ import annotations
@@ -456,29 +438,12 @@ def stage_tasks(
     """Everything of step t that does not need a QP solution; returns (m1, m2), the
     dimensions of the null spaces of level 1 and of levels 1–2.
 
-    Args:
-        V: the workspace's views (:func:`_views`; the stages of one step share one set)
-            holding x, q, Lu on entry; J_rcm … Hr3, lb, ub, qdot (= clip(0, lb, ub)) are
-            written.
-        J_obs (3k×12), v_full (k, 3): written: per organ the nearest point's Jacobian and
-            v_rep [m/s].
-        J: pinocchio's WORLD-frame joint Jacobian (6×12); M7: placement (4×4) of joint 7;
-            chain (5, 4, 4): scratch for joints 8–12's placements; placements, axes: their
-            joint placements and axes (see :func:`iges_chain`); t: step; p_ref_t (3,) [m],
-            R_ref_t (3×3), v_ref_t (3,) [m/s], w_ref_t (3,) [rad/s], rcm_vel_t (3,) [m/s]:
-            the plan's rows of step t; port [m].
-        organ_c (k, 3), organ_r (k,) [m]: a sphere organ's centre and radius δ; a mesh
-            organ's δ (its centre row unused); shaft_off (28, 3), tip_off (3,) [m] in their
-            joints' frames, tip_rot (3×3); lim (5, 12): lower and upper limits with the
-            margin applied, speed limits, raw lower and upper limits; gains: k_rcm,
-            k_pos, k_ori, k_posture, w_posture, k1, k2, dt; damp2: Λ² diagonal.
-        rec: (N_steps, K) per-step record, written at row t (see ``record_layout``).
-        posture: whether the posture term is active (insertion).
-        organ_kind (k,) int64: 0 a sphere (the paper's field from its centre), 1 a mesh
-            (signed-distance grid k of grid_meta / grid_data, see :mod:`portopt_core.case.sdf`).
-        fade (k,): 1.0 for an organ that hosts the tumour (its field faded near it, see
-            :func:`fade_weight`), else 0.0; fade_params (5,): tumour centre [m], r_in,
-            r_out [m].
+    Reads x, q, Lu from the views ``V`` and writes J_rcm … Hr3, lb, ub, qdot (= clip(0, lb,
+    ub)) there, per organ the nearest point's Jacobian ``J_obs`` (3k×12) and v_rep ``v_full``
+    (k, 3) [m/s], and row t of ``rec``. Inputs: pinocchio's WORLD-frame Jacobian ``J`` (6×12),
+    joint 7's placement, the plan's rows of step t ([m], [m/s], [rad/s]), the port [m], the
+    organs (spheres, mesh grids, the host's fade), limits, gains and Λ². Every argument, its
+    shape and unit: docs/method.md, ``sim/step_kernel.py``.
     """
     (H1, g1, l1, u1, qdot, H2, g2, H3, Z1, Hr2, _gr2, _lo, _hi, Z2, Hr3, _gr3, lb, ub,
      J_rcm, v_rcm, J_tip, v_p, x, q, Lu) = V  # fmt: skip
@@ -809,20 +774,13 @@ def pack_ints(n_org: int, tendon: bool, axes: np.ndarray, organ_kind: np.ndarray
 def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data):
     """One whole control step t = KI[KI_T] in one compiled call; returns a status (0: done).
 
-    The stages in order (:func:`stage_tasks`, level 1's QP, :func:`stage_level2`, level
-    2's, :func:`stage_level3`, level 3's, :func:`stage_finish`), the QPs solved by daqp's
-    C entry (:func:`.daqp_c.quadprog`) with the arguments the step loop used to pass to
-    ``daqp.solve``: the same arithmetic as the separate stages, without the ~20 µs a
-    step their Python glue cost (numba's argument checks, daqp's wrapper). Then t
-    advances. Status bits: FAIL_L1/2/3 a level's QP failed (its solution not used),
-    NOT_FINITE q̇* is not finite (the state is then not to be used).
-
-    Args:
-        F: :func:`step_workspace` holding x, q, Lu. K, KI: :func:`pack_constants`,
-            :func:`pack_ints`. plan: :func:`pack_plan`. rec: the record (N, K).
-        J: pinocchio's WORLD-frame joint Jacobian (6×12) at q; R7 (3×3), p7 (3,) [m]:
-            joint 7's placement (pinocchio's own arrays, read in place).
-        grid_meta, grid_data: the organs' packed distance grids (:mod:`portopt_core.case.sdf`).
+    The stages and the three QPs (daqp's C entry, the arguments ``daqp.solve`` would get), then
+    t advances. Status bits: FAIL_L1/2/3 a level's QP failed (its solution not used),
+    NOT_FINITE q̇* is not finite (the state is then not to be used). ``F``:
+    :func:`step_workspace` (x, q, Lu); ``K``, ``KI``: :func:`pack_constants`,
+    :func:`pack_ints`; ``plan``: :func:`pack_plan`; ``rec``: the record (N, K); ``J``:
+    pinocchio's WORLD-frame joint Jacobian (6×12) at q; ``R7`` (3×3), ``p7`` (3,) [m]: joint
+    7's placement (read in place); ``grid_meta``, ``grid_data``: the organs' packed grids.
     """
     t = KI[KI_T]
     n_org = KI[KI_NORG]

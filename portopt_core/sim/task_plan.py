@@ -1,19 +1,12 @@
 """The surgical task plan of one candidate port: reference tip poses and twists.
 
-Phases (the number of steps is the same for every port of a search):
-
-1. reach   — arm only, IGES straight, tool tip to the port with the shaft on the
-             line port → tumour (solved by :mod:`.reach`, not tracked);
-2. insert  — the tip moves on the straight line port → tumour centre, orientation
-             held (tool axis = insertion direction), RCM on the port;
-3. orient  — the tip turns to the cutting orientation (tool axis = −plane normal,
-             i.e. perpendicular to the tumour's plane, pointing into it) by the
-             smallest rotation, and moves from the tumour's centre to the start of
-             its contour (1.2 cm by default) so that the cut starts on the contour;
-4. cut     — the tip runs once round the contour at the cutting orientation.
-
-Every segment uses a minimum-jerk time scaling s(τ) = 10τ³ − 15τ⁴ + 6τ⁵, so the
-feed-forward velocities start and end at zero.
+Phases (the same number of steps for every port of a search): reach (arm only, IGES
+straight, tip to the port with the shaft on the line port → tumour; :mod:`.reach`, not
+tracked); insert (the tip on the straight line to the tumour centre, orientation held,
+RCM on the port); orient (the smallest rotation to tool axis = −plane normal, the tip
+moving 1.2 cm by default from the centre to the contour's start); cut (once round the
+contour). Every segment is minimum-jerk, s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (velocities start
+and end at zero). The phases in full: docs/method.md, ``sim/task_plan.py``.
 """
 
 from __future__ import annotations
@@ -63,15 +56,14 @@ class PortGeometry:
     """Where a port is and how the tool goes in.
 
     Attributes:
-        z_m: displacement along the torso axis [m]; alpha_deg: angle round it [deg].
+        z_m, alpha_deg: displacement along the torso axis [m], angle round it [deg].
         position_m: the port on the skin [m]; normal: outward skin normal (unit).
-        direction: insertion direction, port → tumour centre (unit).
-        depth_m: distance port → tumour centre [m].
-        off_skin: why there is no port at (z, α) (the ray misses the skin), else "". Then
+        direction: insertion direction, port → tumour centre (unit); depth_m: its length [m].
+        off_skin: why there is no port at (z, α) (the ray misses the skin), else ""; then
             position and normal are the torso cylinder's, for display only.
         on_skin: the port is a skin point (position and normal from the skin mesh).
-        extrapolated: the port lies on skin extrapolated beyond a short scan's end
-            (``skin.scanned_z_m``): the body there is a guess, organs beyond are unknown.
+        extrapolated: on skin extrapolated beyond a short scan's end (``skin.scanned_z_m``):
+            the body there is a guess, organs beyond are unknown.
     """
 
     z_m: float
