@@ -105,6 +105,27 @@ def call_hooks(name: str, *args: Any) -> None:
             fn(*args)
 
 
+# -- a shared worker pool ---------------------------------------------------------------
+
+#: A warm search pool lent to every run_search that brings none (tests only: each search
+#: would otherwise spawn and warm its own worker processes, ~5 s of CPU apiece).
+_shared_pool: Any = None
+
+
+def share_pool(pool: Any) -> None:
+    """Lend ``pool`` (a :class:`~.search.pool.WorkerPool`; None: stop) to the searches that
+    bring none, as the app lends its own to the searches it runs."""
+    global _shared_pool
+    if pool is not None and not enabled():
+        raise RuntimeError(f"testing seams are off: call testing.enable() or set {TESTING_ENV}=1")
+    _shared_pool = pool
+
+
+def shared_pool() -> Any:
+    """The pool lent by :func:`share_pool`, or None (always None unless testing is on)."""
+    return _shared_pool if enabled() else None
+
+
 # -- fault injection -------------------------------------------------------------------
 
 

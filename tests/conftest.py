@@ -81,6 +81,75 @@ def pytest_configure(config: pytest.Config) -> None:
     Simulator(default_scene()).run(0.0, 100.0)
 
 
+#: Modules whose tests drive Chromium (``browser``) though not every test says so.
+BROWSER_MODULES = {"test_page_idle", "test_report_browser", "test_upload_toast"}
+#: Modules whose every test starts processes of its own: searches on worker pools, the
+#: app with its workers, the CLI or the app in a subprocess, signals, a wheel's venv.
+PROCESS_MODULES = {
+    "test_app_logic", "test_case_report", "test_dask", "test_dask_cli", "test_faults",
+    "test_mesh_scenes", "test_no_resilient", "test_search_build_fault", "test_search_document",
+    "test_search_refine", "test_search_skip", "test_serve", "test_signals", "test_store",
+    "test_watchdog", "test_wheel",
+}  # fmt: skip
+#: And the tests that do so in the other modules (by function name).
+PROCESS_TESTS = {
+    "test_cli": {
+        "test_small_search_end_to_end_through_the_cli",
+        "test_a_failed_write_keeps_the_old_output_file",
+    },
+    "test_clearance_runs": {
+        "test_a_colliding_port_is_never_best_nor_exported",
+        "test_a_search_where_nothing_comes_close_is_todays_search",
+    },
+    "test_files": {"test_a_write_the_kernel_refuses_midway_leaves_the_old_file"},
+    "test_imaging": {"test_round_trip_import_search_export_slicer_maps_back_to_the_port"},
+    "test_phantom": {"test_cli_example_in_a_subprocess"},
+    "test_robust_meshes": {"test_a_search_of_a_fan_capped_skin_case_has_physical_reasons_only"},
+    "test_scene_safety": {
+        "test_a_bad_margin_through_a_real_process_is_one_error_line",
+        "test_a_good_margin_passes_the_check_and_is_written_by_scene_out",
+    },
+    "test_scene_v2": {
+        "test_search_of_a_bad_v2_scene_stops_before_searching_and_keeps_the_store",
+        "test_a_bad_v2_scene_through_a_real_process_is_one_error_line_and_keeps_the_store",
+        "test_an_open_mesh_trimesh_can_close_is_repaired_with_one_warning_line",
+        "test_relative_mesh_paths_are_read_from_the_scene_files_folder_not_the_working_dir",
+    },
+    "test_slicer_export": {"test_round_trip_search_then_export_to_slicer_maps_back_to_the_port"},
+}
+#: The modules that take longest, started first: xdist hands out whole modules
+#: (--dist loadfile), and a long one left for last would run alone at the end.
+LONG_FIRST = [
+    "test_wheel", "test_app", "test_app_session", "test_app_import", "test_store",
+    "test_faults", "test_page_idle", "test_app_mesh", "test_watchdog", "test_app_view",
+    "test_collision", "test_scene_v2", "test_robust_meshes", "test_signals", "test_app_errors",
+]  # fmt: skip
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the browser and process tests (``bash scripts/test.sh --fast`` leaves them out)
+    and run the long modules first."""
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        name = getattr(item, "originalname", item.name)
+        if module in BROWSER_MODULES:
+            item.add_marker(pytest.mark.browser)
+        # Every app module's app runs its own worker pool.
+        if (
+            module in PROCESS_MODULES
+            or module.startswith("test_app")
+            or name in PROCESS_TESTS.get(module, ())
+        ):
+            item.add_marker(pytest.mark.processes)
+    rank = {m: i for i, m in enumerate(LONG_FIRST)}
+
+    def order(item: pytest.Item) -> int:
+        module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        return rank.get(module, len(rank))
+
+    items.sort(key=order)  # stable: each module's own order is kept
+
+
 def pytest_unconfigure(config: pytest.Config) -> None:
     if _is_xdist_worker(config) or "PORTOPT_CACHE_DIR" not in _RUN_ENV:
         return
@@ -92,6 +161,31 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         os.environ.pop("PORTOPT_CACHE_DIR", None)
     else:
         os.environ["PORTOPT_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="session")
+def _search_pool():
+    """One warm 2-worker search pool per test process (tests/conftest: _module_search_pool)."""
+    from portopt_core.search.pool import WorkerPool
+
+    pool = WorkerPool(2, warm=None)
+    yield pool
+    pool.shutdown()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_search_pool(request: pytest.FixtureRequest):
+    """A module that sets ``SHARED_SEARCH_POOL = True`` has its searches (run_search, and the
+    CLI run in-process) use the session's warm pool instead of each spawning its own: for
+    modules where the worker processes are not what is tested."""
+    if not getattr(request.module, "SHARED_SEARCH_POOL", False):
+        yield
+        return
+    from portopt_core import testing
+
+    testing.share_pool(request.getfixturevalue("_search_pool"))
+    yield
+    testing.share_pool(None)
 
 
 @pytest.fixture(scope="module", autouse=True)

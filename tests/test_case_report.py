@@ -26,6 +26,9 @@ from portopt_core.outputs.case_report import curves_input, render_report, simula
 from portopt_core.outputs.table import _g
 from portopt_core.search import run_search
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 REGION = dict(z_min_m=0.0, z_max_m=0.0, z_step_m=0.05, alpha_min_deg=95.0,
               alpha_max_deg=100.0, alpha_step_deg=5.0)  # fmt: skip
 NETWORK_REF = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//""", re.I)

@@ -21,6 +21,9 @@ from portopt_core.sim.reach import READY_POSTURES
 from portopt_core.sim.reach_replay import SAFE_READY
 from portopt_core.sim.simulate import ControllerConfig, Simulator
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 #: Ports of the default case: clear ones, and ones whose tool or arm is in the table.
 CLEAR = ((0.1, 100.0), (0.0, 120.0))
 TOOL_IN_TABLE = (0.0, 190.0)  # the IGES motor pack, whatever the arm's posture

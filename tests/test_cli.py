@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,12 +14,34 @@ import numpy as np
 import pytest
 
 from portopt_core.case.io import default_scene
+from portopt_core.cli import main
 
 PORTOPT = [sys.executable, "-m", "portopt_core.cli"]
+#: Searches run in this process (run()) use the session's warm worker pool (conftest.py).
+SHARED_SEARCH_POOL = True
+
+
+def run_process(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """``portopt ARGS`` in a process of its own (the entry point, as a user runs it)."""
+    return subprocess.run([*PORTOPT, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
 
 
 def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*PORTOPT, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+    """``portopt ARGS`` in this process (:func:`portopt_core.cli.main`), its exit code and
+    its output as a process would give them; for what does not depend on the process."""
+    out, err = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main(list(args))
+            except SystemExit as stop:  # argparse's refusals
+                rc = stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess([*PORTOPT, *args], rc, out.getvalue(), err.getvalue())
 
 
 def scene_file(tmp_path: Path, mutate) -> str:
@@ -155,7 +180,7 @@ def test_small_search_end_to_end_through_the_cli(tmp_path: Path) -> None:
     """A 2×2 region with resilience: contract keys, neighbours, Table I, export."""
     out = tmp_path / "s.json"
     db = str(tmp_path / "s.db")
-    r = run("search", *SMALL_REGION, "--workers", "2", "--out", str(out), "--store", db)
+    r = run_process("search", *SMALL_REGION, "--workers", "2", "--out", str(out), "--store", db)
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     assert doc["schema"] == "portopt.search/1"
@@ -255,7 +280,6 @@ def test_simulate_writes_the_trajectory_contract(tmp_path: Path) -> None:
 
 
 def _in_process(argv: list[str], capsys) -> tuple[int, str, str]:
-    from portopt_core.cli import main
 
     capsys.readouterr()
     try:

@@ -33,6 +33,9 @@ from portopt_core.imaging import ImportOptions, import_segmentation  # noqa: E40
 from portopt_core.imaging.labels import TOTAL_CLASSES  # noqa: E402
 from portopt_core.imaging.surfaces import MAX_FACES  # noqa: E402
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 #: Known RAS [mm] centres of the phantom's structures, and their semi-axes [mm].
 BLOBS = {
     "kidney_right": ((55.0, -30.0, 0.0), (25.0, 20.0, 50.0)),

@@ -19,6 +19,9 @@ from portopt_core.search import run_search
 from portopt_core.sim.simulate import ControllerConfig, Simulator
 from portopt_core.sim.task_plan import port_geometry
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 #: 3 × 12 = 36 ports round the paper's optimum region.
 REGION = {"z_min_m": -0.05, "z_max_m": 0.05, "z_step_m": 0.05,
           "alpha_min_deg": 120.0, "alpha_max_deg": 175.0, "alpha_step_deg": 5.0}  # fmt: skip

@@ -32,6 +32,9 @@ from portopt_core.clearance.geometry import (
 from portopt_core.search import run_search
 from portopt_core.sim.simulate import Simulator
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 #: More sections than coal's 254 neighbours: the cap's fan corner has 300.
 SECTIONS = 300
 

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 import portopt_core.case.scene as scene_module
-from portopt_core.case.io import default_scene, load_scene, scene_from_json
+from portopt_core.case.io import default_scene, default_scene_path, load_scene, scene_from_json
 from portopt_core.case.scene import (
     CLEARANCE_DEFAULT_M,
     CLEARANCE_MAX_M,
@@ -198,7 +198,7 @@ def test_the_default_margin_is_never_written_and_keeps_every_hash(tmp_path: Path
     assert explicit.to_dict() == s.to_dict() and "safety" not in explicit.to_dict()
     assert case_key(explicit.to_dict(), {}) == case_key(s.to_dict(), {})
     # ... and the scene writes the same sections the shipped file has (no new one).
-    shipped = json.loads(scene_module.default_scene_path().read_text())
+    shipped = json.loads(default_scene_path().read_text())
     assert "safety" not in shipped and list(s.to_dict()) == list(shipped)
 
 

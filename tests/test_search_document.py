@@ -28,6 +28,9 @@ from portopt_core.search.document import (
     as_search_document,
 )
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 CASES = ("default", "mesh-phantom", "imported")
 
 

@@ -14,6 +14,9 @@ from portopt_core.case.io import default_scene
 from portopt_core.search import key, run_search
 from portopt_core.search.refine import WINDOW, lattice, seeds, window
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 
 def test_the_lattice_holds_the_grid_and_windows_stay_in_the_region():
     region = default_scene().region  # z -15..15 cm by 5, α 90..210 by 5

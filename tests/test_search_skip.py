@@ -21,6 +21,9 @@ from portopt_core.search.compare import shortcut_differences
 from portopt_core.search.needed import next_round, open_ports, upper_bound
 from portopt_core.search.resilience import neighbours
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 METRICS = {
     "c_mean": 0.2,
     "c_max": 0.5,

@@ -248,7 +248,7 @@ APP_SCRIPT = textwrap.dedent(
     import sys
     from portopt_core.signals import StopRequest
     with StopRequest() as stop:  # what `portopt serve` installs before anything starts
-        from app.server import run_until_stopped, serve
+        from portopt_app.server import run_until_stopped, serve
         from portopt_core.case.io import default_scene
         from portopt_core.search import key
         # The default case: the workers are warm for it, and its full resilient search

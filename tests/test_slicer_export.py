@@ -19,6 +19,9 @@ from portopt_core.case.scene import scene_from_dict
 from portopt_core.outputs.slicer import CURVE_POINTS, slicer_markups
 from portopt_core.search import run_search
 
+#: Searches here run on the session's warm worker pool (tests/conftest.py).
+SHARED_SEARCH_POOL = True
+
 _POINT3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 _RGB = {
     "type": "array",

@@ -390,6 +390,11 @@ class RefinedEntry(_Record):
     F: float | None = _f(_NUMBER)
     F_star: float | None = _f(_NUMBER)
 
+    @property
+    def key(self) -> Key:
+        """The canonical (z [m], α [deg]) key of the port."""
+        return key(self.z_m, self.alpha_deg)  # type: ignore[arg-type]
+
 
 @dataclass(frozen=True, kw_only=True)
 class RefinedBlock(_Record):

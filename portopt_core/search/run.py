@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, testing
 from ..case.scene import Scene
 from ..sim.controller_cache import COMPILING, controller_compiled
 from ..sim.simulate import ControllerConfig, Simulator
@@ -108,6 +108,8 @@ def run_search(
     """
     t0 = time.perf_counter()
     config = config or ControllerConfig()
+    if pool is None and dask_address is None:
+        pool = testing.shared_pool()  # None outside the test harness
     workers = pool.workers if pool is not None else (workers or default_workers())
     grid = [key(z, a) for z, a in scene.region.ports()]
     grid_set = set(grid)
