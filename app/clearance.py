@@ -4,14 +4,12 @@ Pure helpers (no viser): which ports the robot's clearance made infeasible, the
 clearance numbers of a port in the page's words, the colour of a clearance against
 its margin, and the poses of the collision capsules drawn in the replay.
 
-The engine (``portopt_core.clearance.check``, issue 11) checks every link capsule of the
+The engine (``portopt_core.clearance.check``) checks every link capsule of the
 arm and the tool against the table and the body over the whole run and writes, per port,
 ``metrics.clearance_m`` (the "binding" link's smallest signed distance [m]: the link that
 comes closest to its own margin; < 0 = inside the obstacle by that depth),
 ``errors.clearance_link`` and a ``clearance`` block (``min_m``, ``link``, ``obstacle``,
-``t_s``, ``phase``, ``links``: each link's ``min_m`` and ``margin_m``). The arm links and
-the IGES motor pack must stay the scene's ``safety.clearance_m`` away (2 cm by default);
-the tool shaft is judged by contact (margin 0), since it must pass through the port.
+``t_s``, ``phase``, ``links``: each link's ``min_m`` and ``margin_m``).
 """
 
 from __future__ import annotations

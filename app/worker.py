@@ -52,7 +52,7 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
     trajectory holds ``dt_s``, ``phases`` and per-step ``q`` (joint angles [rad]),
     ``tip``, ``tip_ref``, ``rcm_point`` [m], ``rcm_error`` [m], ``c``, ``dex``, ``s``,
     ``nearest`` [m] and ``v_rep`` [m/s] (NaN where not defined). With the engine's
-    whole-robot clearance check (issue 11) also ``clearance`` (n,) [m], ``closest``
+    whole-robot clearance check also ``clearance`` (n,) [m], ``closest``
     (n, 2, 3) [m] and ``closest_link`` (n labels) as the engine records them, and the
     collision capsules for drawing (:func:`capsule_track`) and every part's clearance
     with the part nearest its margin at each step (:func:`binding_track`).

@@ -10,6 +10,7 @@ the messages in the failure text.
 from __future__ import annotations
 
 import io
+import itertools
 import os
 import re
 import threading
@@ -35,6 +36,14 @@ LAUNCH_ARGS = [
     "--disable-dev-shm-usage",
 ]
 HAVE_CHROMIUM = os.path.exists(CHROMIUM)
+#: Bound of every wait for the page's or the app's state [s] (and [ms], playwright's
+#: unit). It only detects a failure: a wait ends as soon as its state holds, so a long
+#: bound costs nothing when the test passes, and a loaded machine (two cores, several
+#: test runs, software WebGL at a few frames a second) must not run out of it (CI: a
+#: 10 s wait for a second tab's change ran out). Bounds that are themselves properties
+#: of the product ("stops within ...") are not these.
+STATE_TIMEOUT_S = 120
+STATE_TIMEOUT_MS = STATE_TIMEOUT_S * 1000
 #: A WebGL / GL error in a console message of any type (Chromium reports them as
 #: warnings, e.g. "[.WebGL-0x…]GL_INVALID_OPERATION: glDrawElementsInstanced: …" or
 #: "WebGL: INVALID_VALUE: …"); its performance notes ("GPU stall due to ReadPixels")
@@ -91,12 +100,49 @@ def launch(playwright):
     return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS)
 
 
+#: The tab's count of the 3D view's WebGL draw calls (see :data:`COUNT_DRAWS_JS`).
+DRAWS_GLOBAL = "__portoptTestDraws"
+#: Run in every tab before the page's own scripts: counts the WebGL calls that draw into
+#: the 3D view (three.js marks its canvas ``data-engine``) in ``window[DRAWS_GLOBAL]``,
+#: so that a test can tell when the view has stopped drawing. It only counts: every call
+#: goes on to WebGL unchanged (app/page.py's idle-frame guard wraps these calls too, on
+#: top of this counter: a draw it skips is not counted).
+COUNT_DRAWS_JS = """
+(() => {
+  const key = @KEY@;
+  if (window[key] !== undefined) return;
+  window[key] = 0;
+  const isView = (gl) => !gl.canvas || (gl.canvas.hasAttribute &&
+                                        gl.canvas.hasAttribute("data-engine"));
+  const count = (proto, names) => {
+    for (const name of names) {
+      const real = proto && proto[name];
+      if (typeof real !== "function") continue;
+      proto[name] = function (...args) {
+        if (isView(this)) window[key]++;
+        return real.apply(this, args);
+      };
+    }
+  };
+  const draws = ["clear", "drawArrays", "drawElements", "drawArraysInstanced",
+                 "drawElementsInstanced", "drawRangeElements", "blitFramebuffer"];
+  count(window.WebGL2RenderingContext && WebGL2RenderingContext.prototype, draws);
+  count(window.WebGLRenderingContext && WebGLRenderingContext.prototype, draws);
+  count(window.WEBGL_multi_draw && WEBGL_multi_draw.prototype,
+        ["multiDrawArraysWEBGL", "multiDrawElementsWEBGL",
+         "multiDrawArraysInstancedWEBGL", "multiDrawElementsInstancedWEBGL"]);
+})();
+""".replace("@KEY@", repr(DRAWS_GLOBAL))
+
+
 def open_page(browser, url: str, errors: PageErrors, width: int = 1024, height: int = 700):
-    """A new tab (own context) on ``url`` with ``errors`` watching it; not yet waited on."""
+    """A new tab (own context) on ``url`` with ``errors`` watching it and its 3D view's
+    draws counted (:data:`COUNT_DRAWS_JS`); not yet waited on."""
     ctx = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
+    ctx.add_init_script(COUNT_DRAWS_JS)
     pg = ctx.new_page()
     errors.watch(pg)
-    pg.set_default_timeout(30_000)
+    pg.set_default_timeout(STATE_TIMEOUT_MS)
     pg.goto(url)
     return pg
 
@@ -114,6 +160,166 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.1) -> None:
 def button(page, name: str):
     """The page's button labelled exactly ``name``."""
     return page.get_by_role("button", name=name, exact=True)
+
+
+# ----------------------------------------------------------- the page's own state
+# What a fixed sleep used to stand for ("a frame or two of software WebGL"), as waits on
+# the page: its animation frames, the messages it has applied, a picture that has stopped
+# changing, and the app's UI loop.
+
+#: ``n`` animation frames of the page (a bounded Promise: a page that draws no frame fails
+#: with this message instead of hanging the test).
+_FRAMES_JS = """([n, ms]) => new Promise((resolve, reject) => {
+  const timer = setTimeout(
+    () => reject(new Error(`no ${n} animation frames in ${ms} ms`)), ms);
+  const step = () => {
+    if (--n > 0) { requestAnimationFrame(step); return; }
+    clearTimeout(timer);
+    resolve();
+  };
+  requestAnimationFrame(step);
+})"""
+
+
+def _server(app):
+    """The viser server of ``app`` (an App) or ``app`` itself (a bare viser server)."""
+    return getattr(app, "server", app)
+
+
+def flush(app) -> None:
+    """Send ``app``'s queued viser messages now (to every tab and to each tab's own
+    queue) instead of at the end of viser's message window."""
+    server = _server(app)
+    server.flush()
+    for client in list(server.get_clients().values()):
+        client.flush()
+
+
+def wait_frames(page, n: int = 2, app=None, timeout_ms: int = STATE_TIMEOUT_MS) -> None:
+    """Wait for ``n`` real animation frames of ``page`` (``requestAnimationFrame``
+    callbacks); first, with ``app``, send its queued messages (:func:`flush`).
+
+    The 3D view draws in its animation frames: after two of them, a change the page
+    had already applied has been drawn.
+    """
+    if app is not None:
+        flush(app)
+    page.evaluate(_FRAMES_JS, [max(int(n), 1), int(timeout_ms)])
+
+
+#: The page's record of the barriers :func:`sync_page` sent (``b``: on the broadcast
+#: queue, ``c``: on the tab's own queue).
+SYNC_GLOBAL = "__portoptTestSync"
+_sync_ids = itertools.count(1)
+
+
+def sync_page(page, app, timeout_ms: int = STATE_TIMEOUT_MS) -> None:
+    """Wait until ``page`` has applied every message ``app``'s server had queued for it
+    before this call: a scene node hidden, a camera moved, a notification rewritten.
+
+    viser sends two queues to every tab (the broadcast one: scene and shared GUI; the
+    tab's own one: its camera, notifications, its own GUI), each in order, and the
+    page applies its messages in the order they came. A barrier (a script that records
+    its number in the page) is queued at the end of both, and the page is waited on
+    until it has run both. (The broadcast barrier, like every script, is replayed to
+    tabs opened later, where it only records its number.)
+    """
+    from portopt_app.page import run_on_every_page, run_on_page
+
+    server = _server(app)
+    n = next(_sync_ids)
+    record = (
+        f"(() => {{ const s = (window[{SYNC_GLOBAL!r}] = window[{SYNC_GLOBAL!r}] || "
+        f"{{b: 0, c: 0}}); s.%s = Math.max(s.%s, {n}); }})();"
+    )
+    run_on_every_page(server, record % ("b", "b"))
+    for client in list(server.get_clients().values()):
+        run_on_page(client, record % ("c", "c"))
+    flush(server)
+    page.wait_for_function(
+        "([key, n]) => { const s = window[key]; return !!s && s.b >= n && s.c >= n; }",
+        arg=[SYNC_GLOBAL, n],
+        timeout=timeout_ms,
+    )
+
+
+def canvas_png(page) -> bytes:
+    """The 3D view's picture as the page shows it (PNG; CSS animations of the panels
+    over it stopped, so that only a change of the scene changes it)."""
+    return page.locator("canvas[data-engine]").screenshot(animations="disabled")
+
+
+#: Resolves once the 3D view has drawn nothing (no WebGL call counted by
+#: :data:`COUNT_DRAWS_JS`) for ``k`` animation frames in a row; bounded like _FRAMES_JS.
+_VIEW_IDLE_JS = """([key, k, ms]) => new Promise((resolve, reject) => {
+  const timer = setTimeout(
+    () => reject(new Error(`the 3D view kept drawing for ${ms} ms`)), ms);
+  let last = window[key], still = 0;
+  const step = () => {
+    const now = window[key];
+    still = now === last ? still + 1 : 0;
+    last = now;
+    if (still >= k) { clearTimeout(timer); resolve(); return; }
+    requestAnimationFrame(step);
+  };
+  requestAnimationFrame(step);
+})"""
+
+
+def wait_canvas_settled(
+    page, app=None, frames: int = 2, timeout_s: float = STATE_TIMEOUT_S
+) -> bytes:
+    """Wait until the 3D view's picture has settled, and return it (PNG).
+
+    With ``app``, first until the page has applied every message queued so far
+    (:func:`sync_page`: the camera moved, a node hidden, new colours). Then until the view
+    has stopped drawing (no WebGL draw for 3 animation frames in a row: viser's client
+    draws a change within a short window of frames after it) and its image is the same
+    across a wait of ``frames`` animation frames. Fails after ``timeout_s`` [s] saying
+    how many pictures were taken.
+    """
+    if app is not None:
+        sync_page(page, app)
+    end = time.monotonic() + timeout_s
+    shots = 0
+    while True:
+        left_ms = max(int((end - time.monotonic()) * 1000), 1)
+        page.evaluate(_VIEW_IDLE_JS, [DRAWS_GLOBAL, 3, left_ms])
+        first = canvas_png(page)
+        wait_frames(page, frames)
+        last = canvas_png(page)
+        shots += 2
+        if last == first:
+            return last
+        if time.monotonic() > end:
+            raise AssertionError(
+                f"the 3D view's picture kept changing for {timeout_s:g} s "
+                f"({shots} pictures, {frames} frames apart)"
+            )
+
+
+def wait_ui_passes(app, n: int = 2, timeout_s: float = STATE_TIMEOUT_S) -> None:
+    """Wait until ``app``'s UI loop has run ``n`` whole redraw passes that began after
+    this call: every change of its state made before it is then drawn and queued to
+    the pages (the loop redraws what changed every UI_PERIOD_S)."""
+    done = threading.Event()
+    count = [0]
+    real = app._redraw
+
+    def counted() -> None:
+        try:
+            real()
+        finally:
+            count[0] += 1
+            if count[0] >= n:
+                done.set()
+
+    app._redraw = counted
+    try:
+        assert done.wait(timeout_s), f"the app's UI loop ran {count[0]} of {n} redraws"
+    finally:
+        if app.__dict__.get("_redraw") is counted:
+            del app._redraw
 
 
 def start_app(store_path, workers: int = 2, scene=None):
@@ -175,12 +381,18 @@ def run_then_cancel(page, app, after: int, cancel_in=None) -> int:
         wait_for(lambda: app.state.snapshot()["done"] >= after, 120, "the first results")
         # The page learns of the running search through the redraw loop (4 Hz, slow
         # software WebGL frames): wait for the button rather than racing it.
-        wait_for(lambda: button(tab, "Cancel").is_enabled(), 15, "Cancel to be enabled")
+        wait_for(
+            lambda: button(tab, "Cancel").is_enabled(), STATE_TIMEOUT_S, "Cancel to be enabled"
+        )
         assert app.state.running, "the search must still run when Cancel is pressed"
         assert button(tab, "Run search").is_disabled(), "Run search is off while it runs"
         run_id = app.state.run_id
         button(tab, "Cancel").click()
-        wait_for(lambda: app.state.document is not None and not app.state.running, 60, "the stop")
+        wait_for(
+            lambda: app.state.document is not None and not app.state.running,
+            STATE_TIMEOUT_S,
+            "the stop",
+        )
     return run_id
 
 
@@ -203,9 +415,11 @@ def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, h
     """A new tab on ``app``'s page, watched by ``errors``, once its 3D view and controls
     are shown and the server counts ``clients`` connected tabs."""
     pg = open_page(browser, app.url, errors, width, height)
-    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-    button(pg, "Run search").wait_for(timeout=60_000)
-    wait_for(lambda: len(app.server.get_clients()) == clients, 20, "the tab's connection")
+    pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=STATE_TIMEOUT_MS)
+    button(pg, "Run search").wait_for(timeout=STATE_TIMEOUT_MS)
+    wait_for(
+        lambda: len(app.server.get_clients()) == clients, STATE_TIMEOUT_S, "the tab's connection"
+    )
     return pg
 
 
@@ -241,7 +455,7 @@ def set_region_in_page(page, app, region: dict) -> None:
             ),
             want,
         ),
-        10,
+        STATE_TIMEOUT_S,
         f"region {want}, have {r}",
     )
 

@@ -58,6 +58,8 @@ TWO_TABS = dict(
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     launch,
@@ -65,7 +67,10 @@ from browser_util import (  # noqa: E402
     paced_search,
     run_then_cancel,
     set_region_in_page,
+    sync_page,
+    wait_canvas_settled,
     wait_for,
+    wait_ui_passes,
 )
 
 if not HAVE_CHROMIUM:
@@ -174,7 +179,9 @@ def small_search(app: App, page):
     with paced_search(app, 0.25):
         button(page, "Run search").click()
         wait_for(
-            lambda: app.state.running or app.state.document is not None, 10, "the search start"
+            lambda: app.state.running or app.state.document is not None,
+            STATE_TIMEOUT_S,
+            "the search start",
         )
         wait_for(done, 120, "the search to finish")
     doc = app.state.document
@@ -219,8 +226,10 @@ def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, sma
     # Ports were coloured while the search still ran (results arrive live, not at the end).
     assert any(n > 0 for _, n in small_search["partial"]), small_search["partial"][-5:]
     # The progress bar reached the total; the page says so in numbers.
-    wait_for(lambda: progress_now(page) == pytest.approx(100.0), 10, "a full progress bar")
-    page.get_by_text(f"{total} / {total}").first.wait_for(timeout=10_000)
+    wait_for(
+        lambda: progress_now(page) == pytest.approx(100.0), STATE_TIMEOUT_S, "a full progress bar"
+    )
+    page.get_by_text(f"{total} / {total}").first.wait_for(timeout=STATE_TIMEOUT_MS)
     # Every grid port got a colour that is not the pending white.
     from portopt_core.outputs.colours import PENDING_RGB
 
@@ -231,7 +240,7 @@ def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, sma
                 np.all(np.asarray(app.markers.handle.batched_colors) == PENDING_RGB, axis=1)
             )
         ),
-        10,
+        STATE_TIMEOUT_S,
         "every marker coloured",
     )
     # Select best selects the search's resilient optimum (its plain one if none is resilient).
@@ -241,7 +250,7 @@ def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, sma
     want = (target["z_m"], target["alpha_deg"])
     wait_for(
         lambda: selected_in_panel(page) is not None and np.allclose(selected_in_panel(page), want),
-        15,
+        STATE_TIMEOUT_S,
         f"Selected port {want}",
     )
     assert app.selected == key(*want)
@@ -258,8 +267,8 @@ def test_export_port_downloads_what_portopt_export_writes(
     if app.selected != key(target["z_m"], target["alpha_deg"]):
         button(page, "Select best").click()
     exp = button(page, "Export port")
-    wait_for(exp.is_enabled, 10, "Export port enabled")
-    with page.expect_download(timeout=20_000) as dl:
+    wait_for(exp.is_enabled, STATE_TIMEOUT_S, "Export port enabled")
+    with page.expect_download(timeout=STATE_TIMEOUT_MS) as dl:
         exp.click()
     got_path = tmp_path / "page_port.json"
     dl.value.save_as(got_path)
@@ -315,11 +324,13 @@ def test_export_to_slicer_downloads_what_portopt_export_format_slicer_writes(
     fmt = page.get_by_label("Export format", exact=True)
     fmt.click()
     page.get_by_role("option", name=EXPORT_FORMATS[1]).click()
-    wait_for(lambda: app.export_format.value == EXPORT_FORMATS[1], 10, "the Slicer format")
+    wait_for(
+        lambda: app.export_format.value == EXPORT_FORMATS[1], STATE_TIMEOUT_S, "the Slicer format"
+    )
     exp = button(page, "Export port")
-    wait_for(exp.is_enabled, 10, "Export port enabled")
+    wait_for(exp.is_enabled, STATE_TIMEOUT_S, "Export port enabled")
     try:
-        with page.expect_download(timeout=20_000) as dl:
+        with page.expect_download(timeout=STATE_TIMEOUT_MS) as dl:
             exp.click()
         assert dl.value.suggested_filename.endswith(".mrk.json")
         got_path = tmp_path / "page_port.mrk.json"
@@ -327,7 +338,9 @@ def test_export_to_slicer_downloads_what_portopt_export_format_slicer_writes(
     finally:  # the later tests export portopt.port/1
         fmt.click()
         page.get_by_role("option", name=EXPORT_FORMATS[0]).click()
-        wait_for(lambda: app.export_format.value == EXPORT_FORMATS[0], 10, "the JSON format")
+        wait_for(
+            lambda: app.export_format.value == EXPORT_FORMATS[0], STATE_TIMEOUT_S, "the JSON format"
+        )
     got = got_path.read_bytes()
     assert json.loads(got)["markups"][0]["coordinateSystem"] == "LPS"
     run = tmp_path / "search.json"
@@ -364,8 +377,10 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
         assert other.scene.region != searched.region and other.state.document is None
         tab = open_tab(page.context.browser, other, clients=1)
         tab.get_by_text("Stored cases", exact=True).click()  # the folder starts collapsed
-        tab.get_by_text(str(store_path)).first.wait_for(timeout=10_000)
-        wait_for(lambda: other.stored.selected_key() is not None, 10, "the stored-case list")
+        tab.get_by_text(str(store_path)).first.wait_for(timeout=STATE_TIMEOUT_MS)
+        wait_for(
+            lambda: other.stored.selected_key() is not None, STATE_TIMEOUT_S, "the stored-case list"
+        )
         label = other.stored.dropdown.value
         assert label.startswith("default · ") and "2-port region" in label, label
         tab.get_by_label("Stored case", exact=True).click()
@@ -373,7 +388,7 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
         button(tab, "Open case").click()
         wait_for(
             lambda: other.state.document is not None and not other.state.running,
-            30,
+            STATE_TIMEOUT_S,
             "the reopened case",
         )
         after = other.state.document
@@ -390,11 +405,15 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
                     np.all(np.asarray(other.markers.handle.batched_colors) == PENDING_RGB, axis=1)
                 )
             ),
-            15,
+            STATE_TIMEOUT_S,
             "every reopened port coloured",
         )
         tab.get_by_text("26 stored simulations shown, 0 new.").first.wait_for(timeout=60_000)
-        wait_for(lambda: progress_now(tab) == pytest.approx(100.0), 10, "a full progress bar")
+        wait_for(
+            lambda: progress_now(tab) == pytest.approx(100.0),
+            STATE_TIMEOUT_S,
+            "a full progress bar",
+        )
         # The reopened search is a real one: Select best picks its optimum in the page.
         button(tab, "Select best").click()
         target = doc["best"] or doc["best_plain"]
@@ -403,7 +422,7 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
             lambda: (
                 selected_in_panel(tab) is not None and np.allclose(selected_in_panel(tab), want)
             ),
-            15,
+            STATE_TIMEOUT_S,
             f"Selected port {want}",
         )
     finally:
@@ -428,10 +447,10 @@ def test_clicking_a_port_marker_in_the_canvas_selects_it(app: App, page):
             np.allclose(client.camera.position, eye, atol=2e-3)
             and np.allclose(client.camera.look_at, p, atol=2e-3)
         ),
-        20,
+        STATE_TIMEOUT_S,
         "the client camera",
     )
-    time.sleep(1.0)  # a frame or two at software-WebGL speed
+    wait_canvas_settled(page, app)  # the page has the camera and has drawn its view
     import viser.transforms as tf
 
     cam = client.camera
@@ -444,7 +463,9 @@ def test_clicking_a_port_marker_in_the_canvas_selects_it(app: App, page):
     assert 0.1 < u < 0.9 and 0.1 < v < 0.9, (u, v)
     page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
     try:
-        wait_for(lambda: app.selected == target, 15, f"selection of {target} by a click")
+        wait_for(
+            lambda: app.selected == target, STATE_TIMEOUT_S, f"selection of {target} by a click"
+        )
     except AssertionError:
         page.screenshot(path=str(Path(os.environ.get("TMPDIR", "/tmp")) / "click_fail.png"))
         raise
@@ -452,7 +473,7 @@ def test_clicking_a_port_marker_in_the_canvas_selects_it(app: App, page):
         lambda: (
             selected_in_panel(page) is not None and np.allclose(selected_in_panel(page), target)
         ),
-        10,
+        STATE_TIMEOUT_S,
         "the panel to show it",
     )
 
@@ -468,12 +489,15 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     # The buttons reset in the page.
     wait_for(
         lambda: button(page, "Run search").is_enabled() and button(page, "Cancel").is_disabled(),
-        10,
+        STATE_TIMEOUT_S,
         "buttons reset",
     )
-    # No more results arrive after the cancel.
+    # No more results arrive after the cancel: until the search thread has ended (results
+    # are taken only in it), then the UI loop's redraws after it, as applied in the page.
     done, version, bar = snap["done"], snap["version"], progress_now(page)
-    time.sleep(3.0)
+    wait_for(lambda: not app.runner.running, STATE_TIMEOUT_S, "the search thread to end")
+    wait_ui_passes(app, 2)
+    sync_page(page, app)
     assert app.state.snapshot()["done"] == done
     assert app.state.snapshot()["version"] == version
     assert progress_now(page) == pytest.approx(bar)
@@ -496,8 +520,10 @@ def test_cancel_stops_the_search_and_a_second_run_replaces_it(app: App, page):
     assert set(app.state.ports) == second_grid
     assert not (set(app.state.ports) & (first_grid - second_grid))
     assert app.state.total == len(second_grid) == 2
-    wait_for(lambda: progress_now(page) == pytest.approx(100.0), 10, "a full progress bar")
-    page.get_by_text("2 / 2").first.wait_for(timeout=10_000)
+    wait_for(
+        lambda: progress_now(page) == pytest.approx(100.0), STATE_TIMEOUT_S, "a full progress bar"
+    )
+    page.get_by_text("2 / 2").first.wait_for(timeout=STATE_TIMEOUT_MS)
     # Without resilience the page colours by F and F* has no value.
     assert "F fitness" in page.get_by_label("Colour by", exact=True).input_value()
 
@@ -519,14 +545,16 @@ def test_two_tabs_share_one_session_and_tab_b_cancels_tab_as_search_and_runs_its
         # Tab B shows the region tab A typed (one shared set of controls).
         wait_for(
             lambda: tab_b.get_by_label("α step [°]", exact=True).input_value() == "5",
-            10,
+            STATE_TIMEOUT_S,
             "tab B's α step",
         )
         # Tab A runs; tab B sees it running and cancels it.
         a_run = run_then_cancel(page, app, after=2, cancel_in=tab_b)
         assert app.state.document["cancelled"]
         set_resilience(tab_b, False)
-        wait_for(lambda: button(tab_b, "Run search").is_enabled(), 15, "tab B's Run search")
+        wait_for(
+            lambda: button(tab_b, "Run search").is_enabled(), STATE_TIMEOUT_S, "tab B's Run search"
+        )
         button(tab_b, "Run search").click()
         wait_for(
             lambda: (
@@ -544,13 +572,17 @@ def test_two_tabs_share_one_session_and_tab_b_cancels_tab_as_search_and_runs_its
         assert set(st.ports) == grid == {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]}
         assert st.done == st.total == doc["stats"]["unique_locations"] == 21
         for tab in (page, tab_b):  # both tabs show the same finished search
-            wait_for(lambda tab=tab: progress_now(tab) == pytest.approx(100.0), 15, "full bar")
-            tab.get_by_text("21 / 21").first.wait_for(timeout=10_000)
+            wait_for(
+                lambda tab=tab: progress_now(tab) == pytest.approx(100.0),
+                STATE_TIMEOUT_S,
+                "full bar",
+            )
+            tab.get_by_text("21 / 21").first.wait_for(timeout=STATE_TIMEOUT_MS)
             wait_for(
                 lambda tab=tab: (
                     button(tab, "Run search").is_enabled() and button(tab, "Cancel").is_disabled()
                 ),
-                10,
+                STATE_TIMEOUT_S,
                 "buttons reset",
             )
         # Select best in tab B selects the port in the session: tab A's panel shows it.
@@ -563,13 +595,13 @@ def test_two_tabs_share_one_session_and_tab_b_cancels_tab_as_search_and_runs_its
                 lambda tab=tab: (
                     selected_in_panel(tab) is not None and np.allclose(selected_in_panel(tab), want)
                 ),
-                15,
+                STATE_TIMEOUT_S,
                 f"Selected port {want}",
             )
     finally:
         tab_b.context.close()
     # Tab A keeps working after tab B left.
-    wait_for(lambda: len(app.server.get_clients()) == 1, 20, "tab B's disconnection")
+    wait_for(lambda: len(app.server.get_clients()) == 1, STATE_TIMEOUT_S, "tab B's disconnection")
     assert button(page, "Run search").is_enabled()
     assert np.allclose(selected_in_panel(page), want)
 
@@ -593,8 +625,8 @@ def test_a_case_file_is_loaded_in_the_page_and_a_bad_one_is_explained(app: App, 
     with page.expect_file_chooser() as chooser:
         upload.click()
     chooser.value.set_files(str(good))
-    wait_for(lambda: app.scene.name == "uploaded case", 15, "the uploaded case")
+    wait_for(lambda: app.scene.name == "uploaded case", STATE_TIMEOUT_S, "the uploaded case")
     assert app.scene.organs[0].center_m.tolist() == [0.51, 0.0, 0.06]
     assert app.state.document is None  # the old case's results are gone
-    page.get_by_text("Case loaded from good.json").first.wait_for(timeout=10_000)
+    page.get_by_text("Case loaded from good.json").first.wait_for(timeout=STATE_TIMEOUT_MS)
     wait_for(lambda: "reachable" in app.case.reach.content, 60, "the reach re-check")

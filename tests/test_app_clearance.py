@@ -457,9 +457,12 @@ def test_the_replay_draws_the_part_nearest_its_margin_and_colours_each_capsule(s
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     open_ready_tab,
     start_app,
+    wait_canvas_settled,
     wait_for,
 )
 
@@ -506,14 +509,19 @@ def canvas_image(page) -> np.ndarray:
     return np.asarray(Image.open(BytesIO(shot)).convert("RGB")).astype(int)
 
 
-def look_at(app, target: np.ndarray, eye: np.ndarray) -> None:
-    """Point this tab's camera at ``target`` from ``eye`` [m] and wait for it."""
+def look_at(app, page, target: np.ndarray, eye: np.ndarray) -> None:
+    """Point this tab's camera at ``target`` from ``eye`` [m] and wait until the page has
+    drawn the view from there."""
     cam = client_of(app).camera
     cam.up_direction = (0.0, 0.0, 1.0)
     cam.position = tuple(eye)
     cam.look_at = tuple(target)
-    wait_for(lambda: np.allclose(client_of(app).camera.position, eye, atol=2e-3), 20, "camera")
-    time.sleep(1.5)  # a few frames of software WebGL
+    wait_for(
+        lambda: np.allclose(client_of(app).camera.position, eye, atol=2e-3),
+        STATE_TIMEOUT_S,
+        "camera",
+    )
+    wait_canvas_settled(page, app)
 
 
 @pytest.fixture(scope="module")
@@ -541,20 +549,20 @@ def test_the_colliding_port_is_drawn_in_the_collision_colour_and_explains_itself
         lambda: (
             tuple(app.markers.handle.batched_colors[app.markers.index(COLLIDING)]) == COLLISION_RGB
         ),
-        10,
+        STATE_TIMEOUT_S,
         "the collision colour",
     )
     clean_rgb = tuple(app.markers.handle.batched_colors[app.markers.index(CLEAN_PORT)])
     assert clean_rgb != COLLISION_RGB
     # The colour bar and the legend name it in the page.
-    page.get_by_text("robot collides").first.wait_for(timeout=10_000)
+    page.get_by_text("robot collides").first.wait_for(timeout=STATE_TIMEOUT_MS)
     # In the drawn canvas (the skin hidden: the patient's arm lies over this flank): look
     # at the colliding disc straight on; its middle is crimson.
     t = app.scene.torso
     p = app.markers.world_point(COLLIDING)
     opacity = app.skin.value
     app.skin.value = 0.0
-    look_at(app, p, p + 0.15 * t.normal(COLLIDING[1]))
+    look_at(app, page, p, p + 0.15 * t.normal(COLLIDING[1]))
     img = canvas_image(page)
     u, v = project(p, client_of(app).camera)
     h, w = img.shape[:2]
@@ -567,10 +575,10 @@ def test_the_colliding_port_is_drawn_in_the_collision_colour_and_explains_itself
     # clearance numbers in the page's words.
     box = page.locator("canvas[data-engine]").bounding_box()
     page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
-    wait_for(lambda: app.selected == COLLIDING, 15, "the colliding port selected")
+    wait_for(lambda: app.selected == COLLIDING, STATE_TIMEOUT_S, "the colliding port selected")
     panel = page.locator(".portopt-selected").first
     want = "Robot clearance: " + clearance_text(clearance_info(bad))
-    wait_for(lambda: want in (panel.text_content() or ""), 15, f"the panel's {want!r}")
+    wait_for(lambda: want in (panel.text_content() or ""), STATE_TIMEOUT_S, f"the panel's {want!r}")
     app.skin.value = opacity
     text = panel.text_content()
     assert bad["reason"] in text and "(not ranked)" in text
@@ -585,7 +593,9 @@ def test_the_clean_ports_replay_has_the_clearance_curve_and_the_closest_pair(app
     tr = app.replay.traj
     assert len(tr["clearance"]) == len(tr["q"]) and np.all(np.isfinite(tr["clearance"]))
     # The curve: its axis title in the page's plot.
-    page.locator(".js-plotly-plot text", has_text=CLEARANCE_LABEL).first.wait_for(timeout=20_000)
+    page.locator(".js-plotly-plot text", has_text=CLEARANCE_LABEL).first.wait_for(
+        timeout=STATE_TIMEOUT_MS
+    )
     # The closest pair at a step of the reach where it is longest: drawn, in the right
     # colour, and seen in the canvas (the view differs with the pair hidden).
     # Every part's clearance agrees with the engine's: the minimum over the parts is the
@@ -602,7 +612,7 @@ def test_the_clean_ports_replay_has_the_clearance_curve_and_the_closest_pair(app
     i = int(np.argmax(length[:reach_end]))
     app.replay.time.value = round(i * tr["dt_s"], 6)
     ov = app.replay.clearance
-    wait_for(lambda: app.replay._frame == i, 5, f"step {i}")
+    wait_for(lambda: app.replay._frame == i, STATE_TIMEOUT_S, f"step {i}")
     pair, d, margin, _part, _obstacle = app.replay.step_pair(i)
     assert ov.state()["pair_visible"]
     assert np.allclose(np.asarray(ov.line.points)[0], pair, atol=1e-6)
@@ -612,11 +622,11 @@ def test_the_clean_ports_replay_has_the_clearance_curve_and_the_closest_pair(app
     side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-9 else np.array([1.0, 0, 0])
     if side @ mid < 0:  # from outside the robot's reach, not through it
         side = -side
-    look_at(app, mid, mid + 0.45 * side + np.array([0.0, 0.0, 0.1]))
+    look_at(app, page, mid, mid + 0.45 * side + np.array([0.0, 0.0, 0.1]))
     with_pair = canvas_image(page)
     for hnd in (ov.line, ov.robot_pt, ov.obstacle_pt):
         hnd.visible = False
-    time.sleep(1.5)
+    wait_canvas_settled(page, app)  # the page has hidden them and drawn the view without
     without = canvas_image(page)
     for hnd in (ov.line, ov.robot_pt, ov.obstacle_pt):
         hnd.visible = True
@@ -625,7 +635,9 @@ def test_the_clean_ports_replay_has_the_clearance_curve_and_the_closest_pair(app
     assert changed.sum() > 30, (changed.sum(), i, length[i], _part)
     # The step's clearance is written under the slider.
     info = page.locator(".portopt-step-clearance").first
-    wait_for(lambda: "robot clearance" in (info.text_content() or ""), 10, "the step's line")
+    wait_for(
+        lambda: "robot clearance" in (info.text_content() or ""), STATE_TIMEOUT_S, "the step's line"
+    )
 
 
 @needs_chromium
@@ -635,21 +647,23 @@ def test_show_collision_capsules_draws_them_and_they_follow_the_replay(app, page
     tr = app.replay.traj
     i = tr["phases"][1][1] + 50  # in the insertion
     app.replay.time.value = round(i * tr["dt_s"], 6)
-    wait_for(lambda: app.replay._frame == i, 5, f"step {i}")
+    wait_for(lambda: app.replay._frame == i, STATE_TIMEOUT_S, f"step {i}")
     base = np.zeros(3)
     arm = tr["capsules"][i].reshape(-1, 3).mean(axis=0)
-    look_at(app, 0.5 * (base + arm), 0.5 * (base + arm) + np.array([0.2, -1.5, 0.7]))
+    look_at(app, page, 0.5 * (base + arm), 0.5 * (base + arm) + np.array([0.2, -1.5, 0.7]))
     before = canvas_image(page)
     box = page.get_by_label("Show collision capsules", exact=True)
     assert not box.is_checked()
     box.click()
-    wait_for(lambda: app.replay.capsules.value, 10, "the checkbox's value on the server")
+    wait_for(
+        lambda: app.replay.capsules.value, STATE_TIMEOUT_S, "the checkbox's value on the server"
+    )
     ov = app.replay.clearance
-    wait_for(lambda: ov.capsules_shown, 10, "the capsules")
+    wait_for(lambda: ov.capsules_shown, STATE_TIMEOUT_S, "the capsules")
     n = len(tr["capsule_labels"])
     assert ov.state()["capsules"] == n and n >= 10
     assert len(np.asarray(ov.bodies.batched_positions)) == n
-    time.sleep(2.0)
+    wait_canvas_settled(page, app)  # the capsules drawn
     after = canvas_image(page)
     changed = np.any(np.abs(after - before) > 25, axis=2)
     assert changed.mean() > 0.01, changed.mean()  # translucent capsules over the arm
@@ -658,17 +672,17 @@ def test_show_collision_capsules_draws_them_and_they_follow_the_replay(app, page
     p0 = np.asarray(bodies.batched_positions).copy()
     j = tr["phases"][-1][1] + 100  # in the cut
     app.replay.time.value = round(j * tr["dt_s"], 6)
-    wait_for(lambda: app.replay._frame == j, 5, f"step {j}")
+    wait_for(lambda: app.replay._frame == j, STATE_TIMEOUT_S, f"step {j}")
     assert ov.bodies is bodies
     assert not np.allclose(np.asarray(bodies.batched_positions), p0)
     k = tr["capsule_labels"].index("tool shaft")
     a, b = tr["capsules"][j, k]
     q = np.asarray(bodies.batched_wxyzs)[k]
     assert np.allclose(tf.SO3(q).as_matrix()[:, 2], (b - a) / np.linalg.norm(b - a), atol=1e-5)
-    time.sleep(1.5)
+    wait_canvas_settled(page, app)  # the capsules drawn at their new poses
     page.screenshot(path="/tmp/portopt_clearance_capsules.png")
     box.click()
-    wait_for(lambda: not ov.capsules_shown, 10, "the capsules hidden")
+    wait_for(lambda: not ov.capsules_shown, STATE_TIMEOUT_S, "the capsules hidden")
 
 
 @needs_chromium
@@ -682,13 +696,13 @@ def test_screenshot_of_the_collision_replay(app, page, searched):
     i = int(np.argmin(tr["clearance"]))
     app.replay.capsules.value = True
     app.replay.time.value = round(i * tr["dt_s"], 6)
-    wait_for(lambda: app.replay._frame == i, 5, f"step {i}")
+    wait_for(lambda: app.replay._frame == i, STATE_TIMEOUT_S, f"step {i}")
     assert app.replay.clearance.pair_rgb == INSIDE_RGB and app.replay.clearance.capsules_shown
     p = app.scene.torso.port(*COLLIDING)
     target = 0.5 * p + np.array([0.0, 0.0, 0.05])
-    look_at(app, target, target + np.array([-0.35, -1.25, 0.55]))
+    look_at(app, page, target, target + np.array([-0.35, -1.25, 0.55]))
     page.get_by_text("Selected port", exact=True).first.scroll_into_view_if_needed()
-    time.sleep(1.5)
+    wait_canvas_settled(page, app)
     page.screenshot(path="/tmp/portopt_clearance.png")
     assert math.isfinite(tr["clearance"][i]) and tr["clearance"][i] < 0
 
@@ -725,13 +739,15 @@ def test_a_port_whose_tool_crosses_an_organ_has_its_own_colour_and_says_which(ap
         lambda: (
             tuple(app.markers.handle.batched_colors[app.markers.index(CROSSING_PORT)]) == ORGAN_RGB
         ),
-        10,
+        STATE_TIMEOUT_S,
         "the organ colour",
     )
-    page.get_by_text("tool crosses an organ").first.wait_for(timeout=10_000)
+    page.get_by_text("tool crosses an organ").first.wait_for(timeout=STATE_TIMEOUT_MS)
     app.select(CROSSING_PORT)
     panel = page.locator(".portopt-selected").first
-    wait_for(lambda: "Organ clearance:" in (panel.text_content() or ""), 15, "the organ row")
+    wait_for(
+        lambda: "Organ clearance:" in (panel.text_content() or ""), STATE_TIMEOUT_S, "the organ row"
+    )
     text = panel.text_content() or ""
     assert "inside the kidney_right" in text and "passes" in text and "(not ranked)" in text
     page.get_by_text("Selected port", exact=True).first.scroll_into_view_if_needed()

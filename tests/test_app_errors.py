@@ -21,13 +21,18 @@ pytestmark = pytest.mark.browser
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     open_page,
     paced_search,
     set_region_in_page,
     start_app,
+    sync_page,
+    wait_canvas_settled,
     wait_for,
+    wait_frames,
 )
 
 if not HAVE_CHROMIUM:
@@ -51,6 +56,8 @@ REGION = dict(  # on top of the torso: ports whose robot clears the table and bo
 )
 
 ERRORS = PageErrors()
+#: How much of the replay plays (its time [s], at its speed) before it is paused.
+PLAY_S = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -74,11 +81,11 @@ def plots_drawn(page) -> int:
 def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, browser, tmp_path):
     page = open_page(browser, f"http://127.0.0.1:{app.server.get_port()}", ERRORS, 1280, 720)
     try:
-        # ---- load: the page, its two plots drawn, a moment for late draws to settle.
+        # ---- load: the page, its two plots drawn, the 3D view's picture settled.
         page.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
         button(page, "Run search").wait_for(timeout=60_000)
-        wait_for(lambda: plots_drawn(page) >= 2, 30, "both plots drawn")
-        time.sleep(2.0)
+        wait_for(lambda: plots_drawn(page) >= 2, STATE_TIMEOUT_S, "both plots drawn")
+        wait_canvas_settled(page, app)
         ERRORS.check()
         assert page.title() == "portopt"
 
@@ -93,7 +100,7 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         # five map periods, however fast the machine.
         with paced_search(app, per_result_s=0.05):
             button(page, "Run search").click()
-            wait_for(lambda: app.state.running, 15, "the search to start")
+            wait_for(lambda: app.state.running, STATE_TIMEOUT_S, "the search to start")
             end = time.monotonic() + 300
             while time.monotonic() < end and not (app.state.document and not app.state.running):
                 if app.state.running:
@@ -107,8 +114,8 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         st = doc["stats"]
         total = st["unique_locations"] - st["skipped"]
         assert st["simulations"] + st["reused"] == total
-        page.get_by_text(f"{total} / {total}").first.wait_for(timeout=15_000)
-        time.sleep(1.0)
+        page.get_by_text(f"{total} / {total}").first.wait_for(timeout=STATE_TIMEOUT_MS)
+        wait_canvas_settled(page, app)  # the finished search's last redraw applied and drawn
         ERRORS.check()
 
         # ---- select the best port: its step curves are drawn.
@@ -116,16 +123,19 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         target = doc["best"] or doc["best_plain"]
         assert target is not None
         wait_for(lambda: app.replay.traj is not None, 120, "the selected port's replay")
-        page.get_by_text("Per step at z").first.wait_for(timeout=20_000)
+        page.get_by_text("Per step at z").first.wait_for(timeout=STATE_TIMEOUT_MS)
         ERRORS.check()
 
-        # ---- replay: play a few seconds, pause.
+        # ---- replay: play a few seconds (of the replay's own time, or to its end), pause.
         button(page, "Play").click()
-        wait_for(lambda: app.replay.playing, 10, "the replay to play")
-        time.sleep(3.0)
+        wait_for(lambda: app.replay.playing, STATE_TIMEOUT_S, "the replay to play")
+        tr = app.replay.traj
+        last = min(int(round(PLAY_S / tr["dt_s"])), len(tr["q"]) - 1)
+        wait_for(lambda: app.replay._frame >= last, STATE_TIMEOUT_S, f"{PLAY_S:g} s replayed")
+        wait_frames(page, 2, app)  # the page has drawn its poses
         assert app.replay._frame > 0
         button(page, "Pause").click()
-        wait_for(lambda: not app.replay.playing, 10, "the replay to pause")
+        wait_for(lambda: not app.replay.playing, STATE_TIMEOUT_S, "the replay to pause")
         ERRORS.check()
 
         # ---- Colour by another measure: markers, colour bar and map follow.
@@ -133,22 +143,23 @@ def test_a_whole_session_raises_no_page_error_and_no_console_error(app: App, bro
         option = page.get_by_role("option").filter(has_text="mean cost").first
         label = option.inner_text().strip()
         option.click()
-        wait_for(lambda: app.colour_by.value == label, 10, "Colour by to change")
+        wait_for(lambda: app.colour_by.value == label, STATE_TIMEOUT_S, "Colour by to change")
         page.locator(".js-plotly-plot").get_by_text(f"Map of {label}").first.wait_for(
-            timeout=15_000
+            timeout=STATE_TIMEOUT_MS
         )
         ERRORS.check()
 
         # ---- export the selected port.
         exp = button(page, "Export port")
-        wait_for(exp.is_enabled, 10, "Export port enabled")
-        with page.expect_download(timeout=20_000) as dl:
+        wait_for(exp.is_enabled, STATE_TIMEOUT_S, "Export port enabled")
+        with page.expect_download(timeout=STATE_TIMEOUT_MS) as dl:
             exp.click()
         path = tmp_path / "port.json"
         dl.value.save_as(path)
         got = json.loads(path.read_text())
         assert got["schema"] == "portopt.port/1"
-        time.sleep(1.0)
+        sync_page(page, app)  # what the export sent the page is applied, then a frame drawn
+        wait_frames(page, 2)
     finally:
         page.screenshot(path=str(Path("/tmp") / "portopt_session_end.png"))
         page.context.close()

@@ -104,9 +104,12 @@ def test_marker_node_is_updated_in_place_when_the_ports_change():
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
     PageErrors,
     open_page,
     start_app,
+    sync_page,
+    wait_frames,
 )
 
 needs_chromium = pytest.mark.skipif(
@@ -140,14 +143,19 @@ def test_ports_changing_while_a_tab_settles_draw_no_disposed_batched_mesh(app, b
     for delay_ms in (300, 450, 600, 750):
         pg = open_page(browser, app.url, ERRORS)
         try:
-            pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=60_000)
-            pg.get_by_role("button", name="Run search", exact=True).wait_for(timeout=60_000)
+            pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=STATE_TIMEOUT_MS)
+            pg.get_by_role("button", name="Run search", exact=True).wait_for(
+                timeout=STATE_TIMEOUT_MS
+            )
+            # The trigger's timing, not a wait: the changes come at a chosen moment after
+            # the tab shows the page, 30 ms apart (a frame falls between them or not).
             pg.wait_for_timeout(delay_ms)
             for region in REGIONS + [start]:
                 assert app.region.set_region(*region)
                 time.sleep(0.03)
             assert len(app.markers.keys) == first.size
-            pg.wait_for_timeout(1500)  # a few frames of the new markers
+            sync_page(pg, app)  # the tab has every change ...
+            wait_frames(pg, 3)  # ... and has drawn a few frames of the new markers
             ERRORS.check()
         finally:
             pg.context.close()

@@ -32,10 +32,13 @@ pytest.importorskip("fast_simplification")
 import nibabel as nib  # noqa: E402
 from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     open_ready_tab,
     start_app,
+    wait_canvas_settled,
     zipped,
 )
 from portopt_app.upload import MAX_SEGMENTATION_FILES, MAX_VOLUME_BYTES, upload_refusal  # noqa: E402
@@ -407,7 +410,7 @@ def choose_file(page, path: Path) -> None:
     upload = button(page, "Load scene JSON")
     if not upload.is_visible():
         page.get_by_text("Case", exact=True).first.click()
-    upload.wait_for(timeout=10_000)
+    upload.wait_for(timeout=STATE_TIMEOUT_MS)
     with page.expect_file_chooser() as chooser:
         upload.click()
     chooser.value.set_files(str(path))
@@ -432,15 +435,17 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         choose_file(page, path)
         wait_imported(app, "import of patient.seg.nrrd")
         page.get_by_text("Imported patient.seg.nrrd (a 3D Slicer segmentation)").first.wait_for(
-            timeout=30_000
+            timeout=STATE_TIMEOUT_MS
         )
-        page.get_by_text("Organs to avoid (3): right kidney").first.wait_for(timeout=10_000)
+        page.get_by_text("Organs to avoid (3): right kidney").first.wait_for(
+            timeout=STATE_TIMEOUT_MS
+        )
         legend = page.locator(".portopt-legend").first
-        legend.wait_for(timeout=30_000)
+        legend.wait_for(timeout=STATE_TIMEOUT_MS)
         page.wait_for_function(
             "() => [...document.querySelectorAll('.portopt-legend')]"
             ".some(e => e.textContent.includes('liver'))",
-            timeout=30_000,
+            timeout=STATE_TIMEOUT_MS,
         )
         text = legend.text_content()
         assert "right kidney" in text and "left kidney" in text and "liver" in text, text
@@ -456,7 +461,7 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
             i = 1  # the left kidney (the tumour lies on the right one's anterior face)
             c = np.asarray(app.scene.organs[i].center_m)
             look_at(app, c, c + np.array([0.0, -0.05, 0.30]))
-            page.wait_for_timeout(3000)
+            wait_canvas_settled(page, app)  # the skin hidden and the view from there drawn
             img = canvas_image(page)
             cam = next(iter(app.server.get_clients().values())).camera
             box = page.locator("canvas[data-engine]").bounding_box()
@@ -500,7 +505,7 @@ def test_a_png_named_nii_gz_chosen_in_the_page_is_refused_in_the_cli_words(
     try:
         choose_file(page, path)
         wait_refused(app, "x.nii.gz")
-        page.get_by_text(cli, exact=False).first.wait_for(timeout=30_000)
+        page.get_by_text(cli, exact=False).first.wait_for(timeout=STATE_TIMEOUT_MS)
         body = page.locator("body").text_content()
         assert "(117 in all)" not in body and "adrenal" not in body, body
     finally:
@@ -545,7 +550,9 @@ def test_an_upload_with_no_tumour_places_it_in_the_page_as_the_cli_would(fresh, 
     assert step.organ.value == "kidney_right" and step.folder.visible
     # Choosing an organ puts the centre at its centroid (RAS mm): the liver's blob centre.
     step.organ.value = "liver"
-    assert app.wait_until(lambda: abs(step.r.value - BLOBS["liver"][0][0]) < SPACING_MM, 10)
+    assert app.wait_until(
+        lambda: abs(step.r.value - BLOBS["liver"][0][0]) < SPACING_MM, STATE_TIMEOUT_S
+    )
     c, _r, _o = step.values()
     assert np.linalg.norm(np.subtract(c, BLOBS["liver"][0])) < SPACING_MM, c
     # A click straight down (base −z) onto the liver's top: the point is on its surface,
@@ -606,7 +613,7 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
         choose_file(page, path)
         page.get_by_text("Place the tumour", exact=True).first.wait_for(timeout=120_000)
         for label in (LABEL_ORGAN, LABEL_R, LABEL_A, LABEL_S, LABEL_RADIUS):
-            page.get_by_label(label, exact=True).first.wait_for(timeout=10_000)
+            page.get_by_label(label, exact=True).first.wait_for(timeout=STATE_TIMEOUT_MS)
         # Click the liver's top in the canvas, seen from above.
         step = app.case.tumour
         (cr, ca, cs), (_sr, sa, _ss) = BLOBS["liver"]
@@ -615,17 +622,17 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
         top = ras_mm_to_base([cr, ca + sa, cs], step.preview.to_base)
         app.case_view.set_skin_opacity(0.0)
         look_at(app, top, top + np.array([0.0, -0.05, 0.45]))
-        page.wait_for_timeout(2500)
+        wait_canvas_settled(page, app)  # the page has the camera and has drawn the view
         cam = next(iter(app.server.get_clients().values())).camera
         u, v = project(top, cam)
         box = page.locator("canvas[data-engine]").bounding_box()
         page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
-        assert app.wait_until(lambda: step.organ.value == "liver", 15), step.values()
+        assert app.wait_until(lambda: step.organ.value == "liver", STATE_TIMEOUT_S), step.values()
         field = page.get_by_label(LABEL_S, exact=True).first
         page.wait_for_function(
             "([el, want]) => Math.abs(parseFloat(el.value) - want) < 8",
             arg=[field.element_handle(), cs],
-            timeout=15_000,
+            timeout=STATE_TIMEOUT_MS,
         )
         c, _r, _o = step.values()
         assert np.linalg.norm(np.subtract(c, [cr, ca + sa, cs])) < 2 * SPACING_MM, c
@@ -634,10 +641,10 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
         radius = page.get_by_label(LABEL_RADIUS, exact=True).first
         radius.fill("12")
         radius.press("Enter")
-        assert app.wait_until(lambda: step.radius.value == 12.0, 10)
+        assert app.wait_until(lambda: step.radius.value == 12.0, STATE_TIMEOUT_S)
         page.get_by_role("button", name="Place tumour").first.click()
         wait_imported(app, "import of ts_plain.seg.nrrd")
-        page.get_by_text("placed in the page at R").first.wait_for(timeout=30_000)
+        page.get_by_text("placed in the page at R").first.wait_for(timeout=STATE_TIMEOUT_MS)
         assert not step.open
         page.screenshot(path="/tmp/portopt_tumour_placed.png")
     finally:

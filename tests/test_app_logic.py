@@ -10,7 +10,7 @@ import threading
 
 import numpy as np
 import pytest
-from browser_util import held_search
+from browser_util import STATE_TIMEOUT_S, held_search
 from portopt_app.case_editor import edited_scene, parse_scene_upload
 from portopt_app.region import project_to_torso
 from portopt_app.state import SearchState
@@ -514,7 +514,7 @@ def test_a_cancelled_case_reopens_with_what_finished_and_simulates_nothing(app):
 
 
 # ------------------------------------------------- issue 9.6: a surgeon's session
-def _wait_status(app, text: str, timeout: float = 5.0) -> str:
+def _wait_status(app, text: str, timeout: float = STATE_TIMEOUT_S) -> str:
     """The Search folder's status line once the UI loop has drawn ``text`` in it."""
     app.wait_until(lambda: text in app.search_panel.status.content, timeout)
     return app.search_panel.status.content
@@ -589,7 +589,7 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app):
     # A new search of the edited case clears the mark.
     app.run_search(resilience=False)
     assert app.wait_until(lambda: _finished(app), 90), app.state.snapshot()
-    app.wait_until(lambda: "Stale" not in app.search_panel.status.content, 5)
+    app.wait_until(lambda: "Stale" not in app.search_panel.status.content, STATE_TIMEOUT_S)
     assert "Stale" not in app.search_panel.status.content
     # A region change marks the results of the old region stale (they were left as if
     # current before): the status says what changed.
@@ -611,10 +611,12 @@ def test_refused_values_are_never_clamped_and_hold_run_search(app):
     msg = case.message.content
     assert "Refused, not applied" in msg and "right kidney δ must be larger than 0 m" in msg
     assert "(organs[0].radius_m)" in msg and "The case keeps 0.05 m" in msg
-    assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+    assert app.wait_until(lambda: app.search_panel.run.disabled, STATE_TIMEOUT_S), (
+        "Run search stays on"
+    )
     assert "a Case box holds a refused value" in app.search_panel.status.content
     delta.value = 0.05  # the value in effect typed back
-    assert app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    assert app.wait_until(lambda: not app.search_panel.run.disabled, STATE_TIMEOUT_S)
     # A step of 0 or -5 is refused, not turned into 0.1: the region and its ports stay.
     n_ports = len(app.markers.keys)
     for bad in (0.0, -5.0):
@@ -622,13 +624,17 @@ def test_refused_values_are_never_clamped_and_hold_run_search(app):
         assert app.scene.region == before.region and len(app.markers.keys) == n_ports
         assert "z step must be larger than 0 cm" in region.status.content
         assert "Still in effect" in region.status.content and "step 5 cm" in region.status.content
-        assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+        assert app.wait_until(lambda: app.search_panel.run.disabled, STATE_TIMEOUT_S), (
+            "Run search stays on"
+        )
     # Run search cannot start what the page does not show (a click racing the redraw).
     run_id = app.state.run_id
     app._on_run(type("E", (), {"client": None})())
     assert app.state.run_id == run_id and not app.state.running
     region.z_step.value = 5.0
-    assert region.invalid == "" and app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    assert region.invalid == "" and app.wait_until(
+        lambda: not app.search_panel.run.disabled, STATE_TIMEOUT_S
+    )
     assert "Run search will simulate 175 candidate ports" in _wait_status(app, "will simulate")
 
 
@@ -642,9 +648,11 @@ def test_an_angle_beyond_one_turn_typed_in_the_page_is_refused_not_wrapped(app):
     region.a_ends.value = (1000.0, 1000.0)
     assert app.scene.region == before, "the region must not change"
     assert "1000.0° is outside -360…360°" in region.status.content
-    assert app.wait_until(lambda: app.search_panel.run.disabled, 5), "Run search stays on"
+    assert app.wait_until(lambda: app.search_panel.run.disabled, STATE_TIMEOUT_S), (
+        "Run search stays on"
+    )
     region.a_ends.value = (before.alpha_min_deg, before.alpha_max_deg)
-    assert app.wait_until(lambda: not app.search_panel.run.disabled, 5)
+    assert app.wait_until(lambda: not app.search_panel.run.disabled, STATE_TIMEOUT_S)
     assert region.invalid == ""
 
 

@@ -19,7 +19,6 @@ import shutil
 import stat
 import subprocess
 import sys
-import time
 import zipfile
 from pathlib import Path
 from types import SimpleNamespace
@@ -30,10 +29,13 @@ import trimesh
 import viser
 from browser_util import (  # noqa: E402
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     open_ready_tab,
     start_app,
+    wait_canvas_settled,
     wait_for,
     zipped,
 )
@@ -515,7 +517,7 @@ def test_a_port_whose_ray_misses_the_skin_is_infeasible_with_its_reason(fresh, t
             np.asarray(app.markers.handle.batched_scales)[i]
             < np.asarray(app.markers.handle.batched_scales).max()
         ),
-        10,
+        STATE_TIMEOUT_S,
     )
 
 
@@ -541,6 +543,8 @@ def canvas_image(page) -> np.ndarray:
 
 
 def look_at(app, target: np.ndarray, eye: np.ndarray) -> None:
+    """Point the (first) tab's camera at ``target`` from ``eye`` [m]; the caller waits for
+    the page to draw it (:func:`browser_util.wait_canvas_settled`)."""
     client = next(iter(app.server.get_clients().values()))
     client.camera.up_direction = (0.0, 0.0, 1.0)
     client.camera.position = tuple(eye)
@@ -577,7 +581,7 @@ def open_folder(page, title: str, inside) -> None:
     """Expand the panel folder ``title`` unless ``inside`` (a locator in it) shows."""
     if not inside.is_visible():
         page.get_by_text(title, exact=True).first.click()
-    inside.wait_for(timeout=10_000)
+    inside.wait_for(timeout=STATE_TIMEOUT_MS)
 
 
 @needs_chromium
@@ -588,7 +592,7 @@ def test_the_page_draws_each_mesh_organ_in_its_colour_and_hides_one(fresh, page,
     try:
         t = app.scene.torso
         look_at(app, t.center_m + [0.0, 0.0, 0.06], t.center_m + [0.0, 0.0, 0.6])
-        time.sleep(3)
+        wait_canvas_settled(page, app)  # the skin hidden and the view from above drawn
         colours = organ_colours(app.scene)
         for i in (0, 1):  # the two mesh kidneys, each in its own colour
             share = organ_share(page, app, i, colours)
@@ -599,12 +603,14 @@ def test_the_page_draws_each_mesh_organ_in_its_colour_and_hides_one(fresh, page,
         box = page.get_by_label("left kidney · mesh", exact=True)
         open_folder(page, "Organs", box)
         box.click()
-        wait_for(lambda: not app.case_view.organ_handles[2].visible, 10, "the hidden kidney")
-        time.sleep(3)
+        wait_for(
+            lambda: not app.case_view.organ_handles[2].visible, STATE_TIMEOUT_S, "the hidden kidney"
+        )
+        wait_canvas_settled(page, app)  # the page has hidden it and drawn the view without
         assert organ_share(page, app, 1, colours) < 0.1
         assert organ_share(page, app, 0, colours) > 0.8
         box.click()
-        wait_for(lambda: app.case_view.organ_handles[2].visible, 10, "the kidney back")
+        wait_for(lambda: app.case_view.organ_handles[2].visible, STATE_TIMEOUT_S, "the kidney back")
     finally:
         app.case_view.set_skin_opacity(app.skin.value)
 
@@ -622,8 +628,8 @@ def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, 
     drag = page.get_by_label("Drag organs and tumour", exact=True)
     open_folder(page, "Case", drag)
     drag.check()
-    wait_for(lambda: app.case.handles[1].visible, 10, "the drag handles")
-    time.sleep(3)
+    wait_for(lambda: app.case.handles[1].visible, STATE_TIMEOUT_S, "the drag handles")
+    wait_canvas_settled(page, app)  # the camera and the handles drawn before they are grabbed
     cam = next(iter(app.server.get_clients().values())).camera
     box = page.locator("canvas[data-engine]").bounding_box()
 
@@ -639,7 +645,7 @@ def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, 
     for f in (0.3, 0.7, 1.0):
         page.mouse.move(x0 + f * (x1 - x0), y0 + f * (y1 - y0))
     page.mouse.up()
-    wait_for(lambda: app.scene.hash() != hash0, 30, "the moved kidney")
+    wait_for(lambda: app.scene.hash() != hash0, STATE_TIMEOUT_S, "the moved kidney")
     moved = app.scene.organs[1]
     shift = moved.center_m - o.center_m
     assert 0.01 < shift[0] < 0.07 and abs(shift[1]) < 0.005 and abs(shift[2]) < 0.005, shift
@@ -648,12 +654,12 @@ def test_dragging_a_mesh_organ_in_the_page_moves_it_and_reruns_the_reach(fresh, 
     # with it): wait for it rather than read it in between.
     wait_for(
         lambda: np.allclose(app.case_view.organ_handles[2].position, moved.offset_m),
-        10,
+        STATE_TIMEOUT_S,
         "the kidney's mesh at its new place",
     )
-    wait_for(lambda: app._reach_hash != reach0, 10, "a new reach check")
+    wait_for(lambda: app._reach_hash != reach0, STATE_TIMEOUT_S, "a new reach check")
     wait_for(lambda: "reachable" in app.case.reach.content, 120, "the reach result")
-    page.get_by_text("Case edited: left kidney moved by").first.wait_for(timeout=10_000)
+    page.get_by_text("Case edited: left kidney moved by").first.wait_for(timeout=STATE_TIMEOUT_MS)
     del t
 
 
@@ -691,7 +697,7 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
         "big.stl is 50.0 MiB, more than the command line's limit for a .stl file (50 MiB): "
         "refused before it was sent."
     ).first.wait_for(timeout=60_000)
-    wait_for(lambda: upload.is_enabled(), 30, "the upload button usable again")
+    wait_for(lambda: upload.is_enabled(), STATE_TIMEOUT_S, "the upload button usable again")
     assert app.server.gui._current_file_upload_states == {}
     assert app.scene is before and app.uploads.pending is None
     # A zip without a mesh: the command line's line.
@@ -710,7 +716,7 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     (other / "scene.json").write_text(json.dumps(doc))
     choose(*sorted(p for p in other.iterdir() if p.is_file()))
     wait_for(lambda: app.scene.name == "several files", 60, "the case from several files")
-    page.get_by_text("Case loaded from scene.json").first.wait_for(timeout=20_000)
+    page.get_by_text("Case loaded from scene.json").first.wait_for(timeout=STATE_TIMEOUT_MS)
     assert app.scene.skin is not None and app.scene.base_dir.parent == app.uploads.root
     # A whole case as one zip.
     doc["name"] = "zipped case"
@@ -718,4 +724,4 @@ def test_uploads_in_the_page_several_files_a_zip_and_refusals(
     whole.write_bytes(zipped({**case_files(other), "scene.json": json.dumps(doc).encode()}))
     choose(whole)
     wait_for(lambda: app.scene.name == "zipped case", 60, "the zipped case")
-    page.get_by_text("Case loaded from whole.zip").first.wait_for(timeout=20_000)
+    page.get_by_text("Case loaded from whole.zip").first.wait_for(timeout=STATE_TIMEOUT_MS)

@@ -16,6 +16,8 @@ pytestmark = pytest.mark.browser
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     open_page,
@@ -74,9 +76,9 @@ def test_the_refined_optimum_is_shown_selected_and_exported(app: App, browser, t
             box = page.get_by_label(label, exact=True)
             if not box.is_checked():
                 box.click()
-        wait_for(lambda: app.search_panel.refine.value, 10, "Refine ticked")
+        wait_for(lambda: app.search_panel.refine.value, STATE_TIMEOUT_S, "Refine ticked")
         button(page, "Run search").click()
-        wait_for(lambda: app.state.running, 15, "the search to start")
+        wait_for(lambda: app.state.running, STATE_TIMEOUT_S, "the search to start")
         wait_for(
             lambda: app.state.document is not None and not app.state.running,
             300,
@@ -89,14 +91,14 @@ def test_the_refined_optimum_is_shown_selected_and_exported(app: App, browser, t
         grid = {key(p["z_m"], p["alpha_deg"]) for p in doc["ports"]}
         assert k not in grid, "expected the refined optimum between the grid's ports"
         # Beside the grid's, in the status: where it is and how to use it.
-        page.get_by_text("Refined optimum").first.wait_for(timeout=15_000)
-        page.get_by_text("Select refined optimum to see").first.wait_for(timeout=5_000)
+        page.get_by_text("Refined optimum").first.wait_for(timeout=STATE_TIMEOUT_MS)
+        page.get_by_text("Select refined optimum to see").first.wait_for(timeout=STATE_TIMEOUT_MS)
 
-        wait_for(select.is_enabled, 10, "Select refined optimum enabled")
+        wait_for(select.is_enabled, STATE_TIMEOUT_S, "Select refined optimum enabled")
         select.click()
-        wait_for(lambda: app.selected == k, 10, "the refined optimum selected")
+        wait_for(lambda: app.selected == k, STATE_TIMEOUT_S, "the refined optimum selected")
         badge = page.get_by_text("✦ refined optimum").first
-        badge.wait_for(timeout=10_000)
+        badge.wait_for(timeout=STATE_TIMEOUT_MS)
         badge.scroll_into_view_if_needed()
         page.screenshot(path=str(Path("/tmp") / "portopt_refine_selected.png"))
         panel = app.port_info.content
@@ -109,11 +111,11 @@ def test_the_refined_optimum_is_shown_selected_and_exported(app: App, browser, t
         ring = app.markers._rings["selected"]
         assert ring.visible
         wait_for(lambda: app.replay.traj is not None, 120, "the refined optimum's replay")
-        page.get_by_text("Per step at z").first.wait_for(timeout=20_000)
+        page.get_by_text("Per step at z").first.wait_for(timeout=STATE_TIMEOUT_MS)
 
         exp = button(page, "Export port")
-        wait_for(exp.is_enabled, 10, "Export port enabled")
-        with page.expect_download(timeout=20_000) as dl:
+        wait_for(exp.is_enabled, STATE_TIMEOUT_S, "Export port enabled")
+        with page.expect_download(timeout=STATE_TIMEOUT_MS) as dl:
             exp.click()
         got_path = tmp_path / "page_port.json"
         dl.value.save_as(got_path)

@@ -20,6 +20,8 @@ pytestmark = pytest.mark.browser
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     button,
     launch,
@@ -63,7 +65,7 @@ def no_page_errors():
     ERRORS.check()
 
 
-def shows(page, text: str, timeout: float = 15.0) -> None:
+def shows(page, text: str, timeout: float = STATE_TIMEOUT_S) -> None:
     """Wait until the page shows ``text`` (visible somewhere)."""
     page.get_by_text(text).first.wait_for(state="visible", timeout=timeout * 1000)
 
@@ -94,7 +96,7 @@ def test_range_ends_are_typed_exactly_and_a_search_runs_what_is_shown(app: App, 
     type_into(z_box.nth(1), "0")
     type_into(a_box.nth(0), "100")
     type_into(a_box.nth(1), "105")
-    wait_for(lambda: app.scene.region.size == 2, 10, "the typed region")
+    wait_for(lambda: app.scene.region.size == 2, STATE_TIMEOUT_S, "the typed region")
     r = app.scene.region
     assert (r.z_min_m, r.z_max_m, r.alpha_min_deg, r.alpha_max_deg) == (0.0, 0.0, 100, 105)
     shows(page, "2 candidate ports = 1 z × 2 α")
@@ -115,13 +117,13 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app: Ap
     tumour = vector_inputs(page, app.case.fields[len(app.scene.organs) * 2])
     assert tumour.count() == 3
     type_into(tumour.nth(0), "0.52")
-    wait_for(lambda: app.scene.tumor.center_m[0] == 0.52, 10, "the edited tumour")
+    wait_for(lambda: app.scene.tumor.center_m[0] == 0.52, STATE_TIMEOUT_S, "the edited tumour")
     # The page says what changed, that the region stayed, and what to rerun.
     shows(page, "tumour centre (0.515, 0.025, 0.12) → (0.52, 0.025, 0.12) m")
     shows(page, "The permitted region is kept (2 candidate ports)")
     # The notification names the change in the page's words, not as a field path (9.6.9).
     title = re.compile(r"^Case edited: tumour centre \(0\.515, 0\.025, 0\.12\) → .* m$")
-    page.get_by_text(title).first.wait_for(state="visible", timeout=15_000)
+    page.get_by_text(title).first.wait_for(state="visible", timeout=STATE_TIMEOUT_MS)
     assert page.get_by_text("tumor.center_m").count() == 0
     shows(page, "Stale results")
     shows(page, "2 candidate ports = 1 z × 2 α")  # the region line, unchanged
@@ -143,14 +145,16 @@ def test_a_bad_step_is_refused_shown_and_run_search_is_off(app: App, page):
         shows(page, "z step must be larger than 0 cm")
         # What is in effect is said beside it, and Run search cannot start another region.
         shows(page, "Still in effect: 2 candidate ports")
-        wait_for(lambda: button(page, "Run search").is_disabled(), 10, "Run search off")
+        wait_for(
+            lambda: button(page, "Run search").is_disabled(), STATE_TIMEOUT_S, "Run search off"
+        )
         assert app.scene.region == region and len(app.markers.keys) == 2
     # The box keeps what was typed (it was not clamped to 0.1)...
     assert float(step.input_value()) == -5.0
     page.screenshot(path=str(SHOTS / "session_3_refused.png"))
     # ...until a valid value: Run search is back, for exactly what is shown.
     type_into(step, "5")
-    wait_for(lambda: button(page, "Run search").is_enabled(), 10, "Run search on")
+    wait_for(lambda: button(page, "Run search").is_enabled(), STATE_TIMEOUT_S, "Run search on")
     assert page.get_by_text("Refused, not applied").count() == 0
 
 
@@ -168,7 +172,7 @@ def test_cancel_shows_the_best_so_far_with_counts_that_agree(app: App, page):
     type_into(a_box.nth(0), "115")
     type_into(a_box.nth(1), "175")
     type_into(page.get_by_label("α step [°]", exact=True), "2")
-    wait_for(lambda: app.scene.region.size == 93, 10, "the 93-port region")
+    wait_for(lambda: app.scene.region.size == 93, STATE_TIMEOUT_S, "the 93-port region")
     box = page.get_by_label("Resilience (12 neighbours)", exact=True)
     if not box.is_checked():
         box.click()
@@ -193,18 +197,18 @@ def test_the_cancelled_case_reopens_from_stored_cases(app: App, page):
     searched = app.scene
     open_folder(page, "Case")
     button(page, "Reset to default case").click()
-    wait_for(lambda: app.scene.region.size == 175, 10, "the default case")
+    wait_for(lambda: app.scene.region.size == 175, STATE_TIMEOUT_S, "the default case")
     shows(page, "175 candidate ports")
     open_folder(page, "Case")
     open_folder(page, "Stored cases")
     button(page, "Refresh list").click()
     dropdown = page.get_by_label("Stored case", exact=True)
-    wait_for(lambda: len(app.stored._labels) == 2, 15, "both searched cases listed")
+    wait_for(lambda: len(app.stored._labels) == 2, STATE_TIMEOUT_S, "both searched cases listed")
     dropdown.click()
     page.get_by_role("option", name=re.compile("93-port region")).click()
-    wait_for(lambda: "93-port region" in dropdown.input_value(), 10, "the case chosen")
+    wait_for(lambda: "93-port region" in dropdown.input_value(), STATE_TIMEOUT_S, "the case chosen")
     button(page, "Open case").click()
-    wait_for(lambda: app.scene == searched, 30, "the reopened case")
+    wait_for(lambda: app.scene == searched, STATE_TIMEOUT_S, "the reopened case")
     shows(page, "stored simulations shown, 0 new")
     shows(page, "93 candidate ports = 3 z × 31 α")  # its region came back
     z_box = vector_inputs(page, app.region.z_ends)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import re
-import time
 from io import BytesIO
 from types import SimpleNamespace
 
@@ -264,9 +263,12 @@ def test_a_click_anywhere_in_a_ports_cell_or_on_its_label_selects_that_port(serv
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
+    STATE_TIMEOUT_MS,
+    STATE_TIMEOUT_S,
     PageErrors,
     open_ready_tab,
     start_app,
+    wait_canvas_settled,
     wait_for,
 )
 
@@ -331,7 +333,7 @@ def screen_px(page, cam, p: np.ndarray) -> tuple[float, float]:
 @needs_chromium
 @pytest.mark.browser
 def test_kidneys_show_in_the_default_view(app, page):
-    time.sleep(1.5)  # a frame or two of software WebGL
+    wait_canvas_settled(page, app)  # the default view drawn
     cam = client_of(app).camera
     img = canvas_image(page)
     kr = np.array(KIDNEY_RGB)
@@ -362,7 +364,9 @@ def test_the_time_slider_is_blank_without_a_selected_port(app, page):
     assert slider.locator("[role=slider]").first.is_disabled() or (
         slider.locator("[role=slider]").first.get_attribute("aria-disabled") == "true"
     )
-    page.get_by_text("No port selected: nothing to replay.").first.wait_for(timeout=10_000)
+    page.get_by_text("No port selected: nothing to replay.").first.wait_for(
+        timeout=STATE_TIMEOUT_MS
+    )
 
 
 @pytest.fixture(scope="module")
@@ -371,14 +375,14 @@ def quick_search(app, page):
     app.search_panel.resilience.value = False
     app.run_search(resilience=False)
     wait_for(lambda: app.state.document is not None and not app.state.running, 120, "the search")
-    wait_for(lambda: "best_plain" in app.markers.marked, 10, "the optimum's ring")
+    wait_for(lambda: "best_plain" in app.markers.marked, STATE_TIMEOUT_S, "the optimum's ring")
     return app.state.document
 
 
 @needs_chromium
 @pytest.mark.browser
 def test_the_colour_bar_tick_labels_stay_inside_the_bar(app, page, quick_search):
-    page.locator(".portopt-tick").first.wait_for(timeout=15_000)
+    page.locator(".portopt-tick").first.wait_for(timeout=STATE_TIMEOUT_MS)
     # The bar and its ticks measured in one page call: the bar's HTML is replaced when the
     # scale changes, and boxes read one by one could come from two renderings (or from a
     # node already gone: a None box).
@@ -390,7 +394,7 @@ def test_the_colour_bar_tick_labels_stay_inside_the_bar(app, page, quick_search)
     }"""
     wait_for(
         lambda: (m := page.evaluate(measure)) is not None and len(m["ticks"]) == 5,
-        15,
+        STATE_TIMEOUT_S,
         "the colour bar's 5 ticks",
     )
     m = page.evaluate(measure)
@@ -412,8 +416,10 @@ def test_clicking_an_optimums_label_selects_that_port(app, page, quick_search):
     client.camera.up_direction = (0.0, 0.0, 1.0)
     client.camera.position = tuple(eye)
     client.camera.look_at = tuple(p)
-    wait_for(lambda: np.allclose(client.camera.position, eye, atol=2e-3), 20, "the camera")
-    time.sleep(1.5)
+    wait_for(
+        lambda: np.allclose(client.camera.position, eye, atol=2e-3), STATE_TIMEOUT_S, "the camera"
+    )
+    wait_canvas_settled(page, app)  # the page has the camera and has drawn the view
     cam = client.camera
     box = page.locator("canvas[data-engine]").bounding_box()
     x, y = screen_px(page, cam, top)
@@ -422,10 +428,10 @@ def test_clicking_an_optimums_label_selects_that_port(app, page, quick_search):
     assert app.region.drag.value
     other = next(q for q in app.markers.keys if q != k)
     app.select(other)
-    wait_for(lambda: app.selected == other, 5, "another port selected first")
+    wait_for(lambda: app.selected == other, STATE_TIMEOUT_S, "another port selected first")
     page.screenshot(path="/tmp/portopt_label_click.png")
     page.mouse.click(box["x"] + x, box["y"] + y - 6)  # on the label's text
-    wait_for(lambda: app.selected == k, 15, f"the label's port {k} selected")
+    wait_for(lambda: app.selected == k, STATE_TIMEOUT_S, f"the label's port {k} selected")
     # A click in a port's cell, away from its disc, selects it too. The handles are hidden
     # for this one: where a handle is drawn over a cell, a press there is the handle's.
     app.region.drag.value = False
@@ -434,7 +440,7 @@ def test_clicking_an_optimums_label_selects_that_port(app, page, quick_search):
     if np.linalg.norm(mid - t.port(*k)) > 0:
         x2, y2 = screen_px(page, cam, mid)
         page.mouse.click(box["x"] + x2, box["y"] + y2)
-        wait_for(lambda: app.selected == q, 15, f"the cell's port {q} selected")
+        wait_for(lambda: app.selected == q, STATE_TIMEOUT_S, f"the cell's port {q} selected")
     app.region.drag.value = True
 
 
@@ -450,14 +456,14 @@ def test_the_legend_leaves_the_view_free_at_1024_px(app, browser, page):
             b = legend.bounding_box()
             return b is not None and b["width"] < 0.5 * canvas["width"]
 
-        wait_for(small, 15, "the narrow legend")
+        wait_for(small, STATE_TIMEOUT_S, "the narrow legend")
         b = legend.bounding_box()
         share = b["width"] * b["height"] / (canvas["width"] * canvas["height"])
         assert share < 0.16, share
         tab.screenshot(path="/tmp/portopt_legend_1024.png")
     finally:
         tab.context.close()
-    wait_for(lambda: len(app.server.get_clients()) == 1, 20, "the tab to leave")
+    wait_for(lambda: len(app.server.get_clients()) == 1, STATE_TIMEOUT_S, "the tab to leave")
 
 
 @needs_chromium
@@ -465,31 +471,37 @@ def test_the_legend_leaves_the_view_free_at_1024_px(app, browser, page):
 def test_a_tab_sees_the_other_tab_and_who_changed_the_region(app, browser, page):
     tab_b = open_tab(browser, app, clients=2)
     try:
-        page.get_by_text(re.compile(r"2 tabs connected")).first.wait_for(timeout=10_000)
+        page.get_by_text(re.compile(r"2 tabs connected")).first.wait_for(timeout=STATE_TIMEOUT_MS)
         box = tab_b.get_by_label("α step [°]", exact=True)
         box.fill("10")
         box.press("Tab")
-        wait_for(lambda: app.scene.region.alpha_step_deg == 10.0, 10, "tab B's α step")
+        wait_for(lambda: app.scene.region.alpha_step_deg == 10.0, STATE_TIMEOUT_S, "tab B's α step")
         line = page.locator(".portopt-last-change").first
-        wait_for(lambda: "by tab" in (line.text_content() or ""), 10, "tab A told")
+        wait_for(lambda: "by tab" in (line.text_content() or ""), STATE_TIMEOUT_S, "tab A told")
         n_b = max(app.viewers._number.values())
         assert f"changed the region, by tab {n_b}" in line.text_content()
         own = tab_b.locator(".portopt-last-change").first
-        wait_for(lambda: "by you" in (own.text_content() or ""), 10, "tab B's own line")
+        wait_for(
+            lambda: "by you" in (own.text_content() or ""), STATE_TIMEOUT_S, "tab B's own line"
+        )
         # A Case edit in tab B (the Case boxes are made again for every case, so they
         # report themselves) is told in tab A's line and as a notification there.
         tab_b.get_by_text("Case", exact=True).first.click()
         radius = tab_b.get_by_label("contour radius [m]", exact=True)
         radius.fill("0.013")
         radius.press("Tab")
-        wait_for(lambda: app.scene.tumor.contour_radius_m == 0.013, 10, "tab B's case edit")
+        wait_for(
+            lambda: app.scene.tumor.contour_radius_m == 0.013, STATE_TIMEOUT_S, "tab B's case edit"
+        )
         wait_for(
             lambda: f"changed the case, by tab {n_b}" in (line.text_content() or ""),
-            10,
+            STATE_TIMEOUT_S,
             "tab A told of the case edit",
         )
-        page.get_by_text(re.compile(r"Tab \d+ changed the case")).first.wait_for(timeout=10_000)
+        page.get_by_text(re.compile(r"Tab \d+ changed the case")).first.wait_for(
+            timeout=STATE_TIMEOUT_MS
+        )
     finally:
         tab_b.context.close()
-    wait_for(lambda: len(app.server.get_clients()) == 1, 20, "tab B to leave")
-    page.get_by_text("Only this tab is connected").first.wait_for(timeout=10_000)
+    wait_for(lambda: len(app.server.get_clients()) == 1, STATE_TIMEOUT_S, "tab B to leave")
+    page.get_by_text("Only this tab is connected").first.wait_for(timeout=STATE_TIMEOUT_MS)

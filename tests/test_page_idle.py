@@ -18,7 +18,17 @@ from io import BytesIO
 
 import numpy as np
 import pytest
-from browser_util import HAVE_CHROMIUM, PageErrors, open_ready_tab, start_app, wait_for
+from browser_util import (
+    HAVE_CHROMIUM,
+    STATE_TIMEOUT_S,
+    PageErrors,
+    open_ready_tab,
+    start_app,
+    wait_canvas_settled,
+    wait_for,
+    wait_frames,
+    wait_ui_passes,
+)
 from portopt_app.page import FRAMES_GLOBAL, SAFETY_FRAME_MS
 from portopt_app.server import PORTS_PERIOD_S
 from viser.infra import _infra
@@ -137,8 +147,8 @@ def test_a_change_sent_to_an_idle_page_is_drawn(app, page, sent):
         page.wait_for_timeout(int(rng.uniform(0, 1000)))
         img0, drawn0 = canvas(page), frames(page)["drawn"]
         app.markers.set_colours(np.tile(np.array(rgb, np.uint8), (n, 1)), np.ones(n))
-        wait_for(lambda d=drawn0: frames(page)["drawn"] > d, 10, f"change {i} drawn")
-        page.wait_for_timeout(1500)  # the frame drawn reaches the screen
+        wait_for(lambda d=drawn0: frames(page)["drawn"] > d, STATE_TIMEOUT_S, f"change {i} drawn")
+        wait_canvas_settled(page)  # the frame drawn reaches the screen (and any after it)
         changed = np.abs(canvas(page) - img0).sum(axis=2) > 60
         assert changed.sum() > 50, f"change {i}: {changed.sum()} pixels changed"
     app._touch()  # back to the real colours
@@ -152,8 +162,11 @@ def test_a_search_sends_the_ports_as_one_batch_at_most_every_period(app, page, s
     t0 = time.monotonic()
     app.run_search(resilience=False)
     wait_for(lambda: app.state.document is not None and not app.state.running, 180, "search")
-    wait_for(lambda: app._ports_view is None, 10, "the last ports drawn")
-    page.wait_for_timeout(1000)
+    wait_for(lambda: app._ports_view is None, STATE_TIMEOUT_S, "the last ports drawn")
+    # Anything the UI loop still had to send after the search is queued (and logged),
+    # and the page has had it.
+    wait_ui_passes(app, 2)
+    wait_frames(page, 2, app)
     log = sent.since(t0)
     colours = [
         m

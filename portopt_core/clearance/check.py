@@ -1,20 +1,12 @@
 """Whole-robot clearance of one simulated port: the replayed reach and every tracked phase.
 
-The reach is judged as :mod:`portopt_core.sim.reach_replay` replays it (home → the safe
-ready posture → round the torso → in along the insertion axis); the tracked phases
-(insert, orient, cut) are the controller's own states.
-
-:func:`check_clearance` sweeps the whole run (:meth:`.CollisionModel.sweep`, every
-``clearance_every``-th step with the swept-capsule bound between checks) and returns
-each link's smallest signed distance, its step and its phase. Margins
-(:func:`link_margins`): the scene's ``safety.clearance_m`` for the arm links and the
-IGES motor pack; the tool shaft is judged by contact (margin 0): it is thin, it runs
-into the port by design (its last :data:`~.collision.PORT_EXCLUSION_M` before the port
-are left out) and at flat ports it lies along the skin a few cm off it, which no margin
-of the arm's size can allow. :func:`step_clearance` gives every link's clearance at every
-step of a recorded run (the replay's and the case report's curves).
-
-Frames: everything is in the scene's world frame (the robot base frame), metres.
+:func:`check_clearance` sweeps the whole run (:meth:`.CollisionModel.sweep`) and returns
+each link's smallest signed distance [m], its step and its phase; :func:`step_clearance`
+gives every link's clearance at every step of a recorded run. Margins
+(:func:`link_margins`): the scene's ``safety.clearance_m`` for the arm links and the IGES
+motor pack, contact (0) for the tool shaft. Frames: the robot base frame, metres. Why
+the shaft is judged by contact, and how the reach is replayed: docs/method.md,
+``portopt_core/clearance/check.py``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Pure helpers on a port's ``portopt.search/1`` entry (a JSON mapping: this package lies
 below ``search``, whose :mod:`~portopt_core.search.document` types it), shared by the
-page's colours, the maps and the case report. The engine (``.check``, issue 11) writes per
+page's colours, the maps and the case report. The engine (``.check``) writes per
 port a ``clearance`` block (``min_m``, ``link``, ``links``: each link's ``min_m`` and
 ``margin_m`` [m]).
 """

@@ -1,4 +1,4 @@
-"""The case report (issue 12 §3): one self-contained HTML page for a search and its chosen
+"""The case report: one self-contained HTML page for a search and its chosen
 port, to open offline and print.
 
 It holds the case (scene summary, hashes, versions, dates), the permitted region, the

@@ -177,7 +177,7 @@ def port_document(
             "F": m.F,
             "F_star": r.F_star,
             "deltas": _json_list(r.deltas),
-            # The tool's least clearance to the organs it must not cross [m] (issue 18).
+            # The tool's least clearance to the organs it must not cross [m].
             **({"organ_clearance_m": m.organ_clearance_m} if m.has("organ_clearance_m") else {}),
         },
         **({"warnings": list(p.warnings)} if p.warnings else {}),
@@ -230,7 +230,7 @@ def trajectory_document(run, lower: np.ndarray, upper: np.ndarray) -> dict[str, 
         "errors": summ["errors"],
         "joint_limits": {"lower": _list(lower), "upper": _list(upper)},
         # The robot's clearance to the table and the body at every step [m] and its
-        # closest pair (robot point, obstacle point) [m], world frame (issue 11).
+        # closest pair (robot point, obstacle point) [m], world frame.
         **(
             {
                 "clearance_m": _list(tr.clearance),
