@@ -100,18 +100,25 @@ def launch(playwright):
     return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS)
 
 
-#: The tab's count of the 3D view's WebGL draw calls (see :data:`COUNT_DRAWS_JS`).
+#: The tab's count of the 3D view's WebGL draw calls (see :data:`PROBES_JS`).
 DRAWS_GLOBAL = "__portoptTestDraws"
-#: Run in every tab before the page's own scripts: counts the WebGL calls that draw into
-#: the 3D view (three.js marks its canvas ``data-engine``) in ``window[DRAWS_GLOBAL]``,
-#: so that a test can tell when the view has stopped drawing. It only counts: every call
-#: goes on to WebGL unchanged (app/page.py's idle-frame guard wraps these calls too, on
-#: top of this counter: a draw it skips is not counted).
-COUNT_DRAWS_JS = """
+#: The browser's own ``requestAnimationFrame`` (see :data:`PROBES_JS`).
+RAF_GLOBAL = "__portoptTestRaf"
+#: Run in every tab before the page's own scripts; it only observes, every call goes on
+#: to the browser unchanged:
+#: - counts the WebGL calls that draw into the 3D view (three.js marks its canvas
+#:   ``data-engine``) in ``window[DRAWS_GLOBAL]``, so that a test can tell when the view
+#:   has stopped drawing (app/page.py's idle-frame guard wraps these calls too, on top of
+#:   this counter: a draw it skips is not counted);
+#: - keeps the browser's ``requestAnimationFrame`` as ``window[RAF_GLOBAL]`` for the
+#:   tests' frame waits: app/page.py wraps the page's, and counts a frame loop as a sign
+#:   of change that keeps the view drawing; the tests' waits must not be one.
+PROBES_JS = """
 (() => {
-  const key = @KEY@;
+  const key = @KEY@, rafKey = @RAF@;
   if (window[key] !== undefined) return;
   window[key] = 0;
+  window[rafKey] = window.requestAnimationFrame.bind(window);
   const isView = (gl) => !gl.canvas || (gl.canvas.hasAttribute &&
                                         gl.canvas.hasAttribute("data-engine"));
   const count = (proto, names) => {
@@ -132,14 +139,14 @@ COUNT_DRAWS_JS = """
         ["multiDrawArraysWEBGL", "multiDrawElementsWEBGL",
          "multiDrawArraysInstancedWEBGL", "multiDrawElementsInstancedWEBGL"]);
 })();
-""".replace("@KEY@", repr(DRAWS_GLOBAL))
+""".replace("@KEY@", repr(DRAWS_GLOBAL)).replace("@RAF@", repr(RAF_GLOBAL))
 
 
 def open_page(browser, url: str, errors: PageErrors, width: int = 1024, height: int = 700):
     """A new tab (own context) on ``url`` with ``errors`` watching it and its 3D view's
-    draws counted (:data:`COUNT_DRAWS_JS`); not yet waited on."""
+    draws counted (:data:`PROBES_JS`); not yet waited on."""
     ctx = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
-    ctx.add_init_script(COUNT_DRAWS_JS)
+    ctx.add_init_script(PROBES_JS)
     pg = ctx.new_page()
     errors.watch(pg)
     pg.set_default_timeout(STATE_TIMEOUT_MS)
@@ -168,16 +175,18 @@ def button(page, name: str):
 # changing, and the app's UI loop.
 
 #: ``n`` animation frames of the page (a bounded Promise: a page that draws no frame fails
-#: with this message instead of hanging the test).
-_FRAMES_JS = """([n, ms]) => new Promise((resolve, reject) => {
+#: with this message instead of hanging the test), counted with the browser's own
+#: ``requestAnimationFrame`` where :data:`PROBES_JS` kept it.
+_FRAMES_JS = """([n, ms, rafKey]) => new Promise((resolve, reject) => {
+  const raf = window[rafKey] || window.requestAnimationFrame.bind(window);
   const timer = setTimeout(
     () => reject(new Error(`no ${n} animation frames in ${ms} ms`)), ms);
   const step = () => {
-    if (--n > 0) { requestAnimationFrame(step); return; }
+    if (--n > 0) { raf(step); return; }
     clearTimeout(timer);
     resolve();
   };
-  requestAnimationFrame(step);
+  raf(step);
 })"""
 
 
@@ -204,7 +213,7 @@ def wait_frames(page, n: int = 2, app=None, timeout_ms: int = STATE_TIMEOUT_MS) 
     """
     if app is not None:
         flush(app)
-    page.evaluate(_FRAMES_JS, [max(int(n), 1), int(timeout_ms)])
+    page.evaluate(_FRAMES_JS, [max(int(n), 1), int(timeout_ms), RAF_GLOBAL])
 
 
 #: The page's record of the barriers :func:`sync_page` sent (``b``: on the broadcast
@@ -250,8 +259,9 @@ def canvas_png(page) -> bytes:
 
 
 #: Resolves once the 3D view has drawn nothing (no WebGL call counted by
-#: :data:`COUNT_DRAWS_JS`) for ``k`` animation frames in a row; bounded like _FRAMES_JS.
-_VIEW_IDLE_JS = """([key, k, ms]) => new Promise((resolve, reject) => {
+#: :data:`PROBES_JS`) for ``k`` animation frames in a row; bounded like _FRAMES_JS.
+_VIEW_IDLE_JS = """([key, k, ms, rafKey]) => new Promise((resolve, reject) => {
+  const raf = window[rafKey] || window.requestAnimationFrame.bind(window);
   const timer = setTimeout(
     () => reject(new Error(`the 3D view kept drawing for ${ms} ms`)), ms);
   let last = window[key], still = 0;
@@ -259,10 +269,10 @@ _VIEW_IDLE_JS = """([key, k, ms]) => new Promise((resolve, reject) => {
     const now = window[key];
     still = now === last ? still + 1 : 0;
     last = now;
-    if (still >= k) { clearTimeout(timer); resolve(); return; }
-    requestAnimationFrame(step);
+    if (still >= k) { clearTimeout(timer); resolve(now === undefined ? null : now); return; }
+    raf(step);
   };
-  requestAnimationFrame(step);
+  raf(step);
 })"""
 
 
@@ -274,9 +284,10 @@ def wait_canvas_settled(
     With ``app``, first until the page has applied every message queued so far
     (:func:`sync_page`: the camera moved, a node hidden, new colours). Then until the view
     has stopped drawing (no WebGL draw for 3 animation frames in a row: viser's client
-    draws a change within a short window of frames after it) and its image is the same
-    across a wait of ``frames`` animation frames. Fails after ``timeout_s`` [s] saying
-    how many pictures were taken.
+    draws a change within a short window of frames after it) and its image stays the
+    same across a wait of ``frames`` animation frames (the same picture taken again, or
+    no draw at all in the view meanwhile). Fails after ``timeout_s`` [s] saying how
+    many pictures were taken.
     """
     if app is not None:
         sync_page(page, app)
@@ -284,11 +295,14 @@ def wait_canvas_settled(
     shots = 0
     while True:
         left_ms = max(int((end - time.monotonic()) * 1000), 1)
-        page.evaluate(_VIEW_IDLE_JS, [DRAWS_GLOBAL, 3, left_ms])
+        draws = page.evaluate(_VIEW_IDLE_JS, [DRAWS_GLOBAL, 3, left_ms, RAF_GLOBAL])
         first = canvas_png(page)
         wait_frames(page, frames)
+        shots += 1
+        if draws is not None and page.evaluate("(key) => window[key]", DRAWS_GLOBAL) == draws:
+            return first  # the view drew nothing since it went still: the picture stands
         last = canvas_png(page)
-        shots += 2
+        shots += 1
         if last == first:
             return last
         if time.monotonic() > end:
@@ -296,6 +310,64 @@ def wait_canvas_settled(
                 f"the 3D view's picture kept changing for {timeout_s:g} s "
                 f"({shots} pictures, {frames} frames apart)"
             )
+
+
+#: The page's record of the notifications it showed (see :func:`record_toasts`).
+TOASTS_GLOBAL = "__portoptTestToasts"
+_RECORD_TOASTS_JS = """(key) => {
+  if (window[key]) return;
+  const seen = (window[key] = []);
+  const records = new Map();  // a notification's element -> its record
+  const text = (root, cls) => {
+    const el = root.querySelector(cls);
+    return el ? el.textContent : "";
+  };
+  const look = () => {
+    for (const el of document.querySelectorAll(".mantine-Notification-root")) {
+      if (!records.has(el)) { records.set(el, {}); seen.push(records.get(el)); }
+      Object.assign(records.get(el), {
+        title: text(el, ".mantine-Notification-title"),
+        description: text(el, ".mantine-Notification-description"),
+        text: el.textContent,
+      });
+    }
+  };
+  new MutationObserver(look).observe(document.body,
+                                     {childList: true, subtree: true, characterData: true});
+  look();
+}"""
+
+
+def record_toasts(page) -> None:
+    """From now on, ``page`` records every notification it shows (its title, description
+    and whole text, as they were while it was shown). A notification closes itself after
+    a few seconds: on a loaded machine one can be shown and gone while the test waits for
+    something else, and a look for it afterwards would never see it."""
+    page.evaluate(_RECORD_TOASTS_JS, TOASTS_GLOBAL)
+
+
+def toasts_shown(page) -> list[dict]:
+    """The notifications ``page`` has shown since :func:`record_toasts`."""
+    return page.evaluate("(key) => window[key] || []", TOASTS_GLOBAL)
+
+
+def wait_toast(page, pattern: re.Pattern, what: str, timeout_s: float = STATE_TIMEOUT_S) -> None:
+    """Wait until ``page`` has shown (since :func:`record_toasts`) a notification whose
+    title, description or whole text matches ``pattern`` (``re.search``, as playwright's
+    ``get_by_text`` with a pattern); fail with what it showed."""
+
+    def shown() -> bool:
+        return any(
+            pattern.search(t.get(part, "") or "")
+            for t in toasts_shown(page)
+            for part in ("title", "description", "text")
+        )
+
+    try:
+        wait_for(shown, timeout_s, what)
+    except AssertionError as err:
+        titles = [t.get("title") for t in toasts_shown(page)]
+        raise AssertionError(f"{err}; the page showed the notifications {titles}") from None
 
 
 def wait_ui_passes(app, n: int = 2, timeout_s: float = STATE_TIMEOUT_S) -> None:

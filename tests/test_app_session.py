@@ -20,15 +20,16 @@ pytestmark = pytest.mark.browser
 from browser_util import (  # noqa: E402
     CHROMIUM,
     HAVE_CHROMIUM,
-    STATE_TIMEOUT_MS,
     STATE_TIMEOUT_S,
     PageErrors,
     button,
     launch,
     open_ready_tab,
+    record_toasts,
     run_then_cancel,
     start_app,
     wait_for,
+    wait_toast,
 )
 
 if not HAVE_CHROMIUM:
@@ -116,6 +117,7 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app: Ap
     open_folder(page, "Case")
     tumour = vector_inputs(page, app.case.fields[len(app.scene.organs) * 2])
     assert tumour.count() == 3
+    record_toasts(page)  # the notification closes itself: seen even if gone before looked for
     type_into(tumour.nth(0), "0.52")
     wait_for(lambda: app.scene.tumor.center_m[0] == 0.52, STATE_TIMEOUT_S, "the edited tumour")
     # The page says what changed, that the region stayed, and what to rerun.
@@ -123,7 +125,7 @@ def test_editing_the_tumour_keeps_the_region_and_marks_the_results_stale(app: Ap
     shows(page, "The permitted region is kept (2 candidate ports)")
     # The notification names the change in the page's words, not as a field path (9.6.9).
     title = re.compile(r"^Case edited: tumour centre \(0\.515, 0\.025, 0\.12\) → .* m$")
-    page.get_by_text(title).first.wait_for(state="visible", timeout=STATE_TIMEOUT_MS)
+    wait_toast(page, title, "the notification of the edit")
     assert page.get_by_text("tumor.center_m").count() == 0
     shows(page, "Stale results")
     shows(page, "2 candidate ports = 1 z × 2 α")  # the region line, unchanged

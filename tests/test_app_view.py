@@ -267,9 +267,11 @@ from browser_util import (  # noqa: E402
     STATE_TIMEOUT_S,
     PageErrors,
     open_ready_tab,
+    record_toasts,
     start_app,
     wait_canvas_settled,
     wait_for,
+    wait_toast,
 )
 
 needs_chromium = pytest.mark.skipif(
@@ -485,7 +487,9 @@ def test_a_tab_sees_the_other_tab_and_who_changed_the_region(app, browser, page)
             lambda: "by you" in (own.text_content() or ""), STATE_TIMEOUT_S, "tab B's own line"
         )
         # A Case edit in tab B (the Case boxes are made again for every case, so they
-        # report themselves) is told in tab A's line and as a notification there.
+        # report themselves) is told in tab A's line and as a notification there (which
+        # closes itself: recorded from before the edit, see browser_util.record_toasts).
+        record_toasts(page)
         tab_b.get_by_text("Case", exact=True).first.click()
         radius = tab_b.get_by_label("contour radius [m]", exact=True)
         radius.fill("0.013")
@@ -498,9 +502,8 @@ def test_a_tab_sees_the_other_tab_and_who_changed_the_region(app, browser, page)
             STATE_TIMEOUT_S,
             "tab A told of the case edit",
         )
-        page.get_by_text(re.compile(r"Tab \d+ changed the case")).first.wait_for(
-            timeout=STATE_TIMEOUT_MS
-        )
+
+        wait_toast(page, re.compile(r"Tab \d+ changed the case"), "tab A's notification")
     finally:
         tab_b.context.close()
     wait_for(lambda: len(app.server.get_clients()) == 1, STATE_TIMEOUT_S, "tab B to leave")
