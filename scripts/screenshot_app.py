@@ -4,7 +4,7 @@
 
 Starts a real server on a free loopback port (a fresh store in a temp folder, so
 nothing of the user's is reused), opens it in headless Debian Chromium at 1680×1050,
-searches z -10…10 cm step 5, α 140…200° step 10 with resilience (35 ports, ~370
+searches z -10…10 cm step 5, α 90…130° step 10 with resilience (25 ports, at most ~270
 simulations, about a minute here), selects the best port and saves the page. Exits 1
 if the page reported an error.
 """
@@ -26,8 +26,8 @@ REGION = dict(
     z_min_m=-0.10,
     z_max_m=0.10,
     z_step_m=0.05,
-    alpha_min_deg=140.0,
-    alpha_max_deg=200.0,
+    alpha_min_deg=90.0,
+    alpha_max_deg=130.0,
     alpha_step_deg=10.0,
 )
 
