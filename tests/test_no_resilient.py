@@ -31,9 +31,6 @@ from portopt_core.search.ranking import no_resilient_reason
 from portopt_core.search.resilience import neighbours
 from portopt_core.sim.controller_cache import COMPILING
 
-#: Searches here run on the session's warm worker pool (tests/conftest.py).
-SHARED_SEARCH_POOL = True
-
 REASON = "no resilient port: 3 of 3 have a neighbour off the skin"
 OFF = "skin: the ray from the torso axis … does not leave the skin mesh (no skin there)"
 REACH = "reach: the arm cannot bring the tool to the port (tip 14.7 mm from it)"
