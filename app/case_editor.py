@@ -404,7 +404,6 @@ class CaseEditor:
             if isinstance(o, MeshOrgan)
         }
         self._tumour_job = out.job
-        self.tumour.show(Preview(organs, preview.frame_to_base, out.source))
         table = (
             " If the NIfTI's labels are not TotalSegmentator's, upload its label-table JSON "
             "first, then the NIfTI again."
@@ -417,6 +416,9 @@ class CaseEditor:
             f"then.{table}",
             True,
         )
+        # The step opens after its message is shown: whoever sees it open (the page, a
+        # test waiting on `tumour.open`) also sees why it opened.
+        self.tumour.show(Preview(organs, preview.frame_to_base, out.source))
 
     def _close_tumour_step(self, drop: bool) -> None:
         job, self._tumour_job = self._tumour_job, None
