@@ -331,18 +331,19 @@ class CaseEditor:
             with self._lock:
                 self._apply(out.scene, f"loaded from {out.source}", out.warnings)
         elif out.job is not None:
+            # Said before the import starts: a file the helper refuses at once ends (and
+            # says so) before on_import returns, and must not be overwritten by this.
+            self.show_message(
+                f"{out.source}: a segmentation. Importing it (the default organs to "
+                "avoid, the patient supine on the table); this takes a few seconds. The "
+                "case on screen stays until it is done.",
+                True,
+            )
             why = self.on_import(out.job, client) if self.on_import else "no import here"
             if why:
                 if self.uploads is not None and not self.on_import:
                     self.uploads.drop_job(out.job)
                 self.show_message(f"{out.source} not imported: {why}.", False)
-            else:
-                self.show_message(
-                    f"{out.source}: a segmentation. Importing it (the default organs to "
-                    "avoid, the patient supine on the table); this takes a few seconds. The "
-                    "case on screen stays until it is done.",
-                    True,
-                )
         elif out.note:
             self.show_message(out.note, True)
         elif out.waiting:

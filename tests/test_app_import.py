@@ -284,6 +284,26 @@ def test_a_zipped_folder_of_slicer_models_is_imported(fresh, tmp_path):
     assert err < 1e-3, err
 
 
+def test_an_import_that_ends_before_its_start_returns_keeps_its_refusal(fresh, monkeypatch):
+    """A file the helper refuses at once can end before the upload's own call returns: its
+    refusal must stay the page's message ("Importing it …" is said before, never after)."""
+    app = fresh
+    start = app.case.on_import
+
+    def start_and_let_it_end(job, client):
+        why = start(job, client)
+        assert app.wait_until(
+            lambda: "broken.seg.nrrd refused" in app.case.message.content, IMPORT_TIMEOUT_S
+        ), app.case.message.content
+        return why
+
+    monkeypatch.setattr(app.case, "on_import", start_and_let_it_end)
+    out = app.case.receive("broken.seg.nrrd", b"NRRD0004\nnot a header\n")
+    assert out.job is not None and app.importer.running is None
+    msg = app.case.message.content
+    assert "broken.seg.nrrd refused" in msg and "Importing it" not in msg, msg
+
+
 def test_bad_segmentations_are_refused_in_one_line_and_load_nothing(fresh, tmp_path):
     app = fresh
     before, cases = app.scene, case_folders(app)
