@@ -277,3 +277,66 @@ def test_a_good_margin_passes_the_check_and_is_written_by_scene_out(tmp_path: Pa
     written = json.loads(out.read_text())
     assert written["schema"] == SCHEMA and written["safety"] == {"clearance_m": 0.0}
     assert load_scene(out) == scene_from_dict(_doc(0.0))
+
+
+# ---- the avoidance rows' influence distance (issue 20) -------------------------------
+
+BAD_INFLUENCE = [
+    (0.02, "safety.influence_m must be > safety.clearance_m (0.02), got 0.02 (units: metres)"),
+    (0.01, "safety.influence_m must be > safety.clearance_m (0.02), got 0.01 (units: metres)"),
+    (0.31, "safety.influence_m must be <= 0.3, got 0.31 (units: metres)"),
+    ("abc", "safety.influence_m must be a number, got 'abc'"),
+    (True, "safety.influence_m must be a number, got true"),
+]
+
+
+def test_the_influence_distance_defaults_to_the_margin_plus_five_centimetres() -> None:
+    assert Safety().influence_m is None
+    assert Safety().influence_distance_m == pytest.approx(CLEARANCE_DEFAULT_M + 0.05)
+    assert Safety(clearance_m=0.1).influence_distance_m == pytest.approx(0.15)
+    assert Safety(influence_m=0.3).influence_distance_m == 0.3
+    # A margin within 5 cm of the largest influence keeps a valid default.
+    assert Safety(clearance_m=CLEARANCE_MAX_M).influence_distance_m <= 0.3
+
+
+@pytest.mark.parametrize(("value", "expected"), BAD_INFLUENCE)
+def test_a_bad_influence_distance_is_one_line_naming_the_field(value: Any, expected: str) -> None:
+    for schema in (SCHEMA, SCHEMA_V2):
+        doc = _doc(schema=schema)
+        doc["safety"] = {"clearance_m": CLEARANCE_DEFAULT_M, "influence_m": value}
+        with pytest.raises(SceneError) as err:
+            scene_from_dict(doc)
+        assert str(err.value) == expected
+    with pytest.raises(SceneError) as err:
+        Safety(influence_m=value)
+    assert str(err.value) == expected
+
+
+def test_the_influence_distance_is_checked_against_the_scenes_own_margin() -> None:
+    assert Safety(clearance_m=0.0, influence_m=0.01).influence_distance_m == 0.01
+    with pytest.raises(SceneError, match=r"> safety\.clearance_m \(0\.1\), got 0\.05"):
+        Safety(clearance_m=0.1, influence_m=0.05)
+
+
+def test_an_influence_distance_round_trips_and_the_default_is_not_written(tmp_path: Path) -> None:
+    doc = _doc(schema=SCHEMA)
+    doc["safety"] = {"clearance_m": CLEARANCE_DEFAULT_M, "influence_m": 0.1}
+    s = scene_from_dict(doc)
+    assert s.safety.influence_m == 0.1 and s.to_dict()["safety"]["influence_m"] == 0.1
+    assert s.to_dict()["schema"] == SCHEMA  # allowed in /1: it stays /1
+    assert load_scene(_write(tmp_path, s.to_dict())) == s
+    assert s != default_scene()
+    assert "influence_m" not in json.dumps(default_scene().to_dict())
+    assert default_scene().hash() == DEFAULT_HASH
+
+
+def test_a_bad_influence_distance_through_a_real_process_is_one_error_line(tmp_path: Path) -> None:
+    doc = _doc()
+    doc["safety"] = {"clearance_m": 0.05, "influence_m": 0.04}
+    r = subprocess.run(
+        [*PORTOPT, "scene", "--check", str(_write(tmp_path, doc))],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    _assert_one_error(r, "error: safety.influence_m must be > safety.clearance_m (0.05), got 0.04")

@@ -35,6 +35,8 @@ from .values import (
     ALPHA_LIMIT_DEG,
     CLEARANCE_DEFAULT_M,
     CLEARANCE_MAX_M,
+    INFLUENCE_DEFAULT_MARGIN_M,
+    INFLUENCE_MAX_M,
     MAX_CONTOUR_POINTS,
     MAX_JSON_DEPTH,
     MAX_NAME_CHARS,
@@ -67,6 +69,8 @@ from .values import (
 __all__ = [
     "CLEARANCE_DEFAULT_M",
     "CLEARANCE_MAX_M",
+    "INFLUENCE_DEFAULT_MARGIN_M",
+    "INFLUENCE_MAX_M",
     "SCHEMA_JSON_V2",
     "SCHEMA_V2",
     "MeshOrgan",
@@ -583,10 +587,14 @@ class Safety(_ValueEq):
         organ_tolerance_m: how deep [m] the tool may go into an organ that is not
             displaceable before the port is infeasible, 0 to ``ORGAN_TOLERANCE_MAX_M``
             (default 2 mm; :mod:`portopt_core.sim.organ_check`).
+        influence_m: the avoidance rows' influence distance d_i [m]: > ``clearance_m``
+            and ≤ ``INFLUENCE_MAX_M`` (0.3); None (not written): ``clearance_m`` +
+            ``INFLUENCE_DEFAULT_MARGIN_M`` (:attr:`influence_distance_m`).
     """
 
     clearance_m: float = CLEARANCE_DEFAULT_M
     organ_tolerance_m: float = ORGAN_TOLERANCE_DEFAULT_M
+    influence_m: float | None = None
 
     def __post_init__(self) -> None:
         raw = self.clearance_m
@@ -612,13 +620,37 @@ class Safety(_ValueEq):
                 f"{_show(raw)} (units: metres)"
             )
         _set(self, "organ_tolerance_m", x)
+        if self.influence_m is not None:
+            raw = self.influence_m
+            x = _number(raw, "safety.influence_m")
+            if not x <= INFLUENCE_MAX_M:
+                raise SceneError(
+                    f"safety.influence_m must be <= {INFLUENCE_MAX_M:g}, got {_show(raw)} "
+                    "(units: metres)"
+                )
+            if not x > self.clearance_m:
+                raise SceneError(
+                    f"safety.influence_m must be > safety.clearance_m ({self.clearance_m:g}), "
+                    f"got {_show(raw)} (units: metres)"
+                )
+            _set(self, "influence_m", x)
+
+    @property
+    def influence_distance_m(self) -> float:
+        """d_i [m]: ``influence_m``, or ``clearance_m`` + ``INFLUENCE_DEFAULT_MARGIN_M``."""
+        if self.influence_m is not None:
+            return self.influence_m
+        return self.clearance_m + INFLUENCE_DEFAULT_MARGIN_M
 
     def to_dict(self) -> dict[str, float]:
-        """The ``safety`` object of the scene document (the organ tolerance only when it
-        is not the default: a scene written before it existed keeps its document)."""
+        """The ``safety`` object of the scene document (the organ tolerance and the
+        influence distance only when not the default: a scene written before they existed
+        keeps its document)."""
         doc = {"clearance_m": self.clearance_m}
         if self.organ_tolerance_m != ORGAN_TOLERANCE_DEFAULT_M:
             doc["organ_tolerance_m"] = self.organ_tolerance_m
+        if self.influence_m is not None:
+            doc["influence_m"] = self.influence_m
         return doc
 
 

@@ -21,6 +21,7 @@ from .values import (
     _NON_FINITE_WORDS,
     ALPHA_LIMIT_DEG,
     CLEARANCE_MAX_M,
+    INFLUENCE_MAX_M,
     MAX_CONTOUR_POINTS,
     MAX_DESCRIPTION_CHARS,
     MAX_NAME_CHARS,
@@ -189,6 +190,13 @@ SCHEMA_JSON: dict[str, Any] = {
                         "table and the body (default 0.02; the tool shaft: by contact)",
                         minimum=0,
                         maximum=CLEARANCE_MAX_M,
+                    ),
+                    "influence_m": _num(
+                        "influence distance [m] of the avoidance rows: they act while an arm "
+                        "capsule is closer than this to the table or the body (default "
+                        "clearance_m + 0.05; must be > clearance_m)",
+                        exclusiveMinimum=0,
+                        maximum=INFLUENCE_MAX_M,
                     ),
                     "organ_tolerance_m": _num(
                         "how deep [m] the tool may go into an organ that is not displaceable "

@@ -35,6 +35,13 @@ CLEARANCE_DEFAULT_M = 0.02
 #: Largest clearance margin accepted [m]: more is a unit mistake (centimetres typed as
 #: metres); 20 cm of air round every link leaves no port.
 CLEARANCE_MAX_M = 0.2
+#: How much farther than the clearance margin the avoidance rows start acting by default
+#: [m]: the influence distance d_i = ``safety.clearance_m`` + this (issue 20's velocity
+#: dampers act while a capsule is closer than d_i; ``safety.influence_m`` sets d_i itself).
+INFLUENCE_DEFAULT_MARGIN_M = 0.05
+#: Largest influence distance accepted [m]: beyond it the dampers would slow the arm down
+#: far from anything (and more is a unit mistake).
+INFLUENCE_MAX_M = 0.3
 #: Default depth [m] the tool may go into an organ it must not cross
 #: (``safety.organ_tolerance_m``; :mod:`portopt_core.sim.organ_check`): contact, not a crossing.
 ORGAN_TOLERANCE_DEFAULT_M = 0.002
