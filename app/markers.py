@@ -12,6 +12,7 @@ docs/method.md, ``app/markers.py``.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -57,6 +58,9 @@ class PortMarkers:
     def __init__(self, server: viser.ViserServer, on_click: Callable[[Key], None]) -> None:
         self.server = server
         self._on_click = on_click
+        #: Held by set_ports and set_colours: colours for the new ports must not reach the
+        #: page before their positions (the page refuses colours of another length).
+        self._lock = threading.Lock()
         self.keys: list[Key] = []
         self.positions = np.zeros((0, 3))
         self.normals = np.zeros((0, 3))
@@ -97,6 +101,10 @@ class PortMarkers:
         The batched node is made once and then updated in place (instances, scales,
         colours); see the module's note on why it is never removed and re-added.
         """
+        with self._lock:
+            self._set_ports(scene, keys)
+
+    def _set_ports(self, scene: Scene, keys: Sequence[Key]) -> None:
         self._scene = scene
         self.keys = list(keys)
         # The engine's port geometry: on the skin mesh when the scene has one (its normal
@@ -153,13 +161,15 @@ class PortMarkers:
         return (float(self._radius or 0.004) * self._factors).astype(np.float32)
 
     def set_colours(self, colours: np.ndarray, scales: np.ndarray) -> None:
-        """Per-marker colours (n, 3) uint8 and size factors (n,)."""
-        if self.handle is None or not self.keys or len(colours) != len(self.keys):
-            return
-        self._factors = np.asarray(scales, dtype=np.float32).reshape(-1)
-        with self.server.atomic():
-            self.handle.batched_colors = np.asarray(colours, dtype=np.uint8)
-            self.handle.batched_scales = self._scales()
+        """Per-marker colours (n, 3) uint8 and size factors (n,); ignored unless n is the
+        number of ports now drawn."""
+        with self._lock:
+            if self.handle is None or not self.keys or len(colours) != self._count:
+                return
+            self._factors = np.asarray(scales, dtype=np.float32).reshape(-1)
+            with self.server.atomic():
+                self.handle.batched_colors = np.asarray(colours, dtype=np.uint8)
+                self.handle.batched_scales = self._scales()
 
     def index(self, k: Key) -> int | None:
         try:
