@@ -489,6 +489,8 @@ class CollisionModel:
         )  # fmt: skip
         self._shaft = self.links.index("iges_shaft")
         self._shaft_len = caps[self._shaft].length_m
+        #: The shaft capsule's whole length [m] (it is shorter once the port is on its axis).
+        self.shaft_length_m = float(self._shaft_len)
         self._shaft_r = caps[self._shaft].radius_m
         self._shaft_a = self._ends[self._shaft, 0].copy()  # the flange end
         self._shaft_u = self._local[self._shaft].rotation[:, 2].copy()
@@ -547,6 +549,10 @@ class CollisionModel:
             or (self._joint[i] == 1 and np.all(np.abs(self._ends[i, :, :2]) < 1e-12))
         ]
         self._dynamic = [i for i in range(n_caps) if i not in self._static]
+        #: Per capsule (in :attr:`links` order): its joint (0: the base), and whether it
+        #: moves with q (the avoidance rows are built for those).
+        self.joints: tuple[int, ...] = tuple(self._joint)
+        self.moving: tuple[bool, ...] = tuple(i in self._dynamic for i in range(n_caps))
         self._dyn_set = set(self._dynamic)
         self._static_result: dict[int, tuple[float, int]] = {}
         pin.forwardKinematics(model, self.data, pin.neutral(model))

@@ -124,9 +124,20 @@ class HQPSolver:
         return qp, fresh
 
     def _solve_reduced(
-        self, level: int, H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray
+        self,
+        level: int,
+        H: np.ndarray,
+        g: np.ndarray,
+        Z: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        rows: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray | None, bool]:
-        """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u. Returns (w or None, used_fallback)."""
+        """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u (and A w ≥ b for ``rows`` = (A, b), in
+        w already). Returns (w or None, used_fallback)."""
+        if rows is not None and len(rows[1]):
+            # Inequality rows (the avoidance dampers) go to daqp, whatever the backend.
+            return self._qpsolvers(H, g, Z, l, u, "daqp", rows), False
         m = H.shape[0]
         identity = m == self.n and np.array_equal(Z, np.eye(self.n))
         if self.backend == "qpsolvers-proxqp":
@@ -177,13 +188,22 @@ class HQPSolver:
 
     @staticmethod
     def _qpsolvers(
-        H: np.ndarray, g: np.ndarray, Z: np.ndarray, l: np.ndarray, u: np.ndarray, solver: str
+        H: np.ndarray,
+        g: np.ndarray,
+        Z: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        solver: str,
+        rows: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray | None:
         import qpsolvers  # here: it pulls in scipy.sparse (~0.1 s) for the reference paths only
 
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])
+            if rows is not None and len(rows[1]):  # A w ≥ b as −A w ≤ −b
+                G = np.vstack([G, -rows[0]])
+                h = np.concatenate([h, -rows[1]])
             w = qpsolvers.solve_qp(H, g, G, h, solver=solver)
         except Exception:
             return None
@@ -196,11 +216,14 @@ class HQPSolver:
         levels: list[Level | Callable[[np.ndarray], Level]],
         lb: np.ndarray,
         ub: np.ndarray,
+        rows: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> HQPResult:
         """Solve the stack; lb ≤ q̇ ≤ ub [rad/s] must be a non-empty box.
 
         A level may be a callable that builds the Level from the higher levels'
         solution q̇_{n−1} (the obstacle level needs it for the direction of motion).
+        ``rows`` = (A (m×n), b (m,)): inequalities A q̇ ≥ b held at every level beside the
+        box, like it (the avoidance dampers); a level they leave empty fails.
         """
         self.calls += 1
         n = self.n
@@ -219,7 +242,10 @@ class HQPSolver:
                 continue
             Hr = Z.T @ obj.H @ Z
             gr = Z.T @ (obj.H @ qdot + obj.g)
-            w, fb = self._solve_reduced(k, Hr, gr, Z, lb - qdot, ub - qdot)
+            reduced = None
+            if rows is not None and len(rows[1]):
+                reduced = (rows[0] @ Z, rows[1] - rows[0] @ qdot)
+            w, fb = self._solve_reduced(k, Hr, gr, Z, lb - qdot, ub - qdot, reduced)
             if fb:
                 fallbacks.append(k)
             if w is None:

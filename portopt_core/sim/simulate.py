@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -53,6 +53,14 @@ MAX_POSTURE_RETRIES = 3
 
 #: IGES state indices pulled to straight during insertion: elbow 1, elbow 2, wrist.
 POSTURE_INDICES = np.array([N_ARM + 1, N_ARM + 2, N_ARM + 3])
+
+
+#: The dampers aim this far beyond the margin [m]: one control step's linearisation
+#: error (the capsule turns as it moves) must not take a link across the margin itself.
+AVOIDANCE_BUFFER_M = 0.002
+#: Fastest escape [m/s] a damper asks of a capsule already inside its margin (a deeper
+#: one would ask k_pos × its depth, and tear the tool out of the port).
+AVOIDANCE_ESCAPE_MPS = 0.05
 
 
 @dataclass(frozen=True)
@@ -110,6 +118,12 @@ class ControllerConfig:
     #: tracked phases (:mod:`.organ_check`); crossing one deeper than the scene's
     #: ``safety.organ_tolerance_m`` makes the port infeasible (a displaceable organ: a warning).
     organ_check: bool = True
+    #: Avoidance rows (issue 20): a velocity damper per moving arm capsule closer than the
+    #: scene's influence distance d_i to the table or the body, at every level beside the
+    #: joint limits: ṅ·v ≥ −k_pos (d − d_s) (ξ = k_pos (d_i − d_s)); d_s the clearance
+    #: margin (the shaft: contact). Built in the reference path only so far (coal's
+    #: distances); not written to outputs while off.
+    avoidance: bool = False
 
     def damping(self) -> np.ndarray:
         return np.concatenate(
@@ -117,7 +131,23 @@ class ControllerConfig:
         )
 
     def to_dict(self) -> dict[str, float]:
-        return asdict(self)
+        """The fields as recorded in outputs (``avoidance`` only when on: the documents
+        and case keys of runs without it stay what they were)."""
+        doc = asdict(self)
+        if not self.avoidance:
+            del doc["avoidance"]
+        return doc
+
+
+class AvoidanceRows(NamedTuple):
+    """The avoidance dampers of one control step: A q̇ ≥ b (A (m×12) [m/rad or m/s per
+    unit of x's rate], b (m,) [m/s]); ``capsules`` the CollisionModel link index of each
+    row; ``binding`` the closest capsule and its obstacle in words ("" with no row)."""
+
+    A: np.ndarray
+    b: np.ndarray
+    capsules: tuple[int, ...]
+    binding: str
 
 
 @dataclass
@@ -266,6 +296,11 @@ class Simulator:
         if self.config.implementation not in ("fast", "reference"):
             raise ValueError(
                 f"implementation must be 'fast' or 'reference', got {self.config.implementation!r}"
+            )
+        if self.config.avoidance and self.config.implementation != "reference":
+            raise ValueError(
+                "avoidance rows are built in the reference path only so far: use "
+                "implementation='reference'"
             )
 
     # ------------------------------------------------------------------ run
@@ -482,10 +517,13 @@ class Simulator:
                 extra = (J_post, -cfg.k_posture * x[POSTURE_INDICES], cfg.w_posture)
 
             lb, ub = robot.qp_box(dt)
+            av = self.avoidance_rows(port) if cfg.avoidance else None
+            binding = av.binding if av is not None else ""
             res = solver.solve(
                 [Level(J_rcm, v_rcm), Level(J_tip, v_p), obstacle_level(J_obs, v_full, extra)],
                 lb,
                 ub,
+                None if av is None else (av.A, av.b),
             )
             if res.fallbacks:
                 fallbacks += len(res.fallbacks)
@@ -493,6 +531,8 @@ class Simulator:
                 failures += len(res.failed)
                 if not first_fail and min(res.failed) <= 2:
                     first_fail = f"QP level {min(res.failed)} failed at step {t}"
+                    if binding:
+                        first_fail += f" (avoidance rows active: {binding})"
             qdot = res.qdot
             c[t] = step_cost(v_rcm, J_rcm, v_p, J_tip, qdot)
             dex[t] = multitask_dexterity(J_rcm, J_tip, robot.limit_penalty())
@@ -513,6 +553,65 @@ class Simulator:
             c, dex, s, rcm_err, on_shaft, tip_err, xs, tips, rcm_pts, nearest, vreps,
             fallbacks, failures, first_fail, tool, segs,
         )  # fmt: skip
+
+    def avoidance_rows(self, port: np.ndarray) -> AvoidanceRows:
+        """The velocity dampers at the robot's current state (``robot.update`` done): one
+        row of A q̇ ≥ b per moving capsule closer than d_i (:class:`AvoidanceRows`).
+
+        Row: nᵀ J_p q̇ ≥ −k_pos (d − d_s), n the unit normal from the obstacle's closest
+        point to the capsule's (the escape direction when they overlap), J_p the capsule
+        point's Jacobian (so ḋ = nᵀ J_p q̇); d_s = ``safety.clearance_m`` for the arm
+        and the motor pack, 0 for the shaft (by contact); d_i − d_s the same band for both.
+        """
+        cfg, robot, cm = self.config, self.robot, self.collision
+        safety = self.scene.safety
+        band = safety.influence_distance_m - safety.clearance_m
+        A, b, caps = [], [], []
+        closest, words = np.inf, ""
+        for i, c in enumerate(cm.contacts(robot.q, port)):
+            if not cm.moving[i]:
+                continue
+            d_s = 0.0 if c.link == "iges_shaft" else safety.clearance_m
+            d = c.distance_m
+            if d >= d_s + band:
+                continue
+            d_s += AVOIDANCE_BUFFER_M
+            v = c.robot_point_m - c.obstacle_point_m
+            norm = float(np.linalg.norm(v))
+            if norm < 1e-12:
+                continue  # touching exactly: no direction (the next step's has one)
+            n = v / norm if d > 0.0 else -v / norm
+            row = n @ robot.point_jacobian(cm.joints[i], c.robot_point_m)
+            if c.link == "iges_shaft":
+                row = row + self._shaft_end_term(cm, i, c, n, port)
+            A.append(row)
+            b.append(min(-cfg.k_pos * (d - d_s), AVOIDANCE_ESCAPE_MPS))
+            caps.append(i)
+            if d - d_s < closest:
+                closest = d - d_s
+                words = f"{c.label} {d * 100:.1f} cm from the {c.obstacle}"
+        if not A:
+            return AvoidanceRows(np.zeros((0, N_DOF)), np.zeros(0), (), "")
+        return AvoidanceRows(np.array(A), np.array(b), tuple(caps), words)
+
+    def _shaft_end_term(self, cm: CollisionModel, i: int, c, n: np.ndarray, port) -> np.ndarray:
+        """The shaft's capsule ends PORT_EXCLUSION_M before the port along the axis u, not
+        at a point of the tool: when the closest point is that end, it also slides along
+        u at ṡ_end = d/dt((port − a)·u) = (port − a)ᵀ(J_{a+u} − J_a) q̇ − uᵀJ_a q̇ (a the
+        flange end, u̇ = ω × u from two rigid points); ḋ gains (n·u) ṡ_end. 0 elsewhere."""
+        robot = self.robot
+        _, a, b, r = cm.capsules_world(robot.q, port)[i]
+        L = float(np.linalg.norm(b - a))
+        if L < 1e-9 or L > cm.shaft_length_m - 1e-9:  # no shaft left, or its whole length
+            return np.zeros(N_DOF)
+        u = (b - a) / L
+        axis_pt = c.robot_point_m + r * n
+        if (axis_pt - a) @ u < L - 1e-6:
+            return np.zeros(N_DOF)
+        J_a = robot.point_jacobian(cm.joints[i], a)
+        J_au = robot.point_jacobian(cm.joints[i], a + u)
+        s_end = (port - a) @ (J_au - J_a) - u @ J_a
+        return (n @ u) * s_end
 
     def _track_fast(self, plan: TaskPlan, reach: ReachResult) -> _Series:
         """The compiled path: pinocchio kinematics, then one compiled call per step
