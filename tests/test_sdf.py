@@ -437,10 +437,10 @@ def test_a_corrupt_cache_file_is_rebuilt(tmp_path, monkeypatch, damage):
         path.write_bytes(raw[: len(raw) // 2])
     else:  # a readable npz that is not a grid
         np.savez(path, version=np.int64(sdf.FORMAT_VERSION), origin_m=np.zeros(2))
-    assert sdf._load(path) is None
+    assert sdf.load_grid(path) is None
     again = sdf.build_sdf_grid(V, F, max_nodes=20_000)
     np.testing.assert_array_equal(again.data, good.data)
-    stored = sdf._load(path)  # and the entry is whole again
+    stored = sdf.load_grid(path)  # and the entry is whole again
     assert stored is not None and np.array_equal(stored.data, good.data)
 
 

@@ -545,7 +545,7 @@ def grid_layout(
     return origin, h, (int(n[0]), int(n[1]), int(n[2]))
 
 
-def _checked_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def checked_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(V float64 (n, 3), F int64 (m, 3)) C-contiguous, outward-oriented; SceneError if not
     a closed triangle mesh."""
     try:
@@ -585,7 +585,7 @@ def _checked_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     return V, F
 
 
-def _compute(V: np.ndarray, F: np.ndarray, origin: np.ndarray, h: float, shape) -> np.ndarray:
+def compute_field(V: np.ndarray, F: np.ndarray, origin: np.ndarray, h: float, shape) -> np.ndarray:
     """The (nx, ny, nz, 4) node data of mesh (V, F) on the given grid (see module doc)."""
     import igl  # libigl: only the build needs it (a ~0.1 s import)
 
@@ -645,7 +645,7 @@ def _cache_key(V: np.ndarray, F: np.ndarray, params: tuple[float, int, float]) -
     return h.hexdigest()
 
 
-def _load(path: Path) -> SdfGrid | None:
+def load_grid(path: Path) -> SdfGrid | None:
     """The grid stored at ``path``, or None if it is missing, unreadable or corrupt."""
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -668,7 +668,7 @@ def _load(path: Path) -> SdfGrid | None:
         return None
 
 
-def _store(path: Path, grid: SdfGrid) -> None:
+def store_grid(path: Path, grid: SdfGrid) -> None:
     """Write atomically (a temporary file in the same folder, then os.replace); a cache
     that cannot be written is skipped (the grid is still returned)."""
     tmp = None
@@ -719,15 +719,15 @@ def build_sdf_grid(
         raise SceneError(f"sdf min_spacing_m must be > 0 [m], got {min_spacing_m}")
     if int(max_nodes) != max_nodes or max_nodes < 8:
         raise SceneError(f"sdf max_nodes must be an integer ≥ 8, got {max_nodes}")
-    V, F = _checked_mesh(vertices, faces)
+    V, F = checked_mesh(vertices, faces)
     params = (float(margin_m), int(max_nodes), float(min_spacing_m))
     path = cache_dir() / f"{_cache_key(V, F, params)}.npz" if cache else None
     if path is not None:
-        grid = _load(path)
+        grid = load_grid(path)
         if grid is not None:
             return grid
     origin, h, shape = grid_layout(V.min(axis=0), V.max(axis=0), *params)
-    grid = SdfGrid(origin, h, _compute(V, F, origin, h, shape))
+    grid = SdfGrid(origin, h, compute_field(V, F, origin, h, shape))
     if path is not None:
-        _store(path, grid)
+        store_grid(path, grid)
     return grid
