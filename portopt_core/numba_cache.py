@@ -7,6 +7,7 @@ Import this module first in every module that compiles with ``cache=True``
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import platformdirs
@@ -48,27 +49,26 @@ def _give_numba_a_cache_dir() -> None:
 _give_numba_a_cache_dir()
 
 
-def _drop_stale_step_cache() -> None:
-    """Delete the compiled step's cache files when a module it inlines has changed.
+def drop_stale_cache(cache_of: Path, sources: Sequence[Path]) -> None:
+    """Delete the numba cache files of module ``cache_of`` when a module it inlines changed.
 
-    numba invalidates a cached function only when its *own* source file changes; the
-    step (``step_kernel.stage_tasks``) inlines ``case/sdf.py``'s ``sample_packed``, so an
-    edit there would silently leave the stale compiled step in ``__pycache__`` (running
-    the old interpolation). The sources' hash is recorded next to
-    the cache; when it differs, step_kernel's cache files go. Installed copies never
-    change, so this only matters in a working tree.
+    numba invalidates a cached function only when its *own* source file changes; a kernel
+    that inlines another module's function (the step and the capsule distances inline
+    ``case/sdf.py``'s ``sample_packed``) would silently keep its stale compiled code in
+    ``__pycache__``. The hash of ``sources`` is recorded next to the cache; when it
+    differs, the module's cache files go. Installed copies never change, so this only
+    matters in a working tree.
     """
     import hashlib
 
-    here = Path(__file__).parent
-    cache = here / "sim" / "__pycache__"
+    cache = cache_of.parent / "__pycache__"
     digest = hashlib.sha256()
-    for src in (here / "sim" / "step_kernel.py", here / "case" / "sdf.py"):
+    for src in sources:
         try:
             digest.update(src.read_bytes())
         except OSError:
             return
-    stamp = cache / "step_kernel.sources.sha256"
+    stamp = cache / f"{cache_of.stem}.sources.sha256"
     want = digest.hexdigest()
     try:
         if stamp.read_text() == want:
@@ -76,11 +76,16 @@ def _drop_stale_step_cache() -> None:
     except OSError:
         pass
     try:
-        for f in cache.glob("step_kernel.*.nb[ic]"):
+        for f in cache.glob(f"{cache_of.stem}.*.nb[ic]"):
             f.unlink(missing_ok=True)
         stamp.write_text(want)
     except OSError:
         return  # a read-only install: nothing was compiled there, nothing to drop
 
 
-_drop_stale_step_cache()
+_HERE = Path(__file__).parent
+# The step inlines sdf.py (the stamp keeps its own file too, as it always has).
+drop_stale_cache(
+    _HERE / "sim" / "step_kernel.py",
+    [_HERE / "sim" / "step_kernel.py", _HERE / "case" / "sdf.py"],
+)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import coal
@@ -20,7 +21,8 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from .. import numba_cache  # noqa: F401  (first: a writable cache before any @njit(cache=True))
+from .. import numba_cache  # first: a writable cache before any @njit(cache=True)
+from ..case import sdf as sdf_module
 from ..case.sdf import sample_packed
 from ..robot.model import N_ARM, URDF_PATH, Robot, load_model
 from .geometry import (
@@ -37,6 +39,9 @@ from .geometry import (
 if TYPE_CHECKING:
     from ..case.scene import Scene
     from ..case.sdf import SdfGrid
+
+# _axis_min_sdf inlines sdf.py's sample_packed (numba_cache.drop_stale_cache).
+numba_cache.drop_stale_cache(Path(__file__), [Path(sdf_module.__file__)])
 
 __all__ = [
     "DISTANCE_TOL_M",

@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
-from .. import numba_cache  # noqa: F401  (first: a writable cache before any @njit(cache=True))
+from .. import numba_cache  # first: a writable cache before any @njit(cache=True)
+from ..case import sdf as sdf_module
 from ..case.sdf import (
     SdfGrid,
     build_sdf_grid,
@@ -70,37 +71,10 @@ BODY_GRID_VERSION = 1
 _TIE_M = 1e-10
 
 
-def _drop_stale_cache() -> None:
-    """Delete this module's numba cache files when a module its kernels inline changed.
-
-    numba invalidates a cached function only when its own file changes; these kernels
-    inline collision.py's ``_forward`` / ``_shaft_length`` and sdf.py's ``sample_packed``
-    (as numba_cache does for the step). The sources' hash is kept next to the cache.
-    """
-    here = Path(__file__).parent
-    cache = here / "__pycache__"
-    digest = hashlib.sha256()
-    for src in (here / "collision.py", here.parent / "case" / "sdf.py"):
-        try:
-            digest.update(src.read_bytes())
-        except OSError:
-            return
-    stamp = cache / "distances.sources.sha256"
-    want = digest.hexdigest()
-    try:
-        if stamp.read_text() == want:
-            return
-    except OSError:
-        pass
-    try:
-        for f in cache.glob("distances.*.nb[ic]"):
-            f.unlink(missing_ok=True)
-        stamp.write_text(want)
-    except OSError:
-        return  # a read-only install: nothing was compiled there
-
-
-_drop_stale_cache()
+# These kernels inline collision.py's _forward / _shaft_length and sdf.py's sample_packed.
+numba_cache.drop_stale_cache(
+    Path(__file__), [Path(__file__).with_name("collision.py"), Path(sdf_module.__file__)]
+)
 
 
 # ------------------------------------------------------------------ capsule vs box
