@@ -602,7 +602,7 @@ class Simulator:
         robot = self.robot
         _, a, b, r = cm.capsules_world(robot.q, port)[i]
         L = float(np.linalg.norm(b - a))
-        if L < 1e-9 or L > cm.shaft_length_m - 1e-9:  # no shaft left, or its whole length
+        if L < 1e-9 or cm.shaft_length_m - 1e-9 < L:  # no shaft left, or its whole length
             return np.zeros(N_DOF)
         u = (b - a) / L
         axis_pt = c.robot_point_m + r * n
