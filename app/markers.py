@@ -140,19 +140,26 @@ class PortMarkers:
             )
             # No per-disc click handler: PortMarkers.pick answers every click (see above).
             return
-        with self.server.atomic():  # one update: the client never sees mixed lengths
+        with self.server.atomic():  # one batch of messages
             rescale = count != self._count or radius != self._radius
-            if count != self._count:
+            recount = count != self._count
+            if recount:
                 self._count = count
                 self._factors = np.ones(count, dtype=np.float32)
-                self.handle.batched_colors = np.tile(
-                    np.array(PENDING_RGB, dtype=np.uint8), (count, 1)
-                )
             self._radius = radius
+            # Positions before colours: viser's client checks per-instance colours against
+            # the instance count (set from the positions) in an effect that runs only when
+            # the colours change. A tab that applies these messages in two renders (under
+            # load, or a tab connecting mid-update) then never sees new colours with the
+            # old count ("Invalid batched_colors length" in its console).
             self.handle.batched_positions = pos
             self.handle.batched_wxyzs = wxyzs
             if rescale:
                 self.handle.batched_scales = self._scales()
+            if recount:
+                self.handle.batched_colors = np.tile(
+                    np.array(PENDING_RGB, dtype=np.uint8), (count, 1)
+                )
             if not self.handle.visible:
                 self.handle.visible = True
 

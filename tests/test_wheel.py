@@ -39,7 +39,13 @@ _NOT_SOURCE = shutil.ignore_patterns(
 )
 
 
-def _run(args: list[str], cwd: Path, env: dict[str, str], timeout: float = 300):
+#: Bound on one command of the installed wheel [s]: its first simulation compiles the numba
+#: step (~95 s of CPU); beside two busy loops and the rest of the suite it got a quarter
+#: of a core and ran past 300 s.
+COMMAND_TIMEOUT_S = 1200.0
+
+
+def _run(args: list[str], cwd: Path, env: dict[str, str], timeout: float = COMMAND_TIMEOUT_S):
     return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -234,7 +240,7 @@ def test_the_installed_app_serves_its_page(installed):
     )
     try:
         port, lines = None, []
-        end = time.monotonic() + 120
+        end = time.monotonic() + COMMAND_TIMEOUT_S
         while time.monotonic() < end:
             line = proc.stdout.readline()
             if not line:
@@ -249,7 +255,7 @@ def test_the_installed_app_serves_its_page(installed):
             assert resp.status == 200
             assert b"<html" in resp.read().lower()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(60) == 0, (cwd / "serve.err").read_text()
+        assert proc.wait(300) == 0, (cwd / "serve.err").read_text()
     finally:
         if proc.poll() is None:
             proc.kill()
