@@ -494,8 +494,6 @@ class CollisionModel:
         )  # fmt: skip
         self._shaft = self.links.index("iges_shaft")
         self._shaft_len = caps[self._shaft].length_m
-        #: The shaft capsule's whole length [m] (it is shorter once the port is on its axis).
-        self.shaft_length_m = float(self._shaft_len)
         self._shaft_r = caps[self._shaft].radius_m
         self._shaft_a = self._ends[self._shaft, 0].copy()  # the flange end
         self._shaft_u = self._local[self._shaft].rotation[:, 2].copy()
@@ -596,6 +594,11 @@ class CollisionModel:
         self._placements = np.array(
             [np.eye(4)] + [model.jointPlacements[j].homogeneous for j in range(1, N_ARM + 1)]
         )
+
+    @property
+    def shaft_length_m(self) -> float:
+        """The shaft capsule's whole length [m] (it is shorter once the port is on its axis)."""
+        return float(self._shaft_len)
 
     # ------------------------------------------------------------------ obstacles
     @staticmethod

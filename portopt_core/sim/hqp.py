@@ -135,7 +135,7 @@ class HQPSolver:
     ) -> tuple[np.ndarray | None, bool]:
         """Solve min ½wᵀHw + gᵀw s.t. l ≤ Z w ≤ u (and A w ≥ b for ``rows`` = (A, b), in
         w already). Returns (w or None, used_fallback)."""
-        if rows is not None and len(rows[1]):
+        if rows is not None:
             # Inequality rows (the avoidance dampers) go to daqp, whatever the backend.
             return self._qpsolvers(H, g, Z, l, u, "daqp", rows), False
         m = H.shape[0]
@@ -201,7 +201,7 @@ class HQPSolver:
         try:
             G = np.vstack([Z, -Z])
             h = np.concatenate([u, -l])
-            if rows is not None and len(rows[1]):  # A w ≥ b as −A w ≤ −b
+            if rows is not None:  # A w ≥ b as −A w ≤ −b
                 G = np.vstack([G, -rows[0]])
                 h = np.concatenate([h, -rows[1]])
             w = qpsolvers.solve_qp(H, g, G, h, solver=solver)
@@ -227,6 +227,8 @@ class HQPSolver:
         """
         self.calls += 1
         n = self.n
+        if rows is not None and not len(rows[1]):
+            rows = None  # no row: the problems without any (the same bits)
         qdot = np.clip(np.zeros(n), lb, ub)
         per_level: list[np.ndarray] = []
         fallbacks: list[int] = []
@@ -242,9 +244,7 @@ class HQPSolver:
                 continue
             Hr = Z.T @ obj.H @ Z
             gr = Z.T @ (obj.H @ qdot + obj.g)
-            reduced = None
-            if rows is not None and len(rows[1]):
-                reduced = (rows[0] @ Z, rows[1] - rows[0] @ qdot)
+            reduced = None if rows is None else (rows[0] @ Z, rows[1] - rows[0] @ qdot)
             w, fb = self._solve_reduced(k, Hr, gr, Z, lb - qdot, ub - qdot, reduced)
             if fb:
                 fallbacks.append(k)
