@@ -230,7 +230,7 @@ def test_the_page_after_the_search_says_why_and_ranks_by_f(short_search, tmp_pat
         app.run_search(resilience=True)
         assert app.wait_until(
             lambda: app.state.document is not None and not app.runner.running, 180
-        ), app.state.snapshot()
+        ), str(app.state.snapshot())
         line = "No resilient port: 3 of 3 have a neighbour off the skin."
         assert app.wait_until(lambda: line in app.search_panel.status.content, 10), (
             app.search_panel.status.content

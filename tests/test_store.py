@@ -161,6 +161,35 @@ def test_two_processes_write_one_store_at_once_without_losing_a_run(tmp_path: Pa
     assert {r["writer"] for r in runs.values()} == {1, 2}
 
 
+def test_threads_opening_a_new_store_at_once_all_get_it(tmp_path: Path) -> None:
+    """The app's search and its stored-cases list open a new file together. Read one by
+    one, the file's id and tables of another thread's half-made store said "not a portopt
+    store", and two threads setting WAL at once got "database is locked" at once (a
+    landing CI's app search ended with no result): 4 threads × 40 new files, no refusal."""
+    import threading
+
+    refused: list[str] = []
+    for trial in range(40):
+        path = tmp_path / f"new-{trial}.db"
+        barrier = threading.Barrier(4)
+
+        def open_it(path: Path = path, barrier: threading.Barrier = barrier) -> None:
+            barrier.wait()
+            try:
+                ResultStore(path).close()
+            except StoreError as err:
+                refused.append(str(err))
+
+        threads = [threading.Thread(target=open_it) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert refused == [], f"{len(refused)} of 160 opens refused, first: {refused[0]}"
+    with ResultStore(tmp_path / "new-0.db") as st:
+        assert st.con.execute("PRAGMA journal_mode").fetchone()[0].lower() == "wal"
+
+
 _PUT_THEN_REPORT = """
 import sys
 from portopt_core.search.store import ResultStore

@@ -17,6 +17,7 @@ import json
 import os
 import sqlite3
 import threading
+import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -171,9 +172,12 @@ class ResultStore:
             raise
 
     # ----------------------------------------------------------------- schema
-    def _open(self) -> None:
+    def _identity(self) -> tuple[int, int, set[str]]:
+        """The file's (application_id, user_version, tables), checked: a StoreError if it
+        is another application's file or a newer portopt's. Call it inside a transaction:
+        its three reads must see the same commit (read one by one, a file another process
+        was creating read as id 0 with portopt's tables, "not a portopt store")."""
         con = self.con
-        con.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
         app_id = con.execute("PRAGMA application_id").fetchone()[0]
         version = con.execute("PRAGMA user_version").fetchone()[0]
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -193,20 +197,51 @@ class ResultStore:
                 f"{self.path} is an SQLite file but not a portopt store "
                 f"(it holds tables {sorted(tables)})"
             )
-        # WAL: readers never block the writer, and a commit is one append to the log.
-        mode = con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        return app_id, version, tables
+
+    def _use_wal(self) -> None:
+        """Put the file in WAL mode: readers never block the writer, and a commit is one
+        append to the log. The mode is kept in the file, so only its first opener changes
+        it; SQLite answers "database is locked" at once, without waiting the busy timeout,
+        when another connection changes it at the same moment (threads opening a new store
+        together), so that case is retried until the busy timeout. Outside a transaction:
+        the journal mode cannot change inside one."""
+        con = self.con
+        end = time.monotonic() + BUSY_TIMEOUT_MS / 1000
+        while True:
+            try:
+                mode = con.execute("PRAGMA journal_mode").fetchone()[0]
+                if str(mode).lower() != "wal":
+                    mode = con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+                break
+            except sqlite3.OperationalError as err:
+                if "locked" not in str(err) or time.monotonic() > end:
+                    raise
+                time.sleep(0.01)
         if str(mode).lower() != "wal":  # e.g. a file system without shared memory
             con.execute("PRAGMA journal_mode = DELETE")
+
+    def _open(self) -> None:
+        con = self.con
+        con.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        con.execute("BEGIN")  # one snapshot for the three reads
+        try:
+            app_id, version, _ = self._identity()
+        finally:
+            con.rollback()
+        self._use_wal()
         con.execute("PRAGMA synchronous = NORMAL")
         if app_id == APPLICATION_ID and version == SCHEMA_VERSION:
             return
         # Create or migrate in one write transaction; IMMEDIATE takes the write lock first,
-        # so two processes opening a new file at once do not both create it.
+        # so two processes opening a new file at once do not both create it, and the file
+        # is judged again under that lock (another process may have created it since).
         con.execute("BEGIN IMMEDIATE")
         try:
-            tables = {
-                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
-            }
+            app_id, version, tables = self._identity()
+            if app_id == APPLICATION_ID and version == SCHEMA_VERSION:
+                con.rollback()
+                return
             legacy = "runs" in tables and "cases" not in tables
             if legacy:
                 # Schema 1 (portopt 0.1 before the case table): four columns, no metadata.
