@@ -4,12 +4,13 @@
 
 Per port, four simulations: today's product (compiled, whole-robot check), the same
 without the clearance check and without both checks (what physics and the organs allow
-at all), and the reference path with the avoidance rows (``ControllerConfig(
-implementation="reference", avoidance=True)``), whose feasible runs are then checked
-independently of the post-check's sweep: coal's exact distance of every capsule at every
-recorded step. Also the reference path without rows, to tell which feasible ports keep
+at all), and the avoidance rows (``ControllerConfig(avoidance=True)``, compiled, or with
+``--implementation reference`` the reference path's), whose feasible runs are then
+checked independently of the post-check's sweep: coal's exact distance of every capsule
+at every recorded step. The same path without rows tells which feasible ports keep
 their results to the bit. Prints the counts, the ports saved, changed and lost, and the
-reasons of the infeasible ones; about 6 minutes on the default case (one core).
+reasons of the infeasible ones; about 2 minutes on the default case (one core; 12 with
+the reference path).
 """
 
 from __future__ import annotations
@@ -44,7 +45,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--implementation", choices=("fast", "reference"), default="fast")
     args = ap.parse_args()
+    impl = args.implementation
     scene = load_scene(args.scene) if args.scene else default_scene()
     sims = {
         "today": Simulator(scene),
@@ -52,9 +55,13 @@ def main() -> None:
         "no clearance or organ check": Simulator(
             scene, ControllerConfig(clearance=False, organ_check=False)
         ),
-        "reference": Simulator(scene, ControllerConfig(implementation="reference")),
-        "avoidance": Simulator(scene, ControllerConfig(implementation="reference", avoidance=True)),
+        "avoidance": Simulator(scene, ControllerConfig(implementation=impl, avoidance=True)),
     }
+    # The same path without rows: its runs are the bits a port keeps without a row.
+    without = "today"
+    if impl == "reference":
+        sims["reference"] = Simulator(scene, ControllerConfig(implementation="reference"))
+        without = "reference"
     av = sims["avoidance"]
     cm = av.collision
     shaft = cm.links.index("iges_shaft")
@@ -69,7 +76,7 @@ def main() -> None:
             r = sim.run(z, a)
             row[name] = {"feasible": r.feasible, "reason": r.reason,
                          "F": r.metrics.F if r.feasible else None}  # fmt: skip
-            if name == "reference":
+            if name == without:
                 row["_ref_metrics"] = r.metrics if r.feasible else None
         t = time.perf_counter()
         r = av.run(z, a, record=True)

@@ -1,10 +1,11 @@
-"""Avoidance rows (issue 20 §1, the reference path): velocity dampers for the arm's
-capsules against the table and the body, held at every HQP level beside the joint limits.
+"""Avoidance rows: velocity dampers for the arm's capsules against the table and the
+body, held at every HQP level beside the joint limits, in the reference path (coal's
+distances) and the compiled one (:mod:`portopt_core.sim.avoidance_kernel`).
 
 Real pinocchio, coal and daqp: the rows' Jacobian is the distance's derivative (finite
-differences), the solver holds them at every level, a port the arm's body used to lose is
-simulated clear of everything at every step, and a port where no capsule comes within the
-influence distance keeps its results bit for bit.
+differences of coal's exact distance), the solver holds them at every level, a port the
+arm's body used to lose is simulated clear of everything at every step, and a port where
+no capsule comes within the influence distance keeps its results bit for bit.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from portopt_core.sim.simulate import ControllerConfig, Simulator
 SAVED = (0.15, 110.0)
 CLEAR = (0.0, 120.0)
 AVOID = ControllerConfig(implementation="reference", avoidance=True)
+PATHS = ("reference", "fast")
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +35,16 @@ def scene():
 @pytest.fixture(scope="module")
 def avoiding(scene):
     return Simulator(scene, AVOID)
+
+
+@pytest.fixture(scope="module", params=PATHS)
+def both(request, scene) -> tuple[Simulator, Simulator]:
+    """(with rows, without) on one path."""
+    impl = request.param
+    return (
+        Simulator(scene, ControllerConfig(implementation=impl, avoidance=True)),
+        Simulator(scene, ControllerConfig(implementation=impl)),
+    )
 
 
 def test_the_rows_hold_at_every_level_and_no_rows_change_nothing():
@@ -90,12 +102,56 @@ def test_a_rows_gradient_is_the_distances_derivative(scene, avoiding):
     assert checked >= 5  # rows were active on this port
 
 
-def test_a_port_lost_to_the_arms_body_is_simulated_clear_at_every_step(scene, avoiding):
+def test_the_compiled_rows_are_coals_distance_rates(scene) -> None:
+    """The compiled rows (grid and box distances) against coal's exact distance: each
+    row's n·J_p q̇ is the central difference of coal's distance along random q̇ within
+    10 % of the capsule point's speed (the grid's unit gradient within ~6° of the true
+    normal; 4 % seen), and its d is coal's within the grid's error (1 mm allowed)."""
+    import pinocchio as pin
+
+    sim = Simulator(scene, ControllerConfig(avoidance=True))
     z, a = SAVED
-    plain = Simulator(scene, ControllerConfig(implementation="reference")).run(z, a)
+    run = sim.run(z, a, record=True)
+    port = run.geometry.position_m
+    cm, ak, robot = sim.collision, sim.avoidance_kernel, sim.robot
+    rng = np.random.default_rng(1)
+    checked = 0
+    for x in run.trajectory.x[::25]:
+        q = robot.joint_config(x)
+        pin.computeJointJacobians(robot.model, robot.data, q)
+        Lu = robot.motor_map.jacobian(x[7:])
+        m = ak(q, robot.data.J, Lu, port)
+        rows, info = ak.A[:m].copy(), ak.info[:m].copy()
+        out = ak.distances.out.copy()
+        for A_i, (n, o, d) in zip(rows, info, strict=True):
+            n, o = int(n), int(o)
+            qdot = rng.normal(size=12)
+            qdot[7:] = 0.0
+            h = 1e-4
+
+            def dist(s, n=n, qdot=qdot, x=x):
+                return cm.per_link(robot.joint_config(x + s * qdot), port)[n]
+
+            fd = (dist(h) - dist(-h)) / (2 * h)
+            J_p = robot.point_jacobian(int(ak.distances.joint[n]), out[n, o, 1:4])
+            speed = float(np.linalg.norm(J_p @ qdot))
+            assert abs(A_i @ qdot - fd) <= 0.1 * speed + 2e-4, cm.links[n]
+            assert d == pytest.approx(dist(0.0), abs=1e-3), cm.links[n]
+            checked += 1
+    assert checked >= 20  # rows were active on this port
+    assert run.avoidance_steps > 0
+
+
+def test_a_port_lost_to_the_arms_body_is_simulated_clear_at_every_step(scene, both):
+    avoiding, without = both
+    z, a = SAVED
+    plain = without.run(z, a)
     assert not plain.feasible and "patient's body" in plain.reason, plain.reason
     run = avoiding.run(z, a, record=True)
     assert run.feasible, run.reason
+    # The rows steered the arm on some steps, and the replay says on which.
+    steered = run.trajectory.avoidance_rows
+    assert run.avoidance_steps == np.count_nonzero(steered) > 0
     # Independent of the post-check's sweep (which evaluates some steps and bounds the
     # rest): coal's exact distance of every capsule at every recorded step.
     cm = avoiding.collision
@@ -114,12 +170,12 @@ def test_a_port_lost_to_the_arms_body_is_simulated_clear_at_every_step(scene, av
     assert run.rcm_max_m <= AVOID.rcm_tol_m
 
 
-def test_a_port_with_no_arm_capsule_near_keeps_its_results_bit_for_bit(scene, avoiding):
+def test_a_port_with_no_arm_capsule_near_keeps_its_results_bit_for_bit(scene, both):
     """No arm capsule within d_i: the results are the same bits. The shaft meets the skin
     at the port by design (it ends PORT_EXCLUSION_M before it), so its rows are there at
     every tracked step, and never bind here: daqp's solution is the same."""
+    avoiding, sim = both
     z, a = CLEAR
-    sim = Simulator(scene, ControllerConfig(implementation="reference"))
     plain = sim.run(z, a, record=True)
     run = avoiding.run(z, a, record=True)
     assert plain.feasible and run.feasible
@@ -134,11 +190,10 @@ def test_a_port_with_no_arm_capsule_near_keeps_its_results_bit_for_bit(scene, av
     assert D[:, shaft].min() < safety.influence_distance_m - safety.clearance_m  # rows there
     assert run.metrics == plain.metrics
     assert np.array_equal(run.trajectory.x, plain.trajectory.x)
+    assert run.avoidance_steps == 0 and not run.trajectory.avoidance_rows.any()
 
 
-def test_avoidance_is_refused_on_the_compiled_path_and_not_written_while_off(scene):
-    with pytest.raises(ValueError, match="reference path only"):
-        Simulator(scene, ControllerConfig(avoidance=True))
+def test_avoidance_is_not_written_while_off():
     assert "avoidance" not in ControllerConfig().to_dict()
     assert ControllerConfig(avoidance=True).to_dict()["avoidance"] is True
     assert (

@@ -431,7 +431,7 @@ def body_grid(
 @njit(cache=True)
 def arm_capsule_distances(
     q, placements, H, rows, joint, ends, radius, shaft, shaft_a, shaft_u, shaft_len,
-    port, has_port, box_c, box_R, box_half, meta, data, k, step, out,
+    port, has_port, box_c, box_R, box_half, meta, data, k, step, out, far_m=np.inf,
 ):  # pragma: no cover - compiled  # fmt: skip
     """Every capsule in ``rows``: out[n, o] = [d [m], witness point (3), normal (3), t]
     against the table box (o = 0, :func:`capsule_box`) and packed grid k (o = 1,
@@ -441,6 +441,9 @@ def arm_capsule_distances(
     joint[n] with ends[n] (2, 3) in its frame, radius[n]; the shaft (index ``shaft``,
     ends[shaft, 0] its flange end) ends PORT_EXCLUSION_M before the port as in
     CollisionModel (collision._shaft_length; the part inside the body is left out).
+    ``far_m`` [m]: a capsule that :func:`_grid_beyond` shows to be at least that far from
+    the grid gets out[n, 1] = [far_m, nan…] without its sampling (the avoidance rows
+    need only capsules nearer than the influence distance); inf: every capsule sampled.
     """
     _forward(q, placements, H)
     s_end = shaft_len
@@ -466,8 +469,34 @@ def arm_capsule_distances(
         o = out[n, 0]
         o[0] = capsule_box(pa, pb, radius[n], box_c, box_R, box_half, o[1:])
         o = out[n, 1]
-        o[0] = capsule_grid(meta, data, k, pa, pb, radius[n], step, o[1:])
+        if far_m < np.inf and _grid_beyond(meta, data, k, pa, pb, radius[n], far_m):
+            o[0] = far_m  # no closer than far_m (its witness and normal not computed)
+            o[1:] = np.nan
+        else:
+            o[0] = capsule_grid(meta, data, k, pa, pb, radius[n], step, o[1:])
     return s_end
+
+
+@njit(cache=True)
+def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - compiled
+    """Whether capsule a–b (radius r [m]) is surely ≥ far_m [m] from grid k's surface by
+    :func:`capsule_grid`'s reading, from one sample at its axis' midpoint c, read inside
+    the grid's box: every axis point p is within L/2 of c, and F (1-Lipschitz, read with
+    error ≤ ε = (3√3/4)·spacing) gives sample(p) ≥ F(p) − ε ≥ F(c) − L/2 − ε ≥ sample(c)
+    − L/2 − 2ε. So capsule_grid's value is ≥ far_m whenever this says True."""
+    nx = int(meta[k, 4])
+    if nx == 0:
+        return True
+    cx, cy, cz = 0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])
+    ox, oy, oz, h = meta[k, 0], meta[k, 1], meta[k, 2], meta[k, 3]
+    ny, nz = int(meta[k, 5]), int(meta[k, 6])
+    if not (ox <= cx <= ox + (nx - 1) * h and oy <= cy <= oy + (ny - 1) * h
+            and oz <= cz <= oz + (nz - 1) * h):  # fmt: skip
+        return False
+    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    half = 0.5 * np.sqrt(dx * dx + dy * dy + dz * dz)
+    eps = 0.75 * np.sqrt(3.0) * h
+    return _sdf_value(meta, data, k, cx, cy, cz) - half - 2.0 * eps - r >= far_m
 
 
 @dataclass(frozen=True)
@@ -496,7 +525,9 @@ class ArmDistances:
         read_m: capsule distances [m] up to this are read inside the grid's box.
         max_nodes: the grid's node budget (its spacing follows).
     Attributes: ``grid`` (the body's or the skin's SdfGrid), ``meta``/``data`` (packed),
-        ``grid_margin`` [m] (its box's margin beyond the body: grid_margin_m).
+        ``grid_margin`` [m] (its box's margin beyond the body: grid_margin_m); the
+        arrays :func:`arm_capsule_distances` takes (``placements`` … ``box_half``, the
+        pose buffer ``H``, the output ``out``; ``rows`` the moving capsules).
     Not thread-safe (its own output and pose buffers): one per worker, like the model.
     """
 
@@ -506,19 +537,19 @@ class ArmDistances:
         # CollisionModel's own arrays (no public accessor): the same capsules and FK.
         self.cm = cm
         self.step_m = float(step_m)
-        self._placements = cm._placements
-        self._joint = np.array(cm._joint, dtype=np.int64)
-        self._ends = cm._ends.copy()
-        self._radius = np.array([g.radius for g in cm._geoms])
-        self._shaft = int(cm._shaft)
-        self._shaft_a, self._shaft_u = cm._shaft_a.copy(), cm._shaft_u.copy()
-        self._shaft_len = float(cm._shaft_len)
-        self._rows = np.array(cm._dynamic, dtype=np.int64)
+        self.placements = cm._placements
+        self.joint = np.array(cm._joint, dtype=np.int64)
+        self.ends = cm._ends.copy()
+        self.radius = np.array([g.radius for g in cm._geoms])
+        self.shaft = int(cm._shaft)
+        self.shaft_a, self.shaft_u = cm._shaft_a.copy(), cm._shaft_u.copy()
+        self.shaft_len = float(cm._shaft_len)
+        self.rows = np.array(cm._dynamic, dtype=np.int64)
         table = cm.obstacles[0]
-        self._box_c = table.bound_seg[0].copy()
-        self._box_R = np.ascontiguousarray(table.box_axes)
-        self._box_half = table.box_half.copy()
-        margin = grid_margin_m(float(self._radius[self._rows].max()), self.step_m, read_m)
+        self.box_c = table.bound_seg[0].copy()
+        self.box_R = np.ascontiguousarray(table.box_axes)
+        self.box_half = table.box_half.copy()
+        margin = grid_margin_m(float(self.radius[self.rows].max()), self.step_m, read_m)
         self.grid_margin = margin  # [m]
         scene = cm.scene
         if scene.skin is not None:
@@ -530,28 +561,28 @@ class ArmDistances:
         else:
             self.grid = body_grid(scene, cm.body_pieces, margin_m=margin, max_nodes=max_nodes)
         self.meta, self.data = pack_grids([self.grid])
-        self._H = np.zeros((8, 4, 4))
-        self._no_port = np.zeros(3)
+        self.H = np.zeros((8, 4, 4))
+        self.no_port = np.zeros(3)
         # The fixed capsules once (their distances do not depend on q).
-        self._out = np.full((len(cm.links), 2, 8), np.nan)
+        self.out = np.full((len(cm.links), 2, 8), np.nan)
         static = np.array(cm._static, dtype=np.int64)
         self._call(np.zeros(7), None, static)
 
     def _call(self, q7: np.ndarray, port_m: np.ndarray | None, rows: np.ndarray) -> float:
         return arm_capsule_distances(
-            np.ascontiguousarray(q7, dtype=float), self._placements, self._H, rows,
-            self._joint, self._ends, self._radius, self._shaft, self._shaft_a, self._shaft_u,
-            self._shaft_len, self._no_port if port_m is None else np.asarray(port_m, float),
-            port_m is not None, self._box_c, self._box_R, self._box_half, self.meta,
-            self.data, 0, self.step_m, self._out,
+            np.ascontiguousarray(q7, dtype=float), self.placements, self.H, rows,
+            self.joint, self.ends, self.radius, self.shaft, self.shaft_a, self.shaft_u,
+            self.shaft_len, self.no_port if port_m is None else np.asarray(port_m, float),
+            port_m is not None, self.box_c, self.box_R, self.box_half, self.meta,
+            self.data, 0, self.step_m, self.out,
         )  # fmt: skip
 
     def raw(self, q: np.ndarray, port_m: np.ndarray | None) -> np.ndarray:
         """(n_caps, 2, 8) [d [m], point (3), normal (3), t] per capsule and obstacle at
         q (≥7,) [rad] (the arm's first 7), port (3,) [m] or None (the whole shaft);
         the array is reused by the next call."""
-        self._call(np.asarray(q, dtype=float)[:7], port_m, self._rows)
-        return self._out
+        self._call(np.asarray(q, dtype=float)[:7], port_m, self.rows)
+        return self.out
 
     def evaluate(self, q: np.ndarray, port_m: np.ndarray | None) -> CapsuleDistances:
         """:meth:`raw` as a :class:`CapsuleDistances` (copies)."""

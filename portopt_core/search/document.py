@@ -352,6 +352,7 @@ class PortEntry(_Record):
     organs: OrgansBlock | None = _f(_one(OrgansBlock))
     warnings: tuple[str, ...] | None = _f(_TEXTS)
     postures_tried: int | None = _f(_COUNT)
+    avoidance_steps: int | None = _f(_COUNT)
     extrapolated: bool | None = _f(_FLAG)
     fault: str | None = _f(_TEXT)
     resilience: ResilienceBlock | None = _f(_one(ResilienceBlock))

@@ -66,6 +66,10 @@ def summarise(run: PortRun) -> dict[str, Any]:
         out["warnings"] = list(run.warnings)
     if run.postures_tried > 1:
         out["postures_tried"] = run.postures_tried
+    if run.avoidance_steps:
+        # Steps at which the avoidance rows steered the arm (written only then: a run
+        # without avoidance, or one no row touched, keeps its document).
+        out["avoidance_steps"] = run.avoidance_steps
     if g.extrapolated:
         # On skin swept beyond a short scan's end: written only when so, so
         # every other document stays byte-identical.

@@ -97,12 +97,13 @@ class DAQPResult(ctypes.Structure):
 
 
 #: The work buffer (float64 slots): the problem, the result, the settings, ``sense``
-#: (12 int32, all 0: plain inequalities, as the wrapper passes them) and the multipliers.
+#: (MAX_ROWS int32, all 0: plain inequalities, as the wrapper passes them) and the multipliers.
 _PROB, _RES, _SET = 0, 10, 18
-_SENSE, _LAM = 35, 41
-BUFFER_SIZE = 53
-#: Most constraints of one QP (the sense and multiplier regions' size).
-MAX_ROWS = 12
+_SENSE, _LAM = 35, 49
+BUFFER_SIZE = 77
+#: Most constraints of one QP (the sense and multiplier regions' size): the 12 joints'
+#: bounds and up to 16 avoidance rows (:mod:`.avoidance_kernel`).
+MAX_ROWS = 28
 if (
     ctypes.sizeof(DAQPProblem) != 8 * (_RES - _PROB)
     or ctypes.sizeof(DAQPResult) != 8 * (_SET - _RES)

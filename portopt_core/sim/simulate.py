@@ -26,6 +26,7 @@ from ..robot.model import LIMIT_MARGIN_RAD, N_ARM, N_DOF, Robot
 from ..robot.motor_map import TendonCouplingMap
 from . import daqp_c
 from . import step_kernel as sk
+from .avoidance_kernel import AvoidanceKernel
 from .hqp import HQPSolver, Level
 from .organ_check import OrganCheck, check_organs, mesh_boxes
 from .organ_fields import nearest_and_field, organ_fields
@@ -159,7 +160,8 @@ class Trajectory:
     v_rep (n_org, 3) [m/s]. With the clearance check: clearance (n,) the robot's signed
     distance to the table and body at every step [m] (exact, every link), closest
     (n, 2, 3) its closest pair [robot point, obstacle point] [m] and closest_link (n,)
-    the link's label.
+    the link's label. With avoidance: avoidance_rows (n,) the rows binding at each step (0
+    over the replayed reach, which the controller does not drive).
     """
 
     dt_s: float
@@ -178,6 +180,7 @@ class Trajectory:
     clearance: np.ndarray | None = None
     closest: np.ndarray | None = None
     closest_link: list[str] | None = None
+    avoidance_rows: np.ndarray | None = None
 
 
 @dataclass
@@ -193,6 +196,8 @@ class PortRun:
         clearance, organs: the robot's clearance, the tool's approach to each organ (None: not
             checked or not tracked); warnings: what the surgeon must know of a feasible port.
         postures_tried: arm postures simulated (> 1: the first one's arm came too close).
+        avoidance_steps: tracked steps at which an avoidance row bound (steered the arm;
+            0 without avoidance).
     """
 
     geometry: PortGeometry
@@ -212,12 +217,14 @@ class PortRun:
     postures_tried: int = 1
     organs: OrganCheck | None = None
     warnings: list[str] = field(default_factory=list)
+    avoidance_steps: int = 0
 
 
 @dataclass
 class _Series:
     """Per-step arrays of one tracked run (N steps; the state arrays have N + 1 rows);
-    tool (N, 6, 3) the tool's centre line [m] and seg (N,) its segment at the port."""
+    tool (N, 6, 3) the tool's centre line [m] and seg (N,) its segment at the port; rows
+    (N,) the avoidance rows binding at each step."""
 
     c: np.ndarray
     dex: np.ndarray
@@ -235,6 +242,18 @@ class _Series:
     first_fail: str
     tool: np.ndarray
     seg: np.ndarray
+    #: Avoidance rows binding at each step (0 without avoidance).
+    rows: np.ndarray | None = None
+
+
+#: A row holds (binds) when its rate is within this of its bound [m/s].
+BINDING_TOL_MPS = 1e-7
+
+
+def _binding_rows(A: np.ndarray, b: np.ndarray, qdot: np.ndarray) -> int:
+    """How many rows A q̇ ≥ b the solution q̇ holds at their bound (the dampers that
+    steered this step; a row it clears is there but does not act)."""
+    return int(np.count_nonzero(A @ qdot - b <= BINDING_TOL_MPS))
 
 
 def obstacle_level(
@@ -297,11 +316,7 @@ class Simulator:
             raise ValueError(
                 f"implementation must be 'fast' or 'reference', got {self.config.implementation!r}"
             )
-        if self.config.avoidance and self.config.implementation != "reference":
-            raise ValueError(
-                "avoidance rows are built in the reference path only so far: use "
-                "implementation='reference'"
-            )
+        self._avoid: AvoidanceKernel | None = None
 
     # ------------------------------------------------------------------ run
     def run(self, z_m: float, alpha_deg: float, record: bool = False) -> PortRun:
@@ -396,6 +411,18 @@ class Simulator:
             self._cm = CollisionModel(self.robot, self.scene, self.config.table_raise_m)
         return self._cm
 
+    @property
+    def avoidance_kernel(self) -> AvoidanceKernel:
+        """The fast path's compiled avoidance rows (built on first use with the collision
+        model and its body or skin grid)."""
+        if self._avoid is None:
+            safety = self.scene.safety
+            self._avoid = AvoidanceKernel(
+                self.collision, safety.clearance_m, safety.influence_distance_m,
+                self.config.k_pos, AVOIDANCE_BUFFER_M, AVOIDANCE_ESCAPE_MPS,
+            )  # fmt: skip
+        return self._avoid
+
     # ------------------------------------------------------------- helpers
     def _reach_path(self, reach: ReachResult, geom: PortGeometry) -> np.ndarray:
         """Replay of the (unscored) reach, reach.x excluded: home → the safe ready posture
@@ -480,6 +507,7 @@ class Simulator:
         fallbacks = failures = 0
         first_fail = ""
         x = reach.x.copy()
+        n_rows = np.zeros(N, dtype=np.int64)
         J_post = np.zeros((len(POSTURE_INDICES), N_DOF))
         J_post[np.arange(len(POSTURE_INDICES)), POSTURE_INDICES] = 1.0
 
@@ -534,6 +562,8 @@ class Simulator:
                     if binding:
                         first_fail += f" (avoidance rows active: {binding})"
             qdot = res.qdot
+            if av is not None and len(av.b):
+                n_rows[t] = _binding_rows(av.A, av.b, qdot)
             c[t] = step_cost(v_rcm, J_rcm, v_p, J_tip, qdot)
             dex[t] = multitask_dexterity(J_rcm, J_tip, robot.limit_penalty())
             s[t] = float(np.sum(np.linalg.norm(v_full, axis=1)))
@@ -551,7 +581,7 @@ class Simulator:
         xs[N] = x
         return _Series(
             c, dex, s, rcm_err, on_shaft, tip_err, xs, tips, rcm_pts, nearest, vreps,
-            fallbacks, failures, first_fail, tool, segs,
+            fallbacks, failures, first_fail, tool, segs, n_rows,
         )  # fmt: skip
 
     def avoidance_rows(self, port: np.ndarray) -> AvoidanceRows:
@@ -639,7 +669,7 @@ class Simulator:
             plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref, plan.rcm_velocity, plan.phase == 1
         )
         F, v = sk.step_workspace(n_org)
-        x, q, Lu = v["x"], v["q"], v["Lu"]
+        x, q, Lu, qdot_star = v["x"], v["q"], v["Lu"], v["qdot"]
         x[:] = reach.x
         if tendon:
             sk.tendon_map(x, mm.epsilon, mm.kappa, q, Lu)
@@ -650,12 +680,24 @@ class Simulator:
         jacobians, kernel = pin.computeJointJacobians, sk.step
         fallbacks = failures = 0
         first_fail = ""
+        port = plan.rcm_m
+        avoid = self.avoidance_kernel if self.config.avoidance else None
+        A_av, b_av = (np.zeros((0, N_DOF)), np.zeros(0)) if avoid is None else (avoid.A, avoid.b)
+        S = sk.rows_scratch(len(b_av))
+        m_av = 0
+        n_rows = np.zeros(N, dtype=np.int64)
         for t in range(N):
             if not tendon:
                 q[:] = robot.joint_config(x)
                 Lu[:] = mm.jacobian(x[N_ARM:])
             jacobians(model, data, q)
-            status = kernel(F, K, KI, steps, rec, J, R7, p7, grid_meta, grid_data)
+            if avoid is not None:
+                m_av = avoid(q, J, Lu, port)
+            status = kernel(
+                F, K, KI, steps, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av, S
+            )
+            if m_av:
+                n_rows[t] = _binding_rows(A_av[:m_av], b_av[:m_av], qdot_star)
             if status:
                 if status & sk.NOT_FINITE:
                     raise SolverError("HQP produced a non-finite velocity")
@@ -666,6 +708,8 @@ class Simulator:
                         failures += 1
                         if level <= 2 and not first_fail:
                             first_fail = f"QP level {level} failed at step {t}"
+                            if m_av and avoid is not None:
+                                first_fail += f" (avoidance rows active: {avoid.binding(m_av)})"
         xs = np.empty((N + 1, N_DOF))
         xs[:N] = rec[:, lay["x"]]
         xs[N] = x
@@ -686,6 +730,7 @@ class Simulator:
             first_fail,
             rec[:, lay["tool"]].reshape(N, 6, 3).copy(),
             rec[:, lay["rcm_segment"]].astype(np.int64),
+            n_rows,
         )
 
     def _kernel_constants(self) -> dict[str, np.ndarray]:
@@ -826,6 +871,7 @@ class Simulator:
             clearance=clearance,
             organs=organs,
             warnings=organs.warnings() if organs is not None else [],
+            avoidance_steps=0 if ser.rows is None else int(np.count_nonzero(ser.rows)),
         )
         if record:
             if pre is None:
@@ -851,4 +897,8 @@ class Simulator:
             )
             if cfg.clearance:
                 self._record_clearance(run.trajectory, port, n_pre)
+            if cfg.avoidance and ser.rows is not None:
+                run.trajectory.avoidance_rows = np.concatenate(
+                    [np.zeros(n_pre, dtype=np.int64), ser.rows, [0]]
+                )
         return run

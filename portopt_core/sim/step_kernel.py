@@ -771,7 +771,7 @@ def pack_ints(n_org: int, tendon: bool, axes: np.ndarray, organ_kind: np.ndarray
 
 
 @njit(cache=True)
-def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data):
+def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av, S):
     """One whole control step t = KI[KI_T] in one compiled call; returns a status (0: done).
 
     The stages and the three QPs (daqp's C entry, the arguments ``daqp.solve`` would get), then
@@ -780,7 +780,10 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data):
     :func:`step_workspace` (x, q, Lu); ``K``, ``KI``: :func:`pack_constants`,
     :func:`pack_ints`; ``plan``: :func:`pack_plan`; ``rec``: the record (N, K); ``J``:
     pinocchio's WORLD-frame joint Jacobian (6×12) at q; ``R7`` (3×3), ``p7`` (3,) [m]: joint
-    7's placement (read in place); ``grid_meta``, ``grid_data``: the organs' packed grids.
+    7's placement (read in place); ``grid_meta``, ``grid_data``: the organs' packed grids;
+    ``A_av`` (≥m_av × 12), ``b_av``: m_av avoidance rows A q̇ ≥ b held at every level beside
+    the box (:mod:`.avoidance_kernel`; m_av = 0: none, the QPs are those without them),
+    ``S`` :func:`rows_scratch` (their stacked constraints).
     """
     t = KI[KI_T]
     n_org = KI[KI_NORG]
@@ -823,34 +826,95 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data):
         grid_meta, grid_data, fade, fade_params,
     )  # fmt: skip
     status = 0
-    # Level 1 (RCM): box bounds only (A unused: mA = 0).
-    ok = daqp_c.quadprog(H1, g1, H1, N, 0, u1, l1, D, wq) > 0
+    # Level 1 (RCM): box bounds (A unused: mA = 0), or with rows the rows as A.
+    if m_av == 0:
+        ok = daqp_c.quadprog(H1, g1, H1, N, 0, u1, l1, D, wq) > 0
+    else:
+        Ar, bu, bl = _stack_rows(S, None, 0, A_av, b_av, m_av, u1, l1, _qdot)
+        ok = daqp_c.quadprog(H1, g1, Ar, N, m_av, bu, bl, D, wq) > 0
     if not ok:
         status |= FAIL_L1
     stage_level2(V, wq, ok, m1)
     # Level 2 (tip) in the null space of level 1; m1 = 0 leaves nothing to solve (no failure).
     ok = False
     if m1 > 0:
-        ok = daqp_c.quadprog(
-            Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], Z1[: N * m1].reshape((N, m1)),
-            m1, N, hi, lo, D, wq,
-        ) > 0  # fmt: skip
+        z1 = Z1[: N * m1].reshape((N, m1))
+        if m_av == 0:
+            ok = daqp_c.quadprog(
+                Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], z1, m1, N, hi, lo, D, wq
+            ) > 0  # fmt: skip
+        else:
+            Ar, bu, bl = _stack_rows(S, z1, m1, A_av, b_av, m_av, hi, lo, _qdot)
+            ok = daqp_c.quadprog(
+                Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], Ar, m1, N + m_av, bu, bl, D, wq
+            ) > 0  # fmt: skip
         if not ok:
             status |= FAIL_L2
     stage_level3(V, J_obs, v_full, wq[:m1], ok, posture, gains, m1, m2)
     # Level 3 (obstacles, posture during insertion) in the null space of levels 1–2.
     ok = False
     if m2 > 0:
-        ok = daqp_c.quadprog(
-            Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], Z2[: N * m2].reshape((N, m2)),
-            m2, N, hi, lo, D, wq,
-        ) > 0  # fmt: skip
+        z2 = Z2[: N * m2].reshape((N, m2))
+        if m_av == 0:
+            ok = daqp_c.quadprog(
+                Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], z2, m2, N, hi, lo, D, wq
+            ) > 0  # fmt: skip
+        else:
+            Ar, bu, bl = _stack_rows(S, z2, m2, A_av, b_av, m_av, hi, lo, _qdot)
+            ok = daqp_c.quadprog(
+                Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], Ar, m2, N + m_av, bu, bl, D, wq
+            ) > 0  # fmt: skip
         if not ok:
             status |= FAIL_L3
     if not stage_finish(V, wq[:m2], ok, gains[7], t, rec, map_params, m2):
         status |= NOT_FINITE
     KI[KI_T] = t + 1
     return status
+
+
+#: Bound daqp reads as none (its DAQP_INF): the rows are one-sided.
+QP_INF = 1e30
+
+
+def rows_scratch(max_rows: int) -> np.ndarray:
+    """Scratch for :func:`step`'s stacked constraints with up to ``max_rows`` rows."""
+    return np.zeros((N + max_rows) * N + 2 * (N + max_rows))
+
+
+@njit(cache=True)
+def _stack_rows(S, Z, m, A_av, b_av, m_av, hi, lo, qdot):
+    """The constraints of a level with rows, in S: A = [Z; A_av Z] ((N + m_av) × m) and
+    bounds [hi; ∞], [lo; b − A_av q̇] (q̇ the higher levels' solution), or for level 1
+    (Z None, the variable q̇ − q̇₀ itself) A = A_av with the box as simple bounds first."""
+    n_rows = m_av if Z is None else N + m_av
+    width = N if Z is None else m
+    Ar = S[: n_rows * width].reshape((n_rows, width))
+    bu = S[n_rows * width : n_rows * width + N + m_av]
+    bl = S[n_rows * width + N + m_av : n_rows * width + 2 * (N + m_av)]
+    if Z is None:
+        for r in range(m_av):
+            for c in range(N):
+                Ar[r, c] = A_av[r, c]
+    else:
+        for r in range(N):
+            for c in range(m):
+                Ar[r, c] = Z[r, c]
+        for r in range(m_av):
+            for c in range(m):
+                acc = 0.0
+                for k in range(N):
+                    acc += A_av[r, k] * Z[k, c]
+                Ar[N + r, c] = acc
+    for i in range(N):
+        bu[i] = hi[i]
+        bl[i] = lo[i]
+    for r in range(m_av):
+        acc = 0.0
+        for k in range(N):
+            acc += A_av[r, k] * qdot[k]
+        bu[N + r] = QP_INF
+        bl[N + r] = b_av[r] - acc
+    return Ar, bu, bl
 
 
 @njit(cache=True)
