@@ -17,6 +17,12 @@ PORTS ``--repeats`` times after one warm-up run, and times:
 * the whole simulation per tracked step: ``Simulator.run`` (reach IK, plan, tracking,
   the replayed reach and the whole-robot clearance sweep) / steps [µs].
 
+``--head-config`` / ``--base-config`` (JSON: ControllerConfig fields) run a tree with
+another controller, e.g. issue 20's goals: the step with avoidance rows against the
+step without (``--head-config '{"avoidance": true}'``), and a simulation with avoidance
+against one without any clearance (``--base-config '{"clearance": false}'``); results
+then differ on purpose (reported, exit status 0).
+
 Printed: median and interquartile range over every (port, repeat, round) sample, the
 ratio of the medians, the 1-minute load before and after, and the equality of every
 port's summary between the trees (feasible, reason, F, the six measures, RCM and tip
@@ -85,13 +91,13 @@ def _exact(obj: Any) -> Any:
     return repr(obj) if isinstance(obj, float) else obj
 
 
-def worker(n_ports: int, repeats: int) -> dict[str, Any]:
+def worker(n_ports: int, repeats: int, config: dict[str, Any] | None = None) -> dict[str, Any]:
     """Measure the tree on sys.path (run in a subprocess): per-sample µs and the summaries."""
     import portopt_core
     from portopt_core.case.io import default_scene
     from portopt_core.sim.simulate import ControllerConfig, Simulator
 
-    sim = Simulator(default_scene(), ControllerConfig())
+    sim = Simulator(default_scene(), ControllerConfig(**(config or {})))
     track = sim._track_fast
     last = [0.0, 0.0]
 
@@ -156,12 +162,12 @@ def worktree(commit: str, path: Path) -> Path:
     return path
 
 
-def run_worker(tree: Path, n_ports: int, repeats: int) -> dict[str, Any]:
+def run_worker(tree: Path, n_ports: int, repeats: int, config: str = "{}") -> dict[str, Any]:
     """The worker in a fresh interpreter with ``tree`` first on PYTHONPATH."""
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
     out = subprocess.run(
         [sys.executable, str(Path(__file__).resolve()), "--worker",
-         "--ports", str(n_ports), "--repeats", str(repeats)],
+         "--ports", str(n_ports), "--repeats", str(repeats), "--config", config],
         cwd=tree, env=env, check=True, capture_output=True, text=True,
     )  # fmt: skip
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -205,21 +211,26 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ports", type=int, default=5, help=f"first n of PORTS (≤ {len(PORTS)})")
+    ap.add_argument("--head-config", default="{}", help="JSON ControllerConfig fields (head)")
+    ap.add_argument("--base-config", default="{}", help="JSON ControllerConfig fields (base)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--config", default="{}", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(worker(args.ports, args.repeats)))
+        print(json.dumps(worker(args.ports, args.repeats, json.loads(args.config))))
         return 0
+    configs = {"base": args.base_config, "head": args.head_config}
+    same_config = json.loads(args.base_config) == json.loads(args.head_config)
     base_tree = worktree(args.base, args.worktree or Path("/tmp/portopt_bench_step") / args.base)
     trees = {"base": base_tree, "head": REPO}
     load0 = os.getloadavg()[0]
     print(f"# {os.cpu_count()} cores, load {load0:.2f}; base {args.base} at {base_tree}; "
           f"head {REPO}; {args.ports} ports x {args.repeats} repeats x {args.rounds} "
-          "rounds")  # fmt: skip
+          f"rounds; configs base {args.base_config} head {args.head_config}")  # fmt: skip
     res: dict[str, dict[str, Any]] = {n: {"step_us": [], "cpu_us": [], "run_us": []} for n in trees}
     for r in range(args.rounds):
         for name in ("base", "head") if r % 2 == 0 else ("head", "base"):
-            got = run_worker(trees[name], args.ports, args.repeats)
+            got = run_worker(trees[name], args.ports, args.repeats, configs[name])
             res[name]["step_us"] += got["step_us"]
             res[name]["cpu_us"] += got["cpu_us"]
             res[name]["run_us"] += got["run_us"]
@@ -245,7 +256,7 @@ def main() -> int:
     else:
         print(f"summaries of {ports} ports: {n} fields differ, largest relative "
               f"difference {worst:.3g}")  # fmt: skip
-    return 1 if n else 0
+    return 1 if n and same_config else 0
 
 
 if __name__ == "__main__":

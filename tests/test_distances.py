@@ -408,3 +408,35 @@ def test_body_grid_nodes_are_the_exact_min_over_the_pieces(
     assert np.count_nonzero(near) > 100
     assert np.allclose(node[near], exact[near], atol=1e-9)
     assert np.all(node[~near] >= exact[~near] - 1e-9)
+
+
+@pytest.mark.parametrize("which", ["body", "skin"])
+def test_the_skips_change_nothing_nearer_than_far(
+    which: str, ad: ArmDistances, ad_skin: ArmDistances, cm: CollisionModel
+) -> None:
+    """arm_capsule_distances with far_m (the avoidance rows' influence distance: the
+    midpoint bounds and capsule_grid_pruned) against the exact one, 300 random
+    configurations (seed 31) and the same ports: wherever the exact distance is < far_m,
+    the same distance, witness and normal to the bit; elsewhere a value ≥ far_m."""
+    from portopt_core.clearance.distances import arm_capsule_distances
+
+    dist = ad if which == "body" else ad_skin
+    far = 0.07
+    near = 0
+    for q in _configs(cm, 31)[:300]:
+        exact = dist.raw(q, None).copy()
+        arm_capsule_distances(
+            np.ascontiguousarray(q[:7], dtype=float), dist.placements, dist.H, dist.rows,
+            dist.joint, dist.ends, dist.radius, dist.shaft, dist.shaft_a, dist.shaft_u,
+            dist.shaft_len, dist.no_port, False, dist.box_c, dist.box_R, dist.box_half,
+            dist.meta, dist.data, 0, dist.step_m, dist.out, far,
+        )  # fmt: skip
+        fast = dist.out
+        for n in dist.rows:
+            for o in (0, 1):
+                if exact[n, o, 0] < far:
+                    near += 1
+                    assert np.array_equal(fast[n, o], exact[n, o]), (n, o)
+                else:
+                    assert fast[n, o, 0] >= far, (n, o, fast[n, o, 0])
+    assert near >= 50  # the test exercised near pairs (92 and more seen)

@@ -441,9 +441,10 @@ def arm_capsule_distances(
     joint[n] with ends[n] (2, 3) in its frame, radius[n]; the shaft (index ``shaft``,
     ends[shaft, 0] its flange end) ends PORT_EXCLUSION_M before the port as in
     CollisionModel (collision._shaft_length; the part inside the body is left out).
-    ``far_m`` [m]: a capsule that :func:`_grid_beyond` shows to be at least that far from
-    the grid gets out[n, 1] = [far_m, nan…] without its sampling (the avoidance rows
-    need only capsules nearer than the influence distance); inf: every capsule sampled.
+    ``far_m`` [m]: a capsule that :func:`_box_beyond` / :func:`_grid_beyond` shows to be
+    at least that far from the table / the grid gets out[n, o] = [far_m, nan…] without
+    its closed form or sampling, and the rest :func:`capsule_grid_pruned` (the avoidance
+    rows need only capsules nearer than the influence distance); inf: everything exact.
     """
     _forward(q, placements, H)
     s_end = shaft_len
@@ -467,14 +468,98 @@ def arm_capsule_distances(
                 eb0, eb1, eb2 = e[1, 0], e[1, 1], e[1, 2]
             pb[i] = M[i, 3] + M[i, 0] * eb0 + M[i, 1] * eb1 + M[i, 2] * eb2
         o = out[n, 0]
-        o[0] = capsule_box(pa, pb, radius[n], box_c, box_R, box_half, o[1:])
-        o = out[n, 1]
-        if far_m < np.inf and _grid_beyond(meta, data, k, pa, pb, radius[n], far_m):
+        if far_m < np.inf and _box_beyond(pa, pb, radius[n], box_c, box_R, box_half, far_m):
             o[0] = far_m  # no closer than far_m (its witness and normal not computed)
             o[1:] = np.nan
         else:
+            o[0] = capsule_box(pa, pb, radius[n], box_c, box_R, box_half, o[1:])
+        o = out[n, 1]
+        if far_m == np.inf:
             o[0] = capsule_grid(meta, data, k, pa, pb, radius[n], step, o[1:])
+        elif _grid_beyond(meta, data, k, pa, pb, radius[n], far_m):
+            o[0] = far_m  # no closer than far_m (its witness and normal not computed)
+            o[1:] = np.nan
+        else:
+            o[0] = capsule_grid_pruned(meta, data, k, pa, pb, radius[n], step, far_m, o[1:])
     return s_end
+
+
+#: capsule_grid_pruned's blocks: this many axis samples between two block ends.
+PRUNE_BLOCK = 4
+
+
+@njit(cache=True)
+def _inside_box(meta, k, px, py, pz) -> bool:  # pragma: no cover - compiled
+    nx, ny, nz = int(meta[k, 4]), int(meta[k, 5]), int(meta[k, 6])
+    ox, oy, oz, h = meta[k, 0], meta[k, 1], meta[k, 2], meta[k, 3]
+    return (ox <= px <= ox + (nx - 1) * h and oy <= py <= oy + (ny - 1) * h
+            and oz <= pz <= oz + (nz - 1) * h)  # fmt: skip
+
+
+@njit(cache=True)
+def capsule_grid_pruned(meta, data, k: int, a, b, r: float, step: float, far_m: float, out):
+    """:func:`capsule_grid`'s minimum over the same axis samples, reading only the ones
+    that can be below it or below far_m [m]: the samples every PRUNE_BLOCK are read
+    first; a block between two read ends p0, p1 (both inside the grid's box) is skipped
+    when (g(p0) + g(p1))/2 − |p1 − p0|/2 − 2ε − r ≥ min(the best so far − r, far_m), a
+    lower bound of every sample in it (g read within ε of the 1-Lipschitz F, ε =
+    (3√3/4)·spacing). The same value, witness and normal as capsule_grid wherever its
+    value is < far_m (tested); a capsule ≥ far_m away may get a larger value ≥ far_m.
+    """
+    if int(meta[k, 4]) == 0:
+        return capsule_grid(meta, data, k, a, b, r, step, out)
+    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    L = np.sqrt(dx * dx + dy * dy + dz * dz)
+    n = max(2, int(np.ceil(L / step)) + 1)  # the same samples as capsule_grid
+    gap = L / (n - 1)
+    slack = 2.0 * 0.75 * np.sqrt(3.0) * meta[k, 3]
+    n_blocks = (n - 1 + PRUNE_BLOCK - 1) // PRUNE_BLOCK
+    ends = np.empty(n_blocks + 1)
+    inside = np.empty(n_blocks + 1, dtype=np.bool_)
+    best, bi = np.inf, 0
+    for j in range(n_blocks + 1):
+        i = min(j * PRUNE_BLOCK, n - 1)
+        t = i / (n - 1)
+        px, py, pz = a[0] + t * dx, a[1] + t * dy, a[2] + t * dz
+        v = _sdf_value(meta, data, k, px, py, pz)
+        ends[j] = v
+        inside[j] = _inside_box(meta, k, px, py, pz)
+        if v < best:
+            best, bi = v, i
+    for j in range(n_blocks):
+        i0, i1 = j * PRUNE_BLOCK, min((j + 1) * PRUNE_BLOCK, n - 1)
+        if i1 - i0 < 2:
+            continue
+        if inside[j] and inside[j + 1]:
+            lb = 0.5 * (ends[j] + ends[j + 1]) - 0.5 * (i1 - i0) * gap - slack
+            if lb - r >= min(best - r, far_m):
+                continue
+        for i in range(i0 + 1, i1):
+            t = i / (n - 1)
+            v = _sdf_value(meta, data, k, a[0] + t * dx, a[1] + t * dy, a[2] + t * dz)
+            if v < best or (v == best and i < bi):
+                best, bi = v, i
+    bt = bi / (n - 1)
+    px, py, pz = a[0] + bt * dx, a[1] + bt * dy, a[2] + bt * dz
+    sample_packed(meta, data, k, px, py, pz, out)  # the gradient at the winner only
+    out[3], out[4], out[5] = out[1], out[2], out[3]
+    out[0], out[1], out[2] = px, py, pz
+    out[6] = bt
+    return best - r
+
+
+@njit(cache=True)
+def _box_beyond(a, b, r, c, R, half, far_m) -> bool:  # pragma: no cover - compiled
+    """Whether capsule a–b (radius r [m]) is surely ≥ far_m [m] from the box (centre c,
+    axes R's columns, half extents): sdbox is 1-Lipschitz, so every axis point is no
+    nearer than sdbox(midpoint) − L/2."""
+    mx, my, mz = 0.5 * (a[0] + b[0]) - c[0], 0.5 * (a[1] + b[1]) - c[1], 0.5 * (a[2] + b[2]) - c[2]
+    x = R[0, 0] * mx + R[1, 0] * my + R[2, 0] * mz
+    y = R[0, 1] * mx + R[1, 1] * my + R[2, 1] * mz
+    z = R[0, 2] * mx + R[1, 2] * my + R[2, 2] * mz
+    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    half_len = 0.5 * np.sqrt(dx * dx + dy * dy + dz * dz)
+    return _sdbox(x, y, z, half[0], half[1], half[2]) - half_len - r >= far_m
 
 
 @njit(cache=True)
@@ -483,7 +568,11 @@ def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - c
     :func:`capsule_grid`'s reading, from one sample at its axis' midpoint c, read inside
     the grid's box: every axis point p is within L/2 of c, and F (1-Lipschitz, read with
     error ≤ ε = (3√3/4)·spacing) gives sample(p) ≥ F(p) − ε ≥ F(c) − L/2 − ε ≥ sample(c)
-    − L/2 − 2ε. So capsule_grid's value is ≥ far_m whenever this says True."""
+    − L/2 − 2ε. So capsule_grid's value is ≥ far_m whenever this says True. A midpoint
+    outside the box: the capsule's distance to the box, which holds the body.
+
+    The grid's values outside its box (sdf(q) + |p − q|) are ≥ F − ε too, so the skip
+    never drops a capsule capsule_grid would give a row."""
     nx = int(meta[k, 4])
     if nx == 0:
         return True
@@ -492,7 +581,12 @@ def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - c
     ny, nz = int(meta[k, 5]), int(meta[k, 6])
     if not (ox <= cx <= ox + (nx - 1) * h and oy <= cy <= oy + (ny - 1) * h
             and oz <= cz <= oz + (nz - 1) * h):  # fmt: skip
-        return False
+        # Outside the box: the body lies inside it, so the capsule's distance to the box
+        # (closed form) bounds its distance to the body from below.
+        hx, hy, hz = 0.5 * (nx - 1) * h, 0.5 * (ny - 1) * h, 0.5 * (nz - 1) * h
+        c = np.array([ox + hx, oy + hy, oz + hz])
+        w = np.empty(7)
+        return capsule_box(a, b, r, c, np.eye(3), np.array([hx, hy, hz]), w) >= far_m
     dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     half = 0.5 * np.sqrt(dx * dx + dy * dy + dz * dz)
     eps = 0.75 * np.sqrt(3.0) * h
