@@ -42,6 +42,16 @@ LABEL_MARGIN_PX = 4.0
 #: Every marker is this disc (radius 1, height 0.35) scaled per instance to the disc
 #: radius: the batched node's geometry never changes (see the module's note).
 UNIT_DISC = trimesh.creation.cylinder(radius=1.0, height=0.35, sections=20)
+#: Instances of the batched node, fixed for its life: a region's ports take the first
+#: ones, the rest are drawn at scale 0. viser's client checks each per-instance colour
+#: array against the instance count its positions set, and a tab that connects later
+#: replays only the newest message of each property, in the order they were last sent:
+#: after the ports moved without their colours changing, it met the newer colours
+#: before the newer positions, against the count of the node's first message ("Invalid
+#: batched_colors length: 525, expected 3 or 36"). With one count for the node's life
+#: every array it ever gets has that length. A region of more ports makes a new node of
+#: twice the capacity (a new name: the old one is removed, never re-added).
+MARKER_CAPACITY = 2048
 
 
 def marker_radius(scene: Scene) -> float:
@@ -69,6 +79,9 @@ class PortMarkers:
         self.handle = None
         self._radius: float | None = None
         self._count = 0
+        #: Instances of the batched node (MARKER_CAPACITY, or more for a bigger region).
+        self.capacity = 0
+        self._generation = 0
         #: Size factor of each marker (set_colours); the disc's scale is radius × factor.
         self._factors = np.ones(0, dtype=np.float32)
         self._ring_r: dict[str, float] = {}
@@ -121,19 +134,35 @@ class PortMarkers:
             if self.handle is not None:
                 self.handle.visible = False
             return
-        wxyzs = np.array([wxyz_from_z(v) for v in n]).reshape(-1, 4).astype(np.float32)
-        pos = self.positions.astype(np.float32)
+        if count > self.capacity and self.handle is not None:
+            self.handle.remove()
+            self.handle = None
         if self.handle is None:
-            self._radius, self._count = radius, count
+            self.capacity = max(MARKER_CAPACITY, self.capacity)
+            while self.capacity < count:
+                self.capacity *= 2
+        cap = self.capacity
+        wxyzs = np.zeros((cap, 4), dtype=np.float32)
+        wxyzs[:, 0] = 1.0
+        wxyzs[:count] = np.array([wxyz_from_z(v) for v in n]).reshape(-1, 4)
+        pos = np.zeros((cap, 3), dtype=np.float32)
+        pos[:count] = self.positions
+        pos[count:] = self.positions[0]  # unused instances: at a port, at scale 0
+        recount = count != self._count
+        rescale = recount or radius != self._radius
+        self._radius, self._count = radius, count
+        if recount or self.handle is None:
             self._factors = np.ones(count, dtype=np.float32)
+        if self.handle is None:
+            self._generation += 1
             self.handle = self.server.scene.add_batched_meshes_simple(
-                "/ports/markers",
+                f"/ports/markers{'' if self._generation == 1 else f'_{self._generation}'}",
                 UNIT_DISC.vertices.astype(np.float32),
                 UNIT_DISC.faces.astype(np.int32),
                 batched_wxyzs=wxyzs,
                 batched_positions=pos,
                 batched_scales=self._scales(),
-                batched_colors=np.tile(np.array(PENDING_RGB, dtype=np.uint8), (count, 1)),
+                batched_colors=self._colours(None),
                 lod="off",
                 cast_shadow=False,
                 receive_shadow=False,
@@ -141,31 +170,43 @@ class PortMarkers:
             # No per-disc click handler: PortMarkers.pick answers every click (see above).
             return
         with self.server.atomic():  # one batch of messages
-            rescale = count != self._count or radius != self._radius
-            recount = count != self._count
-            if recount:
-                self._count = count
-                self._factors = np.ones(count, dtype=np.float32)
-            self._radius = radius
-            # Positions before colours: viser's client checks per-instance colours against
-            # the instance count (set from the positions) in an effect that runs only when
-            # the colours change. A tab that applies these messages in two renders (under
-            # load, or a tab connecting mid-update) then never sees new colours with the
-            # old count ("Invalid batched_colors length" in its console).
             self.handle.batched_positions = pos
             self.handle.batched_wxyzs = wxyzs
             if rescale:
                 self.handle.batched_scales = self._scales()
             if recount:
-                self.handle.batched_colors = np.tile(
-                    np.array(PENDING_RGB, dtype=np.uint8), (count, 1)
-                )
+                self.handle.batched_colors = self._colours(None)
             if not self.handle.visible:
                 self.handle.visible = True
 
+    @property
+    def colours(self) -> np.ndarray:
+        """The colours (n, 3) uint8 the page draws for the region's n ports."""
+        if self.handle is None:
+            return np.zeros((0, 3), dtype=np.uint8)
+        return np.asarray(self.handle.batched_colors)[: self._count]
+
+    @property
+    def drawn_positions(self) -> np.ndarray:
+        """The disc centres (n, 3) [m] the page draws for the region's n ports."""
+        if self.handle is None:
+            return np.zeros((0, 3))
+        return np.asarray(self.handle.batched_positions)[: self._count]
+
     def _scales(self) -> np.ndarray:
-        """Per-instance scales of the unit disc [m]: the radius times the size factor."""
-        return (float(self._radius or 0.004) * self._factors).astype(np.float32)
+        """Per-instance scales of the unit disc [m]: the radius times the size factor (0
+        beyond the region's ports)."""
+        out = np.zeros(self.capacity, dtype=np.float32)
+        out[: self._count] = float(self._radius or 0.004) * self._factors[: self._count]
+        return out
+
+    def _colours(self, colours: np.ndarray | None) -> np.ndarray:
+        """Per-instance colours (capacity, 3) uint8: ``colours`` for the ports (None: all
+        pending), pending beyond them."""
+        out = np.tile(np.array(PENDING_RGB, dtype=np.uint8), (self.capacity, 1))
+        if colours is not None:
+            out[: len(colours)] = colours
+        return out
 
     def set_colours(self, colours: np.ndarray, scales: np.ndarray) -> None:
         """Per-marker colours (n, 3) uint8 and size factors (n,); ignored unless n is the
@@ -175,7 +216,7 @@ class PortMarkers:
                 return
             self._factors = np.asarray(scales, dtype=np.float32).reshape(-1)
             with self.server.atomic():
-                self.handle.batched_colors = np.asarray(colours, dtype=np.uint8)
+                self.handle.batched_colors = self._colours(np.asarray(colours, dtype=np.uint8))
                 self.handle.batched_scales = self._scales()
 
     def index(self, k: Key) -> int | None:

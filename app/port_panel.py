@@ -72,6 +72,7 @@ def port_html(
     pending: bool = False,
     off_skin: str = "",
     is_refined: bool = False,
+    without_avoidance: dict[str, Any] | None = None,
 ) -> str:
     """The panel's HTML for port k.
 
@@ -84,6 +85,8 @@ def port_html(
     ``port`` is its search entry (or a replay's summary when no search covered it);
     ``source`` says which ("search", "live search", "single run", ""). ``off_skin``: why
     the port has no place on the skin mesh (its ray misses it), said before any run.
+    ``without_avoidance``: the replay's run of this port without the avoidance rows
+    (:func:`app.worker.simulate_port`), for a port they steered: saved by them or not.
     """
     if k is None:
         return (
@@ -156,6 +159,9 @@ def port_html(
     clear = clearance_row(port)
     if clear:
         head.append(clear)
+    steered = avoidance_row(p.avoidance_steps, without_avoidance if feasible else None)
+    if steered:
+        head.append(steered)
     organ = organ_row(port)
     if organ:
         head.append(organ)
@@ -223,6 +229,23 @@ def port_html(
         )
     body = "".join(head) + _section("Where") + "".join(where) + "".join(raw)
     return _wrap(badges, body, source)
+
+
+def avoidance_row(steps: int | None, without: dict[str, Any] | None) -> str:
+    """The panel's "avoidance" row: on how many steps the rows steered the arm, and
+    whether that saved the port (its run without them infeasible, with that reason)."""
+    if not steps:
+        return ""
+    text = f"steered the arm clear on {steps} steps"
+    if without is not None and not without.get("feasible"):
+        reason = html.escape(str(without.get("reason") or ""))
+        text = (
+            "<span class='portopt-avoidance-saved' style='color:#2b8a3e'>✓ saved by "
+            f"avoidance</span>: {text}; without it, {reason}"
+        )
+    elif without is not None:
+        text += " (feasible without it too)"
+    return _row("avoidance", text)
 
 
 def clearance_row(port: dict[str, Any] | None) -> str:

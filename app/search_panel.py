@@ -88,9 +88,12 @@ class SearchRunner:
         t = self._thread
         return t is not None and t.is_alive()
 
-    def start(self, scene: Scene, resilience: bool, refine: bool = False) -> int:
+    def start(
+        self, scene: Scene, resilience: bool, refine: bool = False, avoidance: bool = False
+    ) -> int:
         """Start a search of ``scene``'s region (cancelling one that runs); returns its id.
-        ``refine``: also a 1 cm / 1° lattice round the best ports (``best_refined``)."""
+        ``refine``: also a 1 cm / 1° lattice round the best ports (``best_refined``);
+        ``avoidance``: the controller steers the arm clear (``ControllerConfig.avoidance``)."""
         with self._lock:
             self._stop_locked(timeout=30.0)
             if self.pool is None:  # stopped before: bring the workers back
@@ -100,7 +103,7 @@ class SearchRunner:
             cancel = self._cancel
             self._thread = threading.Thread(
                 target=self._run,
-                args=(run_id, scene, resilience, cancel, self.pool, refine),
+                args=(run_id, scene, resilience, cancel, self.pool, refine, avoidance),
                 name=f"portopt-search-{run_id}",
                 daemon=True,
             )
@@ -141,7 +144,10 @@ class SearchRunner:
         cancel: threading.Event,
         pool: WorkerPool,
         refine: bool = False,
+        avoidance: bool = False,
     ) -> None:
+        from portopt_core.sim.simulate import ControllerConfig
+
         self._on_event("started")
 
         def on_result(summary, done, total):
@@ -160,6 +166,7 @@ class SearchRunner:
                 should_stop=cancel.is_set,
                 progress=False,
                 refine=refine and resilience,
+                config=ControllerConfig(avoidance=True) if avoidance else None,
             )
         except PortOptError as err:
             self.state.finish(run_id, None, str(err))
@@ -188,6 +195,14 @@ class SearchPanel:
             hint="After the grid, also score a 1 cm / 1° lattice round the best resilient "
             "ports (reusing every simulation) and report the refined optimum beside the "
             "grid's. Needs resilience.",
+        )
+        self.avoidance = gui.add_checkbox(
+            "Avoidance (steer the arm clear)",
+            False,
+            hint="The controller keeps every arm capsule off the table and the body with a "
+            "velocity damper per capsule nearer than the scene's influence distance, in "
+            "every level of the task hierarchy. Off: the paper's controller, the arm only "
+            "checked afterwards.",
         )
         self.run = gui.add_button(
             "Run search",

@@ -279,7 +279,9 @@ class App:
         self._reach: dict[Key, str] = {}
         self._reach_hash = ""
         self._reach_pending: Future | None = None
-        self._replays: OrderedDict[tuple[str, Key], dict[str, Any]] = OrderedDict()
+        self._replays: OrderedDict[tuple[str, Key, bool], dict[str, Any]] = OrderedDict()
+        #: The controller of the last search (and so of the replays): avoidance rows on.
+        self.avoidance = False
         self._replay_future: Future | None = None
         self._replay_pending: Key | None = None
         # Spawned (safe with the server's threads), with process_executor's default
@@ -555,6 +557,7 @@ class App:
         v.track(self.search_panel.run, "started a search")
         v.track(self.search_panel.cancel, "cancelled the search")
         v.track(self.search_panel.resilience, "switched resilience")
+        v.track(self.search_panel.avoidance, "switched avoidance")
         v.track(self.colour_by, "changed Colour by")
         v.track(self.select_best, "selected the best port")
         v.track(self.select_refined, "selected the refined optimum")
@@ -583,9 +586,12 @@ class App:
         self.run_search(
             resilience=bool(self.search_panel.resilience.value),
             refine=bool(self.search_panel.refine.value),
+            avoidance=bool(self.search_panel.avoidance.value),
         )
 
-    def run_search(self, resilience: bool = True, refine: bool = False) -> int:
+    def run_search(
+        self, resilience: bool = True, refine: bool = False, avoidance: bool = False
+    ) -> int:
         """Start a search of the current region (replacing any previous one); returns its id.
 
         One search at a time for the whole session: a call while a search runs (this tab
@@ -602,7 +608,8 @@ class App:
                 self.search_panel.cancel.disabled = False
             # Outside App.lock: stopping the old run may take a second or two and the
             # redraw loop and the other tabs' callbacks must not wait for it.
-            run_id = self.runner.start(scene, resilience, refine)
+            self.avoidance = avoidance  # the replays simulate with the search's controller
+            run_id = self.runner.start(scene, resilience, refine, avoidance)
             self.search_panel.started()
             self._touch(map_too=True)
             return run_id
@@ -806,14 +813,16 @@ class App:
 
     def _request_replay(self, k: Key) -> None:
         scene = self._replay_scene(k)
-        ck = (scene.hash(), k)
+        ck = (scene.hash(), k, self.avoidance)
         if ck in self._replays:
             self._show_replay(k, self._replays[ck])
             return
         self.replay.load(None, np.zeros((0, 3)))
         self._replay_pending = k
         self.curves.figure = empty_figure("Simulating this port…")
-        fut = self.helper.submit(worker.simulate_port, scene.to_dict(), k[0], k[1])
+        fut = self.helper.submit(
+            worker.simulate_port, scene.to_dict(), k[0], k[1], avoidance=self.avoidance
+        )
         self._replay_future = fut
         fut.add_done_callback(lambda f, ck=ck, k=k, scene=scene: self._replay_done(f, ck, k, scene))
 
@@ -857,8 +866,11 @@ class App:
             source = "search" if self.state.document is not None else "live search"
             if self._opened_run is not None and self._opened_run == self.state.run_id:
                 source = "stored search (reopened)"
-        elif k is not None:
-            data = self._replays.get((self.scene.hash(), k))
+        replay = None
+        if k is not None:
+            replay = self._replays.get((self._replay_scene(k).hash(), k, self.avoidance))
+        if port is None and k is not None:
+            data = self._replays.get((self.scene.hash(), k, self.avoidance))
             if data is not None:
                 port, source = data["summary"], "single run (no search covers this port)"
         best, plain = self.state.best()
@@ -895,6 +907,7 @@ class App:
             source="single run" if source.startswith("single") else source,
             pending=self._replay_pending == k,
             is_refined=is_refined and optimum_ok,
+            without_avoidance=(replay or {}).get("without_avoidance"),
         )
         exportable = (
             k is not None

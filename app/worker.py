@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-_SIMS: dict[str, Any] = {}
+#: Simulators by (scene hash, avoidance): one case's, with and without the rows.
+_SIMS: dict[tuple[str, bool], Any] = {}
 
 
 def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
@@ -33,20 +34,23 @@ def warm_up(scene_doc: dict[str, Any] | None = None) -> bool:
     return True
 
 
-def _simulator(scene_doc: dict[str, Any]):
+def _simulator(scene_doc: dict[str, Any], avoidance: bool = False):
     from portopt_core.case.scene import scene_from_dict
-    from portopt_core.sim.simulate import Simulator
+    from portopt_core.sim.simulate import ControllerConfig, Simulator
 
     scene = scene_from_dict(scene_doc)
     h = scene.hash()
-    if h not in _SIMS:
+    if not any(k[0] == h for k in _SIMS):
         _SIMS.clear()
-        _SIMS[h] = Simulator(scene)
-    return _SIMS[h]
+    if (h, avoidance) not in _SIMS:
+        _SIMS[(h, avoidance)] = Simulator(scene, ControllerConfig(avoidance=avoidance))
+    return _SIMS[(h, avoidance)]
 
 
-def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> dict[str, Any]:
-    """Simulate one port with its trajectory recorded.
+def simulate_port(
+    scene_doc: dict[str, Any], z_m: float, alpha_deg: float, avoidance: bool = False
+) -> dict[str, Any]:
+    """Simulate one port with its trajectory recorded (``avoidance``: with the rows).
 
     Returns ``{"summary": <search summary>, "trajectory": {...arrays...}}``; the
     trajectory holds ``dt_s``, ``phases`` and per-step ``q`` (joint angles [rad]),
@@ -55,12 +59,19 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
     whole-robot clearance check also ``clearance`` (n,) [m], ``closest``
     (n, 2, 3) [m] and ``closest_link`` (n labels) as the engine records them, and the
     collision capsules for drawing (:func:`capsule_track`) and every part's clearance
-    with the part nearest its margin at each step (:func:`binding_track`).
+    with the part nearest its margin at each step (:func:`binding_track`). With
+    avoidance: ``avoidance_rows`` (n,) the rows binding at each step, and for a feasible
+    port the rows steered, ``without_avoidance`` = {"feasible", "reason"} of the same port
+    without them (one more simulation: whether avoidance saved it).
     """
     from portopt_core.search import summarise
 
-    sim = _simulator(scene_doc)
+    sim = _simulator(scene_doc, avoidance)
     run = sim.run(float(z_m), float(alpha_deg), record=True)
+    without = None
+    if avoidance and run.feasible and run.avoidance_steps:
+        plain = _simulator(scene_doc, False).run(float(z_m), float(alpha_deg))
+        without = {"feasible": bool(plain.feasible), "reason": plain.reason}
     tr = run.trajectory
     traj = None
     if tr is not None:
@@ -89,7 +100,9 @@ def simulate_port(scene_doc: dict[str, Any], z_m: float, alpha_deg: float) -> di
             traj["closest_link"] = [str(v) for v in (tr.closest_link or [])]
             traj.update(capsule_track(sim, tr, run.geometry.position_m))
             traj.update(binding_track(sim, tr, run.geometry.position_m))
-    return {"summary": summarise(run), "trajectory": traj}
+        if tr.avoidance_rows is not None:
+            traj["avoidance_rows"] = np.asarray(tr.avoidance_rows, dtype=float)
+    return {"summary": summarise(run), "trajectory": traj, "without_avoidance": without}
 
 
 def render_report(search_doc: dict[str, Any], port: tuple[float, float] | None) -> str:

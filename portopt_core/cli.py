@@ -122,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulate every neighbour, also those no answer depends on (the check of the "
         "default shortcut: same F, F*, best and table)",
     )
+    se.add_argument("--avoidance", action="store_true", help=AVOIDANCE_HELP)
     se.add_argument(
         "--workers", type=_positive_int, metavar="N", help="processes (default: all cores)"
     )
@@ -138,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--alpha", type=_finite, required=True, metavar="DEG", help="round the axis [deg]"
     )
     si.add_argument("--scene", metavar="FILE")
+    si.add_argument("--avoidance", action="store_true", help=AVOIDANCE_HELP)
     si.add_argument("--out", metavar="FILE.json", required=True)
 
     ex = sub.add_parser(
@@ -364,6 +366,12 @@ def cmd_scene(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``--avoidance``'s help (search and simulate).
+AVOIDANCE_HELP = (
+    "steer the whole arm clear of the table and the body: a velocity damper per arm "
+    "capsule nearer than safety.influence_m, in every HQP level (docs/method.md)"
+)
+
 #: The shipped example cases (``portopt scene --example NAME``): each is a scene file or a
 #: folder under portopt_core.assets' scenes/, written out as DIR/scene.json (+ meshes).
 EXAMPLES: dict[str, tuple[str, ...]] = {
@@ -452,6 +460,7 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
     """``portopt search``: SIGINT, SIGTERM and SIGHUP stop it the same way (what finished
     is written, exit 130); a second one aborts (nothing written, exit 130)."""
     from .search import run_search
+    from .sim.simulate import ControllerConfig
 
     out = _check_out(args.out)
     if args.store:
@@ -483,6 +492,7 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
             resilience=not args.no_resilience,
             exhaustive=args.exhaustive,
             refine=args.refine,
+            config=ControllerConfig(avoidance=True) if args.avoidance else None,
             workers=args.workers,
             store_path=args.store,
             should_stop=stop.event.is_set,
@@ -536,7 +546,7 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .case.scene import check_alpha_deg
     from .outputs.export import trajectory_document
-    from .sim.simulate import Simulator
+    from .sim.simulate import ControllerConfig, Simulator
 
     out = _check_out(args.out)
     check_alpha_deg(args.alpha, "--alpha")
@@ -545,7 +555,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if abs(args.z) > half + 1e-12:
         raise InputError(f"--z must be within the torso's half length {half:g} m, got {args.z:g}")
     t0 = time.perf_counter()
-    sim = Simulator(scene)
+    sim = Simulator(scene, ControllerConfig(avoidance=args.avoidance))
     run = sim.run(args.z, args.alpha, record=True)
     doc = trajectory_document(run, sim.robot.lower, sim.robot.upper)
     doc["wall_s"] = time.perf_counter() - t0

@@ -172,7 +172,7 @@ def small_search(app: App, page):
     def done() -> bool:
         snap = app.state.snapshot()
         if 0 < snap["done"] < snap["total"] and app.markers.handle is not None:
-            colours = np.asarray(app.markers.handle.batched_colors)
+            colours = app.markers.colours
             seen_partial.append((snap["done"], int(np.sum(np.any(colours != PENDING_RGB, axis=1)))))
         return app.state.document is not None and not app.state.running
 
@@ -237,7 +237,7 @@ def test_search_colours_ports_as_they_arrive_and_select_best(app: App, page, sma
         lambda: (
             app.markers.handle is not None
             and not np.any(
-                np.all(np.asarray(app.markers.handle.batched_colors) == PENDING_RGB, axis=1)
+                np.all(app.markers.colours == PENDING_RGB, axis=1)
             )
         ),
         STATE_TIMEOUT_S,
@@ -402,7 +402,7 @@ def test_a_stored_case_reopens_in_a_new_app_coloured_with_no_new_simulation(
             lambda: (
                 other.markers.handle is not None
                 and not np.any(
-                    np.all(np.asarray(other.markers.handle.batched_colors) == PENDING_RGB, axis=1)
+                    np.all(other.markers.colours == PENDING_RGB, axis=1)
                 )
             ),
             STATE_TIMEOUT_S,

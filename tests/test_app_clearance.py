@@ -547,12 +547,12 @@ def test_the_colliding_port_is_drawn_in_the_collision_colour_and_explains_itself
     # The server's marker colours: crimson for the collision, the scale for the clean one.
     wait_for(
         lambda: (
-            tuple(app.markers.handle.batched_colors[app.markers.index(COLLIDING)]) == COLLISION_RGB
+            tuple(app.markers.colours[app.markers.index(COLLIDING)]) == COLLISION_RGB
         ),
         STATE_TIMEOUT_S,
         "the collision colour",
     )
-    clean_rgb = tuple(app.markers.handle.batched_colors[app.markers.index(CLEAN_PORT)])
+    clean_rgb = tuple(app.markers.colours[app.markers.index(CLEAN_PORT)])
     assert clean_rgb != COLLISION_RGB
     # The colour bar and the legend name it in the page.
     page.get_by_text("robot collides").first.wait_for(timeout=STATE_TIMEOUT_MS)
@@ -737,7 +737,7 @@ def test_a_port_whose_tool_crosses_an_organ_has_its_own_colour_and_says_which(ap
     assert bad["metrics"]["organ_clearance_m"] < -0.002
     wait_for(
         lambda: (
-            tuple(app.markers.handle.batched_colors[app.markers.index(CROSSING_PORT)]) == ORGAN_RGB
+            tuple(app.markers.colours[app.markers.index(CROSSING_PORT)]) == ORGAN_RGB
         ),
         STATE_TIMEOUT_S,
         "the organ colour",

@@ -77,20 +77,26 @@ def test_marker_node_is_updated_in_place_when_the_ports_change():
             keys = _ports(scene)
             m.set_ports(scene, keys)
             assert m.handle is handle
-            n = len(keys)
-            assert np.asarray(handle.batched_positions).shape == (n, 3)
-            assert np.asarray(handle.batched_wxyzs).shape == (n, 4)
-            assert np.asarray(handle.batched_colors).shape == (n, 3)
+            n, cap = len(keys), m.capacity
+            # One instance count for the node's life (MARKER_CAPACITY): the ports first,
+            # the rest drawn at scale 0.
+            assert np.asarray(handle.batched_positions).shape == (cap, 3)
+            assert np.asarray(handle.batched_wxyzs).shape == (cap, 4)
+            assert np.asarray(handle.batched_colors).shape == (cap, 3)
             scales = np.asarray(handle.batched_scales)
-            assert scales.shape == (n,)
-            np.testing.assert_allclose(scales, m._radius, rtol=1e-6)
-            np.testing.assert_allclose(np.asarray(handle.batched_positions), m.positions, atol=1e-6)
+            assert scales.shape == (cap,)
+            np.testing.assert_allclose(scales[:n], m._radius, rtol=1e-6)
+            assert not scales[n:].any()
+            np.testing.assert_allclose(
+                np.asarray(handle.batched_positions)[:n], m.positions, atol=1e-6
+            )
             radii.append(m._radius)
             # Colours and size factors scale the unit disc by the current radius.
             m.set_colours(np.zeros((n, 3), np.uint8), np.full(n, 0.7, np.float32))
             np.testing.assert_allclose(
-                np.asarray(handle.batched_scales), 0.7 * m._radius, rtol=1e-6
+                np.asarray(handle.batched_scales)[:n], 0.7 * m._radius, rtol=1e-6
             )
+            assert not np.asarray(handle.batched_colors)[:n].any()
         assert len(set(radii)) > 1, "the regions must change the disc radius too"
         np.testing.assert_array_equal(np.asarray(handle.vertices), vertices)
         assert sent.count("BatchedMeshesMessage") == 1, sent

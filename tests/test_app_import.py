@@ -206,7 +206,7 @@ def test_a_seg_nrrd_upload_is_imported_in_the_helper_and_becomes_the_case(fresh,
         assert words in msg, (words, msg)
     # The ports: markers on the imported region (the paper's 175), the organ list.
     assert s.region.size == 175 and len(app.markers.keys) == 175
-    assert len(np.asarray(app.markers.handle.batched_positions)) == 175
+    assert np.count_nonzero(np.asarray(app.markers.handle.batched_scales)) == 175  # drawn
     assert set(app.organs.boxes) == {"kidney_right", "kidney_left", "liver"}
     # The same file again: the same folder (content-hashed), still one.
     n = len(case_folders(app))
@@ -501,7 +501,7 @@ def test_a_seg_nrrd_chosen_in_the_page_is_imported_and_shown(fresh, browser, tmp
         from portopt_core.sim.task_plan import port_geometry
 
         s = app.scene
-        pos = np.asarray(app.markers.handle.batched_positions, dtype=float)
+        pos = np.asarray(app.markers.drawn_positions, dtype=float)
         assert len(pos) == s.region.size == len(app.markers.keys)
         k = app.markers.keys[len(app.markers.keys) // 2]
         g = port_geometry(s, *k)

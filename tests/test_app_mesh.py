@@ -197,7 +197,7 @@ def test_markers_and_the_region_lie_on_the_skin(fresh):
     app = fresh
     scene = app.scene
     mesh = skin_mesh(scene)
-    pos = np.asarray(app.markers.handle.batched_positions, dtype=float)
+    pos = np.asarray(app.markers.drawn_positions, dtype=float)
     normals = app.markers.normals
     assert len(pos) == scene.region.size == 12
     # Each disc stands on its port: its centre minus the documented lift along the

@@ -1,7 +1,8 @@
 """The port markers' batched node on a real viser server: colours never get ahead of
-the ports they colour (the page refuses a colour array of another length than the
-positions: "Invalid batched_colors length", seen under load when the UI loop coloured
-the new ports while their positions were still being computed)."""
+the ports they colour, and every array the node ever gets has one length (the page
+refuses a colour array of another length than the positions: "Invalid batched_colors
+length", seen under load when the UI loop coloured the new ports while their positions
+were still being computed, and in a tab that connected after the ports moved)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,9 @@ def test_colours_for_new_ports_wait_until_the_ports_are_placed(server, monkeypat
     ports = [key(z, a) for z, a in scene.region.ports()]
     m = PortMarkers(server, on_click=lambda k: None)
     m.set_ports(scene, ports[:10])
-    assert len(m.handle.batched_positions) == len(m.handle.batched_colors) == 10
+    cap = m.capacity
+    assert len(m.handle.batched_positions) == len(m.handle.batched_colors) == cap
+    assert np.count_nonzero(m.handle.batched_scales) == 10
 
     # Hold the next set_ports inside its geometry (between its keys and its positions).
     entered, release = threading.Event(), threading.Event()
@@ -50,10 +53,58 @@ def test_colours_for_new_ports_wait_until_the_ports_are_placed(server, monkeypat
     )
     colouring.start()
     colouring.join(0.5)  # would have applied by now if it did not wait
-    assert len(m.handle.batched_colors) == len(m.handle.batched_positions) == 10
+    assert (np.asarray(m.handle.batched_colors) != 200).all()  # not yet
     release.set()
     placing.join(60)
     colouring.join(60)
     assert not placing.is_alive() and not colouring.is_alive()
-    assert len(m.handle.batched_positions) == len(m.handle.batched_colors) == n
-    assert (np.asarray(m.handle.batched_colors) == 200).all()
+    assert len(m.handle.batched_positions) == len(m.handle.batched_colors) == cap
+    assert (np.asarray(m.handle.batched_colors)[:n] == 200).all()
+    assert np.count_nonzero(m.handle.batched_scales) == n
+
+
+def test_every_array_the_node_gets_has_the_length_of_its_first_message(server):
+    """A tab that connects later replays the newest message of each property in the order
+    they were last sent, against the count of the node's first message: every positions
+    and colours array must have that length (they had the region's, which changes)."""
+    from viser import _messages
+
+    sent: list = []
+    queue = server.scene._queue_scene_message
+
+    def spy(message):
+        if str(getattr(message, "name", "")).startswith("/ports/markers"):
+            sent.append(message)
+        return queue(message)
+
+    server.scene._queue_scene_message = spy
+    scene = default_scene()
+    ports = [key(z, a) for z, a in scene.region.ports()]
+    m = PortMarkers(server, on_click=lambda k: None)
+    for keys in (ports[:10], ports, ports[:12], ports[20:40]):
+        m.set_ports(scene, keys)
+        n = len(keys)
+        m.set_colours(np.full((n, 3), 90, np.uint8), np.ones(n))
+    created = [s for s in sent if isinstance(s, _messages.BatchedMeshesMessage)]
+    assert len(created) == 1
+    count = len(created[0].props.batched_positions)
+    lengths = {
+        (name, len(value))
+        for s in sent
+        if isinstance(s, _messages.SceneNodeUpdateMessage)
+        for name, value in s.updates.items()
+        if name in ("batched_positions", "batched_colors", "batched_wxyzs", "batched_scales")
+    }
+    assert lengths and {n for _, n in lengths} == {count}, lengths
+
+    # A region of more ports than the node holds: a new node of twice its capacity,
+    # the old one removed (never re-added under its name).
+    many = [key(z, a) for z in np.linspace(-0.2, 0.2, 60) for a in np.arange(90, 215, 2.5)]
+    assert len(many) > m.capacity
+    old = m.handle.name
+    m.set_ports(scene, many)
+    assert m.handle.name != old and m.capacity >= len(many)
+    assert any(
+        isinstance(s, _messages.RemoveSceneNodeMessage) and s.name == old for s in sent
+    )
+    assert len(m.handle.batched_positions) == m.capacity

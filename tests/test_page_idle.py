@@ -190,4 +190,4 @@ def test_a_search_sends_the_ports_as_one_batch_at_most_every_period(app, page, s
     keys = app.markers.keys
     unreach = [app.unreachable(k) for k in keys]
     want, _ = port_colours([app.state.port(k) for k in keys], measure, unreach)
-    assert np.array_equal(app.markers.handle.batched_colors, want)
+    assert np.array_equal(app.markers.colours, want)

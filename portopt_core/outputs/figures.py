@@ -209,7 +209,9 @@ def step_curves(traj: dict[str, Any], title: str, margin_m: float | None = None)
     t = np.arange(len(traj["c"])) * dt
     clear = traj.get("clearance")
     has_clear = clear is not None and len(clear) == len(t)
-    n_rows = 4 if has_clear else 3
+    steer = traj.get("avoidance_rows")
+    has_steer = steer is not None and len(steer) == len(t)
+    n_rows = 3 + int(has_clear) + int(has_steer)
     fig = make_subplots(rows=n_rows, cols=1, shared_xaxes=True, vertical_spacing=0.04)
     rows = (
         ("c", "cost c", "#1c7ed6", False),
@@ -244,6 +246,8 @@ def step_curves(traj: dict[str, Any], title: str, margin_m: float | None = None)
         )
     if has_clear:
         _clearance_row(fig, t, traj, 4, margin_m)
+    if has_steer:
+        _avoidance_row(fig, t, np.asarray(steer, dtype=float), n_rows)
     for name, start, end in traj["phases"]:
         red, green, blue = PHASE_RGB.get(name, (128, 128, 128))
         col = f"rgba({red},{green},{blue},0.13)"
@@ -258,9 +262,37 @@ def step_curves(traj: dict[str, Any], title: str, margin_m: float | None = None)
             font={"size": 9},
         )
     fig.update_xaxes(title={"text": "time [s]", "standoff": 2}, row=n_rows, col=1)
-    _layout(fig, title, 450 if has_clear else 360)
+    _layout(fig, title, 360 + 90 * (n_rows - 3))
     fig.update_layout(margin={"t": 40})
     return fig
+
+
+#: The avoidance row's y-axis title and trace name (tests look for it).
+AVOIDANCE_LABEL = "avoidance active"
+
+
+def _avoidance_row(fig: go.Figure, t: np.ndarray, rows: np.ndarray, row: int) -> None:
+    """The avoidance rows binding at each step (0: none steered the arm), as steps."""
+    fig.add_trace(
+        go.Scatter(
+            x=t,
+            y=rows,
+            mode="lines",
+            line={"color": "#2b8a3e", "width": 1.2, "shape": "hv"},
+            fill="tozeroy",
+            name=AVOIDANCE_LABEL,
+            hovertemplate="t %{x:.2f} s<br>%{y:.0f} avoidance rows binding<extra></extra>",
+        ),
+        row=row,
+        col=1,
+    )
+    fig.update_yaxes(
+        title={"text": AVOIDANCE_LABEL, "font": {"size": 9}, "standoff": 2},
+        rangemode="tozero",
+        dtick=1,
+        row=row,
+        col=1,
+    )
 
 
 def _clearance_row(fig: go.Figure, t: np.ndarray, traj: dict[str, Any], row: int, margin_m):
