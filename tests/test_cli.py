@@ -276,6 +276,23 @@ def test_simulate_writes_the_trajectory_contract(tmp_path: Path) -> None:
     assert min(doc["clearance_m"]) <= sweep_min + 1e-9
 
 
+def test_simulate_with_avoidance_records_the_steps_the_rows_steered(tmp_path: Path) -> None:
+    """(0.15 m, 110°): lost to arm link 6 without the rows, feasible with them; the
+    trajectory says at which steps a row bound (none over the replayed reach), the same
+    count the port's summary gives."""
+    out = tmp_path / "t.json"
+    plain = tmp_path / "p.json"
+    r = run("simulate", "--z", "0.15", "--alpha", "110", "--avoidance", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert run("simulate", "--z", "0.15", "--alpha", "110", "--out", str(plain)).returncode == 0
+    doc, without = json.loads(out.read_text()), json.loads(plain.read_text())
+    assert "avoidance_rows" not in without and not without["feasible"]
+    rows = doc["avoidance_rows"]
+    assert doc["feasible"] and len(rows) == len(doc["q"])
+    n_reach = next(p["end"] - p["start"] for p in doc["phases"] if p["name"] == "reach")
+    assert not any(rows[:n_reach]) and any(rows)
+
+
 # ---- hostile files and failed writes ---------------------------------------------------
 
 

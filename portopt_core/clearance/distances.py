@@ -569,7 +569,9 @@ def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - c
     the grid's box: every axis point p is within L/2 of c, and F (1-Lipschitz, read with
     error ≤ ε = (3√3/4)·spacing) gives sample(p) ≥ F(p) − ε ≥ F(c) − L/2 − ε ≥ sample(c)
     − L/2 − 2ε. So capsule_grid's value is ≥ far_m whenever this says True. A midpoint
-    outside the box: the capsule's distance to the box, which holds the body.
+    outside the box: F ≥ the box's sdbox everywhere (the body lies inside the box; a
+    point inside the body is no deeper than its depth in the box), so sample(p) ≥
+    sdbox(c) − L/2 − ε.
 
     The grid's values outside its box (sdf(q) + |p − q|) are ≥ F − ε too, so the skip
     never drops a capsule capsule_grid would give a row."""
@@ -579,17 +581,16 @@ def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - c
     cx, cy, cz = 0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])
     ox, oy, oz, h = meta[k, 0], meta[k, 1], meta[k, 2], meta[k, 3]
     ny, nz = int(meta[k, 5]), int(meta[k, 6])
-    if not (ox <= cx <= ox + (nx - 1) * h and oy <= cy <= oy + (ny - 1) * h
-            and oz <= cz <= oz + (nz - 1) * h):  # fmt: skip
-        # Outside the box: the body lies inside it, so the capsule's distance to the box
-        # (closed form) bounds its distance to the body from below.
-        hx, hy, hz = 0.5 * (nx - 1) * h, 0.5 * (ny - 1) * h, 0.5 * (nz - 1) * h
-        c = np.array([ox + hx, oy + hy, oz + hz])
-        w = np.empty(7)
-        return capsule_box(a, b, r, c, np.eye(3), np.array([hx, hy, hz]), w) >= far_m
     dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     half = 0.5 * np.sqrt(dx * dx + dy * dy + dz * dz)
     eps = 0.75 * np.sqrt(3.0) * h
+    if not (ox <= cx <= ox + (nx - 1) * h and oy <= cy <= oy + (ny - 1) * h
+            and oz <= cz <= oz + (nz - 1) * h):  # fmt: skip
+        # Outside the box: the body lies inside it, so F ≥ sdbox of the box everywhere
+        # (1-Lipschitz: at the midpoint, less L/2), and the samples read ≥ F − ε.
+        hx, hy, hz = 0.5 * (nx - 1) * h, 0.5 * (ny - 1) * h, 0.5 * (nz - 1) * h
+        box = _sdbox(cx - ox - hx, cy - oy - hy, cz - oz - hz, hx, hy, hz)
+        return box - half - eps - r >= far_m
     return _sdf_value(meta, data, k, cx, cy, cz) - half - 2.0 * eps - r >= far_m
 
 

@@ -241,4 +241,10 @@ def trajectory_document(run, lower: np.ndarray, upper: np.ndarray) -> dict[str, 
             if tr.clearance is not None
             else {}
         ),
+        # With avoidance: the rows binding at each step (0 over the replayed reach).
+        **(
+            {"avoidance_rows": [int(v) for v in tr.avoidance_rows]}
+            if tr.avoidance_rows is not None
+            else {}
+        ),
     }
