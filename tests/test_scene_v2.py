@@ -1058,9 +1058,9 @@ def rigid_ish(draw: st.DrawFn) -> Any:
         ).reshape(3, 3)
     elif spoil == "mirror":
         T[:, 0] *= -1.0
-    elif spoil == "row":
-        T[3] = draw(st.lists(numbers, min_size=4, max_size=4))
     matrix = T.tolist()
+    if spoil == "row":  # in the JSON list: a number numpy cannot hold (10**400) is JSON
+        matrix[3] = draw(st.lists(numbers, min_size=4, max_size=4))
     if spoil == "shape":
         matrix = [row[: draw(st.integers(0, 5))] for row in matrix[: draw(st.integers(0, 5))]]
     return matrix
