@@ -94,8 +94,13 @@ def _exact(obj: Any) -> Any:
 def worker(n_ports: int, repeats: int, config: dict[str, Any] | None = None) -> dict[str, Any]:
     """Measure the tree on sys.path (run in a subprocess): per-sample µs and the summaries."""
     import portopt_core
-    from portopt_core.case.io import default_scene
-    from portopt_core.sim.simulate import ControllerConfig, Simulator
+
+    try:
+        from portopt_core.case.io import default_scene
+        from portopt_core.sim.simulate import ControllerConfig, Simulator
+    except ModuleNotFoundError:  # a tree before the packages of issue 19 (daf364c)
+        from portopt_core.scene import default_scene  # type: ignore[no-redef]
+        from portopt_core.simulate import ControllerConfig, Simulator  # type: ignore[no-redef]
 
     sim = Simulator(default_scene(), ControllerConfig(**(config or {})))
     track = sim._track_fast

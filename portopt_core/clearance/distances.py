@@ -314,7 +314,16 @@ def capsule_grid(meta, data, k: int, a, b, r: float, step: float, out) -> float:
         v = _sdf_value(meta, data, k, a[0] + t * dx, a[1] + t * dy, a[2] + t * dz)
         if v < best:
             best, bt = v, t
-    px, py, pz = a[0] + bt * dx, a[1] + bt * dy, a[2] + bt * dz
+    return _witness(meta, data, k, a, b, bt, best, r, out)
+
+
+@njit(cache=True)
+def _witness(meta, data, k, a, b, bt, best, r, out) -> float:  # pragma: no cover - compiled
+    """out = [the axis point at parameter bt (3), the unit grid gradient there (3), bt];
+    returns the distance best − r [m]."""
+    px = a[0] + bt * (b[0] - a[0])
+    py = a[1] + bt * (b[1] - a[1])
+    pz = a[2] + bt * (b[2] - a[2])
     sample_packed(meta, data, k, px, py, pz, out)  # the gradient at the winner only
     out[3], out[4], out[5] = out[1], out[2], out[3]
     out[0], out[1], out[2] = px, py, pz
@@ -539,13 +548,7 @@ def capsule_grid_pruned(meta, data, k: int, a, b, r: float, step: float, far_m: 
             v = _sdf_value(meta, data, k, a[0] + t * dx, a[1] + t * dy, a[2] + t * dz)
             if v < best or (v == best and i < bi):
                 best, bi = v, i
-    bt = bi / (n - 1)
-    px, py, pz = a[0] + bt * dx, a[1] + bt * dy, a[2] + bt * dz
-    sample_packed(meta, data, k, px, py, pz, out)  # the gradient at the winner only
-    out[3], out[4], out[5] = out[1], out[2], out[3]
-    out[0], out[1], out[2] = px, py, pz
-    out[6] = bt
-    return best - r
+    return _witness(meta, data, k, a, b, bi / (n - 1), best, r, out)
 
 
 @njit(cache=True)

@@ -21,7 +21,7 @@ from .. import numba_cache
 from ..clearance import distances as distances_module
 from ..clearance.collision import OBSTACLE_BODY, OBSTACLE_SKIN, OBSTACLE_TABLE
 from ..clearance.distances import OBSTACLE_TABLE_BOX, ArmDistances, arm_capsule_distances
-from .step_kernel import N, _point_jacobian_into
+from .step_kernel import N, point_jacobian_into
 
 if TYPE_CHECKING:
     from ..clearance.collision import CollisionModel
@@ -69,7 +69,7 @@ def rows(
         if not d < d_s + band or m == MAX_ROWS:
             continue
         p, nv = w[1:4], w[4:7]
-        _point_jacobian_into(J, Lu, joint[n], p, Jp)
+        point_jacobian_into(J, Lu, joint[n], p, Jp)
         for c in range(N):
             A[m, c] = nv[0] * Jp[0, c] + nv[1] * Jp[1, c] + nv[2] * Jp[2, c]
         if n == shaft and s_end > 1e-9 and s_end < shaft_len - 1e-9 and w[7] >= 1.0 - 1e-6 / s_end:
@@ -82,10 +82,10 @@ def rows(
             for i in range(3):
                 a[i] = M[i, 3] + M[i, 0] * shaft_a[0] + M[i, 1] * shaft_a[1] + M[i, 2] * shaft_a[2]
                 u[i] = M[i, 0] * shaft_u[0] + M[i, 1] * shaft_u[1] + M[i, 2] * shaft_u[2]
-            _point_jacobian_into(J, Lu, joint[n], a, Ja)
+            point_jacobian_into(J, Lu, joint[n], a, Ja)
             for i in range(3):
                 e[i] = a[i] + u[i]
-            _point_jacobian_into(J, Lu, joint[n], e, Jb)
+            point_jacobian_into(J, Lu, joint[n], e, Jb)
             nu = nv[0] * u[0] + nv[1] * u[1] + nv[2] * u[2]
             for c in range(N):
                 s_dot = 0.0

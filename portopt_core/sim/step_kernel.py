@@ -155,12 +155,12 @@ def _point_jacobian(J, Lu, joint, p):
     Joints after ``joint`` do not move it; the motor columns are then mixed by L.
     """
     Jq = np.zeros((3, N))
-    _point_jacobian_into(J, Lu, joint, p, Jq)
+    point_jacobian_into(J, Lu, joint, p, Jq)
     return Jq
 
 
 @njit(cache=True)
-def _point_jacobian_into(J, Lu, joint, p, out):
+def point_jacobian_into(J, Lu, joint, p, out):
     """:func:`_point_jacobian` written into out (3×12): the same numbers, no allocation."""
     for c in range(joint):
         wx, wy, wz = J[3, c], J[4, c], J[5, c]
@@ -477,7 +477,7 @@ def stage_tasks(
     t3, t12a, t12b = S[24:27], S[27:39], S[39:51]
     pj = S[51:87].reshape((3, N))
     J_tip[3:] = 0.0
-    _point_jacobian_into(J, Lu, 11, p, J_tip[:3])
+    point_jacobian_into(J, Lu, 11, p, J_tip[:3])
     J_tip[3:, :11] = J[3:, :11]
     _mix_motor_columns(J_tip[3:], Lu)
     v_p[:3] = v_ref_t + k_pos * (p_ref_t - p)
@@ -512,7 +512,7 @@ def stage_tasks(
     for r in range(3):
         e_perp[r] = e[r] - eu * u_best[r]
     Nb = _perp_basis(u_best)
-    _point_jacobian_into(J, Lu, 7 + seg_best, c_best, pj)  # SEGMENT_JOINT
+    point_jacobian_into(J, Lu, 7 + seg_best, c_best, pj)  # SEGMENT_JOINT
     np.dot(Nb.T, pj, J_rcm)
     for r in range(3):
         t3[r] = rcm_vel_t[r] - k_rcm * e_perp[r]
@@ -549,7 +549,7 @@ def stage_tasks(
         if fade[k] > 0.0:
             v_full[k] = v_full[k] * fade_weight(P[i_best], fade_params)
         s_sum += np.sqrt(_dot3(v_full[k], v_full[k]))
-        _point_jacobian_into(J, Lu, _point_joint(i_best), P[i_best], J_obs[3 * k : 3 * k + 3])
+        point_jacobian_into(J, Lu, _point_joint(i_best), P[i_best], J_obs[3 * k : 3 * k + 3])
         rec[t, 18 + 3 * k : 21 + 3 * k] = P[i_best]
         rec[t, 18 + 3 * n_org + 3 * k : 21 + 3 * n_org + 3 * k] = v_full[k]
     # --- QP box and joint-limit penalty (K = 10)
@@ -838,32 +838,14 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av,
     # Level 2 (tip) in the null space of level 1; m1 = 0 leaves nothing to solve (no failure).
     ok = False
     if m1 > 0:
-        z1 = Z1[: N * m1].reshape((N, m1))
-        if m_av == 0:
-            ok = daqp_c.quadprog(
-                Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], z1, m1, N, hi, lo, D, wq
-            ) > 0  # fmt: skip
-        else:
-            Ar, bu, bl = _stack_rows(S, z1, m1, A_av, b_av, m_av, hi, lo, _qdot)
-            ok = daqp_c.quadprog(
-                Hr2[: m1 * m1].reshape((m1, m1)), gr2[:m1], Ar, m1, N + m_av, bu, bl, D, wq
-            ) > 0  # fmt: skip
+        ok = _reduced_level(Hr2, gr2, Z1, m1, hi, lo, D, wq, S, A_av, b_av, m_av, _qdot)
         if not ok:
             status |= FAIL_L2
     stage_level3(V, J_obs, v_full, wq[:m1], ok, posture, gains, m1, m2)
     # Level 3 (obstacles, posture during insertion) in the null space of levels 1–2.
     ok = False
     if m2 > 0:
-        z2 = Z2[: N * m2].reshape((N, m2))
-        if m_av == 0:
-            ok = daqp_c.quadprog(
-                Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], z2, m2, N, hi, lo, D, wq
-            ) > 0  # fmt: skip
-        else:
-            Ar, bu, bl = _stack_rows(S, z2, m2, A_av, b_av, m_av, hi, lo, _qdot)
-            ok = daqp_c.quadprog(
-                Hr3[: m2 * m2].reshape((m2, m2)), gr3[:m2], Ar, m2, N + m_av, bu, bl, D, wq
-            ) > 0  # fmt: skip
+        ok = _reduced_level(Hr3, gr3, Z2, m2, hi, lo, D, wq, S, A_av, b_av, m_av, _qdot)
         if not ok:
             status |= FAIL_L3
     if not stage_finish(V, wq[:m2], ok, gains[7], t, rec, map_params, m2):
@@ -879,6 +861,18 @@ QP_INF = 1e30
 def rows_scratch(max_rows: int) -> np.ndarray:
     """Scratch for :func:`step`'s stacked constraints with up to ``max_rows`` rows."""
     return np.zeros((N + max_rows) * N + 2 * (N + max_rows))
+
+
+@njit(cache=True)
+def _reduced_level(Hr, gr, Zf, m, hi, lo, D, wq, S, A_av, b_av, m_av, qdot) -> bool:
+    """Solve a level in the null space Z (m columns, flat in Zf) of the ones above:
+    lo ≤ Z w ≤ hi, and with m_av rows A Z w ≥ b − A q̇ (:func:`_stack_rows`)."""
+    z = Zf[: N * m].reshape((N, m))
+    H = Hr[: m * m].reshape((m, m))
+    if m_av == 0:
+        return daqp_c.quadprog(H, gr[:m], z, m, N, hi, lo, D, wq) > 0
+    Ar, bu, bl = _stack_rows(S, z, m, A_av, b_av, m_av, hi, lo, qdot)
+    return daqp_c.quadprog(H, gr[:m], Ar, m, N + m_av, bu, bl, D, wq) > 0
 
 
 @njit(cache=True)
