@@ -826,10 +826,11 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av,
         grid_meta, grid_data, fade, fade_params,
     )  # fmt: skip
     status = 0
-    # Level 1 (RCM): box bounds (A unused: mA = 0), or with rows the rows as A.
-    if m_av == 0:
-        ok = daqp_c.quadprog(H1, g1, H1, N, 0, u1, l1, D, wq) > 0
-    else:
+    # Level 1 (RCM): box bounds (A unused: mA = 0); with rows, they join as A only when
+    # its solution breaks one (the level's QP is strictly convex: a solution that holds
+    # them is the one with them, to the bit).
+    ok = daqp_c.quadprog(H1, g1, H1, N, 0, u1, l1, D, wq) > 0
+    if m_av > 0 and not (ok and _rows_hold(A_av, b_av, m_av, _qdot, None, wq, N)):
         Ar, bu, bl = _stack_rows(S, None, 0, A_av, b_av, m_av, u1, l1, _qdot)
         ok = daqp_c.quadprog(H1, g1, Ar, N, m_av, bu, bl, D, wq) > 0
     if not ok:
@@ -869,10 +870,29 @@ def _reduced_level(Hr, gr, Zf, m, hi, lo, D, wq, S, A_av, b_av, m_av, qdot) -> b
     lo ≤ Z w ≤ hi, and with m_av rows A Z w ≥ b − A q̇ (:func:`_stack_rows`)."""
     z = Zf[: N * m].reshape((N, m))
     H = Hr[: m * m].reshape((m, m))
-    if m_av == 0:
-        return daqp_c.quadprog(H, gr[:m], z, m, N, hi, lo, D, wq) > 0
+    ok = daqp_c.quadprog(H, gr[:m], z, m, N, hi, lo, D, wq) > 0
+    if m_av == 0 or (ok and _rows_hold(A_av, b_av, m_av, qdot, z, wq, m)):
+        return ok  # no row, or none that this solution breaks: the same solution
     Ar, bu, bl = _stack_rows(S, z, m, A_av, b_av, m_av, hi, lo, qdot)
     return daqp_c.quadprog(H, gr[:m], Ar, m, N + m_av, bu, bl, D, wq) > 0
+
+
+@njit(cache=True)
+def _rows_hold(A_av, b_av, m_av, qdot, Z, w, m) -> bool:
+    """Whether q̇ + Z w (Z None: the identity) holds every row A q̇ ≥ b."""
+    for r in range(m_av):
+        acc = 0.0
+        for k in range(N):
+            v = qdot[k]
+            if Z is None:
+                v += w[k]
+            else:
+                for c in range(m):
+                    v += Z[k, c] * w[c]
+            acc += A_av[r, k] * v
+        if acc < b_av[r]:
+            return False
+    return True
 
 
 @njit(cache=True)
