@@ -246,14 +246,10 @@ class _Series:
     rows: np.ndarray | None = None
 
 
-#: A row holds (binds) when its rate is within this of its bound [m/s].
-BINDING_TOL_MPS = 1e-7
-
-
 def _binding_rows(A: np.ndarray, b: np.ndarray, qdot: np.ndarray) -> int:
     """How many rows A q̇ ≥ b the solution q̇ holds at their bound (the dampers that
     steered this step; a row it clears is there but does not act)."""
-    return int(np.count_nonzero(A @ qdot - b <= BINDING_TOL_MPS))
+    return int(np.count_nonzero(A @ qdot - b <= sk.BINDING_TOL_MPS))
 
 
 def obstacle_level(
@@ -669,7 +665,7 @@ class Simulator:
             plan.p_ref, plan.R_ref, plan.v_ref, plan.w_ref, plan.rcm_velocity, plan.phase == 1
         )
         F, v = sk.step_workspace(n_org)
-        x, q, Lu, qdot_star = v["x"], v["q"], v["Lu"], v["qdot"]
+        x, q, Lu = v["x"], v["q"], v["Lu"]
         x[:] = reach.x
         if tendon:
             sk.tendon_map(x, mm.epsilon, mm.kappa, q, Lu)
@@ -697,7 +693,7 @@ class Simulator:
                 F, K, KI, steps, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av, S
             )
             if m_av:
-                n_rows[t] = _binding_rows(A_av[:m_av], b_av[:m_av], qdot_star)
+                n_rows[t] = S[-1]  # the rows q̇* binds (the kernel counts them)
             if status:
                 if status & sk.NOT_FINITE:
                     raise SolverError("HQP produced a non-finite velocity")

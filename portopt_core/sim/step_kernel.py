@@ -851,6 +851,8 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av,
             status |= FAIL_L3
     if not stage_finish(V, wq[:m2], ok, gains[7], t, rec, map_params, m2):
         status |= NOT_FINITE
+    elif m_av > 0:  # the rows the final q̇* holds at their bound: they steered this step
+        S[-1] = _binding(A_av, b_av, m_av, _qdot)
     KI[KI_T] = t + 1
     return status
 
@@ -859,9 +861,27 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av,
 QP_INF = 1e30
 
 
+#: A row binds (steered the step) when q̇* holds it within this of its bound [m/s].
+BINDING_TOL_MPS = 1e-7
+
+
 def rows_scratch(max_rows: int) -> np.ndarray:
-    """Scratch for :func:`step`'s stacked constraints with up to ``max_rows`` rows."""
-    return np.zeros((N + max_rows) * N + 2 * (N + max_rows))
+    """Scratch for :func:`step`'s stacked constraints with up to ``max_rows`` rows; its
+    last slot receives the number of rows the step's q̇* binds."""
+    return np.zeros((N + max_rows) * N + 2 * (N + max_rows) + 1)
+
+
+@njit(cache=True)
+def _binding(A_av, b_av, m_av, qdot) -> float:
+    """How many rows A q̇ ≥ b the solution q̇ holds at their bound (within BINDING_TOL)."""
+    n = 0
+    for r in range(m_av):
+        acc = 0.0
+        for k in range(N):
+            acc += A_av[r, k] * qdot[k]
+        if acc - b_av[r] <= BINDING_TOL_MPS:
+            n += 1
+    return float(n)
 
 
 @njit(cache=True)
