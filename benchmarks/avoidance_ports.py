@@ -46,21 +46,31 @@ def main() -> None:
     ap.add_argument("--scene", default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--implementation", choices=("fast", "reference"), default="fast")
+    ap.add_argument(
+        "--no-organ-check", action="store_true", help="no organ check (the issue's 53 ports)"
+    )
     args = ap.parse_args()
     impl = args.implementation
     scene = load_scene(args.scene) if args.scene else default_scene()
+    organs = not args.no_organ_check
     sims = {
-        "today": Simulator(scene),
-        "no clearance check": Simulator(scene, ControllerConfig(clearance=False)),
+        "today": Simulator(scene, ControllerConfig(organ_check=organs)),
+        "no clearance check": Simulator(
+            scene, ControllerConfig(clearance=False, organ_check=organs)
+        ),
         "no clearance or organ check": Simulator(
             scene, ControllerConfig(clearance=False, organ_check=False)
         ),
-        "avoidance": Simulator(scene, ControllerConfig(implementation=impl, avoidance=True)),
+        "avoidance": Simulator(
+            scene, ControllerConfig(implementation=impl, avoidance=True, organ_check=organs)
+        ),
     }
     # The same path without rows: its runs are the bits a port keeps without a row.
     without = "today"
     if impl == "reference":
-        sims["reference"] = Simulator(scene, ControllerConfig(implementation="reference"))
+        sims["reference"] = Simulator(
+            scene, ControllerConfig(implementation="reference", organ_check=organs)
+        )
         without = "reference"
     av = sims["avoidance"]
     cm = av.collision
