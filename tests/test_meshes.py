@@ -206,6 +206,7 @@ def test_check_rigid_accepts_a_rotation_and_translation_as_lists():
         ("shape", "4x4"),
         ("far", "at most 5 m"),
         ("text", "4x4"),
+        ("huge", "beyond"),
     ],
 )
 def test_check_rigid_refuses_what_is_not_a_rigid_motion(change, words):
@@ -226,6 +227,9 @@ def test_check_rigid_refuses_what_is_not_a_rigid_motion(change, words):
         value = T[:3].tolist()
     elif change == "text":
         value = [["a", 0, 0, 0]] * 4
+    elif change == "huge":  # a JSON integer no float64 holds (found by test_scene_v2)
+        value = T.tolist()
+        value[3] = [0, 0, 0, -(10**400)]
     else:
         value = T.tolist()
     with pytest.raises(SceneError, match=r"^frame\.to_base ") as info:

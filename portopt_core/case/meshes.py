@@ -166,6 +166,8 @@ def check_rigid(matrix: Any, where: str) -> np.ndarray:
     """
     try:
         T = np.array(matrix, dtype=np.float64)
+    except OverflowError as err:  # a JSON integer beyond float64 (10**400)
+        raise SceneError(f"{where} must hold finite numbers, got one beyond ±1.8e308") from err
     except (TypeError, ValueError) as err:
         raise SceneError(f"{where} must be a 4x4 matrix of numbers (4 rows of 4)") from err
     if T.shape != (4, 4):
