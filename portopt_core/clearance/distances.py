@@ -587,8 +587,7 @@ def _grid_beyond(meta, data, k, a, b, r, far_m) -> bool:  # pragma: no cover - c
     dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     half = 0.5 * np.sqrt(dx * dx + dy * dy + dz * dz)
     eps = 0.75 * np.sqrt(3.0) * h
-    if not (ox <= cx <= ox + (nx - 1) * h and oy <= cy <= oy + (ny - 1) * h
-            and oz <= cz <= oz + (nz - 1) * h):  # fmt: skip
+    if not _inside_box(meta, k, cx, cy, cz):
         # Outside the box: the body lies inside it, so F ≥ sdbox of the box everywhere
         # (1-Lipschitz: at the midpoint, less L/2), and the samples read ≥ F − ε.
         hx, hy, hz = 0.5 * (nx - 1) * h, 0.5 * (ny - 1) * h, 0.5 * (nz - 1) * h

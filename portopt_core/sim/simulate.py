@@ -246,12 +246,6 @@ class _Series:
     rows: np.ndarray | None = None
 
 
-def _binding_rows(A: np.ndarray, b: np.ndarray, qdot: np.ndarray) -> int:
-    """How many rows A q̇ ≥ b the solution q̇ holds at their bound (the dampers that
-    steered this step; a row it clears is there but does not act)."""
-    return int(np.count_nonzero(A @ qdot - b <= sk.BINDING_TOL_MPS))
-
-
 def obstacle_level(
     J_obs: np.ndarray, v_full: np.ndarray, extra: tuple | None
 ) -> Callable[[np.ndarray], Level]:
@@ -559,7 +553,7 @@ class Simulator:
                         first_fail += f" (avoidance rows active: {binding})"
             qdot = res.qdot
             if av is not None and len(av.b):
-                n_rows[t] = _binding_rows(av.A, av.b, qdot)
+                n_rows[t] = int(sk.binding_rows(av.A, av.b, len(av.b), qdot))
             c[t] = step_cost(v_rcm, J_rcm, v_p, J_tip, qdot)
             dex[t] = multitask_dexterity(J_rcm, J_tip, robot.limit_penalty())
             s[t] = float(np.sum(np.linalg.norm(v_full, axis=1)))

@@ -852,7 +852,7 @@ def step(F, K, KI, plan, rec, J, R7, p7, grid_meta, grid_data, A_av, b_av, m_av,
     if not stage_finish(V, wq[:m2], ok, gains[7], t, rec, map_params, m2):
         status |= NOT_FINITE
     elif m_av > 0:  # the rows the final q̇* holds at their bound: they steered this step
-        S[-1] = _binding(A_av, b_av, m_av, _qdot)
+        S[-1] = binding_rows(A_av, b_av, m_av, _qdot)
     KI[KI_T] = t + 1
     return status
 
@@ -872,7 +872,7 @@ def rows_scratch(max_rows: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _binding(A_av, b_av, m_av, qdot) -> float:
+def binding_rows(A_av, b_av, m_av, qdot) -> float:
     """How many rows A q̇ ≥ b the solution q̇ holds at their bound (within BINDING_TOL)."""
     n = 0
     for r in range(m_av):
@@ -900,16 +900,19 @@ def _reduced_level(Hr, gr, Zf, m, hi, lo, D, wq, S, A_av, b_av, m_av, qdot) -> b
 @njit(cache=True)
 def _rows_hold(A_av, b_av, m_av, qdot, Z, w, m) -> bool:
     """Whether q̇ + Z w (Z None: the identity) holds every row A q̇ ≥ b."""
+    v = np.empty(N)
+    for k in range(N):
+        acc = qdot[k]
+        if Z is None:
+            acc += w[k]
+        else:
+            for c in range(m):
+                acc += Z[k, c] * w[c]
+        v[k] = acc
     for r in range(m_av):
         acc = 0.0
         for k in range(N):
-            v = qdot[k]
-            if Z is None:
-                v += w[k]
-            else:
-                for c in range(m):
-                    v += Z[k, c] * w[c]
-            acc += A_av[r, k] * v
+            acc += A_av[r, k] * v[k]
         if acc < b_av[r]:
             return False
     return True
