@@ -129,7 +129,9 @@ class TumourStep:
         """Open the step for ``preview`` (its organs drawn, the first one chosen)."""
         with self._lock:
             self._clear_nodes()
-            self.preview = preview
+            # ``open`` (preview set) is what callers wait on, so it is set last, once the
+            # step is drawn and shown: a waiter never sees a half-built step.
+            self.preview = None
             names = list(preview.organs)
             self._syncing = True
             try:
@@ -158,13 +160,14 @@ class TumourStep:
                     )  # fmt: skip
                 )
             self.folder.visible = True
+            self.preview = preview
 
     def close(self) -> None:
         """Close the step (the case was placed, or another one loaded)."""
         with self._lock:
-            self.preview = None
-            self._clear_nodes()
             self.folder.visible = False
+            self._clear_nodes()
+            self.preview = None
 
     def pick(self, origin: np.ndarray, direction: np.ndarray) -> str:
         """A click's ray: the organ hit fills the organ and the centre; returns "" or why

@@ -616,6 +616,35 @@ def test_an_upload_with_no_tumour_places_it_in_the_page_as_the_cli_would(fresh, 
 
 
 @needs_chromium
+def test_the_tumour_step_says_open_only_once_it_is_drawn_and_shown(fresh, monkeypatch):
+    """Whoever waits on ``step.open`` (the page, a test) must find the folder shown and the
+    organs drawn: open is set last in show(), and cleared last in close(). The landing CI
+    once saw open with the folder still hidden."""
+    import trimesh
+    from portopt_app.tumour_step import Preview
+
+    step = fresh.case.tumour
+    step.close()
+    seen: list[tuple[bool, bool]] = []
+    scene = step.server.scene
+    real = scene.add_mesh_simple
+
+    def spy(*args, **kwargs):  # the real call, noting what a waiter would see meanwhile
+        seen.append((step.open, step.folder.visible))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(scene, "add_mesh_simple", spy)
+    organs = {"liver": trimesh.creation.icosphere(radius=0.05), "spleen": trimesh.creation.box()}
+    step.show(Preview(organs, np.eye(4), "spy.seg.nrrd"))
+    try:
+        assert seen == [(False, False), (False, False)]
+        assert step.open and step.folder.visible and step.organ.value == "liver"
+    finally:
+        monkeypatch.undo()
+        step.close()
+    assert not step.open and not step.folder.visible
+
+
 @pytest.mark.browser
 def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser, tmp_path, watched):
     """The whole path in the page: a segmentation with no tumour chosen in the file
