@@ -28,6 +28,9 @@ FLAG_OF_FIELD = {
     "region.alpha_min_deg": "--alpha-min",
     "region.alpha_max_deg": "--alpha-max",
     "region.alpha_step_deg": "--alpha-step",
+    "robot.base_grid.dx_m": "--base-dx",
+    "robot.base_grid.dy_m": "--base-dy",
+    "robot.base_grid.dyaw_deg": "--base-dyaw",
 }
 
 
@@ -109,6 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
         ("--alpha-step", "DEG"),
     ):
         se.add_argument(flag, type=_finite, metavar=unit, help="override the scene's region")
+    for flag, what in (
+        ("--base-dx", "along the world's x [m]"),
+        ("--base-dy", "along the world's y [m]"),
+        ("--base-dyaw", "turned about the vertical [deg]"),
+    ):
+        se.add_argument(
+            flag, type=_finite, nargs=3, metavar=("MIN", "MAX", "STEP"),
+            help=f"search candidate robot bases too: the scene's base moved {what} by "
+            "MIN..MAX in STEPs (sets robot.base_grid)",
+        )  # fmt: skip
     se.add_argument("--no-resilience", action="store_true", help="skip the 12-neighbour check")
     se.add_argument(
         "--refine",
@@ -342,6 +355,8 @@ def _region_overrides(args: argparse.Namespace) -> dict[str, float | None]:
 def _flagged(err: SceneError) -> SceneError:
     msg = str(err)
     for field, flag in FLAG_OF_FIELD.items():
+        if msg.startswith(f"{field}: "):  # the field named once: "--base-dx (robot…): …"
+            return SceneError(f"{flag} ({field}): {msg.removeprefix(f'{field}: ')}")
         if field in msg or field.removeprefix("region.") in msg:
             return SceneError(f"{flag} ({field}): {msg}" if field in msg else f"{flag}: {msg}")
     return err
@@ -477,6 +492,9 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
     scene = _scene(args.scene)
     try:
         scene = scene.with_region(**_region_overrides(args))
+        scene = scene.with_base_grid(
+            dx_m=args.base_dx, dy_m=args.base_dy, dyaw_deg=args.base_dyaw
+        )
     except SceneError as err:
         raise _flagged(err) from None
 
@@ -504,10 +522,12 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
     _write_json(out, res.to_dict())
     st = res.stats
     best, plain = res.best, res.best_plain
+    pairs = f" (port, base) pairs over {st['bases']} robot bases" if "bases" in st else " ports"
     sys.stderr.write(
-        f"{st['grid_ports']} ports ({st['feasible_ports']} feasible), {st['simulations']} "
+        f"{st['grid_ports']}{pairs} ({st['feasible_ports']} feasible), {st['simulations']} "
         f"simulations, {st['reused']} reused, {st['skipped']} skipped (not needed), "
-        f"{st['wall_s']:.1f} s on {st['workers']} workers\n"
+        + (f"{st['proved']} proven out of reach, " if st.get("proved") else "")
+        + f"{st['wall_s']:.1f} s on {st['workers']} workers\n"
     )
     lost = {k: int(st.get(k) or 0) for k in ("faults", "timeouts", "worker_deaths")}
     if lost["faults"]:
@@ -522,14 +542,15 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         )
     if best is not None:
         sys.stderr.write(
-            f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = {best['alpha_deg']:.1f} deg\n"
+            f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = {best['alpha_deg']:.1f} deg"
+            f"{_at_base(best)}\n"
         )
     if best is None and st.get("no_resilient_reason"):
         sys.stderr.write(f"{st['no_resilient_reason']}\n")
     if plain is not None and res.resilience:
         sys.stderr.write(
             f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
-            f"alpha = {plain['alpha_deg']:.1f} deg\n"
+            f"alpha = {plain['alpha_deg']:.1f} deg{_at_base(plain)}\n"
         )
     if args.refine:
         r = res.extra.get("best_refined")
@@ -541,6 +562,18 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
         )
     sys.stderr.write(f"wrote {out}\n")
     return 130 if res.cancelled else 0
+
+
+def _at_base(port: dict[str, Any]) -> str:
+    """", from the base at dx +10.0 cm, dy 0.0 cm, yaw +15 deg" for a pair; "" without."""
+    b = port.get("base")
+    if b is None:
+        return ""
+    o = b["offset"]
+    return (
+        f", from the base moved dx {o['dx_m'] * 100:+.1f} cm, dy {o['dy_m'] * 100:+.1f} cm, "
+        f"yaw {o['dyaw_deg']:+g} deg"
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

@@ -109,3 +109,26 @@ def test_a_port_that_raises_on_a_dask_worker_is_marked_and_the_rest_is_unaffecte
     (ref,) = simulate_many(scene, [(0.05, 100.0)])
     assert {k: v for k, v in good.items() if k not in ("rank", "resilience")} == ref
     assert res.stats["faults"] == 1 and res.stats["backend"] == "dask"
+
+
+def test_a_search_over_robot_bases_on_dask_equals_local_workers() -> None:
+    """Issue 21 §4: the (base, port) pairs of a two-base search are the same on a dask
+    cluster as on local workers, every port block naming its base."""
+    from portopt_core.case.io import default_scene
+    from portopt_core.search import run_search
+
+    scene = default_scene().with_region(
+        z_min_m=0.05, z_max_m=0.05, alpha_min_deg=95, alpha_max_deg=100, alpha_step_deg=5
+    ).with_base_grid(dy_m=[0.0, 0.1, 0.1])
+    cluster = distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    )
+    try:
+        d = run_search(scene, resilience=False, dask_address=cluster.scheduler_address)
+    finally:
+        cluster.close()
+    loc = run_search(scene, resilience=False, workers=2)
+    dd, ld = d.to_dict(), loc.to_dict()
+    assert dd["stats"]["backend"] == "dask" and dd["stats"]["bases"] == 2
+    assert dd["ports"] == ld["ports"] and dd["best"] == ld["best"]
+    assert [p["base"]["offset"]["dy_m"] for p in dd["ports"]] == [0.0, 0.0, 0.1, 0.1]

@@ -180,7 +180,7 @@ def _decorated(raw: dict) -> dict:
         if k == "scene_hash":
             doc["made_by"] = {"tool": "a later portopt", "n": [1, 2.50, None]}
     port = doc["ports"][0]
-    port["base"] = {"xyz_m": [0.0, 0.1, 0.0], "rpy_deg": [0, 0, 90]}
+    port["cart"] = {"xyz_m": [0.0, 0.1, 0.0], "rpy_deg": [0, 0, 90]}
     port["metrics"] = {"future_m": 1e-300, **port["metrics"], "last": -0.0}
     port["clearance"]["links"][1]["note"] = "kept"
     port["organs"]["organs"][0]["extra_part"] = None
@@ -204,7 +204,7 @@ def test_keys_no_record_models_are_kept_in_place(default_doc):
     assert doc.to_json() == text
     _check_record(doc, raw, "document")
     p = doc.ports[0]
-    assert p.extra["base"] == {"xyz_m": [0.0, 0.1, 0.0], "rpy_deg": [0, 0, 90]}
+    assert p.extra["cart"] == {"xyz_m": [0.0, 0.1, 0.0], "rpy_deg": [0, 0, 90]}
     assert p.metrics.extra == {"future_m": 1e-300, "last": -0.0}
     assert p.metrics.key_order[0] == "future_m" and p.metrics.key_order[-1] == "last"
     assert p.clearance.links[1].extra == {"note": "kept"}
@@ -214,7 +214,7 @@ def test_keys_no_record_models_are_kept_in_place(default_doc):
     assert doc.entry(0.01, 101.0) == doc.best_refined and doc.is_optimum(doc.best_refined)
     assert doc.entry(0.02, 101.0) is None and doc.refined.ports[0].extra == {"new": 1}
     # The records own their values: changing the source after reading changes nothing.
-    raw["ports"][0]["base"]["xyz_m"][0] = 9.0
+    raw["ports"][0]["cart"]["xyz_m"][0] = 9.0
     assert doc.to_json() == text
 
 

@@ -128,8 +128,12 @@ def test_the_document_passes_the_markups_schema_checks():
     jsonschema.validate(doc, MARKUPS_SCHEMA)
     assert doc["@schema"].endswith("markups-schema-v1.0.3.json#")
     kinds = [m["type"] for m in doc["markups"]]
-    assert kinds == ["Fiducial", "Line", "Curve"]
-    points, line, curve = doc["markups"]
+    assert kinds == ["Fiducial", "Line", "Curve", "Fiducial"]
+    points, line, curve, base = doc["markups"]
+    # The robot's base: the scene's, at the base frame's origin (LPS mm: x, y negated).
+    assert [p["label"] for p in base["controlPoints"]] == ["robot base"]
+    assert base["controlPoints"][0]["position"] == [-0.0, -0.0, 0.0]
+    assert base["description"].startswith("Dock the robot on the patient's right")
     assert [p["label"] for p in points["controlPoints"]] == [
         "port z +0.0 cm, alpha 100 deg",
         "tumour centre",

@@ -67,6 +67,8 @@ from .values import (
 )
 
 __all__ = [
+    "BaseGrid",
+    "MAX_BASES",
     "CLEARANCE_DEFAULT_M",
     "CLEARANCE_MAX_M",
     "INFLUENCE_DEFAULT_MARGIN_M",
@@ -538,6 +540,84 @@ class Region(_ValueEq):
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+#: The most candidate bases a ``robot.base_grid`` may hold.
+MAX_BASES = 125
+#: The largest base offset on the floor [m] (each of dx, dy) and in yaw [deg].
+BASE_OFFSET_MAX_M = 1.0
+BASE_YAW_MAX_DEG = 180.0
+#: The axes of a base grid: name, unit, bound.
+_BASE_AXES = (("dx_m", "m", BASE_OFFSET_MAX_M), ("dy_m", "m", BASE_OFFSET_MAX_M),
+              ("dyaw_deg", "deg", BASE_YAW_MAX_DEG))  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class BaseGrid(_ValueEq):
+    """Candidate robot bases: offsets on the floor from the scene's base.
+
+    Each axis is ``(min, max, step)``, inclusive like :class:`Region` (a step of 0 only
+    with min = max). dx, dy [m] move the base along the world's x and y (the floor; the
+    height stays); dyaw [deg] turns it about the world's vertical through its own origin,
+    so a base at offset (dx, dy, dyaw) stands at ``base_xyz_m + (dx, dy, 0)`` with
+    ``base_rpy_deg + (0, 0, dyaw)`` (R = Rz(yaw + dyaw)·Ry·Rx = Rz(dyaw)·R).
+    """
+
+    dx_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    dy_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    dyaw_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for name, unit, bound in _BASE_AXES:
+            where = f"robot.base_grid.{name}"
+            raw = getattr(self, name)
+            if isinstance(raw, (str, bytes, Mapping)) or not isinstance(
+                raw, (Sequence, np.ndarray)
+            ):
+                raise SceneError(f"{where} must be [min, max, step], got {_show(raw)}")
+            items = list(raw)
+            if len(items) != 3:
+                raise SceneError(f"{where} must be [min, max, step], got {_show(raw)}")
+            lo, hi, step = (_number(v, where) for v in items)
+            for v in (lo, hi):
+                if abs(v) > bound:
+                    raise SceneError(
+                        f"{where}: offsets must be within -{bound:g}..{bound:g} {unit}, "
+                        f"got {_show(raw)}"
+                    )
+            if lo > hi:
+                raise SceneError(f"{where}: min ({lo:g}) must be <= max ({hi:g})")
+            if step < 0 or (step == 0 and hi > lo):
+                raise SceneError(
+                    f"{where}: step must be > 0 (or 0 with min = max), got {_show(items[2])}"
+                )
+            if step > 0 and hi > lo and step > (hi - lo) * (1 + _COUNT_TOL):
+                raise SceneError(
+                    f"{where}: step ({step:g}) must not be larger than max - min "
+                    f"({hi - lo:.6g}) unless they are equal"
+                )
+            _set(self, name, (lo, hi, step))
+        n = math.prod(len(self.values(name)) for name, _u, _b in _BASE_AXES)
+        if n > MAX_BASES:
+            raise SceneError(f"robot.base_grid: {n} bases is too many (limit {MAX_BASES})")
+
+    def values(self, axis: str) -> np.ndarray:
+        """The offsets of one axis (``dx_m``, ``dy_m`` or ``dyaw_deg``), ascending."""
+        lo, hi, step = getattr(self, axis)
+        return np.array([lo]) if step == 0 or hi == lo else _grid(lo, hi, step)
+
+    def offsets(self) -> list[tuple[float, float, float]]:
+        """Every (dx [m], dy [m], dyaw [deg]): dx outer, dyaw inner."""
+        return [
+            (float(x), float(y), float(w))
+            for x in self.values("dx_m")
+            for y in self.values("dy_m")
+            for w in self.values("dyaw_deg")
+        ]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """The ``robot.base_grid`` object of the scene document."""
+        return {name: list(getattr(self, name)) for name, _u, _b in _BASE_AXES}
+
+
 @dataclass(frozen=True, eq=False)
 class RobotPlacement(_ValueEq):
     """Which robot, and where its base stands in the world.
@@ -546,16 +626,45 @@ class RobotPlacement(_ValueEq):
         name: robot id (``kuka_iiwa14_iges`` is the default and the reference).
         base_xyz_m: base position [m] in the world frame.
         base_rpy_deg: base roll, pitch, yaw [deg], URDF convention (R = Rz(yaw)·Ry(pitch)·Rx(roll)).
+        base_grid: candidate bases searched with the ports (offsets from this base), or
+            None: this base alone.
     """
 
     name: str = "kuka_iiwa14_iges"
     base_xyz_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     base_rpy_deg: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    base_grid: BaseGrid | None = None
 
     def __post_init__(self) -> None:
         _text(self.name, "robot.name")
         _set(self, "base_xyz_m", as_vector(self.base_xyz_m, "robot.base_xyz_m"))
         _set(self, "base_rpy_deg", as_vector(self.base_rpy_deg, "robot.base_rpy_deg"))
+        g = self.base_grid
+        if g is not None and not isinstance(g, BaseGrid):
+            if not isinstance(g, Mapping):
+                raise SceneError(f"robot.base_grid must be an object, got {_show(g)}")
+            unknown = sorted(set(g) - {name for name, _u, _b in _BASE_AXES})
+            if unknown:
+                raise SceneError(f"robot.base_grid: unknown key {unknown[0]!r}")
+            _set(self, "base_grid", BaseGrid(**g))
+
+    def bases(self) -> list[tuple[tuple[float, float, float], RobotPlacement]]:
+        """Each candidate base: its offset (dx [m], dy [m], dyaw [deg]) and the placement
+        there (no grid of its own); the placement itself alone when there is no grid."""
+        if self.base_grid is None:
+            return [((0.0, 0.0, 0.0), self)]
+        return [(o, self.at_offset(*o)) for o in self.base_grid.offsets()]
+
+    def at_offset(self, dx_m: float, dy_m: float, dyaw_deg: float) -> RobotPlacement:
+        """This robot with its base moved on the floor by (dx, dy) [m] and turned by dyaw
+        [deg] about the world's vertical (no grid). Offset 0 is this base exactly."""
+        xyz = np.array(self.base_xyz_m, dtype=float)
+        rpy = np.array(self.base_rpy_deg, dtype=float)
+        # Adding 0.0 leaves every value's bits as they are: the zero offset is this base.
+        xyz[0] += dx_m
+        xyz[1] += dy_m
+        rpy[2] += dyaw_deg
+        return RobotPlacement(self.name, xyz, rpy)
 
     def base_rotation(self) -> np.ndarray:
         """3×3 rotation of the base in the world, Rz(yaw)·Ry(pitch)·Rx(roll)."""
@@ -804,6 +913,7 @@ class Scene(_ValueEq):
             or self.frame_to_base is not None
             or self.table is not None
             or self.tumor.contour_m is not None
+            or self.robot.base_grid is not None
             or any(isinstance(o, MeshOrgan) or o.hosts_tumor or o.displaceable for o in self.organs)
         )
 
@@ -862,6 +972,13 @@ class Scene(_ValueEq):
                 f"robot.base_xyz_m {_fmt_vec(base)} must lie outside the torso cylinder "
                 f"(the robot stands beside the patient){self._outside_detail(base)}"
             )
+        for (dx, dy, _w), placed in self.robot.bases():
+            if torso.contains(placed.base_xyz_m):
+                raise SceneError(
+                    f"robot.base_grid: the base at offset dx {dx:g} m, dy {dy:g} m "
+                    f"({_fmt_vec(placed.base_xyz_m)}) lies inside the torso cylinder (the "
+                    f"robot stands beside the patient){self._outside_detail(placed.base_xyz_m)}"
+                )
         half = torso.half_length_m
         tol = 1e-12
         r = self.region
@@ -898,6 +1015,17 @@ class Scene(_ValueEq):
                 raise SceneError(f"unknown key {key!r} in region{extra}")
         given = {k: v for k, v in overrides.items() if v is not None}
         return dataclasses.replace(self, region=dataclasses.replace(self.region, **given))
+
+    def with_base_grid(self, **axes: Sequence[float] | None) -> Scene:
+        """A copy whose ``robot.base_grid`` has some axes replaced (``dx_m``, ``dy_m``,
+        ``dyaw_deg``: [min, max, step]; ``None`` leaves an axis as it is, an axis never
+        given is [0, 0, 0]). Re-validated; errors name ``robot.base_grid.<axis>``."""
+        given = {k: tuple(v) for k, v in axes.items() if v is not None}
+        if not given:
+            return self
+        old = self.robot.base_grid or BaseGrid()
+        grid = dataclasses.replace(old, **given)
+        return dataclasses.replace(self, robot=dataclasses.replace(self.robot, base_grid=grid))
 
     def to_dict(self, mesh_paths: str = "absolute") -> dict[str, Any]:
         """The scene as its JSON document; ``scene_from_dict(s.to_dict()) == s``.
@@ -936,6 +1064,9 @@ class Scene(_ValueEq):
             "base_xyz_m": rb.base_xyz_m.tolist(),
             "base_rpy_deg": rb.base_rpy_deg.tolist(),
         }
+        if rb.base_grid is not None:
+            # Only when given (a /2 field): a scene without one keeps its document and hash.
+            doc["robot"]["base_grid"] = rb.base_grid.to_dict()
         doc["task"] = {f.name: getattr(tk, f.name) for f in fields(tk)}
         if self.safety != Safety():
             # Only when not the default: a scene without a margin of its own keeps the

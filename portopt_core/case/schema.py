@@ -320,6 +320,24 @@ def _v2_schema(v1: dict[str, Any]) -> dict[str, Any]:
         ["to_base"],
         "where the mesh files' coordinates are",
     )
+    span = {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": 3,
+        "maxItems": 3,
+    }
+    props["robot"]["properties"]["base_grid"] = _obj(
+        {
+            "dx_m": dict(span, description="[min, max, step] of the base's offset along "
+                         "world x [m] (the floor)"),
+            "dy_m": dict(span, description="[min, max, step] of the base's offset along "
+                         "world y [m] (the floor)"),
+            "dyaw_deg": dict(span, description="[min, max, step] of the base's turn about "
+                             "the world's vertical [deg]"),
+        },  # fmt: skip
+        [],
+        "candidate bases searched with the ports: offsets from base_xyz_m / base_rpy_deg",
+    )
     tumor = props["tumor"]
     tumor["required"] = ["center_m"]
     tumor["properties"]["contour_m"] = {
@@ -482,6 +500,9 @@ def _v2_field(doc: Mapping[str, Any]) -> str | None:
     tumor = doc.get("tumor")
     if isinstance(tumor, Mapping) and "contour_m" in tumor:
         return "tumor.contour_m"
+    robot = doc.get("robot")
+    if isinstance(robot, Mapping) and "base_grid" in robot:
+        return "robot.base_grid"
     return None
 
 

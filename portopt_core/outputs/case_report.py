@@ -15,6 +15,7 @@ or mm as labelled; the API takes z in m and α in degrees.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import math
 import time
@@ -118,7 +119,10 @@ def choose_port(doc: SearchDocument, scene: Scene, port: tuple[float, float] | N
         port = (float(best.z_m), float(best.alpha_deg))
     z, a = float(port[0]), float(port[1])
     k = key(z, a)
-    p = doc.entry(z, a)  # a grid port, or the refined optimum
+    # A grid port, or the refined optimum; in a search over bases the best's own pair, or
+    # the best-ranked pair at --z/--alpha.
+    best = doc.best or doc.best_plain
+    p = doc.entry(z, a, best.pair[1] if best is not None and best.key == k else None)
     if p is not None:
         if not p.metrics:
             raise InputError(
@@ -258,7 +262,38 @@ def _organ_text(o: Any) -> str:
     )
 
 
-def _case_section(doc: SearchDocument, scene: Scene, now: str) -> str:
+def _docking_rows(doc: SearchDocument, scene: Scene, port: PortEntry) -> list[tuple[str, str]]:
+    """Where to dock the robot for ``port`` (its base: the pair's, in a search over bases),
+    in the table's terms; and, in a search over bases, how the bases compared."""
+    from .docking import docking, docking_words
+    from .export import port_base
+
+    xyz, rpy = port_base(scene, port)
+    d = docking(scene, xyz, rpy)
+    rows = [
+        ("Robot base (this port)", f"at {_vec(xyz, 100)} cm, rpy {_vec(rpy, 1, 1)}° (world "
+                                   "frame)" + ("" if port.base is None else
+                                   f"; offset {_e(dict(port.base.offset or {}))}")),
+        ("Docking", f"<b>{_e(docking_words(d))}</b>"),
+    ]  # fmt: skip
+    if doc.bases:
+        lines = []
+        for b in doc.bases:
+            o, best = b.get("offset") or {}, b.get("best") or None
+            fs = "no resilient port" if best is None else (
+                f"best F* {best['F_star']:.3g} at z {best['z_m'] * 100:+.1f} cm, "
+                f"α {best['alpha_deg']:g}°")  # fmt: skip
+            lines.append(
+                f"dx {o.get('dx_m', 0) * 100:+.0f} cm, dy {o.get('dy_m', 0) * 100:+.0f} cm, "
+                f"yaw {o.get('dyaw_deg', 0):+g}°: {b.get('feasible_ports', 0)} feasible, {fs}"
+            )
+        rows.append(("Bases searched", "<br>".join(_e(x) for x in lines)))
+    return rows
+
+
+def _case_section(
+    doc: SearchDocument, scene: Scene, now: str, port: PortEntry | None = None
+) -> str:
     t = scene.torso
     tu = scene.tumor
     st = doc.stats or StatsBlock()
@@ -281,7 +316,10 @@ def _case_section(doc: SearchDocument, scene: Scene, now: str) -> str:
         ("Tumour", f"centre {_vec(tu.center_m, 100)} cm, contour {contour}, plane normal "
                    f"{_vec(tu.plane_normal, 1, 3)}"),
         ("Robot", f"{_e(scene.robot.name)}, base at {_vec(scene.robot.base_xyz_m, 100)} cm, "
-                  f"rpy {_vec(scene.robot.base_rpy_deg, 1, 1)}°"),
+                  f"rpy {_vec(scene.robot.base_rpy_deg, 1, 1)}°"
+                  + (" (the scene's; candidate bases round it)"
+                     if scene.robot.base_grid is not None else "")),
+        *(_docking_rows(doc, scene, port) if port is not None else ()),
         ("Safety margin", f"{_cm(scene.safety.clearance_m)} cm (arm links and motor pack to "
                           "the table and the body; the tool shaft: contact)"),
         ("Task timing", f"dt {scene.task.dt_s * 1000:g} ms; insertion {scene.task.insert_s:g} s, "
@@ -759,13 +797,27 @@ def render_report(
     doc = SearchDocument.from_dict(raw)
     chosen = choose_port(doc, scene, port)
     ck = chosen.key
+    # A search over robot bases: the port's own base simulates it, and its base's ports
+    # make the maps and the region's counts (the other bases' are listed in section 1).
+    scene_at, raw_at, doc_at = scene, raw, doc
+    if chosen.base is not None:
+        from ..case.scene import RobotPlacement
+        from .export import port_base
+
+        xyz, rpy = port_base(scene, chosen)
+        scene_at = dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
+        same = chosen.base.offset_key
+        raw_at = dict(raw, ports=[
+            p for p in raw["ports"] if PortEntry.from_dict(p).pair[1] == same
+        ])  # fmt: skip
+        doc_at = SearchDocument.from_dict(raw_at)
     resim = None
     capsules = None
     if trajectory is None:
-        trajectory, summary, capsules = simulate_trajectory(scene, chosen)
+        trajectory, summary, capsules = simulate_trajectory(scene_at, chosen)
         resim = PortEntry.from_dict(summary)
     else:
-        capsules = robot_capsules(scene, trajectory, np.asarray(chosen.position_m))
+        capsules = robot_capsules(scene_at, trajectory, np.asarray(chosen.position_m))
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
     warn = _warnings(doc, raw, scene, chosen, resim)
     warn_html = (
@@ -784,13 +836,13 @@ def render_report(
     parts = [
         head,
         warn_html,
-        _case_section(doc, scene, now),
-        _region_section(doc, raw, scene),
-        _maps_section(doc, raw, scene, ck),
-        _table_section(doc, ck),
-        _port_section(doc, chosen, scene, resim),
-        _curves_section(trajectory, chosen, scene),
-        _views_section(scene, raw, chosen, capsules),
+        _case_section(doc, scene, now, chosen),
+        _region_section(doc_at, raw_at, scene),
+        _maps_section(doc_at, raw_at, scene, ck),
+        _table_section(doc_at, ck),
+        _port_section(doc_at, chosen, scene_at, resim),
+        _curves_section(trajectory, chosen, scene_at),
+        _views_section(scene_at, raw_at, chosen, capsules),
     ]
     foot = (
         f"<footer>Made by portopt {_e(__version__)} in {time.perf_counter() - t0:.1f} s. "

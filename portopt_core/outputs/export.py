@@ -68,9 +68,11 @@ def find_port(
     search_doc: SearchDocument | dict[str, Any],
     z_m: float | None = None,
     alpha_deg: float | None = None,
+    base: tuple[float, float, float] | None = None,
 ) -> tuple[dict[str, Any], bool]:
     """The port of a search at (z [m], α [deg]) (:meth:`.SearchDocument.entry`), or its
-    resilient optimum (``best``) when both are None.
+    resilient optimum (``best``) when both are None. In a search over robot bases,
+    ``base`` (dx [m], dy [m], dyaw [deg]) picks the pair's base (None: the best-ranked).
 
     Returns (the port's JSON entry, whether it is the resilient optimum). Raises
     InputError if absent, or if the robot collides or the tool crosses an organ there.
@@ -79,10 +81,11 @@ def find_port(
     if z_m is None and alpha_deg is None:
         if doc.best is None:
             raise InputError("--run: the search has no feasible port to export")
-        z_m, alpha_deg = doc.best.z_m, doc.best.alpha_deg
+        z_m, alpha_deg, base = doc.best.z_m, doc.best.alpha_deg, doc.best.pair[1]
     elif z_m is None or alpha_deg is None:
         raise InputError("--z and --alpha must be given together")
-    p = doc.entry(z_m, alpha_deg)
+    # A search over robot bases: the best pair's base, or the best-ranked pair at --z/--alpha.
+    p = doc.entry(z_m, alpha_deg, base)
     if p is None:
         k = key(z_m, alpha_deg)
         if any(q.key == k for q in (doc.refined.ports if doc.refined else None) or ()):
@@ -124,7 +127,7 @@ def search_summary(
         scene = scene_from_dict(doc.scene)
     ports = doc.ports or ()
     scored = sum(1 for p in ports if not doc.resilience_enabled or p.resilience is not None)
-    total = scene.region.size
+    total = scene.region.size * len(scene.robot.bases())  # (port, base) pairs
     cancelled = bool(doc.cancelled)
     return {
         "complete": not cancelled and scored == total,
@@ -182,17 +185,34 @@ def port_document(
         },
         **({"warnings": list(p.warnings)} if p.warnings else {}),
         "errors": None if p.errors is None else p.errors.to_dict(),
-        "robot": {
-            "name": scene.robot.name,
-            "base_pose": {
-                "xyz_m": [float(v) for v in scene.robot.base_xyz_m],
-                "rpy_deg": [float(v) for v in scene.robot.base_rpy_deg],
-            },
-        },
+        "robot": robot_block(scene, p),
         "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "software": __version__,
         **extra,
     }
+
+
+def port_base(scene: Scene, port: PortEntry | dict[str, Any]) -> tuple[list[float], list[float]]:
+    """(xyz [m], rpy [deg]) of the base ``port`` was simulated from, in the scene's world
+    frame: its ``base`` block in a search over robot bases, else the scene's base."""
+    p = as_port_entry(port)
+    if p is not None and p.base is not None and p.base.xyz_m is not None:
+        return [float(v) for v in p.base.xyz_m], [float(v) for v in p.base.rpy_deg or ()]
+    return [float(v) for v in scene.robot.base_xyz_m], [float(v) for v in scene.robot.base_rpy_deg]
+
+
+def robot_block(scene: Scene, port: PortEntry | dict[str, Any]) -> dict[str, Any]:
+    """The exported port's ``robot``: its name, ``base_pose`` (world frame) and
+    ``docking``: that pose in the operating table's terms (:mod:`.docking`)."""
+    from .docking import docking
+
+    xyz, rpy = port_base(scene, port)
+    out: dict[str, Any] = {"name": scene.robot.name, "base_pose": {"xyz_m": xyz, "rpy_deg": rpy}}
+    p = as_port_entry(port)
+    if p is not None and p.base is not None:
+        out["base_offset"] = dict(p.base.offset or {})
+    out["docking"] = docking(scene, xyz, rpy)
+    return out
 
 
 def trajectory_document(run, lower: np.ndarray, upper: np.ndarray) -> dict[str, Any]:

@@ -110,7 +110,17 @@ def planned_tip_path(scene: Scene, z_m: float, alpha_deg: float) -> np.ndarray:
 
 
 def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[str, Any]:
-    """The ``.mrk.json`` document of one port of a search (see the module)."""
+    """The ``.mrk.json`` document of one port of a search (see the module); a fourth
+    markup is the robot's base (the port's own, in a search over bases) with where to
+    dock it in the table's terms."""
+    import dataclasses
+
+    from ..case.scene import RobotPlacement
+    from .docking import docking, docking_words
+    from .export import port_base
+
+    xyz, rpy = port_base(scene, port)
+    at_base = dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
     z, a = float(port["z_m"]), float(port["alpha_deg"])
     port_b = np.asarray(port["position_m"], dtype=float)
     tumour_b = np.asarray(scene.tumor.center_m, dtype=float)
@@ -118,7 +128,7 @@ def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[
     what = "resilient optimum" if resilient else "port"
     name = f"z {z * 100:+.1f} cm, alpha {a:g} deg"
     pts = to_lps_mm(np.vstack([port_b, tumour_b, port_b]), scene)
-    tip = to_lps_mm(planned_tip_path(scene, z, a), scene)
+    tip = to_lps_mm(planned_tip_path(at_base, z, a), scene)
     common = f"portopt {__version__}, scene {scene.name!r} ({scene.hash()}); {frame}"
     points = _markup(
         "Fiducial",
@@ -145,4 +155,22 @@ def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[
         f"Planned tool-tip path (insertion, orientation, cut) from the port {name}. {common}.",
         (0.2, 1.0, 0.3),
     )
-    return {"@schema": SCHEMA_URL, "markups": [points, line, curve]}
+    dock = docking(scene, xyz, rpy)
+    base = _markup(
+        "Fiducial",
+        "robot base",
+        [
+            _point(
+                0,
+                "robot base",
+                to_lps_mm(np.asarray(xyz), scene)[0],
+                f"base origin; world pose xyz {[round(v, 4) for v in xyz]} m, rpy "
+                f"{[round(v, 2) for v in rpy]} deg",
+            )
+        ],
+        f"{docking_words(dock)} From the head end {dock['from_head_end_m'] * 1000:.0f} mm, "
+        f"from the edge {dock['from_edge_m'] * 1000:.0f} mm, yaw {dock['yaw_deg']:.1f} deg "
+        f"(towards the head: +). {common}.",
+        (0.95, 0.45, 0.1),
+    )
+    return {"@schema": SCHEMA_URL, "markups": [points, line, curve, base]}

@@ -25,6 +25,7 @@ from .summary import SCHEMA, Key, key
 
 __all__ = [
     "JSON_INDENT",
+    "BaseBlock",
     "ClearanceBlock",
     "ErrorsBlock",
     "LinkEntry",
@@ -333,6 +334,23 @@ class ResilienceBlock(_Record):
 
 
 @dataclass(frozen=True, kw_only=True)
+class BaseBlock(_Record):
+    """The robot base a port of a search over bases was simulated from: its pose in the
+    scene's world frame (``xyz_m`` [m], ``rpy_deg`` [deg]) and its ``offset`` from the
+    scene's base ({dx_m, dy_m, dyaw_deg})."""
+
+    xyz_m: tuple[float, ...] | None = _f(_VECTOR)
+    rpy_deg: tuple[float, ...] | None = _f(_VECTOR)
+    offset: Mapping[str, Any] | None = _f(_RAW)
+
+    @property
+    def offset_key(self) -> tuple[float, float, float]:
+        """(dx [m], dy [m], dyaw [deg]) of the offset."""
+        o = self.offset or {}
+        return (o.get("dx_m", 0.0), o.get("dy_m", 0.0), o.get("dyaw_deg", 0.0))
+
+
+@dataclass(frozen=True, kw_only=True)
 class PortEntry(_Record):
     """One port of a search: where it is (z [m], α [deg], ``position_m`` [m] in the base
     frame, unit ``direction``), whether it is feasible and why not, its blocks and rank."""
@@ -357,11 +375,18 @@ class PortEntry(_Record):
     fault: str | None = _f(_TEXT)
     resilience: ResilienceBlock | None = _f(_one(ResilienceBlock))
     rank: int | None = _f(_COUNT)
+    base: BaseBlock | None = _f(_one(BaseBlock))
+    rank_at_base: int | None = _f(_COUNT)
 
     @property
     def key(self) -> Key:
         """The canonical (z [m], α [deg]) key of the port."""
         return key(self.z_m, self.alpha_deg)  # type: ignore[arg-type]
+
+    @property
+    def pair(self) -> tuple[Key, tuple[float, float, float] | None]:
+        """The port's key and its base's offset (None: a search of one base)."""
+        return self.key, None if self.base is None else self.base.offset_key
 
     @property
     def F_star(self) -> float | None:
@@ -441,6 +466,7 @@ class SearchDocument(_Record):
     refined: RefinedBlock | None = _f(_one(RefinedBlock))
     table: tuple[TableRow, ...] | None = _f(_many(TableRow))
     stats: StatsBlock | None = _f(_one(StatsBlock))
+    bases: tuple[Mapping[str, Any], ...] | None = _f(_RAW)
     created: str | None = _f(_TEXT)
 
     @classmethod
@@ -462,20 +488,31 @@ class SearchDocument(_Record):
         """The JSON text, byte for byte as ``portopt search --out`` writes it."""
         return json.dumps(self.to_dict(), indent=JSON_INDENT, allow_nan=False) + "\n"
 
-    def entry(self, z_m: float, alpha_deg: float) -> PortEntry | None:
+    def entry(
+        self, z_m: float, alpha_deg: float, base: tuple[float, float, float] | None = None
+    ) -> PortEntry | None:
         """The port at (z [m], α [deg]): one of ``ports``, else the refined optimum
-        ``best_refined`` (a lattice port kept whole only there); None if neither."""
+        ``best_refined`` (a lattice port kept whole only there); None if neither. In a
+        search over robot bases, the pair from the base at offset ``base`` (dx [m], dy [m],
+        dyaw [deg]); ``base`` None: the best-ranked pair at that port."""
         k = key(z_m, alpha_deg)
-        for p in self.ports or ():
-            if p.key == k:
-                return p
+        hits = [
+            p for p in self.ports or ()
+            if p.key == k and (base is None or p.pair[1] == tuple(base))
+        ]  # fmt: skip
+        if hits:
+            return min(hits, key=lambda p: p.rank if p.rank is not None else 1 << 62)
         r = self.best_refined
-        return r if r is not None and r.key == k else None
+        if r is None or r.key != k:
+            return None
+        return r if base is None or r.pair[1] == tuple(base) else None
 
     def is_optimum(self, port: PortEntry) -> bool:
-        """Whether ``port`` is the resilient optimum: ``best`` or ``best_refined``."""
-        k = port.key
-        return any(b is not None and b.key == k for b in (self.best, self.best_refined))
+        """Whether ``port`` is the resilient optimum: ``best`` or ``best_refined`` (the
+        same base too, in a search over bases)."""
+        return any(
+            b is not None and b.pair == port.pair for b in (self.best, self.best_refined)
+        )
 
 
 def as_search_document(doc: SearchDocument | Mapping[str, Any]) -> SearchDocument:

@@ -9,7 +9,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,47 +32,9 @@ from .refine import FINE_ALPHA_STEP_DEG, FINE_Z_STEP_M, MAX_CLIMBS
 from .refine import seeds as refine_seeds
 from .refine import window as refine_window
 from .resilience import neighbours
+from .result import OWN_POOL_GRACE_S, SearchResult
 from .store import ResultStore, case_key
-from .summary import SCHEMA, Key, key, summarise
-
-#: When a search that made its own pool ends, how long a batch still running may take
-#: to finish [s] before its worker is terminated (its result is not used).
-OWN_POOL_GRACE_S = 2.0
-
-
-@dataclass
-class SearchResult:
-    """Everything a search reports (see :meth:`to_dict` for the JSON contract)."""
-
-    scene: Scene
-    config: ControllerConfig
-    ports: list[dict[str, Any]]
-    best: dict[str, Any] | None
-    best_plain: dict[str, Any] | None
-    table: list[dict[str, Any]]
-    stats: dict[str, Any]
-    resilience: bool
-    cancelled: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "schema": SCHEMA,
-            "software": __version__,
-            "scene": self.scene.to_dict(),
-            "scene_hash": self.scene.hash(),
-            "controller": self.config.to_dict(),
-            "resilience_enabled": self.resilience,
-            "cancelled": self.cancelled,
-            "ports": self.ports,
-            "best": self.best,
-            "best_plain": self.best_plain,
-            "table": self.table,
-            "stats": self.stats,
-            # Only what was asked for: `best_refined` and `refined` with refine=True (a
-            # search without refine writes neither key).
-            **self.extra,
-        }
+from .summary import Key, key, summarise
 
 
 def run_search(
@@ -93,6 +54,7 @@ def run_search(
     port_timeout_s: float | None = PORT_TIMEOUT_S,
     exhaustive: bool = False,
     refine: bool = False,
+    prove: Callable[[Key], dict[str, Any] | None] | None = None,
 ) -> SearchResult:
     """Simulate every grid port (and its 12 neighbours) and rank them.
 
@@ -103,9 +65,22 @@ def run_search(
     done, total)`` in this process; ``should_stop()`` polled between results (cancels);
     ``pool``: a warm :class:`WorkerPool` (default: one for this search); ``dask_address``: a
     dask scheduler instead; ``compute=False``: stored runs only; ``exhaustive``: every
-    neighbour (same answers); ``refine``: also the fine lattice (needs resilience).
+    neighbour (same answers); ``refine``: also the fine lattice (needs resilience);
+    ``prove(key)``: a location's summary known without simulating it (a port proven out
+    of reach), or None; not used with ``exhaustive``, counted in ``stats.proved``.
     Every argument in full: docs/method.md, ``search/run.py``.
     """
+    if scene.robot.base_grid is not None:
+        # Candidate bases: each searched as its own case by this function (module .bases).
+        from .bases import search_bases
+
+        return search_bases(
+            scene, run=run_search, resilience=resilience, workers=workers, config=config,
+            store_path=store_path, on_result=on_result, should_stop=should_stop,
+            progress=progress, batch_size=batch_size, dask_address=dask_address, pool=pool,
+            compute=compute, port_timeout_s=port_timeout_s, exhaustive=exhaustive,
+            refine=refine,
+        )  # fmt: skip
     t0 = time.perf_counter()
     config = config or ControllerConfig()
     if pool is None and dask_address is None:
@@ -204,7 +179,8 @@ def run_search(
         steps += summary.get("steps") or 0
         if summary.get("fault"):
             faults += 1
-        elif store is not None and not store_broken:
+        elif store is not None and not store_broken and not summary.get("proved"):
+            # (A proven result is not a simulation's: an exhaustive search must not reuse it.)
             try:
                 store.put(case, *k, {kk: vv for kk, vv in summary.items() if kk != "grid"})
             except sqlite3.Error as err:
@@ -243,6 +219,10 @@ def run_search(
         keys = [k for k in dict.fromkeys(keys) if k not in results]
         if not keys or not compute or cancelled:
             return
+        if prove is not None and not exhaustive:
+            keys = [k for k in keys if not _proved(k)]
+            if not keys:
+                return
         rounds += 1
         if client is not None:
             cancelled, workers = _run_dask(
@@ -256,6 +236,18 @@ def run_search(
         cancelled, c = _run_local(use, scene, scene_doc, config_doc, batches, deliver, should_stop)
         for name, v in c.items():
             counts[name] += v
+
+    proved = 0
+
+    def _proved(k: Key) -> bool:
+        """Deliver location k's result if ``prove`` knows it without a simulation."""
+        nonlocal proved
+        known = prove(k) if prove is not None else None
+        if known is None:
+            return False
+        proved += 1
+        deliver(known)
+        return True
 
     def score(new_ports: list[Key]) -> None:
         """Score ports like grid ports: the ports, then (shortcut) rounds of the neighbours
@@ -287,11 +279,11 @@ def run_search(
         return assemble_port(c, [results.get(n) for n in neigh_of[k]])
 
     refined: dict[str, Any] | None = None
-    grid_skipped = grid_done = 0
+    grid_skipped = grid_done = grid_proved = 0
     try:
         score(grid)
         # The grid's own problem ends here: what it skipped, what it simulated.
-        grid_skipped, grid_done = len(todo) - total_now(), done
+        grid_skipped, grid_done, grid_proved = len(todo) - total_now(), done, proved
         if refine and resilience and compute and not cancelled:
             refined = _refine(scene, grid, assemble_at, score, lambda: cancelled)
     finally:
@@ -322,7 +314,7 @@ def run_search(
     best = best_by(ports, rank_key_resilient) if resilience else best_plain
     wall = time.perf_counter() - t0
     stats = {
-        "simulations": grid_done - reused,
+        "simulations": grid_done - reused - grid_proved,
         "requested_simulations": requested,
         "unique_locations": len(todo),
         "shared_with_grid_or_other_neighbours": requested - len(todo),
@@ -350,6 +342,9 @@ def run_search(
         # None when there is a resilient optimum or resilience is off.
         "no_resilient_reason": no_resilient_reason(ports) if resilience and best is None else None,
     }
+    if prove is not None:
+        # Only when asked (a search over robot bases): locations known without simulating.
+        stats["proved"] = proved
 
     def slim(p: dict[str, Any] | None) -> dict[str, Any] | None:
         if p is None:
@@ -371,7 +366,7 @@ def run_search(
 
     extra: dict[str, Any] = {}
     if refine:
-        stats["refine_simulations"] = done - grid_done
+        stats["refine_simulations"] = done - grid_done - (proved - grid_proved)
         extra = {"best_refined": None, "refined": None}
         if refined is not None:
             fine = [p for p in (assemble_at(k) for k in refined["explored"]) if p is not None]

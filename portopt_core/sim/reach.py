@@ -156,3 +156,59 @@ def solve_reach(
     if best is None:
         raise ValueError("solve_reach needs at least one seed")
     return best
+
+
+@dataclass(frozen=True)
+class ReachBound:
+    """A proof that a port is out of the arm's reach, from the kinematic chain alone.
+
+    The shoulder S (joint 2's origin, on joint 1's axis: fixed in the world whatever the
+    joints) and the wrist W (joint 6's origin) are linked by links whose joint-to-joint
+    lengths are fixed, so ‖W − S‖ ≤ ``chain_m`` (their sum) at every configuration. At the
+    reach the tip is within ``tol_m`` of the port and the tool axis within ``tol_rad`` of
+    the insertion direction; joint 7 and the tip are rigid to joint 6 up to joint 7's turn
+    (the IGES straight), which puts W within ``slack_m`` of the point ``port − axial_m·d``.
+    So when ‖port − axial_m·d − S‖ − slack_m − tol_m − axial_m·tol_rad > chain_m, no
+    configuration reaches: :meth:`gap_m` > 0 proves it. All lengths [m], world frame.
+    """
+
+    shoulder_m: np.ndarray
+    chain_m: float
+    axial_m: float
+    slack_m: float
+    tol_m: float
+    tol_rad: float
+
+    @classmethod
+    def of(cls, robot: Robot, tol_m: float, tol_deg: float) -> ReachBound:
+        """The bound for ``robot`` (its base placed) and the reach tolerances."""
+        model = robot.model
+        placements = model.jointPlacements
+        j = robot.joint_ids
+        ids = [j[f"iiwa_joint_{i}"] for i in range(1, 8)]
+        # Joint k's origin sits at placement k in joint (k-1)'s frame: a fixed length.
+        chain = sum(float(np.linalg.norm(placements[ids[k]].translation)) for k in (2, 3, 4, 5))
+        o7 = float(np.linalg.norm(placements[ids[6]].translation))
+        # The tip in joint 7's frame with the IGES straight (its joints at 0).
+        data = model.createData()
+        pin.forwardKinematics(model, data, np.zeros(model.nq))
+        pin.updateFramePlacements(model, data)
+        tip7 = data.oMi[ids[6]].actInv(data.oMf[robot.tip_frame])
+        t = tip7.translation
+        u = tip7.rotation[:, 2]
+        axial = float(t @ u)
+        radial = float(np.linalg.norm(t - axial * u))
+        # S: joint 2's origin is on joint 1's axis, so q1 does not move it.
+        shoulder = (model.jointPlacements[ids[0]] * placements[ids[1]]).translation.copy()
+        if model.jointPlacements[ids[1]].translation[:2].any() or robot.model.joints[
+            ids[0]
+        ].shortname() not in ("JointModelRZ",):
+            raise ValueError("ReachBound assumes joint 2's origin on joint 1's z axis")
+        return cls(shoulder, chain, axial, radial + o7, float(tol_m), float(np.deg2rad(tol_deg)))
+
+    def gap_m(self, port: np.ndarray, direction: np.ndarray) -> float:
+        """How far [m] the reach's wrist would have to be beyond the chain's length; > 0:
+        provably out of reach (no configuration brings the tool to the port)."""
+        w = np.asarray(port, float) - self.axial_m * np.asarray(direction, float)
+        far = float(np.linalg.norm(w - self.shoulder_m))
+        return far - self.slack_m - self.tol_m - abs(self.axial_m) * self.tol_rad - self.chain_m
