@@ -617,6 +617,18 @@ class RobotView:
                 out.append(self.base * M if g.parentJoint == 0 else pin.SE3(M))
             return out
 
+    def set_base(self, base_transform: np.ndarray) -> None:
+        """Stand the robot at ``base_transform`` (4×4, world ← base [m]) and re-pose it:
+        joint 1's placement takes the base, as :class:`portopt_core.robot.model.Robot`
+        does (the meshes stay; only their poses are sent)."""
+        with self.lock:
+            old = self.base
+            self.base = pin.SE3(np.asarray(base_transform, dtype=float))
+            j1 = self.model.jointPlacements[1]
+            self.model.jointPlacements[1] = self.base * old.inverse() * j1
+        self.label.position = self.base.translation + np.array([0.0, -0.16, 0.0])
+        self.set_q(self.q)
+
     def set_q(self, q: np.ndarray) -> None:
         """Pose the meshes at joint angles q [rad] (12 values)."""
         self.q = np.asarray(q, dtype=float).copy()

@@ -18,6 +18,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import viser
 
 from portopt_core import testing
@@ -204,6 +205,25 @@ class SearchPanel:
             "every level of the task hierarchy. Off: the paper's controller, the arm only "
             "checked afterwards.",
         )
+        self.base_move = gui.add_number(
+            LABEL_BASE_MOVE, 0.0, min=0.0, max=BASE_MOVE_MAX_CM, step=1.0,
+            hint="Also search candidate robot bases: the base moved along the floor's x and "
+            "y by up to this much either way, in steps of 'base step'. 0: the case's base "
+            "alone.",
+        )  # fmt: skip
+        self.base_step = gui.add_number(
+            LABEL_BASE_STEP, 10.0, min=1.0, max=BASE_MOVE_MAX_CM, step=1.0,
+            hint="Spacing of the candidate bases on the floor [cm].",
+        )
+        self.base_turn = gui.add_number(
+            LABEL_BASE_TURN, 0.0, min=0.0, max=BASE_TURN_MAX_DEG, step=1.0,
+            hint="Also turn each candidate base about the vertical by up to this much "
+            "either way, in steps of 'yaw step'. 0: the case's yaw.",
+        )
+        self.base_yaw_step = gui.add_number(
+            LABEL_YAW_STEP, 15.0, min=1.0, max=BASE_TURN_MAX_DEG, step=1.0,
+            hint="Spacing of the candidate yaws [°].",
+        )
         self.run = gui.add_button(
             "Run search",
             color="green",
@@ -247,8 +267,6 @@ class SearchPanel:
         (:func:`no_resilient_text`), "" when it has one.
         """
         running = snap["running"]
-        self.run.disabled = running or bool(blocked)
-        self.cancel.disabled = not running
         total, done = snap["total"], snap["done"]
         self.progress.value = 100.0 * done / total if total else 0.0
         self.progress.animated = running
@@ -291,6 +309,10 @@ class SearchPanel:
         elif plan and not running:
             text += f"<div style='color:#555'>Run search will simulate {plan}.</div>"
         self.status.content = _status_html(text + scene_note)
+        # The buttons last: whoever waits on them (a tab, a test) then finds the bar and
+        # the status of the same state already sent.
+        self.run.disabled = running or bool(blocked)
+        self.cancel.disabled = not running
 
     def started(self) -> None:
         self._t0 = time.monotonic()
@@ -465,8 +487,43 @@ def _plan(region, resilience: bool) -> str:
 
 
 def plan_text(scene: Scene, resilience: bool) -> str:
-    """What Run search will simulate for ``scene``'s region (cached per region)."""
-    return _plan(scene.region, resilience)
+    """What Run search will simulate for ``scene``'s region (cached per region), at each
+    of its candidate bases."""
+    text = _plan(scene.region, resilience)
+    n = len(scene.robot.bases()) if scene.robot.base_grid is not None else 1
+    return text if n == 1 else f"at each of {n} robot bases, {text}"
+
+
+#: Labels of the base grid's inputs (the page's contract: tests find them by these).
+LABEL_BASE_MOVE = "base moves ± [cm]"
+LABEL_BASE_STEP = "base step [cm]"
+LABEL_BASE_TURN = "base turns ± [°]"
+LABEL_YAW_STEP = "yaw step [°]"
+BASE_MOVE_MAX_CM = 50.0
+BASE_TURN_MAX_DEG = 90.0
+
+
+def _symmetric(reach: float, step: float) -> tuple[float, float, float]:
+    """[−n·step, n·step, step] with n·step ≤ reach: a grid through 0 (0, 0, 0 if n = 0)."""
+    if not (reach > 0 and step > 0):
+        return (0.0, 0.0, 0.0)
+    n = int(np.floor(reach / step + 1e-9))
+    if n == 0:
+        return (0.0, 0.0, 0.0)
+    return (round(-n * step, 9), round(n * step, 9), round(step, 9))
+
+
+def base_grid_axes(panel: SearchPanel) -> dict[str, tuple[float, float, float]] | None:
+    """The ``robot.base_grid`` axes the panel's base inputs ask for (metres, degrees), or
+    None when they ask for the case's base alone."""
+    move = _symmetric(float(panel.base_move.value) / 100.0, float(panel.base_step.value) / 100.0)
+    turn = _symmetric(float(panel.base_turn.value), float(panel.base_yaw_step.value))
+    axes: dict[str, tuple[float, float, float]] = {}
+    if move[1] > 0:
+        axes["dx_m"] = axes["dy_m"] = move
+    if turn[1] > 0:
+        axes["dyaw_deg"] = turn
+    return axes or None
 
 
 def best_note(snap: dict, completeness: dict) -> str:

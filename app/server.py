@@ -33,7 +33,7 @@ from portopt_core import __version__
 from portopt_core.case.body import BODY_COLOR
 from portopt_core.case.io import default_scene
 from portopt_core.case.scene import Scene, scene_from_dict
-from portopt_core.errors import InputError, PortOptError
+from portopt_core.errors import InputError, PortOptError, SceneError
 from portopt_core.files import safe_filename
 from portopt_core.outputs.colours import (
     BY_LABEL,
@@ -51,12 +51,14 @@ from portopt_core.outputs.export import find_port, port_document, search_summary
 from portopt_core.outputs.figures import empty_figure, grid_map, step_curves
 from portopt_core.outputs.slicer import slicer_markups
 from portopt_core.search import Key, key, process_executor, run_search, stop_executor
+from portopt_core.search.bases import base_scene
 from portopt_core.search.resilience import neighbours
 from portopt_core.search.store import ResultStore, default_store_path, open_case
 from portopt_core.signals import StopRequest, exit_now, signal_name
 
 from . import serve_log, worker
 from .anatomy_view import has_meshes, organ_infos
+from .base_markers import BaseMarkers
 from .case_editor import CaseEditor
 from .clearance import (
     CLEAR_RGB,
@@ -90,6 +92,7 @@ from .scene_view import (
 from .search_panel import (
     SearchPanel,
     SearchRunner,
+    base_grid_axes,
     best_note,
     case_stale,
     colour_bar_note,
@@ -101,7 +104,7 @@ from .search_panel import (
     sentence,
     stale_reason,
 )
-from .state import SearchState
+from .state import SearchState, base_of
 from .stored_cases import StoredCases
 from .upload import CaseUploads
 from .viewers import Viewers
@@ -147,6 +150,19 @@ def stored_case_error(message: str) -> str:
             "(<i>Case → Load scene JSON</i>); its stored results stay in the store."
         )
     return text
+
+
+def _base_note(base: dict[str, Any], scene: Scene) -> str:
+    """The selected pair's robot base, and where to dock it, above the port's numbers."""
+    from portopt_core.outputs.docking import docking, docking_words
+
+    o = base["offset"]
+    words = docking_words(docking(scene, base["xyz_m"], base["rpy_deg"]))
+    return (
+        "<div style='font-size:0.8em;padding:2px 4px;color:#333'>Robot base: moved "
+        f"dx {o['dx_m'] * 100:+.0f} cm, dy {o['dy_m'] * 100:+.0f} cm, yaw "
+        f"{o['dyaw_deg']:+g}° from the case's. {html.escape(words)}</div>"
+    )
 
 
 def _url(host: str, port: int) -> str:
@@ -296,7 +312,10 @@ class App:
         self.case_view.set_torso_visible(scene.skin is None)  # see "Show torso cylinder"
         self.case_view.draw(scene)
         self.robot_view = RobotView(self.server, scene)
+        #: The base offset the robot stands at in the view (None: the case's own base).
+        self._robot_base: tuple[float, float, float] | None = None
         self.markers = PortMarkers(self.server, self.select)
+        self.base_markers = BaseMarkers(self.server, self._on_base_click)
         self.runner = SearchRunner(
             self.state, workers, self._on_search_event, store_path=self.store_path
         )
@@ -340,15 +359,21 @@ class App:
         self.legends: dict[int, Any] = {}  # client id -> that tab's legend panel
         # client id -> (that tab's legend HTML handle, its layout state)
         self._legend_html: dict[int, tuple[Any, dict[str, str]]] = {}
+        #: ids of the tabs whose connect callback has run to its end
+        self.ready_clients: set[int] = set()
 
         @s.on_client_connect
         def _(client: viser.ClientHandle) -> None:
             self._camera_to(client)
             self.viewers.connect(client)
             self._legend_for(client)
+            # Last: a tab counts as ready once its camera, viewer and legend are set (viser
+            # lists a client before it runs this callback).
+            self.ready_clients.add(client.client_id)
 
         @s.on_client_disconnect
         def _(client: viser.ClientHandle) -> None:
+            self.ready_clients.discard(client.client_id)
             self.viewers.disconnect(client)
             self.legends.pop(client.client_id, None)
             self._legend_html.pop(client.client_id, None)
@@ -602,7 +627,10 @@ class App:
         """
         with self._run_lock:
             with self.lock:
-                scene = self.scene
+                scene, why = self.search_scene()
+                if why:  # the Run button is off then; a call racing the redraw lands here
+                    self._notify("Run search is off", why)
+                    return self.state.run_id
                 self._colour_for(resilience)
                 self.search_panel.run.disabled = True
                 self.search_panel.cancel.disabled = False
@@ -610,9 +638,55 @@ class App:
             # redraw loop and the other tabs' callbacks must not wait for it.
             self.avoidance = avoidance  # the replays simulate with the search's controller
             run_id = self.runner.start(scene, resilience, refine, avoidance)
+            self.base_markers.set_bases(scene)
             self.search_panel.started()
             self._touch(map_too=True)
             return run_id
+
+    def search_scene(self) -> tuple[Scene, str]:
+        """(the scene Run search searches, why it cannot run ("" if it can)): the case
+        with the candidate bases the Search panel's base inputs ask for."""
+        axes = base_grid_axes(self.search_panel)
+        if axes is None:
+            return self.scene, ""
+        try:
+            return self.scene.with_base_grid(**axes), ""
+        except SceneError as err:
+            return self.scene, f"the candidate robot bases: {err}"
+
+    def _searched_case(self) -> Scene | None:
+        """The case the last search searched, without its candidate bases (those are the
+        Search panel's choice, not an edit of the case): what staleness compares."""
+        st = self.state.scene
+        if st is None or st.robot.base_grid is None:
+            return st
+        return base_scene(st, (0.0, 0.0, 0.0))
+
+    def _on_base_click(self, offset: tuple[float, float, float], client: Any) -> None:
+        """A click on a candidate base: the robot stands there, its map is shown."""
+        self.choose_base(offset)
+
+    def choose_base(self, offset: tuple[float, float, float]) -> bool:
+        """Show base ``offset``'s results (its map, the robot standing there; the selected
+        port re-simulated from it); False if the last search has no such base."""
+        with self.lock:
+            if not self.state.set_base(offset):
+                return False
+            self._place_robot()
+            if self.selected is not None:
+                self._request_replay(self.selected)
+            self._touch(map_too=True)
+            return True
+
+    def _place_robot(self) -> None:
+        """Stand the robot at the base in view (the case's base without a base grid)."""
+        base = self.state.base
+        if base == self._robot_base:
+            return
+        self._robot_base = base
+        placed = self.scene.robot if base is None else self.scene.robot.at_offset(*base)
+        self.robot_view.set_base(placed.base_transform())
+        self.base_markers.choose(base)
 
     def _colour_for(self, resilience: bool) -> None:
         """Colour by a measure the coming results have (no F* without resilience)."""
@@ -743,6 +817,9 @@ class App:
             self._refresh_legends()
             self.markers.set_ports(scene, [key(z, a) for z, a in scene.region.ports()])
             self.markers.mark("selected", scene, None)
+            if not keep_results:
+                self.base_markers.set_bases(None)
+                self._robot_base = None
             self.robot_view.set_q(np.zeros(12))
             self.curves.figure = empty_figure("Select a port to see c, δ, s per step.")
             self._request_reach()
@@ -773,8 +850,10 @@ class App:
             self.case.set_hidden(name, not visible)
 
     def _on_select_best(self, event) -> None:
-        best, plain = self.state.best()
+        best, plain = self.state.best_pair()
         target = best or plain
+        if target is not None and base_of(target) is not None:
+            self.choose_base(base_of(target))  # the pair: its base first
         if target is None:
             if event.client is not None:
                 event.client.add_notification(
@@ -800,15 +879,17 @@ class App:
         with self.lock:
             self.selected = k
             self.markers.mark("selected", self.scene, k)
-            self._refresh_port_panel()
+            # The replay first: the panel then says "simulating…" while it runs.
             self._request_replay(k)
+            self._refresh_port_panel()
             self._map_dirty = True
             self._dirty.set()
 
     def _replay_scene(self, k: Key) -> Scene:
         st = self.state.scene
         if st is not None and self.state.port(k) is not None:
-            return st
+            # A search over bases: the port at the base in view, simulated from there.
+            return st if self.state.base is None else base_scene(st, self.state.base)
         return self.scene
 
     def _request_replay(self, k: Key) -> None:
@@ -884,7 +965,7 @@ class App:
         notes, optimum_ok = port_notes(
             self.state.snapshot(),
             self.state.completeness(),
-            stale_reason(self.state.scene, self.scene, True) if from_search else "",
+            stale_reason(self._searched_case(), self.scene, True) if from_search else "",
             is_best=is_best and self.state.resilience,
             is_plain=is_plain,
         )
@@ -894,6 +975,8 @@ class App:
             # the skin said plainly), the field after it.
             port = {**port, "reason": plain_words(str(port["reason"]), scene)}
         off = self.markers.off_skin.get(k, "") if k is not None else ""
+        if port is not None and port.get("base"):
+            notes += _base_note(port["base"], self.scene)
         self.port_info.content = notes + port_html(
             k,
             port,
@@ -914,7 +997,7 @@ class App:
             and self.state.document is not None
             and self.state.port(k) is not None
             # Numbers of a case edited since would be exported for the wrong case.
-            and not case_stale(self.state.scene, self.scene)
+            and not case_stale(self._searched_case(), self.scene)
         )
         self.export.disabled = not exportable
 
@@ -924,7 +1007,7 @@ class App:
         doc = self.state.document
         if k is None or doc is None:
             return None
-        port, is_best = find_port(doc, *k)
+        port, is_best = find_port(doc, *k, base=self.state.base)
         # The scene as the search document holds it: exactly what `portopt export` uses.
         scene = scene_from_dict(doc["scene"])
         return port_document(port, scene, is_best, search=search_summary(doc, scene))
@@ -936,7 +1019,7 @@ class App:
         doc = self.state.document
         if k is None or doc is None:
             return None
-        port, is_best = find_port(doc, *k)
+        port, is_best = find_port(doc, *k, base=self.state.base)
         return slicer_markups(port, scene_from_dict(doc["scene"]), is_best)
 
     def _on_export(self, event) -> None:
@@ -1061,6 +1144,10 @@ class App:
         )
 
     def unreachable(self, k: Key) -> bool:
+        """Whether the reach check (from the case's own base) found port k out of reach;
+        False while another base is in view (its reach is the search's)."""
+        if self.state.base not in (None, (0.0, 0.0, 0.0)):
+            return False
         r = self._reach.get(k)
         return bool(r)
 
@@ -1092,12 +1179,13 @@ class App:
             snap = self.state.snapshot()
             running_changed = snap["running"] != getattr(self, "_was_running", None)
             self._was_running = snap["running"]
-            stale = stale_reason(self.state.scene, self.scene, snap["ports"] > 0)
+            stale = stale_reason(self._searched_case(), self.scene, snap["ports"] > 0)
+            to_search, base_why = self.search_scene()
             self.search_panel.show(
                 snap,
-                blocked=run_blocker(self.region, self.case),
+                blocked=run_blocker(self.region, self.case) or base_why,
                 stale=stale,
-                plan=plan_text(self.scene, bool(self.search_panel.resilience.value)),
+                plan=plan_text(to_search, bool(self.search_panel.resilience.value)),
                 refined=refined_text(self.state.document),
                 no_resilient=no_resilient_text(self.state.document),
             )
@@ -1107,6 +1195,8 @@ class App:
                 return
             self._version_drawn = snap["version"]
             measure = BY_LABEL[self.colour_by.value]
+            self._place_robot()  # a finished search over bases shows its best pair's base
+            self._colour_bases(measure)
             keys = self.markers.keys
             ports = [self.state.port(k) for k in keys]
             unreach = [self.unreachable(k) for k in keys]
@@ -1136,13 +1226,24 @@ class App:
             self._maybe_ports()
             empty = None if scale else colour_bar_note(snap, measure.key, self.state.document)
             self.colour_bar.content = colour_bar_html(scale, measure, empty)
-            self.select_best.disabled = bk is None and pk is None
+            # Over every base: Select best brings the best pair's base into view.
+            self.select_best.disabled = not any(self.state.best_pair())
             self.select_refined.disabled = self.state.refined() is None
             self.download_search.disabled = self.state.document is None
             self.download_report.disabled = self.state.document is None
             self._refresh_port_panel()
             self._map_dirty = True
             self._maybe_map()
+
+    def _colour_bases(self, measure) -> None:
+        """Colour the candidate bases by their best port's value of ``measure`` (a scale
+        over the bases' optima; white while a base has none)."""
+        offsets = self.base_markers.offsets
+        if not offsets:
+            return
+        best = self.state.base_best()
+        colours, _scale = port_colours([best.get(o) for o in offsets], measure)
+        self.base_markers.set_colours(colours)
 
     def _maybe_ports(self) -> None:
         """Draw the ports' colours, sizes and optima rings, at most every PORTS_PERIOD_S

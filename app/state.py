@@ -46,8 +46,27 @@ def search_size(scene, resilience: bool) -> tuple[int, int]:
     return len(grid), len(seen)
 
 
+#: A robot base's offset from the scene's (dx [m], dy [m], dyaw [deg]); None: a search
+#: of the scene's base alone.
+BaseKey = tuple[float, float, float] | None
+
+
+def base_of(entry: dict[str, Any]) -> BaseKey:
+    """The offset of the base a summary or port entry was simulated from (None: none)."""
+    b = entry.get("base")
+    if not b:
+        return None
+    o = b["offset"]
+    return (o["dx_m"], o["dy_m"], o["dyaw_deg"])
+
+
 class SearchState:
-    """Results of the current (or last) search, keyed by (z [m], α [deg])."""
+    """Results of the current (or last) search, keyed by (z [m], α [deg]).
+
+    A search over robot bases keeps each base's results apart; ``summaries`` and
+    ``ports`` are those of the base in view (``base``: set_base), so every reader of
+    one base's map is unchanged. ``best_pair`` is over all bases.
+    """
 
     def __init__(self) -> None:
         self.lock = threading.RLock()
@@ -65,6 +84,13 @@ class SearchState:
         self.grid: list[Key] = []
         self.summaries: dict[Key, dict[str, Any]] = {}
         self.ports: dict[Key, dict[str, Any]] = {}
+        #: The candidate bases (offsets; [None] without a base grid), the one in view, and
+        #: each one's (summaries, ports).
+        self.bases: list[BaseKey] = [None]
+        self.base: BaseKey = None
+        self._views: dict[BaseKey, tuple[dict, dict]] = {None: (self.summaries, self.ports)}
+        #: Whether the page chose the base in view (else the search's best pair shows).
+        self.base_chosen = False
         self.result: SearchResult | None = None
         #: The finished search's ``portopt.search/1`` document, as JSON and typed.
         self.document: dict[str, Any] | None = None
@@ -83,9 +109,13 @@ class SearchState:
             self.error = ""
             self.done = 0
             self.grid = [key(z, a) for z, a in scene.region.ports()]
-            self.total = self.unique = search_size(scene, resilience)[1]
-            self.summaries = {}
-            self.ports = {}
+            self.bases = (
+                [o for o, _p in scene.robot.bases()] if scene.robot.base_grid else [None]
+            )
+            self.total = self.unique = search_size(scene, resilience)[1] * len(self.bases)
+            self._views = {b: ({}, {}) for b in self.bases}
+            self.base_chosen = False
+            self._view(self.bases[0])
             self.result = None
             self.document = None
             self.search = None
@@ -98,13 +128,17 @@ class SearchState:
             if run_id != self.run_id or not self.running:
                 return False
             k = key(summary["z_m"], summary["alpha_deg"])
-            self.summaries[k] = {kk: vv for kk, vv in summary.items() if kk != "grid"}
+            view = self._views.get(base_of(summary))
+            if view is None:
+                return False
+            summaries, ports = view
+            summaries[k] = {kk: vv for kk, vv in summary.items() if kk != "grid"}
             self.done, self.total = done, total
             touched = [k] if k in self._grid_set() else []
             if self.resilience:
                 touched += [g for g in self._owners(k)]
             for g in dict.fromkeys(touched):
-                self._assemble(g)
+                self._assemble(g, summaries, ports)
             self.version += 1
             return True
 
@@ -113,23 +147,34 @@ class SearchState:
         with self.lock:
             if run_id != self.run_id:
                 return False
-            self.running = False
+            # ``document`` and ``running`` are what waiters poll (without the lock): they
+            # change last, once everything they announce is in place.
             self.error = error
             if result is not None:
+                document = result.to_dict()
                 self.result = result
-                self.document = result.to_dict()
-                self.search = SearchDocument.from_dict(self.document)
+                self.search = SearchDocument.from_dict(document)
                 self.cancelled = result.cancelled
-                self.ports = {key(p["z_m"], p["alpha_deg"]): p for p in self.document["ports"]}
+                final: dict[BaseKey, dict[Key, dict[str, Any]]] = {b: {} for b in self.bases}
+                for p in document["ports"]:
+                    final.setdefault(base_of(p), {})[key(p["z_m"], p["alpha_deg"])] = p
+                self._views = {b: (self._views.get(b, ({}, {}))[0], final[b]) for b in final}
+                best = document.get("best") or document.get("best_plain")
+                # The best pair's base comes into view unless the page chose one.
+                shown = base_of(best) if best and not self.base_chosen else self.base
+                self._view(shown if shown in self._views else self.bases[0])
                 # The counters follow the search's own result: simulations that finished
                 # after Cancel are in it (and in its ports) although their live results
                 # were dropped, so the live count would read fewer simulations than the
                 # ports they scored.
                 st = result.stats
-                self.done = int(st["simulations"]) + int(st["reused"])
+                # (+ the locations proven out of reach from a base: delivered, not simulated)
+                self.done = int(st["simulations"]) + int(st["reused"]) + int(st.get("proved", 0))
                 # Locations the search skipped (no answer depended on them) are not work
                 # left: a finished search's bar is full.
                 self.total = int(st["unique_locations"]) - int(st.get("skipped", 0))
+                self.document = document
+            self.running = False
             self.version += 1
             return True
 
@@ -139,8 +184,10 @@ class SearchState:
             self.run_id += 1
             self.running = False
             self.scene = None
-            self.summaries = {}
-            self.ports = {}
+            self.bases = [None]
+            self._views = {None: ({}, {})}
+            self.base_chosen = False
+            self._view(None)
             self.result = None
             self.document = None
             self.search = None
@@ -169,10 +216,48 @@ class SearchState:
                 return None
             return self.document["best_refined"]
 
-    def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
-        """(resilient optimum, plain optimum) — the search's own once it has ended."""
+    def set_base(self, base: BaseKey) -> bool:
+        """Bring base ``base``'s results into view (the page chose it); False if the
+        search has no such base."""
         with self.lock:
-            if self.search is not None:
+            if base not in self._views:
+                return False
+            self.base_chosen = True
+            self._view(base)
+            self.version += 1
+            return True
+
+    def base_best(self) -> dict[BaseKey, dict[str, Any] | None]:
+        """Each base's resilient optimum (plain without resilience), live or final."""
+        with self.lock:
+            rk = rank_resilient if self.resilience else rank_plain
+            out: dict[BaseKey, dict[str, Any] | None] = {}
+            for b, (_s, ports) in self._views.items():
+                ok = [p for p in ports.values() if rk(p)[0] == 0]
+                out[b] = min(ok, key=rk) if ok else None
+            return out
+
+    def best_pair(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        """(resilient optimum, plain optimum) over every base: entries with their
+        ``base`` block in a search over bases (the search's own once it has ended)."""
+        with self.lock:
+            if len(self._views) == 1:
+                return self.best()
+            if self.document is not None:
+                return self.document.get("best"), self.document.get("best_plain")
+            ports = [p for _s, ps in self._views.values() for p in ps.values()]
+            plain = [p for p in ports if rank_plain(p)[0] == 0]
+            best_plain = min(plain, key=rank_plain) if plain else None
+            if not self.resilience:
+                return best_plain, best_plain
+            res = [p for p in ports if rank_resilient(p)[0] == 0]
+            return (min(res, key=rank_resilient) if res else None), best_plain
+
+    def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        """(resilient optimum, plain optimum) — the search's own once it has ended; in a
+        search over bases, those of the base in view."""
+        with self.lock:
+            if self.search is not None and len(self._views) == 1:
                 b, bp = self.search.best, self.search.best_plain
                 return (
                     self.ports.get(b.key) if b else None,
@@ -192,6 +277,8 @@ class SearchState:
             p = self.ports.get(k)
             if p is None:
                 return None, len(self.ports)
+            if "rank_at_base" in p:  # a search over bases: the rank at the base in view
+                return p["rank_at_base"], len(self.ports)
             if "rank" in p:
                 return p["rank"], len(self.ports)
             rk = rank_resilient if self.resilience else rank_plain
@@ -253,14 +340,18 @@ class SearchState:
         self._grid_set()
         return self._owner_map.get(k, [])
 
-    def _assemble(self, g: Key) -> None:
-        center = self.summaries.get(g)
+    def _view(self, base: BaseKey) -> None:
+        self.base = base
+        self.summaries, self.ports = self._views[base]
+
+    def _assemble(self, g: Key, summaries: dict, ports: dict) -> None:
+        center = summaries.get(g)
         if center is None:
             return
         if not self.resilience:
-            self.ports[g] = dict(center, resilience=None)
+            ports[g] = dict(center, resilience=None)
             return
         # Neighbours not (yet) simulated are None: the engine's own rule then says whether
         # F* is already decided (an infeasible centre or neighbour) or still open.
         ns = [key(z, a) for z, a in neighbours(*g)]
-        self.ports[g] = assemble_port(center, [self.summaries.get(n) for n in ns])
+        ports[g] = assemble_port(center, [summaries.get(n) for n in ns])

@@ -490,7 +490,10 @@ def open_ready_tab(browser, app, errors: PageErrors, clients: int, width=1024, h
     pg.locator("canvas[data-engine]").wait_for(state="visible", timeout=STATE_TIMEOUT_MS)
     button(pg, "Run search").wait_for(timeout=STATE_TIMEOUT_MS)
     wait_for(
-        lambda: len(app.server.get_clients()) == clients, STATE_TIMEOUT_S, "the tab's connection"
+        lambda: len(app.server.get_clients()) == clients
+        and set(app.server.get_clients()) <= app.ready_clients,
+        STATE_TIMEOUT_S,
+        "the tab's connection (and the app's set-up of it)",
     )
     return pg
 

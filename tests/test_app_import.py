@@ -665,6 +665,7 @@ def test_the_tumour_is_placed_in_the_page_by_a_click_on_an_organ(fresh, browser,
             page.get_by_label(label, exact=True).first.wait_for(timeout=STATE_TIMEOUT_MS)
         # Click the liver's top in the canvas, seen from above.
         step = app.case.tumour
+        assert app.wait_until(lambda: step.open, STATE_TIMEOUT_S)  # its preview is set
         (cr, ca, cs), (_sr, sa, _ss) = BLOBS["liver"]
         from portopt_app.tumour_step import ras_mm_to_base
 

@@ -377,8 +377,15 @@ def quick_search(app, page):
     app.search_panel.resilience.value = False
     app.run_search(resilience=False)
     wait_for(lambda: app.state.document is not None and not app.state.running, 120, "the search")
-    wait_for(lambda: "best_plain" in app.markers.marked, STATE_TIMEOUT_S, "the optimum's ring")
-    return app.state.document
+    doc = app.state.document
+    final = key(doc["best_plain"]["z_m"], doc["best_plain"]["alpha_deg"])
+    # The search's own optimum (not the "best so far" ring drawn while it ran).
+    wait_for(
+        lambda: app.markers.marked.get("best_plain", (None,))[0] == final,
+        STATE_TIMEOUT_S,
+        "the optimum's ring",
+    )
+    return doc
 
 
 @needs_chromium
