@@ -1077,7 +1077,8 @@ class App:
         )
         # In the helper process: the report simulates the port and builds figures, which
         # would hold this process's GIL away from the page for seconds.
-        fut = self.helper.submit(worker.render_report, doc, k)
+        base = self.state.base if k is not None and k == self.selected else None
+        fut = self.helper.submit(worker.render_report, doc, k, base)
 
         def done(f: Future) -> None:
             if self._closing:

@@ -105,14 +105,19 @@ def simulate_port(
     return {"summary": summarise(run), "trajectory": traj, "without_avoidance": without}
 
 
-def render_report(search_doc: dict[str, Any], port: tuple[float, float] | None) -> str:
+def render_report(
+    search_doc: dict[str, Any],
+    port: tuple[float, float] | None,
+    base: tuple[float, float, float] | None = None,
+) -> str:
     """The case report (HTML) of a search for ``port`` (z [m], α [deg]; None: the
-    search's best), exactly what ``portopt report`` writes from the same search."""
+    search's best) from robot base ``base`` (a search over bases: the base in view),
+    exactly what ``portopt report`` writes from the same search."""
     from portopt_core.case.scene import scene_from_dict
     from portopt_core.outputs import case_report
 
     scene = scene_from_dict(search_doc["scene"])
-    return case_report.render_report(search_doc, scene, port=port)
+    return case_report.render_report(search_doc, scene, port=port, base=base)
 
 
 def _n_free(tr) -> int:

@@ -107,7 +107,11 @@ def test_bases_are_searched_drawn_chosen_by_a_click_and_the_best_pair_selected(a
             "the robot at the best base",
         )
         # A click on another base's disc in the canvas (seen from above) moves the robot.
-        other = next(o for o in offsets if o != best_off)
+        with_port = {
+            (b["offset"]["dx_m"], b["offset"]["dy_m"], b["offset"]["dyaw_deg"])
+            for b in doc["bases"] if b["best_plain"] is not None
+        }  # fmt: skip
+        other = next(o for o in offsets if o != best_off and o in with_port)
         target = _base_xyz(app, other)
         look_at(app, target, target + np.array([0.0, -0.05, 1.2]))
         wait_canvas_settled(page, app)
@@ -127,6 +131,19 @@ def test_bases_are_searched_drawn_chosen_by_a_click_and_the_best_pair_selected(a
         )
         assert len(app.state.ports) == 3
         page.screenshot(path="/tmp/portopt_bases_clicked.png")
+        # The report of a port at the base in view is that pair's (the app's Download
+        # report renders it so in its helper: app/worker.render_report).
+        import html
+
+        from portopt_app import worker
+
+        from portopt_core.outputs.docking import docking, docking_words
+
+        with_result = [k for k, p in app.state.ports.items() if p.get("metrics")]
+        assert with_result, "a port of the clicked base with a result"
+        text = worker.render_report(doc, with_result[0], other)
+        words = docking_words(docking(app.scene, target, [0.0, 0.0, 0.0]))
+        assert html.escape(words) in text
         # Select best: the best pair (its base back in view, its port selected).
         button(page, "Select best").click()
         wait_for(lambda: app.state.base == best_off, STATE_TIMEOUT_S, "Select best's base")

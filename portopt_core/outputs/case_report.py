@@ -108,10 +108,17 @@ def check_search_document(doc: Any, where: str = "--run") -> dict[str, Any]:
     return doc
 
 
-def choose_port(doc: SearchDocument, scene: Scene, port: tuple[float, float] | None) -> PortEntry:
+def choose_port(
+    doc: SearchDocument,
+    scene: Scene,
+    port: tuple[float, float] | None,
+    base: tuple[float, float, float] | None = None,
+) -> PortEntry:
     """The search's entry of ``port`` (z [m], α [deg]); None: its ``best`` (the resilient
-    optimum), else ``best_plain``. InputError when the port is not one of the search's
-    region, was not simulated (a cancelled search), or has no result (metrics None)."""
+    optimum), else ``best_plain``. In a search over robot bases, ``base`` (its offset)
+    picks the pair's base; None: the best pair's, or the best-ranked pair at ``port``.
+    InputError when the port is not one of the search's region, was not simulated (a
+    cancelled search), or has no result (metrics None)."""
     if port is None:
         best = doc.best or doc.best_plain
         if best is None:
@@ -121,8 +128,10 @@ def choose_port(doc: SearchDocument, scene: Scene, port: tuple[float, float] | N
     k = key(z, a)
     # A grid port, or the refined optimum; in a search over bases the best's own pair, or
     # the best-ranked pair at --z/--alpha.
-    best = doc.best or doc.best_plain
-    p = doc.entry(z, a, best.pair[1] if best is not None and best.key == k else None)
+    if base is None:
+        best = doc.best or doc.best_plain
+        base = best.pair[1] if best is not None and best.key == k else None
+    p = doc.entry(z, a, base)
     if p is not None:
         if not p.metrics:
             raise InputError(
@@ -775,6 +784,7 @@ def render_report(
     *,
     port: tuple[float, float] | None = None,
     trajectory: dict[str, Any] | None = None,
+    base: tuple[float, float, float] | None = None,
 ) -> str:
     """The case report of ``search_doc`` (``portopt.search/1``) as one self-contained HTML page.
 
@@ -787,6 +797,8 @@ def render_report(
         trajectory: that port's recorded run, a ``portopt.trajectory/1`` document or the
             app's trajectory dict; None: the port is simulated here (~2–3 s), which also
             checks that the search's numbers still hold.
+        base: in a search over robot bases, the offset of the pair's base (None: the
+            best pair's, or the best-ranked pair at ``port``).
 
     Raises:
         InputError: not a search document, a port not in the search or without a result.
@@ -795,7 +807,7 @@ def render_report(
     raw = search_doc.to_dict() if isinstance(search_doc, SearchDocument) else search_doc
     check_search_document(raw, "search")
     doc = SearchDocument.from_dict(raw)
-    chosen = choose_port(doc, scene, port)
+    chosen = choose_port(doc, scene, port, base)
     ck = chosen.key
     # A search over robot bases: the port's own base simulates it, and its base's ports
     # make the maps and the region's counts (the other bases' are listed in section 1).
