@@ -245,13 +245,7 @@ class SearchState:
                 return self.best()
             if self.document is not None:
                 return self.document.get("best"), self.document.get("best_plain")
-            ports = [p for _s, ps in self._views.values() for p in ps.values()]
-            plain = [p for p in ports if rank_plain(p)[0] == 0]
-            best_plain = min(plain, key=rank_plain) if plain else None
-            if not self.resilience:
-                return best_plain, best_plain
-            res = [p for p in ports if rank_resilient(p)[0] == 0]
-            return (min(res, key=rank_resilient) if res else None), best_plain
+            return self._optima([p for _s, ps in self._views.values() for p in ps.values()])
 
     def best(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         """(resilient optimum, plain optimum) — the search's own once it has ended; in a
@@ -263,13 +257,16 @@ class SearchState:
                     self.ports.get(b.key) if b else None,
                     self.ports.get(bp.key) if bp else None,
                 )
-            ports = list(self.ports.values())
-            plain = [p for p in ports if rank_plain(p)[0] == 0]
-            best_plain = min(plain, key=rank_plain) if plain else None
-            if not self.resilience:
-                return best_plain, best_plain
-            res = [p for p in ports if rank_resilient(p)[0] == 0]
-            return (min(res, key=rank_resilient) if res else None), best_plain
+            return self._optima(list(self.ports.values()))
+
+    def _optima(self, ports: list[dict[str, Any]]) -> tuple[dict | None, dict | None]:
+        """(resilient, plain) optimum of ``ports`` by the engine's ranking rules."""
+        plain = [p for p in ports if rank_plain(p)[0] == 0]
+        best_plain = min(plain, key=rank_plain) if plain else None
+        if not self.resilience:
+            return best_plain, best_plain
+        res = [p for p in ports if rank_resilient(p)[0] == 0]
+        return (min(res, key=rank_resilient) if res else None), best_plain
 
     def rank_of(self, k: Key) -> tuple[int | None, int]:
         """(rank of port k, number of ranked ports) in the current ranking."""
