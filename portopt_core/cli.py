@@ -35,11 +35,36 @@ FLAG_OF_FIELD = {
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with the contract's one-line errors (exit 2, no usage dump)."""
+    """argparse with the contract's one-line errors (exit 2, no usage dump). A
+    subcommand's parser refuses an unknown flag itself, before argparse's checks of the
+    required ones, with the nearest flag it has ("did you mean --out?") and its own help
+    (``portopt search --help``, not ``portopt --help``)."""
 
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"error: {_one_line(message)} (see: {self.prog} --help)\n")
         raise SystemExit(2)
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        if self._subparsers is None and args is not None:  # a subcommand's own parser
+            self._check_flags(list(args))
+        return super().parse_known_args(args, namespace)
+
+    def _check_flags(self, args: list[str]) -> None:
+        import difflib
+
+        known = [s for a in self._actions for s in a.option_strings]
+        for tok in args:
+            if tok == "--":
+                return
+            if not tok.startswith("--"):
+                continue
+            name = tok.split("=", 1)[0]
+            if name in known or any(k.startswith(name) for k in known):
+                continue  # a flag, or an abbreviation argparse resolves (or calls ambiguous)
+            hint = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
+            self.error(
+                f"unrecognized argument {name}" + (f"; did you mean {hint[0]}?" if hint else "")
+            )
 
 
 def _one_line(message: str) -> str:
@@ -541,27 +566,29 @@ def _search(args: argparse.Namespace, stop: StopRequest) -> int:
             + "; their reasons say why, the cause is logged above)\n"
         )
     if best is not None:
-        sys.stderr.write(
-            f"best port: z = {best['z_m'] * 100:.1f} cm, alpha = {best['alpha_deg']:.1f} deg"
-            f"{_at_base(best)}\n"
-        )
+        sys.stderr.write(f"best port: {_where(best)}{_at_base(best)}\n")
     if best is None and st.get("no_resilient_reason"):
         sys.stderr.write(f"{st['no_resilient_reason']}\n")
     if plain is not None and res.resilience:
         sys.stderr.write(
-            f"best plain (not resilient): z = {plain['z_m'] * 100:.1f} cm, "
-            f"alpha = {plain['alpha_deg']:.1f} deg{_at_base(plain)}\n"
+            f"best plain (not resilient): {_where(plain)}{_at_base(plain)}\n"
         )
     if args.refine:
         r = res.extra.get("best_refined")
         sys.stderr.write(
             "refined (1 cm / 1 deg): no port with a full F* to refine round\n"
             if r is None
-            else f"best refined: z = {r['z_m'] * 100:.1f} cm, alpha = {r['alpha_deg']:.1f} deg "
-            f"({st['refine_simulations']} more simulations)\n"
+            else f"best refined: {_where(r)} ({st['refine_simulations']} more simulations)\n"
         )
     sys.stderr.write(f"wrote {out}\n")
     return 130 if res.cancelled else 0
+
+
+def _where(port: dict[str, Any]) -> str:
+    """A port in the units of the flags that take it: "z = 0.1 m, alpha = 100 deg
+    (--z 0.1 --alpha 100)", so that it can be pasted into export and report."""
+    z, a = float(port["z_m"]), float(port["alpha_deg"])
+    return f"z = {z:g} m, alpha = {a:g} deg (--z {z:g} --alpha {a:g})"
 
 
 def _at_base(port: dict[str, Any]) -> str:

@@ -387,3 +387,41 @@ def test_export_refuses_a_malformed_search_document(tmp_path: Path, capsys) -> N
     rc, out, err = _in_process([*argv, "--out", str(tmp_path / "p.json")], capsys)
     assert rc == 2 and "nested too deeply" in err and err.count("\n") == 1, err
     assert not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["search", "--output", "x.json"],
+         "error: unrecognized argument --output; did you mean --out? (see: portopt search --help)"),
+        (["search", "--zmin", "0", "--out", "x.json"],
+         "error: unrecognized argument --zmin; did you mean --z-min? (see: portopt search --help)"),
+        (["export", "--run", "r.json", "--alfa", "3", "--out", "p.json"],
+         "error: unrecognized argument --alfa; did you mean --alpha? (see: portopt export --help)"),
+        (["import", "segmentation", "p", "--out", "d", "--tumour", "x"],
+         "error: unrecognized argument --tumour; did you mean --tumor? "
+         "(see: portopt import segmentation --help)"),
+    ],
+)  # fmt: skip
+def test_an_unknown_flag_names_the_nearest_and_the_subcommands_help(argv, expected, capsys):
+    """Issue 22 §5: the flag a user meant and the subcommand's help, before argparse's own
+    "required" complaint (which, for --output, named --out as missing)."""
+    rc, _out, err = _in_process(argv, capsys)
+    assert rc == 2 and err.strip().splitlines() == [expected]
+
+
+def test_the_search_summary_gives_the_port_in_the_flags_units(tmp_path, capsys):
+    """Issue 22 §5: "z = 0.1 m, alpha = 100 deg (--z 0.1 --alpha 100)", as --z (metres)
+    and --alpha take it, not "z = 10.0 cm"."""
+    out = tmp_path / "s.json"
+    rc, _o, err = _in_process(
+        ["search", "--z-min", "0.1", "--z-max", "0.1", "--alpha-min", "100", "--alpha-max",
+         "100", "--no-resilience", "--quiet", "--workers", "1", "--out", str(out)], capsys,
+    )  # fmt: skip
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    b = doc["best_plain"]
+    assert b is not None
+    assert f"best port: z = {b['z_m']:g} m, alpha = {b['alpha_deg']:g} deg (--z {b['z_m']:g} " \
+        f"--alpha {b['alpha_deg']:g})" in err
+    assert " cm," not in err
