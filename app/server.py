@@ -975,6 +975,14 @@ class App:
             # the skin said plainly), the field after it.
             port = {**port, "reason": plain_words(str(port["reason"]), scene)}
         off = self.markers.off_skin.get(k, "") if k is not None else ""
+        if port is not None and port.get("position_m") and port.get("direction"):
+            from portopt_core.outputs.bedside import bedside, bedside_words
+
+            b = bedside(scene, port["position_m"], port["direction"], port.get("normal"))
+            notes += (
+                "<div class='portopt-bedside' style='font-size:0.85em;padding:2px 4px'>"
+                f"<b>At the bedside:</b> {html.escape(bedside_words(b))}.</div>"
+            )
         if port is not None and port.get("base"):
             notes += _base_note(port["base"], self.scene)
         self.port_info.content = notes + port_html(

@@ -152,6 +152,9 @@ def test_bases_are_searched_drawn_chosen_by_a_click_and_the_best_pair_selected(a
             STATE_TIMEOUT_S,
             "Select best's port",
         )
+        # The panel gives the port in bedside terms and the pair's base (issue 22 §2).
+        wait_for(lambda: "At the bedside:" in app.port_info.content, STATE_TIMEOUT_S, "bedside")
+        assert "Robot base: moved" in app.port_info.content
         # The export of the selected pair carries its base and where to dock it.
         port_doc = app.export_document()
         assert port_doc["robot"]["base_pose"]["xyz_m"] == best["base"]["xyz_m"]

@@ -41,6 +41,7 @@ from ..search.document import (
     as_port_entry,
 )
 from ..search.ranking import document_no_resilient_reason
+from .bedside import bedside, bedside_words
 
 #: Width [px] of one Fig. 6 map (two per row) and of the full-width figures: an A4 page at
 #: 12 mm margins is ~700 CSS px wide.
@@ -269,6 +270,11 @@ def _organ_text(o: Any) -> str:
         f"{_vec(o.center_m, 100)} cm, field extent {_cm(o.field_extent_m)} cm"
         + (" (hosts the tumour)" if o.hosts_tumor else "")
     )
+
+
+def sentence_case(text: str) -> str:
+    """``text`` with its first letter capitalised."""
+    return text[:1].upper() + text[1:]
 
 
 def _docking_rows(doc: SearchDocument, scene: Scene, port: PortEntry) -> list[tuple[str, str]]:
@@ -508,6 +514,9 @@ def _port_section(
                     else " — the refined optimum (--refine: the 1 cm / 1° lattice round the "
                          "grid's best ports)" if is_refined else "")),
         ("Status", status),
+        *(() if port.position_m is None or port.direction is None else (
+            ("At the bedside", _e(sentence_case(bedside_words(bedside(
+                scene, port.position_m, port.direction, port.normal))))),)),
         ("Position", f"{_vec(port.position_m, 100, 2)} cm (robot base frame)"),
         ("Insertion direction", _vec(port.direction, 1, 4)),
         ("Rank", _e(_or(port.rank))),

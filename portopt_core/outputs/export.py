@@ -22,6 +22,7 @@ from ..search.document import (
     as_port_entry,
     as_search_document,
 )
+from .bedside import bedside
 
 PORT_SCHEMA = "portopt.port/1"
 TRAJECTORY_SCHEMA = "portopt.trajectory/1"
@@ -167,6 +168,12 @@ def port_document(
         # A skin port's outward skin normal (the hole frame's z); absent for cylinder ports.
         **({"skin_normal": _json_list(p.normal)} if p.has("normal") else {}),
         "insertion_direction": _json_list(p.direction),
+        # The port in bedside terms (outputs/bedside.py): depth, angle, landmarks.
+        **(
+            {"bedside": bedside(scene, p.position_m, p.direction, p.normal)}
+            if p.position_m is not None and p.direction is not None
+            else {}
+        ),
         "resilient": bool(resilient),
         "feasible": p.feasible,
         "reason": p.reason,

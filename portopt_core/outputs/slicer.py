@@ -121,8 +121,14 @@ def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[
 
     xyz, rpy = port_base(scene, port)
     at_base = dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
+    from .bedside import bedside, bedside_words
+
     z, a = float(port["z_m"]), float(port["alpha_deg"])
     port_b = np.asarray(port["position_m"], dtype=float)
+    where = bedside_words(
+        bedside(scene, port_b, port.get("direction") or (scene.tumor.center_m - port_b),
+                port.get("normal"))
+    )  # fmt: skip
     tumour_b = np.asarray(scene.tumor.center_m, dtype=float)
     frame = frame_words(scene)
     what = "resilient optimum" if resilient else "port"
@@ -134,7 +140,7 @@ def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[
         "Fiducial",
         f"portopt {what}",
         [
-            _point(0, f"port {name}", pts[0], "insertion point on the skin"),
+            _point(0, f"port {name}", pts[0], f"insertion point on the skin; {where}"),
             _point(1, "tumour centre", pts[1]),
             _point(2, "RCM", pts[2], "remote centre of motion (held on the port)"),
         ],
