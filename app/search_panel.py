@@ -490,7 +490,8 @@ def plan_text(scene: Scene, resilience: bool) -> str:
     """What Run search will simulate for ``scene``'s region (cached per region), at each
     of its candidate bases."""
     text = _plan(scene.region, resilience)
-    n = len(scene.robot.bases()) if scene.robot.base_grid is not None else 1
+    grid = scene.robot.base_grid
+    n = len(grid.offsets()) if grid is not None else 1
     return text if n == 1 else f"at each of {n} robot bases, {text}"
 
 

@@ -22,6 +22,7 @@ from portopt_core.search import (
     rank_key_plain,
     rank_key_resilient,
 )
+from portopt_core.search.bases import offset_of
 from portopt_core.search.document import SearchDocument
 from portopt_core.search.resilience import neighbours
 
@@ -51,13 +52,8 @@ def search_size(scene, resilience: bool) -> tuple[int, int]:
 BaseKey = tuple[float, float, float] | None
 
 
-def base_of(entry: dict[str, Any]) -> BaseKey:
-    """The offset of the base a summary or port entry was simulated from (None: none)."""
-    b = entry.get("base")
-    if not b:
-        return None
-    o = b["offset"]
-    return (o["dx_m"], o["dy_m"], o["dyaw_deg"])
+#: The offset of the base a summary or port entry was simulated from (None: none).
+base_of = offset_of
 
 
 class SearchState:
@@ -109,9 +105,8 @@ class SearchState:
             self.error = ""
             self.done = 0
             self.grid = [key(z, a) for z, a in scene.region.ports()]
-            self.bases = (
-                [o for o, _p in scene.robot.bases()] if scene.robot.base_grid else [None]
-            )
+            grid = scene.robot.base_grid
+            self.bases = list(grid.offsets()) if grid is not None else [None]
             self.total = self.unique = search_size(scene, resilience)[1] * len(self.bases)
             self._views = {b: ({}, {}) for b in self.bases}
             self.base_chosen = False
@@ -230,12 +225,8 @@ class SearchState:
     def base_best(self) -> dict[BaseKey, dict[str, Any] | None]:
         """Each base's resilient optimum (plain without resilience), live or final."""
         with self.lock:
-            rk = rank_resilient if self.resilience else rank_plain
-            out: dict[BaseKey, dict[str, Any] | None] = {}
-            for b, (_s, ports) in self._views.items():
-                ok = [p for p in ports.values() if rk(p)[0] == 0]
-                out[b] = min(ok, key=rk) if ok else None
-            return out
+            views = self._views.items()
+            return {b: self._optima(list(ports.values()))[0] for b, (_s, ports) in views}
 
     def best_pair(self) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         """(resilient optimum, plain optimum) over every base: entries with their

@@ -15,7 +15,6 @@ or mm as labelled; the API takes z in m and α in degrees.
 from __future__ import annotations
 
 import base64
-import dataclasses
 import html
 import math
 import time
@@ -822,15 +821,12 @@ def render_report(
     # make the maps and the region's counts (the other bases' are listed in section 1).
     scene_at, raw_at, doc_at = scene, raw, doc
     if chosen.base is not None:
-        from ..case.scene import RobotPlacement
-        from .export import port_base
+        from ..search.bases import offset_of
+        from .export import port_scene
 
-        xyz, rpy = port_base(scene, chosen)
-        scene_at = dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
+        scene_at = port_scene(scene, chosen)
         same = chosen.base.offset_key
-        raw_at = dict(raw, ports=[
-            p for p in raw["ports"] if PortEntry.from_dict(p).pair[1] == same
-        ])  # fmt: skip
+        raw_at = dict(raw, ports=[p for p in raw["ports"] if offset_of(p) == same])
         doc_at = SearchDocument.from_dict(raw_at)
     resim = None
     capsules = None

@@ -208,6 +208,21 @@ def port_base(scene: Scene, port: PortEntry | dict[str, Any]) -> tuple[list[floa
     return [float(v) for v in scene.robot.base_xyz_m], [float(v) for v in scene.robot.base_rpy_deg]
 
 
+def port_scene(scene: Scene, port: PortEntry | dict[str, Any]) -> Scene:
+    """``scene`` with its robot where ``port`` was simulated from (:func:`port_base`; the
+    scene itself for a port of a search of its base alone): the case that re-simulates
+    the port."""
+    p = as_port_entry(port)
+    if p is None or p.base is None:
+        return scene
+    import dataclasses
+
+    from ..case.scene import RobotPlacement
+
+    xyz, rpy = port_base(scene, p)
+    return dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
+
+
 def robot_block(scene: Scene, port: PortEntry | dict[str, Any]) -> dict[str, Any]:
     """The exported port's ``robot``: its name, ``base_pose`` (world frame) and
     ``docking``: that pose in the operating table's terms (:mod:`.docking`)."""

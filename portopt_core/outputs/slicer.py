@@ -113,14 +113,11 @@ def slicer_markups(port: dict[str, Any], scene: Scene, resilient: bool) -> dict[
     """The ``.mrk.json`` document of one port of a search (see the module); a fourth
     markup is the robot's base (the port's own, in a search over bases) with where to
     dock it in the table's terms."""
-    import dataclasses
-
-    from ..case.scene import RobotPlacement
     from .docking import docking, docking_words
-    from .export import port_base
+    from .export import port_base, port_scene
 
     xyz, rpy = port_base(scene, port)
-    at_base = dataclasses.replace(scene, robot=RobotPlacement(scene.robot.name, xyz, rpy))
+    at_base = port_scene(scene, port)
     from .bedside import bedside, bedside_words
 
     z, a = float(port["z_m"]), float(port["alpha_deg"])

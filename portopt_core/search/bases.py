@@ -35,7 +35,7 @@ from .ranking import best_by, no_resilient_reason, rank_key_plain, rank_key_resi
 from .result import OWN_POOL_GRACE_S, SearchResult
 from .summary import Key, summarise
 
-__all__ = ["PROOF_PREFIX", "BaseOffset", "base_block", "base_scene", "search_bases"]
+__all__ = ["PROOF_PREFIX", "BaseOffset", "base_block", "base_scene", "offset_of", "search_bases"]
 
 BaseOffset = tuple[float, float, float]
 
@@ -201,7 +201,7 @@ def _merge(
     best_plain = _best(results, "best_plain", rank_key_plain, scene)
     best = _best(results, "best", rank_key_resilient, scene) if resilience else best_plain
     lead = best or best_plain
-    table_of = next((res for off, res in results if lead and off == _offset(lead)), None)
+    table_of = next((res for off, res in results if lead and off == offset_of(lead)), None)
     stats = _stats(results, ports, resilience, best, t0)
     extra: dict[str, Any] = {}
     if any("best_refined" in res.extra for _o, res in results):
@@ -212,7 +212,7 @@ def _merge(
         extra["best_refined"] = pick
         extra["refined"] = None
         if pick is not None:
-            src = next(res for off, res in refined if off == _offset(pick))
+            src = next(res for off, res in refined if off == offset_of(pick))
             extra["refined"] = dict(src.extra["refined"], base=pick["base"])
     extra["bases"] = bases
     return result_type(
@@ -229,8 +229,13 @@ def _merge(
     )
 
 
-def _offset(entry: dict[str, Any]) -> BaseOffset:
-    o = entry["base"]["offset"]
+def offset_of(entry: dict[str, Any]) -> BaseOffset | None:
+    """The offset of the base a summary or port entry (JSON) was simulated from; None
+    for one of a search of the scene's base alone (no ``base`` block)."""
+    b = entry.get("base")
+    if not b:
+        return None
+    o = b["offset"]
     return (o["dx_m"], o["dy_m"], o["dyaw_deg"])
 
 
