@@ -117,7 +117,7 @@ def search_bases(
     gets each summary with its ``base`` block; ``done``/``total`` over all bases."""
     t0 = time.perf_counter()
     config = config or ControllerConfig()
-    offsets = [o for o, _p in scene.robot.bases()]
+    offsets = scene.robot.base_grid.offsets()
     own = None
     if pool is None and dask_address is None:
         pool = testing.shared_pool()
